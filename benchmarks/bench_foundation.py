@@ -1,0 +1,174 @@
+"""Issue A benchmark (GPU): torch rasterizer vs gsplat, and stars-gs vs splatfacto training.
+
+    python benchmarks/bench_foundation.py --data .device/data/caliterra --out $OUT --iterations 7000
+
+Part 1 renders random scenes with both rasterizers and reports the max relative error of image,
+alpha, depth, median depth and of the gradients. Part 2 trains splatfacto and stars-gs on the same
+COLMAP scene in this one process, one after the other, and reports the mean step time (CUDA
+synchronized, first 100 steps excluded), wall time and eval PSNR/SSIM. Prints a table last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+
+def random_scene(n: int, seed: int, device: str):
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    means = (torch.rand(n, 3, generator=g) - 0.5) * torch.tensor([4.0, 3.0, 2.0]) + torch.tensor([0, 0, 5.0])
+    quats = torch.randn(n, 4, generator=g)
+    scales = torch.exp(torch.randn(n, 3, generator=g) * 0.5 - 2.5)
+    opac = torch.rand(n, generator=g) * 0.9 + 0.05
+    colors = torch.rand(n, 5, generator=g)
+    view = torch.eye(4)[None]
+    K = torch.tensor([[[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]]])
+    return [t.to(device) for t in (means, quats, scales, opac, colors, view, K)]
+
+
+def compare_rasterizers(seeds=(0, 1, 2), n=3000):
+    from gsplat.rendering import rasterization as gs_rast
+
+    from stars_gs_ns.render import median_depth
+    from stars_gs_ns.render.torch_rasterizer import rasterization as torch_rast
+
+    W, H = 320, 240
+    worst = {}
+
+    def upd(key, a, b):
+        rel = ((a - b).abs().max() / b.abs().max().clamp_min(1e-12)).item()
+        worst[key] = max(worst.get(key, 0.0), rel)
+
+    for seed in seeds:
+        outs = {}
+        for name, fn in (("gsplat", gs_rast), ("torch", torch_rast)):
+            means, quats, scales, opac, colors, view, K = random_scene(n, seed, "cuda")
+            leaves = [t.requires_grad_() for t in (means, quats, scales, opac, colors)]
+            img, alpha, meta = fn(means=means, quats=quats, scales=scales, opacities=opac, colors=colors,
+                                  viewmats=view, Ks=K, width=W, height=H, packed=False, render_mode="RGB+ED")
+            w = torch.linspace(0.5, 1.5, img.numel(), device="cuda").view_as(img)
+            ((img * w).sum() + alpha.sum()).backward()
+            outs[name] = dict(img=img[..., :5].detach(), depth=img[..., 5:].detach(), alpha=alpha.detach(),
+                              grads=[t.grad for t in leaves])
+            with torch.no_grad():
+                outs[name]["median"] = median_depth(name, means=means, quats=quats, scales=scales, opacities=opac,
+                                                    viewmats=view, Ks=K, width=W, height=H)
+        a, b = outs["torch"], outs["gsplat"]
+        upd("image", a["img"], b["img"])
+        upd("alpha", a["alpha"], b["alpha"])
+        upd("depth (ED)", a["depth"], b["depth"])
+        both = (a["median"] > 0) & (b["median"] > 0)
+        upd("median depth", a["median"][both], b["median"][both])
+        worst["median depth: pixels differing in hit/miss"] = max(
+            worst.get("median depth: pixels differing in hit/miss", 0.0),
+            ((a["median"] > 0) != (b["median"] > 0)).float().mean().item())
+        for gname, ga, gb in zip(("means", "quats", "scales", "opacities", "colors"), a["grads"], b["grads"]):
+            upd(f"grad {gname}", ga, gb)
+    return worst
+
+
+class StepTimer:
+    """Wraps Trainer.train_iteration to time each step with CUDA synchronization."""
+
+    def __init__(self, trainer):
+        self.times = []
+        inner = trainer.train_iteration
+
+        def timed(step):
+            torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            out = inner(step)
+            torch.cuda.synchronize()
+            self.times.append(time.perf_counter() - t0)
+            return out
+
+        trainer.train_iteration = timed
+
+
+def train_and_eval(config, label: str, out: Path):
+    config.set_timestamp()
+    config.output_dir = out / "runs"
+    config.experiment_name = label
+    config.vis = "tensorboard"
+    config.steps_per_eval_image = 10**9
+    config.steps_per_eval_all_images = 10**9
+    config.steps_per_eval_batch = 10**9
+    config.steps_per_save = 10**9
+    config.save_only_latest_checkpoint = True
+    t0 = time.time()
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    timer = StepTimer(trainer)
+    trainer.train()
+    wall = time.time() - t0
+    trainer.pipeline.eval()
+    metrics = trainer.pipeline.get_average_eval_image_metrics(step=config.max_num_iterations)
+    steps = timer.times[100:] or timer.times
+    res = dict(
+        method=label,
+        ms_per_step=1000 * sum(steps) / len(steps),
+        wall_s=wall,
+        psnr=float(metrics["psnr"]),
+        ssim=float(metrics["ssim"]),
+        gaussians=int(trainer.pipeline.model.num_points),
+    )
+    del trainer
+    torch.cuda.empty_cache()
+    return res
+
+
+def configs(data: Path, iterations: int):
+    from nerfstudio.configs.method_configs import method_configs
+    from nerfstudio.data.dataparsers.colmap_dataparser import ColmapDataParserConfig
+
+    from method_configs.stars_gs import stars_gs_trainer_config
+
+    def common(cfg):
+        cfg.max_num_iterations = iterations
+        cfg.pipeline.datamanager.data = data
+        cfg.data = data
+        return cfg
+
+    splat = common(method_configs["splatfacto"])
+    splat.pipeline.datamanager.dataparser = ColmapDataParserConfig(
+        colmap_path=Path("sparse/0"), downscale_factor=2, load_3D_points=True)
+    yield "splatfacto", splat
+    stars = common(stars_gs_trainer_config())
+    stars.pipeline.datamanager.dataparser.downscale_factor = 2
+    yield "stars-gs", stars
+    stars_geo = common(stars_gs_trainer_config())
+    stars_geo.pipeline.datamanager.dataparser.downscale_factor = 2
+    stars_geo.pipeline.model.geometry_channels_in_training = True
+    yield "stars-gs +geometry channels", stars_geo
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--out", type=Path, default=Path("bench_out"))
+    ap.add_argument("--iterations", type=int, default=7000)
+    ap.add_argument("--skip-train", action="store_true")
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    report = {"device": torch.cuda.get_device_name(0), "rasterizer_max_rel_err": compare_rasterizers()}
+    if not args.skip_train:
+        report["training"] = [train_and_eval(cfg, label, args.out) for label, cfg in configs(args.data, args.iterations)]
+    (args.out / "bench_foundation.json").write_text(json.dumps(report, indent=2))
+    print(f"\n== torch rasterizer vs gsplat ({report['device']}) ==")
+    for k, v in report["rasterizer_max_rel_err"].items():
+        print(f"  {k:<45} {v:.2e}")
+    if "training" in report:
+        base = report["training"][0]["ms_per_step"]
+        print(f"\n== training, {args.iterations} iterations on {args.data.name} ==")
+        print(f"  {'method':<28} {'ms/step':>8} {'ratio':>6} {'wall s':>7} {'PSNR':>6} {'SSIM':>6} {'#G':>8}")
+        for r in report["training"]:
+            print(f"  {r['method']:<28} {r['ms_per_step']:8.2f} {r['ms_per_step'] / base:6.3f} {r['wall_s']:7.0f} "
+                  f"{r['psnr']:6.2f} {r['ssim']:6.3f} {r['gaussians']:8d}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,324 @@
+"""COLMAP dataparser for STARS-GS (``stars-colmap``), built on nerfstudio 1.1.5's ``ColmapDataParser``.
+
+Differences from nerfstudio's ``colmap`` dataparser:
+
+* every SfM point keeps its COLMAP ``point3D_id`` and track length; they are returned in
+  ``DataparserOutputs.metadata`` as ``points3D_ids`` / ``points3D_track_length`` (int64 [P]), aligned
+  with nerfstudio's ``points3D_xyz`` / ``points3D_rgb`` / ``points3D_error`` / ``points3D_num_points2D``
+  (and ``points3D_image_ids`` / ``points3D_points2D_xy`` when ``max_2D_matches_per_3D_point != 0``);
+* points with track length < ``tau_track`` are dropped (all per-point arrays filtered together);
+* the model folder is auto-detected (``colmap/sparse/0``, ``sparse/0``, ``sparse``), binary or text;
+* downscaled image folders (``images_N``) are created without prompting (atomically: written to a
+  temporary folder, then renamed);
+* dataset problems raise :class:`~stars_gs_ns.data.errors.StarsDataError` with a one-line fix.
+
+Points are returned in nerfstudio's frame ``p' = s * (T @ [p; 1])``; see :mod:`stars_gs_ns.data.transforms`
+to map them (or meshes) back to the COLMAP frame with ``dataparser_transforms.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import shutil
+import tempfile
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Tuple, Type
+
+import numpy as np
+import torch
+from PIL import Image
+
+from nerfstudio.data.dataparsers.colmap_dataparser import (
+    MAX_AUTO_RESOLUTION,
+    ColmapDataParser,
+    ColmapDataParserConfig,
+)
+from nerfstudio.data.utils import colmap_parsing_utils as colmap_utils
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from stars_gs_ns.data.errors import StarsDataError
+
+# Model folders tried (relative to --data) when colmap_path is left at its default.
+COLMAP_PATH_CANDIDATES: Tuple[Path, ...] = (Path("colmap/sparse/0"), Path("sparse/0"), Path("sparse"))
+DEFAULT_COLMAP_PATH = Path("colmap/sparse/0")
+# tau_track on the command line: dataparser flags go, un-prefixed, after the dataparser subcommand.
+TAU_TRACK_CLI = "ns-train stars-gs --data {data} stars-colmap --tau-track {tau}"
+
+
+@dataclass
+class StarsColmapDataParserConfig(ColmapDataParserConfig):
+    """nerfstudio's COLMAP dataparser plus SfM point ids / track lengths, a track filter,
+    model-folder auto-detection and non-interactive image downscaling."""
+
+    _target: Type = field(default_factory=lambda: StarsColmapDataParser)
+    """target class to instantiate"""
+    colmap_path: Path = DEFAULT_COLMAP_PATH
+    """COLMAP model folder relative to the data path. If left at the default and that folder has no model,
+    sparse/0 and sparse are tried too (binary or text models)."""
+    tau_track: int = 5
+    """Keep only SfM points observed in at least this many images (COLMAP track length); 0 or 1 keeps all."""
+
+
+def _model_format(folder: Path) -> Optional[str]:
+    """'bin' / 'txt' when ``folder`` holds a COLMAP model (cameras, images, points3D), else None.
+    Binary wins when both are present, matching nerfstudio's points3D reader."""
+    for ext in ("bin", "txt"):
+        if all((folder / f"{name}.{ext}").is_file() for name in ("cameras", "images", "points3D")):
+            return ext
+    return None
+
+
+def _scaled_size(w: int, h: int, factor: int, mode: str) -> Tuple[int, int]:
+    rnd = {"floor": math.floor, "round": round, "ceil": math.ceil}[mode]
+    return int(rnd(w / factor)), int(rnd(h / factor))
+
+
+class StarsColmapDataParser(ColmapDataParser):
+    """See the module docstring. Config: :class:`StarsColmapDataParserConfig`."""
+
+    config: StarsColmapDataParserConfig
+
+    def __init__(self, config: StarsColmapDataParserConfig):
+        super().__init__(config)
+        self._model_dir: Optional[Path] = None
+
+    @property
+    def model_dir(self) -> Optional[Path]:
+        """The COLMAP model folder actually used (set once outputs were generated)."""
+        return self._model_dir
+
+    # ------------------------------------------------------------------ paths / checks
+    def _resolve_colmap_path(self) -> Tuple[Path, Path]:
+        """(model folder, colmap_path value that selects it). An explicit colmap_path is used as given."""
+        data = self.config.data
+        given = Path(self.config.colmap_path)
+        candidates = list(COLMAP_PATH_CANDIDATES) if given == DEFAULT_COLMAP_PATH else [given]
+        tried = []
+        for cand in candidates:
+            folder = data / cand
+            tried.append(str(folder))
+            if _model_format(folder) is not None:
+                if (folder / "cameras.bin").is_file() and (folder / "cameras.txt").is_file():
+                    CONSOLE.log(
+                        f"[yellow]{folder} holds both binary and text COLMAP files; nerfstudio reads cameras/images "
+                        "from the .txt and points3D from the .bin files, so make sure they agree."
+                    )
+                if cand != given:
+                    CONSOLE.log(f"Using COLMAP model {folder} (auto-detected)")
+                return folder, cand
+        if len(candidates) == 1:
+            raise StarsDataError(
+                f"No COLMAP model (cameras/images/points3D .bin or .txt) in {tried[0]}; "
+                f"fix --colmap-path (relative to --data {data}) or leave it unset to auto-detect "
+                f"{', '.join(str(c) for c in COLMAP_PATH_CANDIDATES)}."
+            )
+        raise StarsDataError(
+            f"No COLMAP model found under {data}: tried {', '.join(tried)}; run COLMAP (or ns-process-data) first, "
+            "or pass --colmap-path with the folder (relative to --data) that holds "
+            "cameras/images/points3D .bin or .txt."
+        )
+
+    def _check_images_folder(self) -> None:
+        img_dir = self.config.data / self.config.images_path
+        if img_dir.is_dir():
+            return
+        df = self.config.downscale_factor
+        if df is not None and df > 1 and (img_dir.parent / f"{img_dir.name}_{df}").is_dir():
+            return  # only the downscaled copy is needed
+        raise StarsDataError(
+            f"Images folder {img_dir} does not exist; put the images the COLMAP model was built from there "
+            f"or pass --images-path (relative to --data {self.config.data})."
+        )
+
+    # ------------------------------------------------------------------ overrides
+    def _generate_dataparser_outputs(self, split: str = "train", **kwargs):
+        data = self.config.data
+        if not data.is_dir():
+            raise StarsDataError(f"Data folder {data} does not exist; pass --data with the scene folder.")
+        if self.config.downscale_factor is not None and self.config.downscale_factor < 1:
+            raise StarsDataError(
+                f"downscale_factor must be >= 1, got {self.config.downscale_factor}; "
+                "pass --downscale-factor 1, 2, 4, ..."
+            )
+        model_dir, colmap_path = self._resolve_colmap_path()
+        self._model_dir = model_dir
+        self._check_images_folder()
+        # Work on a copy so the caller's config object keeps what the user wrote.
+        self.config = dataclasses.replace(self.config, colmap_path=colmap_path)
+        return super()._generate_dataparser_outputs(split, **kwargs)
+
+    def _get_all_images_and_cameras(self, recon_dir: Path):
+        try:
+            meta = super()._get_all_images_and_cameras(recon_dir)
+        except AssertionError as exc:
+            msg = str(exc)
+            if "No images found" in msg:
+                meta = {"frames": []}
+            elif "Multiple camera models" in msg:
+                raise StarsDataError(
+                    f"COLMAP model {recon_dir} mixes camera models; nerfstudio needs one camera model for all images: "
+                    "re-run COLMAP with a single camera model (e.g. --ImageReader.camera_model OPENCV)."
+                ) from exc
+            else:
+                raise
+        frames = meta.get("frames", [])
+        if len(frames) == 0:
+            raise StarsDataError(
+                f"COLMAP model {recon_dir} has no registered images; "
+                "re-run COLMAP mapping (check that features matched) "
+                "or point --colmap-path at a model with registered images."
+            )
+        self._check_frame_files([Path(f["file_path"]) for f in frames])
+        return meta
+
+    def _check_frame_files(self, files: List[Path]) -> None:
+        img_dir = self.config.data / self.config.images_path
+        df = self.config.downscale_factor
+        if img_dir.is_dir():
+            root, check = img_dir, files
+        else:  # only images_N exists (checked in _check_images_folder)
+            root = img_dir.parent / f"{img_dir.name}_{df}"
+            check = [root / f.relative_to(img_dir) for f in files]
+        missing = [f for f in check if not f.is_file()]
+        if missing:
+            raise StarsDataError(
+                f"{len(missing)} of {len(files)} images of the COLMAP model are missing from {root} "
+                f"(e.g. {missing[0].name}); copy them there or fix --images-path."
+            )
+
+    def _load_3D_points(self, colmap_path: Path, transform_matrix: torch.Tensor, scale_factor: float):
+        fmt = _model_format(colmap_path) or ("bin" if (colmap_path / "points3D.bin").exists() else "txt")
+        if fmt == "bin":
+            points = colmap_utils.read_points3D_binary(colmap_path / "points3D.bin")
+        else:
+            points = colmap_utils.read_points3D_text(colmap_path / "points3D.txt")
+        n = len(points)
+        ids = np.fromiter(points.keys(), dtype=np.int64, count=n)
+        track = np.fromiter((len(p.image_ids) for p in points.values()), dtype=np.int64, count=n)
+        tau = int(self.config.tau_track)
+        if n == 0:
+            raise StarsDataError(
+                f"COLMAP model {colmap_path} has no 3D points; re-run COLMAP mapping/triangulation, "
+                "or pass --load-3D-points False to start without SfM points."
+            )
+        keep = track >= tau
+        kept = int(keep.sum())
+        if kept == 0:
+            raise StarsDataError(
+                f"No SfM points left after the track filter: all {n} points in {colmap_path} have track length < "
+                f"tau_track={tau} (longest track: {int(track.max())}); lower the threshold, e.g. "
+                f"`{TAU_TRACK_CLI.format(data=self.config.data, tau=max(int(track.max()), 1))}` "
+                "(or tau_track= in Python)."
+            )
+
+        if self.config.max_2D_matches_per_3D_point != 0:
+            # Rare path: let nerfstudio build its padded 2D-match arrays (re-reads the files, same order).
+            out = super()._load_3D_points(colmap_path, transform_matrix, scale_factor)
+        else:
+            out = self._points_metadata(points, transform_matrix, scale_factor)
+        out = {k: (v[torch.from_numpy(keep)] if torch.is_tensor(v) and v.ndim >= 1 and v.shape[0] == n else v)
+               for k, v in out.items()}
+        out["points3D_ids"] = torch.from_numpy(ids[keep])
+        out["points3D_track_length"] = torch.from_numpy(track[keep])
+        CONSOLE.log(f"Kept {kept} of {n} SfM points with track length >= {tau} from {colmap_path}")
+        return out
+
+    @staticmethod
+    def _points_metadata(points: Dict, transform_matrix: torch.Tensor, scale_factor: float) -> Dict[str, torch.Tensor]:
+        """nerfstudio's per-point metadata (same keys, dtypes and frame) from already-read points."""
+        vals = list(points.values())
+        xyz = torch.from_numpy(np.array([p.xyz for p in vals], dtype=np.float32).reshape(-1, 3))
+        xyz_h = torch.cat([xyz, torch.ones_like(xyz[:, :1])], dim=-1)
+        xyz_ns = (xyz_h @ transform_matrix.T.to(xyz.dtype)) * scale_factor
+        return {
+            "points3D_xyz": xyz_ns,
+            "points3D_rgb": torch.from_numpy(np.array([p.rgb for p in vals], dtype=np.uint8).reshape(-1, 3)),
+            "points3D_error": torch.from_numpy(np.array([p.error for p in vals], dtype=np.float32).reshape(-1)),
+            "points3D_num_points2D": torch.tensor([len(p.image_ids) for p in vals], dtype=torch.int64),
+        }
+
+    # ------------------------------------------------------------------ downscaling (never prompts)
+    def _setup_downscale_factor(
+        self, image_filenames: List[Path], mask_filenames: List[Path], depth_filenames: List[Path]
+    ):
+        if self._downscale_factor is None:
+            if self.config.downscale_factor is None:
+                first = next(iter(image_filenames))
+                with Image.open(first) as im:
+                    max_res = max(im.size)
+                df = 1
+                while max_res / df > MAX_AUTO_RESOLUTION:
+                    df *= 2
+                CONSOLE.log(f"Using image downscale factor {df} (max side {max_res}px -> <= {MAX_AUTO_RESOLUTION}px)")
+            else:
+                df = int(self.config.downscale_factor)
+            self._downscale_factor = df
+            if df > 1:
+                self._ensure_downscaled(self.config.data / self.config.images_path, image_filenames, df, False)
+                if mask_filenames:
+                    assert self.config.masks_path is not None
+                    self._ensure_downscaled(self.config.data / self.config.masks_path, mask_filenames, df, True)
+                if depth_filenames:
+                    assert self.config.depths_path is not None
+                    self._ensure_downscaled(self.config.data / self.config.depths_path, depth_filenames, df, True)
+        # nerfstudio maps the file names to the *_N folders (and skips its prompt since the factor is set).
+        return super()._setup_downscale_factor(image_filenames, mask_filenames, depth_filenames)
+
+    def _ensure_downscaled(self, src_root: Path, files: List[Path], factor: int, nearest: bool) -> None:
+        dst_root = src_root.parent / f"{src_root.name}_{factor}"
+        rel = [f.relative_to(src_root) for f in files]
+        if dst_root.is_dir():
+            missing = [r for r in rel if not (dst_root / r).is_file()]
+            if missing:
+                raise StarsDataError(
+                    f"{dst_root} exists but lacks {len(missing)} of {len(rel)} files (e.g. {missing[0]}); "
+                    f"delete {dst_root} so it is regenerated from {src_root}, or add the missing files."
+                )
+            return
+        if not src_root.is_dir():
+            raise StarsDataError(
+                f"Cannot create {dst_root}: source folder {src_root} does not exist; add it or fix the path options."
+            )
+        mode = self.config.downscale_rounding_mode
+        CONSOLE.log(f"Creating {dst_root} from {len(files)} files in {src_root} (1/{factor}, {mode} rounding)...")
+        try:
+            tmp = Path(tempfile.mkdtemp(prefix=f".{dst_root.name}.tmp-", dir=dst_root.parent))
+        except OSError as exc:
+            raise StarsDataError(
+                f"Cannot create {dst_root} ({exc.strerror}); make {dst_root.parent} writable, create {dst_root.name} "
+                f"yourself, or pass --downscale-factor 1."
+            ) from exc
+        resample = Image.Resampling.NEAREST if nearest else Image.Resampling.LANCZOS
+
+        def work(r: Path) -> None:
+            out = tmp / r
+            out.parent.mkdir(parents=True, exist_ok=True)
+            with Image.open(src_root / r) as im:
+                im.load()
+                size = _scaled_size(im.width, im.height, factor, mode)
+                small = im.resize(size, resample=resample)
+                kwargs = {}
+                if out.suffix.lower() in (".jpg", ".jpeg"):
+                    kwargs["quality"] = 95
+                    if "exif" in im.info:
+                        kwargs["exif"] = im.info["exif"]
+                small.save(out, format=im.format, **kwargs)
+
+        try:
+            with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
+                list(pool.map(work, rel))
+            try:
+                os.rename(tmp, dst_root)
+            except OSError:
+                if not dst_root.is_dir():
+                    raise
+                # another process created it meanwhile: keep theirs
+                shutil.rmtree(tmp, ignore_errors=True)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        CONSOLE.log(f"[bold green]Created {dst_root}")

@@ -1,0 +1,824 @@
+"""Geometric evaluation of a surface against a reference point cloud (CityGaussianV2 protocol).
+
+Aerial reconstructions are judged by how well a surface mesh agrees with a LiDAR-like reference
+cloud, using the Tanks-and-Temples style scores that CityGaussianV2 reports:
+
+* **Precision** -- share of (sampled) mesh points that lie within ``tau`` of the reference
+  (is what the mesh shows really there?);
+* **Recall** -- share of reference points that lie within ``tau`` of the mesh
+  (is everything that is there shown by the mesh?);
+* **F1** -- their harmonic mean (0 when both are 0).
+
+Protocol implemented by :func:`evaluate_geometry`:
+
+1. the mesh is sampled evenly over its surface (:func:`sample_mesh`; skipped when points are given);
+2. ``tau`` = 1.5 x mean nearest-neighbour spacing of the reference (:func:`estimate_tau`) unless given;
+3. both clouds are cropped to the common region: the given XY polygon (and z range) or, when no
+   polygon is given, the XY footprint of the reference (:func:`reference_footprint`);
+4. both clouds are voxel-downsampled at ``tau / 2`` (:func:`voxel_downsample`) so that density
+   differences do not bias the shares;
+5. optional point-to-point ICP (open3d) aligns the mesh points to the reference;
+6. nearest-neighbour distances both ways (scipy ``cKDTree``, all cores) give precision and recall.
+
+Crop / footprint rule (when no polygon is given)
+------------------------------------------------
+The footprint is a *rasterised concave hull* of the reference in XY: the XY plane is cut into square
+cells of side ``alpha`` (default ``2 * tau``); a cell belongs to the footprint when it holds at least
+one reference point, and the occupancy mask is morphologically closed (one 3x3 dilation + erosion)
+to bridge single-cell gaps. Concave outlines (L-shaped blocks, coast lines) are kept, unlike a
+convex hull, and enclosed holes wider than about ``alpha`` (water, LiDAR shadows) stay *outside*,
+so the mesh is neither rewarded nor penalised where the reference has no data. A point is inside
+when its XY cell is in the mask. For very large extents the cell is enlarged so the mask has at
+most ``max_cells`` cells (the chosen cell is stored on the :class:`Footprint`). Every reference
+point lies in its own footprint, so this crop only removes mesh geometry.
+
+This module is pure numpy / scipy / open3d / matplotlib (no nerfstudio), so it can run anywhere.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Optional, Sequence, Tuple, Union
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "Footprint",
+    "GeometryResult",
+    "crop_points",
+    "estimate_tau",
+    "evaluate_geometry",
+    "reference_footprint",
+    "sample_mesh",
+    "save_result_json",
+    "voxel_downsample",
+    "write_report_png",
+]
+
+ArrayLike = Union[np.ndarray, Sequence]
+
+
+# --------------------------------------------------------------------------------------------
+# small helpers
+# --------------------------------------------------------------------------------------------
+
+
+def _as_points(points: ArrayLike, name: str = "points", drop_nonfinite: bool = True) -> np.ndarray:
+    """``points`` as a float64 ``[N, 3]`` array; rows with NaN / inf are dropped when asked."""
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        if pts.size == 0:
+            return np.zeros((0, 3), dtype=np.float64)
+        raise ValueError(f"{name} must be an [N, 3] array of xyz coordinates, got shape {pts.shape}")
+    pts = pts[:, :3]
+    if drop_nonfinite:
+        ok = np.isfinite(pts).all(axis=1)
+        if not ok.all():
+            pts = pts[ok]
+    return np.ascontiguousarray(pts)
+
+
+def _kdtree(points: np.ndarray) -> cKDTree:
+    # balanced_tree=False / compact_nodes=False: several times faster to build on millions of
+    # points, queries are as fast.
+    return cKDTree(points, leafsize=16, balanced_tree=False, compact_nodes=False)
+
+
+def _nn_distance(queries: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """``[Q]`` distance of each query point ``[Q, 3]`` to its nearest target ``[T, 3]`` (inf if T == 0)."""
+    if len(queries) == 0:
+        return np.zeros(0, dtype=np.float64)
+    if len(targets) == 0:
+        return np.full(len(queries), np.inf)
+    dist, _ = _kdtree(targets).query(queries, k=1, workers=-1)
+    return np.asarray(dist, dtype=np.float64)
+
+
+def _atomic_target(path: Union[str, Path]) -> Tuple[Path, str]:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
+    os.close(fd)
+    return path, tmp
+
+
+def _finish_atomic(tmp: str, path: Path) -> None:
+    os.replace(tmp, path)
+
+
+def _discard(tmp: str) -> None:
+    try:
+        os.unlink(tmp)
+    except OSError:
+        pass
+
+
+# --------------------------------------------------------------------------------------------
+# sampling, tau, downsampling
+# --------------------------------------------------------------------------------------------
+
+
+def sample_mesh(
+    vertices: ArrayLike, faces: ArrayLike, n_points: Optional[int] = None, seed: int = 0
+) -> np.ndarray:
+    """Sample points evenly over the surface of a triangle mesh.
+
+    Args:
+        vertices: ``[V, 3]`` vertex positions.
+        faces: ``[F, 3]`` integer vertex indices per triangle.
+        n_points: number of samples ``n``; default ``V + F``.
+        seed: seed of the random generator; the same inputs and seed give identical samples.
+
+    Returns:
+        ``[n, 3]`` float64 points on the surface.
+
+    Each triangle receives a share of the samples proportional to its area (stratified: triangle
+    ``i`` gets ``floor(n * a_i / A)`` samples, the remaining few are drawn with probability
+    proportional to the fractional parts), and samples are uniform inside each triangle (the
+    ``sqrt`` barycentric rule). Degenerate (zero-area) triangles get none.
+    """
+    verts = np.asarray(vertices, dtype=np.float64)
+    tris = np.asarray(faces)
+    if verts.ndim != 2 or verts.shape[1] != 3:
+        raise ValueError(f"vertices must be [V, 3], got shape {verts.shape}")
+    if tris.size == 0:
+        raise ValueError("the mesh has no faces; pass the points directly or export a mesh with triangles")
+    if tris.ndim != 2 or tris.shape[1] != 3:
+        raise ValueError(f"faces must be [F, 3] triangle indices, got shape {tris.shape}")
+    tris = tris.astype(np.int64, copy=False)
+    if tris.min() < 0 or tris.max() >= len(verts):
+        raise ValueError("faces index vertices that do not exist; the mesh file is corrupt")
+    n = int(len(verts) + len(tris)) if n_points is None else int(n_points)
+    if n < 0:
+        raise ValueError(f"n_points must be >= 0, got {n}")
+    a, b, c = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
+    areas = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    areas[~np.isfinite(areas)] = 0.0
+    total = float(areas.sum())
+    if not total > 0.0:
+        raise ValueError("the mesh has zero surface area (all triangles degenerate); check the mesh file")
+    rng = np.random.default_rng(seed)
+    if n == 0:
+        return np.zeros((0, 3), dtype=np.float64)
+    expected = areas * (n / total)
+    counts = np.floor(expected).astype(np.int64)
+    remainder = n - int(counts.sum())
+    if remainder > 0:
+        frac = expected - counts
+        # `remainder` < F distinct triangles, chosen by their fractional parts
+        extra = rng.choice(len(tris), size=remainder, replace=False, p=frac / frac.sum())
+        counts[extra] += 1
+    face_idx = np.repeat(np.arange(len(tris)), counts)
+    r1 = np.sqrt(rng.random(n))
+    r2 = rng.random(n)
+    wa = 1.0 - r1
+    wb = r1 * (1.0 - r2)
+    wc = r1 * r2
+    return wa[:, None] * a[face_idx] + wb[:, None] * b[face_idx] + wc[:, None] * c[face_idx]
+
+
+def _spread_bits(x: np.ndarray) -> np.ndarray:
+    """Spread the low 21 bits of ``x`` (uint64) so that two zero bits follow each (Morton helper)."""
+    x = x & np.uint64(0x1FFFFF)
+    x = (x | (x << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
+    x = (x | (x << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
+    x = (x | (x << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
+    x = (x | (x << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
+    x = (x | (x << np.uint64(2))) & np.uint64(0x1249249249249249)
+    return x
+
+
+def voxel_downsample(points: ArrayLike, voxel: float) -> np.ndarray:
+    """Keep one point per occupied voxel.
+
+    Args:
+        points: ``[N, 3]`` points.
+        voxel: voxel edge length (> 0), same units as the points.
+
+    Returns:
+        ``[M, 3]`` points, ``M <= N``: for each voxel of the grid anchored at the minimum corner of
+        ``points``, its first point in input order (an actual input point, not a centroid, so
+        samples stay on the surface). Deterministic. The output is ordered along the Z-order
+        (Morton) curve of the voxels when the grid has at most 2^21 voxels per axis (row-major
+        otherwise): spatially coherent order makes the KD-tree queries that follow several times
+        faster than on randomly ordered points.
+    """
+    pts = _as_points(points)
+    voxel = float(voxel)
+    if not (voxel > 0.0 and math.isfinite(voxel)):
+        raise ValueError(f"voxel size must be a positive number, got {voxel}")
+    if len(pts) <= 1:
+        return pts.copy()
+    origin = pts.min(axis=0)
+    idx = np.floor((pts - origin) / voxel).astype(np.int64)
+    dims = idx.max(axis=0) + 1
+    if int(dims.max()) <= 1 << 21:
+        u = idx.astype(np.uint64)
+        key = _spread_bits(u[:, 0]) | (_spread_bits(u[:, 1]) << np.uint64(1)) | (_spread_bits(u[:, 2]) << np.uint64(2))
+        _, first = np.unique(key, return_index=True)
+    elif float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
+        key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+        _, first = np.unique(key, return_index=True)
+    else:  # astronomically fine grid: fall back to row-wise unique
+        _, first = np.unique(idx, axis=0, return_index=True)
+    return pts[first]
+
+
+def estimate_tau(
+    reference: ArrayLike,
+    downsample_voxel: Optional[float] = None,
+    factor: float = 1.5,
+    max_queries: int = 200_000,
+    seed: int = 0,
+) -> float:
+    """Distance threshold ``tau`` = ``factor`` (1.5) x mean nearest-neighbour distance of the reference.
+
+    Args:
+        reference: ``[R, 3]`` reference points.
+        downsample_voxel: voxel-downsample the reference at this size first (None: use as is).
+        factor: multiplier of the mean spacing (1.5 in the protocol).
+        max_queries: above this many points the mean is taken over a seeded random subset of
+            ``max_queries`` query points (the KD-tree still holds every point), which keeps the
+            estimate unbiased and the cost bounded on tens of millions of points.
+        seed: seed of that subset.
+
+    Returns:
+        ``tau`` as a float. Exactly coincident points (zero NN distance, e.g. duplicated LiDAR
+        returns) are left out of the mean so they do not shrink ``tau``.
+    """
+    pts = _as_points(reference, "reference")
+    if downsample_voxel is not None:
+        pts = voxel_downsample(pts, downsample_voxel)
+    if len(pts) < 2:
+        raise ValueError("cannot estimate tau from fewer than 2 reference points; pass tau explicitly")
+    queries = pts
+    if max_queries and len(pts) > max_queries:
+        sel = np.random.default_rng(seed).choice(len(pts), size=int(max_queries), replace=False)
+        queries = pts[np.sort(sel)]
+    dist, _ = _kdtree(pts).query(queries, k=2, workers=-1)
+    nn = dist[:, 1]
+    nn = nn[np.isfinite(nn) & (nn > 0)]
+    if len(nn) == 0:
+        raise ValueError("all reference points coincide, tau cannot be estimated; pass tau explicitly")
+    return float(factor * nn.mean())
+
+
+# --------------------------------------------------------------------------------------------
+# cropping
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Footprint:
+    """Rasterised XY footprint of a point cloud (a concave hull at resolution ``cell``).
+
+    Attributes:
+        origin: ``[2]`` XY of the lower-left corner of cell ``(0, 0)``.
+        cell: cell edge length.
+        mask: ``[W, H]`` bool occupancy; ``mask[i, j]`` covers
+            ``x in [origin_x + i*cell, origin_x + (i+1)*cell)``, ``y`` likewise with ``j``.
+    """
+
+    origin: np.ndarray
+    cell: float
+    mask: np.ndarray
+
+    def contains(self, xy: ArrayLike) -> np.ndarray:
+        """``[N]`` bool: whether each XY (``[N, 2]``, or ``[N, 3]`` -- z ignored) is inside."""
+        xy = np.asarray(xy, dtype=np.float64)
+        if len(xy) == 0:
+            return np.zeros(0, dtype=bool)
+        ij = np.floor((xy[:, :2] - self.origin) / self.cell)
+        w, h = self.mask.shape
+        ok = (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
+        out = np.zeros(len(xy), dtype=bool)
+        ii = ij[ok].astype(np.int64)
+        out[ok] = self.mask[ii[:, 0], ii[:, 1]]
+        return out
+
+    @property
+    def area(self) -> float:
+        """Area covered by the footprint (number of cells x cell^2)."""
+        return float(self.mask.sum()) * self.cell**2
+
+    @property
+    def extent(self) -> Tuple[float, float, float, float]:
+        """``(xmin, xmax, ymin, ymax)`` of the raster."""
+        w, h = self.mask.shape
+        x0, y0 = float(self.origin[0]), float(self.origin[1])
+        return x0, x0 + w * self.cell, y0, y0 + h * self.cell
+
+
+def reference_footprint(
+    reference: ArrayLike,
+    alpha: Optional[float] = None,
+    tau: Optional[float] = None,
+    closing: int = 1,
+    max_cells: int = 20_000_000,
+) -> Footprint:
+    """XY footprint of the reference: occupied cells of side ``alpha``, closed by ``closing`` cells.
+
+    Args:
+        reference: ``[R, 3]`` (or ``[R, 2]``) reference points.
+        alpha: cell size; gaps in the reference wider than about ``alpha`` stay outside.
+            Default ``2 * tau`` (``tau`` estimated from the reference when not given).
+        tau: the evaluation threshold, only used for the default ``alpha``.
+        closing: iterations of the 3x3 morphological closing (0: raw occupancy).
+        max_cells: the cell is enlarged, if needed, so the raster has at most this many cells.
+
+    Returns:
+        a :class:`Footprint`; see the module docstring for the rule.
+    """
+    from scipy import ndimage
+
+    pts = np.asarray(reference, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] < 2 or len(pts) == 0:
+        raise ValueError("the reference is empty; a footprint needs reference points")
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if len(pts) == 0:
+        raise ValueError("the reference has no finite points; a footprint needs reference points")
+    xy = pts[:, :2]
+    if alpha is None:
+        if tau is None:
+            full = pts if pts.shape[1] >= 3 else np.c_[xy, np.zeros(len(xy))]
+            tau = estimate_tau(full)
+        alpha = 2.0 * float(tau)
+    cell = float(alpha)
+    if not (cell > 0.0 and math.isfinite(cell)):
+        raise ValueError(f"footprint cell size must be positive, got {cell}")
+    pad = int(closing) + 1
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    span = np.maximum(hi - lo, 0.0)
+    n_cells = float(np.prod(span / cell + 2 * pad + 1))
+    if n_cells > max_cells:
+        cell *= math.sqrt(n_cells / max_cells) * 1.01
+    origin = lo - pad * cell
+    ij = np.floor((xy - origin) / cell).astype(np.int64)
+    shape = tuple(int(s) for s in ij.max(axis=0) + pad + 1)
+    mask = np.zeros(shape, dtype=bool)
+    mask[ij[:, 0], ij[:, 1]] = True
+    if closing > 0:
+        mask = ndimage.binary_closing(mask, structure=np.ones((3, 3), bool), iterations=int(closing))
+        mask[ij[:, 0], ij[:, 1]] = True  # closing never removes occupied cells, but be explicit
+    return Footprint(origin=origin, cell=cell, mask=mask)
+
+
+def crop_points(
+    points: ArrayLike,
+    polygon_xy: Union[ArrayLike, Footprint, None] = None,
+    z_range: Optional[Tuple[float, float]] = None,
+) -> np.ndarray:
+    """``[N]`` bool mask of the points inside the XY region and the z range.
+
+    Args:
+        points: ``[N, 3]`` points.
+        polygon_xy: ``[K, 2]`` polygon vertices (closed implicitly, K >= 3; points on the boundary
+            count as inside), a :class:`Footprint`, or None (no XY limit).
+        z_range: ``(zmin, zmax)`` inclusive, or None (no z limit).
+
+    Point-in-polygon uses shapely's vectorised ``intersects_xy`` when shapely is installed and
+    ``matplotlib.path.Path.contains_points`` otherwise.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) == 0:
+        return np.zeros(0, dtype=bool)
+    mask = np.ones(len(pts), dtype=bool)
+    if z_range is not None:
+        zmin, zmax = float(z_range[0]), float(z_range[1])
+        if zmin > zmax:
+            raise ValueError(f"z_range must be (zmin, zmax) with zmin <= zmax, got {tuple(z_range)}")
+        mask &= (pts[:, 2] >= zmin) & (pts[:, 2] <= zmax)
+    if polygon_xy is None:
+        return mask
+    if isinstance(polygon_xy, Footprint):
+        mask[mask] = polygon_xy.contains(pts[mask, :2])
+        return mask
+    poly = np.asarray(polygon_xy, dtype=np.float64)
+    if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 3 or not np.isfinite(poly).all():
+        raise ValueError(f"crop polygon must be [K, 2] finite XY vertices with K >= 3, got shape {poly.shape}")
+    sub = pts[mask]
+    try:
+        import shapely
+
+        geom = shapely.Polygon(poly)
+        if not geom.is_valid:
+            geom = shapely.make_valid(geom)
+        shapely.prepare(geom)
+        inside = shapely.intersects_xy(geom, sub[:, 0], sub[:, 1])
+    except ImportError:
+        from matplotlib.path import Path as MplPath
+
+        # a tiny positive radius makes boundary points count as inside for CCW polygons
+        path = MplPath(poly, closed=False)
+        scale = float(np.abs(poly).max()) or 1.0
+        inside = path.contains_points(sub[:, :2], radius=1e-9 * scale) | path.contains_points(
+            sub[:, :2], radius=-1e-9 * scale
+        )
+    mask[mask] = np.asarray(inside, dtype=bool)
+    return mask
+
+
+# --------------------------------------------------------------------------------------------
+# evaluation
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class GeometryResult:
+    """Scores and the per-point data behind them.
+
+    ``mesh_points`` ``[M, 3]`` / ``mesh_dist`` ``[M]``: the evaluated (cropped, downsampled,
+    ICP-aligned if asked) mesh samples and their distance to the nearest reference point;
+    ``reference_points`` ``[R, 3]`` / ``reference_dist`` ``[R]``: likewise for the reference.
+    ``precision = mean(mesh_dist <= tau)``, ``recall = mean(reference_dist <= tau)``.
+    """
+
+    precision: float
+    recall: float
+    f1: float
+    tau: float
+    n_mesh: int
+    n_reference: int
+    mesh_points: np.ndarray
+    mesh_dist: np.ndarray
+    reference_points: np.ndarray
+    reference_dist: np.ndarray
+    n_mesh_input: int = 0
+    n_reference_input: int = 0
+    n_mesh_cropped: int = 0
+    n_reference_cropped: int = 0
+    tau_estimated: bool = False
+    crop: str = "footprint"
+    """'polygon' (a given polygon), 'footprint' (reference footprint) or 'none'."""
+    crop_polygon: Optional[np.ndarray] = None
+    footprint: Optional[Footprint] = None
+    z_range: Optional[Tuple[float, float]] = None
+    voxel: float = 0.0
+    icp: bool = False
+    transform: Optional[np.ndarray] = None
+    """``[4, 4]`` rigid transform applied to the mesh points by ICP (None without ICP)."""
+    seed: int = 0
+    seconds: Dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> Dict[str, Any]:
+        """JSON-ready summary (scalars, crop and distance statistics; no per-point arrays)."""
+
+        def stats(d: np.ndarray) -> Dict[str, Optional[float]]:
+            d = d[np.isfinite(d)]
+            if len(d) == 0:
+                return {"mean": None, "median": None}
+            return {"mean": float(d.mean()), "median": float(np.median(d))}
+
+        return {
+            "precision": float(self.precision),
+            "recall": float(self.recall),
+            "f1": float(self.f1),
+            "tau": float(self.tau),
+            "tau_estimated": bool(self.tau_estimated),
+            "n_mesh": int(self.n_mesh),
+            "n_reference": int(self.n_reference),
+            "n_mesh_input": int(self.n_mesh_input),
+            "n_reference_input": int(self.n_reference_input),
+            "n_mesh_cropped": int(self.n_mesh_cropped),
+            "n_reference_cropped": int(self.n_reference_cropped),
+            "voxel": float(self.voxel),
+            "crop": self.crop,
+            "crop_polygon": None if self.crop_polygon is None else np.asarray(self.crop_polygon).tolist(),
+            "footprint_cell": None if self.footprint is None else float(self.footprint.cell),
+            "footprint_area": None if self.footprint is None else self.footprint.area,
+            "z_range": None if self.z_range is None else [float(v) for v in self.z_range],
+            "accuracy": stats(self.mesh_dist),
+            "completeness": stats(self.reference_dist),
+            "icp": bool(self.icp),
+            "transform": None if self.transform is None else np.asarray(self.transform).tolist(),
+            "seed": int(self.seed),
+            "seconds": {k: round(float(v), 3) for k, v in self.seconds.items()},
+        }
+
+
+def _mesh_to_points(mesh: Any, n_samples: Optional[int], seed: int) -> np.ndarray:
+    """Points ``[N, 3]`` from an array, a ``(vertices, faces)`` pair, a trimesh or an open3d mesh."""
+    if isinstance(mesh, np.ndarray):
+        return _as_points(mesh, "mesh points")
+    if isinstance(mesh, (tuple, list)) and len(mesh) == 2:
+        verts, faces = mesh
+        return sample_mesh(verts, faces, n_samples, seed)
+    if hasattr(mesh, "vertices") and hasattr(mesh, "faces"):  # trimesh.Trimesh
+        return sample_mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), n_samples, seed)
+    if hasattr(mesh, "vertices") and hasattr(mesh, "triangles"):  # open3d TriangleMesh
+        return sample_mesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), n_samples, seed)
+    if hasattr(mesh, "points"):  # open3d PointCloud
+        return _as_points(np.asarray(mesh.points), "mesh points")
+    return _as_points(mesh, "mesh points")
+
+
+def _icp(source: np.ndarray, target: np.ndarray, max_distance: float, iterations: int = 50) -> np.ndarray:
+    """``[4, 4]`` point-to-point ICP transform (open3d) taking ``source`` ``[N, 3]`` onto ``target``."""
+    import open3d as o3d
+
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source))
+    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target))
+    reg = o3d.pipelines.registration.registration_icp(
+        src,
+        dst,
+        max_distance,
+        np.eye(4),
+        o3d.pipelines.registration.TransformationEstimationPointToPoint(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations),
+    )
+    return np.asarray(reg.transformation, dtype=np.float64)
+
+
+def evaluate_geometry(
+    mesh_points_or_mesh: Any,
+    reference: ArrayLike,
+    tau: Optional[float] = None,
+    crop_polygon: Optional[ArrayLike] = None,
+    z_range: Optional[Tuple[float, float]] = None,
+    icp: bool = False,
+    seed: int = 0,
+    *,
+    n_samples: Optional[int] = None,
+    use_footprint: bool = True,
+    footprint_alpha: Optional[float] = None,
+    downsample: bool = True,
+    icp_max_distance: Optional[float] = None,
+) -> GeometryResult:
+    """Precision / Recall / F1 of a surface against a reference cloud (see the module docstring).
+
+    Args:
+        mesh_points_or_mesh: ``[N, 3]`` points, a ``(vertices [V, 3], faces [F, 3])`` pair, a
+            ``trimesh.Trimesh`` or an open3d ``TriangleMesh`` / ``PointCloud``. Meshes are sampled
+            with :func:`sample_mesh` (``n_samples``, default ``V + F``).
+        reference: ``[R, 3]`` reference points (LiDAR-like).
+        tau: distance threshold; default :func:`estimate_tau` of the reference.
+        crop_polygon: ``[K, 2]`` XY polygon of the evaluated region; None: the reference footprint
+            (:func:`reference_footprint`, cell ``footprint_alpha``, default ``2 * tau``) unless
+            ``use_footprint`` is False (then no XY crop).
+        z_range: ``(zmin, zmax)`` applied on top of the XY crop, or None.
+        icp: align the mesh points to the reference with point-to-point ICP (open3d, max
+            correspondence distance ``icp_max_distance``, default ``3 * tau``) before scoring.
+        seed: seed of the mesh sampling.
+        downsample: voxel-downsample both clouds at ``tau / 2`` (protocol default True).
+
+    Returns:
+        a :class:`GeometryResult`.
+
+    Raises:
+        ValueError (one line) when an input is empty or nothing is left after cropping.
+    """
+    seconds: Dict[str, float] = {}
+    t0 = t = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal t
+        now = time.perf_counter()
+        seconds[name] = now - t
+        t = now
+
+    ref = _as_points(reference, "reference")
+    if len(ref) == 0:
+        raise ValueError("the reference point cloud is empty; check the reference file")
+    mesh_pts = _mesh_to_points(mesh_points_or_mesh, n_samples, seed)
+    if len(mesh_pts) == 0:
+        raise ValueError("the mesh gives no points (empty mesh or n_samples=0); check the mesh file")
+    n_mesh_input, n_ref_input = len(mesh_pts), len(ref)
+    lap("sample")
+
+    tau_estimated = tau is None
+    if tau is None:
+        tau = estimate_tau(ref)
+    tau = float(tau)
+    if not (tau > 0.0 and math.isfinite(tau)):
+        raise ValueError(f"tau must be a positive distance, got {tau}")
+    lap("tau")
+
+    footprint: Optional[Footprint] = None
+    poly_arr: Optional[np.ndarray] = None
+    if crop_polygon is not None:
+        poly_arr = np.asarray(crop_polygon, dtype=np.float64)
+        region: Union[np.ndarray, Footprint, None] = poly_arr
+        crop = "polygon"
+    elif use_footprint:
+        footprint = reference_footprint(ref, alpha=footprint_alpha, tau=tau)
+        region = footprint
+        crop = "footprint"
+    else:
+        region = None
+        crop = "none"
+    zr = None if z_range is None else (float(z_range[0]), float(z_range[1]))
+    mesh_pts = mesh_pts[crop_points(mesh_pts, region, zr)]
+    ref = ref[crop_points(ref, region, zr)]
+    n_mesh_cropped, n_ref_cropped = len(mesh_pts), len(ref)
+    if n_mesh_cropped == 0:
+        raise ValueError(
+            f"no mesh points left inside the crop region ({n_mesh_input} before cropping, crop={crop}); "
+            "check that mesh and reference share one coordinate frame or widen the crop polygon / z_range"
+        )
+    if n_ref_cropped == 0:
+        raise ValueError(
+            f"no reference points left inside the crop region ({n_ref_input} before cropping, crop={crop}); "
+            "check the crop polygon / z_range against the reference coordinates"
+        )
+    lap("crop")
+
+    voxel = tau / 2.0 if downsample else 0.0
+    if downsample:
+        mesh_pts = voxel_downsample(mesh_pts, voxel)
+        ref = voxel_downsample(ref, voxel)
+    lap("downsample")
+
+    transform = None
+    if icp:
+        max_d = float(icp_max_distance) if icp_max_distance is not None else 3.0 * tau
+        transform = _icp(mesh_pts, ref, max_d)
+        mesh_pts = mesh_pts @ transform[:3, :3].T + transform[:3, 3]
+        lap("icp")
+
+    mesh_dist = _nn_distance(mesh_pts, ref)
+    ref_dist = _nn_distance(ref, mesh_pts)
+    lap("distances")
+    precision = float(np.mean(mesh_dist <= tau))
+    recall = float(np.mean(ref_dist <= tau))
+    f1 = 0.0 if precision + recall == 0.0 else 2.0 * precision * recall / (precision + recall)
+    seconds["total"] = time.perf_counter() - t0
+    return GeometryResult(
+        precision=precision,
+        recall=recall,
+        f1=float(f1),
+        tau=tau,
+        n_mesh=len(mesh_pts),
+        n_reference=len(ref),
+        mesh_points=mesh_pts,
+        mesh_dist=mesh_dist,
+        reference_points=ref,
+        reference_dist=ref_dist,
+        n_mesh_input=n_mesh_input,
+        n_reference_input=n_ref_input,
+        n_mesh_cropped=n_mesh_cropped,
+        n_reference_cropped=n_ref_cropped,
+        tau_estimated=tau_estimated,
+        crop=crop,
+        crop_polygon=poly_arr,
+        footprint=footprint,
+        z_range=zr,
+        voxel=voxel,
+        icp=bool(icp),
+        transform=transform,
+        seed=int(seed),
+        seconds=seconds,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# outputs
+# --------------------------------------------------------------------------------------------
+
+
+def save_result_json(result: GeometryResult, path: Union[str, Path], extra: Optional[Dict[str, Any]] = None) -> Path:
+    """Write ``result.to_dict()`` (plus ``extra`` entries) as JSON, atomically (temp file + os.replace)."""
+    data = result.to_dict()
+    if extra:
+        data.update(extra)
+    text = json.dumps(data, indent=2, allow_nan=False, default=str)
+    path, tmp = _atomic_target(path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(text + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        _finish_atomic(tmp, path)
+    except BaseException:
+        _discard(tmp)
+        raise
+    return path
+
+
+def _display_subset(n: int, max_points: int, rng: np.random.Generator) -> np.ndarray:
+    if n <= max_points:
+        return np.arange(n)
+    return np.sort(rng.choice(n, size=max_points, replace=False))
+
+
+def write_report_png(
+    result: GeometryResult,
+    path: Union[str, Path],
+    title: Optional[str] = None,
+    max_points: int = 300_000,
+    dpi: int = 110,
+) -> Path:
+    """Top-down (XY) picture of where the surface is right and wrong, written atomically.
+
+    Left: mesh points coloured by distance to the reference (greens within ``tau``, orange to red
+    beyond, saturating at ``3 tau``; the far points are drawn last so precision errors stay visible).
+    Right: reference points, hits (within ``tau`` of the mesh) in grey and misses in red on top
+    (recall errors). The crop region is outlined; P / R / F1 / tau are in the title. At most
+    ``max_points`` points per panel are drawn (seeded random subset).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.colors import LinearSegmentedColormap, Normalize
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+
+    tau = float(result.tau)
+    rng = np.random.default_rng(result.seed)
+    mp, md = np.asarray(result.mesh_points), np.asarray(result.mesh_dist)
+    rp, rd = np.asarray(result.reference_points), np.asarray(result.reference_dist)
+
+    fig = Figure(figsize=(15, 8), dpi=dpi, layout="constrained")
+    FigureCanvasAgg(fig)
+    grid = fig.add_gridspec(2, 2, height_ratios=[1.0, 0.045])
+    ax_m = fig.add_subplot(grid[0, 0])
+    ax_r = fig.add_subplot(grid[0, 1], sharex=ax_m, sharey=ax_m)
+    ax_cb = fig.add_subplot(grid[1, 0])
+    ax_leg = fig.add_subplot(grid[1, 1])
+    ax_leg.set_axis_off()
+    heading = (
+        f"P = {result.precision:.3f}    R = {result.recall:.3f}    F1 = {result.f1:.3f}    "
+        f"\u03c4 = {tau:.4g}"
+    )
+    fig.suptitle(f"{title}\n{heading}" if title else heading, fontsize=13)
+
+    def marker_size(n: int) -> float:
+        return float(np.clip(40_000.0 / max(n, 1), 0.05, 8.0))
+
+    # left: precision
+    cmap = LinearSegmentedColormap.from_list(
+        "precision",
+        [(0.0, "#006d2c"), (1 / 3 - 1e-6, "#a1d99b"), (1 / 3, "#fdae61"), (2 / 3, "#f46d43"), (1.0, "#a50026")],
+    )
+    norm = Normalize(vmin=0.0, vmax=3.0 * tau)
+    sel = _display_subset(len(mp), max_points, rng)
+    if len(sel):
+        order = sel[np.argsort(np.nan_to_num(md[sel], posinf=1e300), kind="stable")]
+        sc = ax_m.scatter(
+            mp[order, 0], mp[order, 1], c=np.minimum(md[order], 3.0 * tau), cmap=cmap, norm=norm,
+            s=marker_size(len(order)), linewidths=0, rasterized=True,
+        )
+        cb = fig.colorbar(sc, cax=ax_cb, orientation="horizontal", extend="max")
+        cb.set_ticks([0.0, tau, 2 * tau, 3 * tau])
+        cb.set_ticklabels(["0", "\u03c4", "2\u03c4", "\u22653\u03c4"])
+        cb.set_label("distance to reference")
+    else:
+        ax_m.text(0.5, 0.5, "no mesh points", ha="center", va="center", transform=ax_m.transAxes)
+        ax_cb.set_axis_off()
+    n_bad = int(np.sum(~(md <= tau)))
+    ax_m.set_title(f"precision: mesh \u2192 reference  ({len(mp):,} pts, {n_bad:,} beyond \u03c4)")
+
+    # right: recall
+    sel = _display_subset(len(rp), max_points, rng)
+    hit = rd[sel] <= tau
+    s = marker_size(len(sel))
+    if len(sel):
+        ax_r.scatter(rp[sel][hit, 0], rp[sel][hit, 1], c="#bdbdbd", s=s, linewidths=0, rasterized=True)
+        ax_r.scatter(rp[sel][~hit, 0], rp[sel][~hit, 1], c="#d7191c", s=max(1.5 * s, 0.3), linewidths=0,
+                     rasterized=True)
+    else:
+        ax_r.text(0.5, 0.5, "no reference points", ha="center", va="center", transform=ax_r.transAxes)
+    n_hit = int(np.sum(rd <= tau))
+    n_miss = len(rd) - n_hit
+    handles = [
+        Line2D([], [], ls="", marker="o", color="#bdbdbd", label=f"covered (\u2264 \u03c4): {n_hit:,}"),
+        Line2D([], [], ls="", marker="o", color="#d7191c", label=f"missed (> \u03c4): {n_miss:,}"),
+    ]
+    ax_r.set_title(f"recall: reference \u2192 mesh  ({len(rp):,} pts)")
+
+    # crop outline on both panels
+    for ax in (ax_m, ax_r):
+        if result.crop_polygon is not None:
+            poly = np.asarray(result.crop_polygon)
+            closed = np.vstack([poly, poly[:1]])
+            ax.plot(closed[:, 0], closed[:, 1], color="#2b83ba", lw=1.0, ls="--")
+        elif result.footprint is not None and result.footprint.mask.any():
+            fp = result.footprint
+            x0, x1, y0, y1 = fp.extent
+            w, h = fp.mask.shape
+            xs = x0 + (np.arange(w) + 0.5) * fp.cell
+            ys = y0 + (np.arange(h) + 0.5) * fp.cell
+            if w > 1 and h > 1:
+                ax.contour(xs, ys, fp.mask.T.astype(float), levels=[0.5], colors="#2b83ba",
+                           linewidths=0.8, linestyles="--")
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+    crop_label = {"polygon": "crop polygon", "footprint": "reference footprint"}.get(result.crop)
+    if crop_label:
+        handles.append(Line2D([], [], color="#2b83ba", ls="--", label=crop_label))
+    ax_leg.legend(handles=handles, loc="center", ncol=len(handles), fontsize=10, frameon=False)
+    ax_r.set_ylabel("")
+
+    path, tmp = _atomic_target(path)
+    try:
+        fig.savefig(tmp, format="png")
+        _finish_atomic(tmp, path)
+    except BaseException:
+        _discard(tmp)
+        raise
+    return path

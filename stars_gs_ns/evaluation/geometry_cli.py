@@ -1,0 +1,241 @@
+"""``eval-geometry``: Precision / Recall / F1 of a mesh against a reference cloud (CityGaussianV2 protocol).
+
+A dataclass usable as a tyro subcommand; :meth:`EvalGeometry.main` loads the inputs, runs
+:func:`stars_gs_ns.evaluation.geometry.evaluate_geometry`, writes ``geometry.json`` and
+``geometry.png`` and prints a small table.
+
+Crop file format (``--crop``, e.g. ``gt/meta.json``)::
+
+    {
+      "crop_polygon": [[x0, y0], [x1, y1], [x2, y2], ...],   # XY polygon, >= 3 vertices, reference frame
+      "z_range": [zmin, zmax]                                   # optional, inclusive
+    }
+
+Other keys in the file are ignored. ``crop_polygon`` may be left out when only ``z_range`` is
+wanted; the XY crop is then the reference footprint, as without ``--crop``.
+
+Every input problem raises :class:`stars_gs_ns.data.errors.StarsDataError` (a ``ValueError``)
+with a one-line message saying what is wrong and how to fix it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, Optional, Tuple
+
+import numpy as np
+
+from stars_gs_ns.data.errors import StarsDataError
+
+MESH_SUFFIXES = {".ply", ".obj", ".off", ".stl", ".gltf", ".glb"}
+POINT_SUFFIXES = {".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts", ".npy", ".txt", ".csv"}
+
+
+def _quiet_open3d():
+    import open3d as o3d
+
+    return o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error)
+
+
+def _require_file(path: Path, what: str, flag: str) -> Path:
+    path = Path(path).expanduser()
+    if not path.exists():
+        raise StarsDataError(f"{what} file not found: {path}; pass an existing file with {flag}")
+    if not path.is_file():
+        raise StarsDataError(f"{what} path is not a file: {path}; pass a file (not a folder) with {flag}")
+    return path
+
+
+def load_points(path: Path, what: str = "reference", flag: str = "--reference") -> np.ndarray:
+    """``[N, 3]`` float64 points from .ply / .pcd / .xyz / .xyzn / .xyzrgb / .pts / .npy / .txt / .csv.
+
+    ``.npy`` holds an ``[N, >=3]`` array (extra columns ignored); ``.txt`` / ``.csv`` hold one point
+    per line, x y z first (comma or whitespace separated). A mesh file gives its vertices.
+    """
+    path = _require_file(path, what, flag)
+    suffix = path.suffix.lower()
+    if suffix not in POINT_SUFFIXES:
+        raise StarsDataError(
+            f"unsupported {what} format '{suffix}' ({path}); convert it to one of "
+            f"{', '.join(sorted(POINT_SUFFIXES))}"
+        )
+    try:
+        if suffix == ".npy":
+            arr = np.load(path, allow_pickle=False)
+        elif suffix in (".txt", ".csv"):
+            with open(path, encoding="utf-8") as fh:
+                head = fh.readline()
+            arr = np.loadtxt(path, delimiter="," if "," in head else None, ndmin=2)
+        else:
+            import open3d as o3d
+
+            with _quiet_open3d():
+                arr = np.asarray(o3d.io.read_point_cloud(str(path)).points)
+    except Exception as err:  # noqa: BLE001 - any reader failure is a bad file for the user
+        msg = " ".join(str(err).split())[:200]
+        raise StarsDataError(f"cannot read {what} points from {path} ({msg}); check that the file is a valid {suffix}")
+    arr = np.asarray(arr)
+    if arr.ndim != 2 or arr.shape[1] < 3:
+        raise StarsDataError(
+            f"{what} {path} holds an array of shape {arr.shape}; it must be [N, 3] (x, y, z per row)"
+        )
+    arr = np.asarray(arr[:, :3], dtype=np.float64)
+    arr = arr[np.isfinite(arr).all(axis=1)]
+    if len(arr) == 0:
+        raise StarsDataError(f"{what} {path} contains no (finite) points; check the file or export it again")
+    return arr
+
+
+def load_mesh_or_points(path: Path) -> Tuple[Any, str]:
+    """``((vertices [V, 3], faces [F, 3]), "mesh")`` for a mesh file, ``(points [N, 3], "points")`` otherwise.
+
+    Meshes are read with open3d (trimesh as a fallback); a file without triangles (a point cloud,
+    e.g. exported Gaussians) is used as points directly.
+    """
+    path = _require_file(path, "mesh", "--mesh")
+    suffix = path.suffix.lower()
+    if suffix not in MESH_SUFFIXES | POINT_SUFFIXES:
+        raise StarsDataError(
+            f"unsupported mesh format '{suffix}' ({path}); use a mesh ({', '.join(sorted(MESH_SUFFIXES))}) "
+            f"or a point cloud ({', '.join(sorted(POINT_SUFFIXES))})"
+        )
+    if suffix in MESH_SUFFIXES:
+        verts = faces = np.zeros((0, 3))
+        try:
+            import open3d as o3d
+
+            with _quiet_open3d():
+                mesh = o3d.io.read_triangle_mesh(str(path))
+            verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+        except Exception:  # noqa: BLE001 - fall back to trimesh below
+            pass
+        if len(verts) == 0:
+            try:
+                import trimesh
+
+                loaded = trimesh.load(str(path), force="mesh", process=False)
+                verts = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))))
+                faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))))
+            except Exception:  # noqa: BLE001 - reported as empty below
+                pass
+        if len(faces) > 0:
+            return (np.asarray(verts, np.float64), np.asarray(faces, np.int64)), "mesh"
+        pts = np.asarray(verts, np.float64).reshape(-1, 3)
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        if len(pts) > 0:
+            return pts, "points"
+        if suffix not in POINT_SUFFIXES:
+            raise StarsDataError(
+                f"mesh {path} is empty or unreadable (no triangles, no vertices); export the mesh again "
+                "or pass a point cloud (.ply/.npy) as --mesh"
+            )
+    return load_points(path, "mesh", "--mesh"), "points"
+
+
+def load_crop(path: Path) -> Tuple[Optional[np.ndarray], Optional[Tuple[float, float]]]:
+    """``(crop_polygon [K, 2] or None, z_range (zmin, zmax) or None)`` from a ``meta.json`` (see module doc)."""
+    path = _require_file(path, "crop", "--crop")
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise StarsDataError(f"crop file {path} is not valid JSON ({' '.join(str(err).split())}); fix the file")
+    if not isinstance(meta, dict):
+        raise StarsDataError(f"crop file {path} must hold a JSON object with 'crop_polygon' and/or 'z_range'")
+    polygon = meta.get("crop_polygon")
+    z_range = meta.get("z_range")
+    if polygon is None and z_range is None:
+        raise StarsDataError(
+            f"crop file {path} has neither 'crop_polygon' [[x, y], ...] nor 'z_range' [zmin, zmax]; add one"
+        )
+    poly = None
+    if polygon is not None:
+        try:
+            poly = np.asarray(polygon, dtype=np.float64)
+        except (TypeError, ValueError):
+            poly = np.zeros((0,))
+        if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 3 or not np.isfinite(poly).all():
+            raise StarsDataError(
+                f"'crop_polygon' in {path} must be a list of at least 3 [x, y] number pairs, got shape {poly.shape}"
+            )
+    zr = None
+    if z_range is not None:
+        try:
+            zr_arr = np.asarray(z_range, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            zr_arr = np.zeros((0,))
+        if zr_arr.shape != (2,) or not np.isfinite(zr_arr).all() or zr_arr[0] > zr_arr[1]:
+            raise StarsDataError(f"'z_range' in {path} must be [zmin, zmax] with zmin <= zmax, got {z_range!r}")
+        zr = (float(zr_arr[0]), float(zr_arr[1]))
+    return poly, zr
+
+
+@dataclass
+class EvalGeometry:
+    """Precision / Recall / F1 of a surface mesh against a LiDAR-like reference cloud (CityGaussianV2 protocol)."""
+
+    mesh: Path
+    """Surface mesh (.ply/.obj/.off/.stl/.glb), or a point cloud (.ply/.npy/...) used as points directly."""
+    reference: Path
+    """Reference point cloud (.ply/.pcd/.xyz/.npy/.txt/.csv), same coordinate frame as the mesh."""
+    tau: Optional[float] = None
+    """Distance threshold; default 1.5 x mean nearest-neighbour spacing of the reference."""
+    crop: Optional[Path] = None
+    """meta.json with "crop_polygon": [[x, y], ...] and optional "z_range": [zmin, zmax]; default: reference footprint."""
+    icp: bool = False
+    """Align the mesh to the reference with point-to-point ICP (max distance 3 tau) before scoring."""
+    output_dir: Optional[Path] = None
+    """Where geometry.json and geometry.png go (default: the mesh's folder)."""
+    seed: int = 0
+    """Seed of the mesh surface sampling."""
+    samples: Optional[int] = None
+    """Points sampled on the mesh (default: #vertices + #faces)."""
+
+    def main(self):
+        """Run the evaluation; returns the :class:`~stars_gs_ns.evaluation.geometry.GeometryResult`."""
+        from stars_gs_ns.evaluation.geometry import evaluate_geometry, save_result_json, write_report_png
+
+        if self.tau is not None and not (float(self.tau) > 0 and np.isfinite(self.tau)):
+            raise StarsDataError(f"--tau must be a positive distance, got {self.tau}; omit it to estimate tau")
+        if self.samples is not None and int(self.samples) <= 0:
+            raise StarsDataError(f"--samples must be a positive count, got {self.samples}; omit it for the default")
+        mesh_input, kind = load_mesh_or_points(self.mesh)
+        reference = load_points(self.reference)
+        polygon, z_range = (None, None) if self.crop is None else load_crop(self.crop)
+        try:
+            result = evaluate_geometry(
+                mesh_input, reference, tau=self.tau, crop_polygon=polygon, z_range=z_range,
+                icp=self.icp, seed=self.seed, n_samples=self.samples,
+            )
+        except ValueError as err:
+            raise StarsDataError(str(err)) from err
+
+        out_dir = Path(self.output_dir) if self.output_dir is not None else Path(self.mesh).expanduser().parent
+        extra: Dict[str, Any] = {
+            "mesh": str(self.mesh),
+            "mesh_input": kind,
+            "reference": str(self.reference),
+            "crop_file": None if self.crop is None else str(self.crop),
+        }
+        json_path = save_result_json(result, out_dir / "geometry.json", extra=extra)
+        png_path = write_report_png(result, out_dir / "geometry.png", title=f"{Path(self.mesh).name} vs {Path(self.reference).name}")
+
+        rows = [
+            ("precision", f"{result.precision:.4f}"),
+            ("recall", f"{result.recall:.4f}"),
+            ("F1", f"{result.f1:.4f}"),
+            ("tau", f"{result.tau:.5g}" + (" (estimated)" if result.tau_estimated else "")),
+            ("mesh points", f"{result.n_mesh:,} ({kind}, {result.n_mesh_input:,} before crop/downsample)"),
+            ("reference points", f"{result.n_reference:,} ({result.n_reference_input:,} before crop/downsample)"),
+            ("crop", result.crop + ("" if result.z_range is None else f", z in [{result.z_range[0]:g}, {result.z_range[1]:g}]")),
+            ("icp", "on" if result.icp else "off"),
+            ("seconds", f"{result.seconds.get('total', 0.0):.1f}"),
+            ("json", str(json_path)),
+            ("report", str(png_path)),
+        ]
+        width = max(len(k) for k, _ in rows)
+        print("\ngeometry (CityGaussianV2 protocol)")
+        for key, value in rows:
+            print(f"  {key:<{width}}  {value}")
+        return result

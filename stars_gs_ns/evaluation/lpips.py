@@ -1,0 +1,55 @@
+"""LPIPS that is built on first use and only from weights already on disk.
+
+torchmetrics' LPIPS pulls torchvision's AlexNet weights from the internet when they are not
+cached; offline that fails (or hangs). Here a missing backbone makes LPIPS *unavailable*: one
+warning, and `None` instead of a number, never a fake 0.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+
+def alexnet_weights_path() -> Path:
+    """Where torchvision keeps the AlexNet weights that LPIPS(alex) needs."""
+    from torchvision.models import AlexNet_Weights
+
+    name = Path(AlexNet_Weights.IMAGENET1K_V1.url).name
+    return Path(torch.hub.get_dir()) / "checkpoints" / name
+
+
+class LazyLPIPS:
+    """Callable `(gt [B,3,H,W], pred [B,3,H,W]) -> Optional[Tensor]` in [0, 1] inputs.
+
+    Deliberately not an nn.Module: its weights are not part of model checkpoints.
+    """
+
+    def __init__(self) -> None:
+        self._metric = None
+        self._available: Optional[bool] = None
+
+    @property
+    def available(self) -> bool:
+        if self._available is None:
+            self._available = alexnet_weights_path().exists()
+            if not self._available:
+                warnings.warn(
+                    f"LPIPS unavailable: AlexNet weights not found at {alexnet_weights_path()} "
+                    "(no download is attempted); PSNR/SSIM are still reported",
+                    stacklevel=2,
+                )
+        return self._available
+
+    def __call__(self, gt: torch.Tensor, pred: torch.Tensor) -> Optional[torch.Tensor]:
+        if not self.available:
+            return None
+        if self._metric is None:
+            from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
+
+            self._metric = LearnedPerceptualImagePatchSimilarity(normalize=True)
+        self._metric = self._metric.to(pred.device)
+        return self._metric(gt.clamp(0, 1), pred.clamp(0, 1))

@@ -1,0 +1,47 @@
+"""Differentiable per-Gaussian geometry: rotations and the Gaussian normal."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def quat_to_rotmat(quats: Tensor) -> Tensor:
+    """Rotation matrices from (w, x, y, z) quaternions.
+
+    Args:
+        quats: [N, 4], need not be normalized.
+    Returns:
+        [N, 3, 3]
+    """
+    w, x, y, z = torch.nn.functional.normalize(quats, dim=-1).unbind(-1)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(-1, 3, 3)
+
+
+def gaussian_normals(quats: Tensor, scales: Tensor) -> Tensor:
+    """World-space normal of each Gaussian: its shortest principal axis.
+
+    The axis choice (argmin of the scales) is discrete; the direction is differentiable in the
+    quaternion. The sign is arbitrary; see `orient_towards`.
+
+    Args:
+        quats: [N, 4]; scales: [N, 3] (log or linear: only the ordering is used).
+    Returns:
+        [N, 3] unit vectors.
+    """
+    rot = quat_to_rotmat(quats)
+    axis = scales.argmin(dim=-1)
+    return rot.gather(2, axis[:, None, None].expand(-1, 3, 1)).squeeze(-1)
+
+
+def orient_towards(normals: Tensor, means: Tensor, cam_center: Tensor) -> Tensor:
+    """Flip normals [N, 3] so that they face the camera centre [3] from the means [N, 3]."""
+    facing = ((cam_center[None, :] - means) * normals).sum(-1, keepdim=True)
+    return torch.where(facing < 0, -normals, normals)

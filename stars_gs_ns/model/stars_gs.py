@@ -1,0 +1,290 @@
+"""StarsGSModel: splatfacto with device-agnostic set-up, one-pass geometry channels and persistent
+per-Gaussian structure attributes.
+
+The model wires pure pieces together: rasterizer dispatch (`stars_gs_ns.render`), Gaussian normals
+(`model.geometry`) and shape features (`partition.features`). Later stages add losses here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Literal, Optional, Tuple, Type, Union
+
+import torch
+from pytorch_msssim import SSIM
+from torch.nn import Parameter
+
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.models.splatfacto import (
+    RGB2SH,
+    SplatfactoModel,
+    SplatfactoModelConfig,
+    get_viewmat,
+    num_sh_bases,
+    random_quat_tensor,
+)
+from nerfstudio.utils.colors import get_color
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from stars_gs_ns import render
+from stars_gs_ns.evaluation.lpips import LazyLPIPS
+from stars_gs_ns.model.geometry import gaussian_normals, orient_towards
+from stars_gs_ns.partition.features import covariance_features
+from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
+
+# Loading a stars-gs config.yml imports this module, before any checkpoint is read.
+allow_nerfstudio_checkpoints()
+
+# Per-Gaussian attributes that are carried through densification but never optimized.
+STRUCTURE_ATTRIBUTES = ("planarity", "curvature")
+
+
+@dataclass
+class StarsGSModelConfig(SplatfactoModelConfig):
+    """STARS-GS model: splatfacto plus geometry channels and structure attributes."""
+
+    _target: Type = field(default_factory=lambda: StarsGSModel)
+    rasterizer: Literal["auto", "gsplat", "torch"] = "auto"
+    """auto: gsplat on CUDA, the pure-torch rasterizer on CPU."""
+    geometry_channels_in_training: bool = False
+    """Render depth^2, normal and planarity during training even when no loss uses them
+    (evaluation and the viewer always get them). Later losses switch them on as they need them."""
+    feature_knn: int = 16
+    """Neighbours used to derive planarity and curvature of the seed points."""
+
+
+class StarsGSModel(SplatfactoModel):
+    """Gaussian splatting model of STARS-GS (see DESIGN.md, step 6)."""
+
+    config: StarsGSModelConfig
+
+    # ---------------------------------------------------------------- set-up
+    def populate_modules(self):
+        # Splatfacto's version calls .cuda() and builds LPIPS (downloads AlexNet); this one does
+        # neither, so the model builds on CPU-only and offline machines.
+        cfg = self.config
+        if self.seed_points is not None and not cfg.random_init:
+            means = self.seed_points[0].float()
+            seed_rgb = self.seed_points[1]
+        else:
+            means = (torch.rand((cfg.num_random, 3)) - 0.5) * cfg.random_scale
+            seed_rgb = None
+        n = means.shape[0]
+        distances, _ = self.k_nearest_sklearn(means, 3)
+        avg_dist = torch.from_numpy(distances).mean(dim=-1, keepdim=True).clamp_min(1e-7)
+        dim_sh = num_sh_bases(cfg.sh_degree)
+        if seed_rgb is not None and seed_rgb.shape[0] > 0:
+            rgb = seed_rgb.float() / 255.0
+            shs = torch.zeros((n, dim_sh, 3))
+            shs[:, 0, :] = RGB2SH(rgb) if cfg.sh_degree > 0 else torch.logit(rgb, eps=1e-10)
+            features_dc, features_rest = shs[:, 0, :], shs[:, 1:, :]
+        else:
+            features_dc, features_rest = torch.rand(n, 3), torch.zeros((n, dim_sh - 1, 3))
+        shape = covariance_features(means.numpy(), k=cfg.feature_knn)
+        self.gauss_params = torch.nn.ParameterDict(
+            {
+                "means": Parameter(means),
+                "scales": Parameter(torch.log(avg_dist.repeat(1, 3))),
+                "quats": Parameter(random_quat_tensor(n)),
+                "features_dc": Parameter(features_dc),
+                "features_rest": Parameter(features_rest),
+                "opacities": Parameter(torch.logit(0.1 * torch.ones(n, 1))),
+                "planarity": Parameter(torch.from_numpy(shape["planarity"]).float()[:, None]),
+                "curvature": Parameter(torch.from_numpy(shape["curvature"]).float()[:, None]),
+            }
+        )
+        self.camera_optimizer = cfg.camera_optimizer.setup(num_cameras=self.num_train_data, device="cpu")
+
+        from torchmetrics.image import PeakSignalNoiseRatio
+
+        self.psnr = PeakSignalNoiseRatio(data_range=1.0)
+        self.ssim = SSIM(data_range=1.0, size_average=True, channel=3)
+        self.lpips = LazyLPIPS()
+        self.step = 0
+        self.crop_box = None
+        if cfg.background_color == "random":
+            self.background_color = torch.tensor([0.1490, 0.1647, 0.2157])  # viser's background
+        else:
+            self.background_color = get_color(cfg.background_color)
+        if cfg.use_bilateral_grid:
+            from nerfstudio.model_components.lib_bilagrid import BilateralGrid
+
+            self.bil_grids = BilateralGrid(
+                num=self.num_train_data, grid_X=cfg.grid_shape[0], grid_Y=cfg.grid_shape[1], grid_W=cfg.grid_shape[2]
+            )
+        from gsplat.strategy import DefaultStrategy
+
+        self.strategy = DefaultStrategy(
+            prune_opa=cfg.cull_alpha_thresh,
+            grow_grad2d=cfg.densify_grad_thresh,
+            grow_scale3d=cfg.densify_size_thresh,
+            grow_scale2d=cfg.split_screen_size,
+            prune_scale3d=cfg.cull_scale_thresh,
+            prune_scale2d=cfg.cull_screen_size,
+            refine_scale2d_stop_iter=cfg.stop_screen_size_at,
+            refine_start_iter=cfg.warmup_length,
+            refine_stop_iter=cfg.stop_split_at,
+            reset_every=cfg.reset_alpha_every * cfg.refine_every,
+            refine_every=cfg.refine_every,
+            pause_refine_after_reset=self.num_train_data + cfg.refine_every,
+            absgrad=cfg.use_absgrad,
+            revised_opacity=False,
+            verbose=True,
+        )
+        self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
+
+    def get_gaussian_param_groups(self) -> Dict[str, List[Parameter]]:
+        groups = super().get_gaussian_param_groups()
+        for name in STRUCTURE_ATTRIBUTES:
+            groups[name] = [self.gauss_params[name]]
+        return groups
+
+    @property
+    def planarity(self) -> torch.Tensor:
+        return self.gauss_params["planarity"]
+
+    @property
+    def curvature(self) -> torch.Tensor:
+        return self.gauss_params["curvature"]
+
+    @property
+    def backend(self) -> render.Backend:
+        return render.resolve_backend(self.config.rasterizer, self.device)
+
+    # ---------------------------------------------------------------- rendering
+    def _camera_tensors(self, camera: Cameras) -> Tuple[torch.Tensor, torch.Tensor, int, int]:
+        """World-to-camera [1, 4, 4], intrinsics [1, 3, 3], width, height at the current scale."""
+        if self.training:
+            assert camera.shape[0] == 1, "Only one camera at a time"
+            c2w = self.camera_optimizer.apply_to_camera(camera)
+        else:
+            c2w = camera.camera_to_worlds
+        scale = self._get_downscale_factor()
+        camera.rescale_output_resolution(1 / scale)
+        viewmat = get_viewmat(c2w)
+        K = camera.get_intrinsics_matrices().to(self.device)
+        W, H = int(camera.width.item()), int(camera.height.item())
+        camera.rescale_output_resolution(scale)
+        return viewmat, K, W, H
+
+    def _crop_ids(self) -> Optional[torch.Tensor]:
+        if self.crop_box is not None and not self.training:
+            return self.crop_box.within(self.means).squeeze()
+        return None
+
+    def _gaussian_colors(self, means, features, viewmat, backend) -> torch.Tensor:
+        """Per-Gaussian RGB [N, 3] for one camera, evaluated outside the rasterizer so that the
+        geometry channels can share its pass."""
+        if self.config.sh_degree > 0:
+            degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
+            cam_center = torch.linalg.inv(viewmat[0])[:3, 3]
+            dirs = means - cam_center[None, :]
+            return torch.clamp_min(render.eval_sh(backend, degree, dirs, features) + 0.5, 0.0)
+        return torch.sigmoid(features[:, 0, :])
+
+    def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, List]]:
+        if not isinstance(camera, Cameras):
+            CONSOLE.print("[red]StarsGSModel.get_outputs needs a Cameras object")
+            return {}
+        backend = self.backend
+        viewmat, K, W, H = self._camera_tensors(camera)
+        self.last_size = (H, W)
+        crop_ids = self._crop_ids()
+        if crop_ids is not None and crop_ids.sum() == 0:
+            return self.get_empty_outputs(W, H, self.background_color)
+        p = {k: (v if crop_ids is None else v[crop_ids]) for k, v in self.gauss_params.items()}
+        means, quats, scales = p["means"], p["quats"], torch.exp(p["scales"])
+        features = torch.cat((p["features_dc"][:, None, :], p["features_rest"]), dim=1)
+
+        rgb = self._gaussian_colors(means, features, viewmat, backend)
+        cam_means = means @ viewmat[0, :3, :3].T + viewmat[0, :3, 3]
+        z = cam_means[:, 2:3]
+        channels = [rgb, z]
+        geometry = not self.training or self.config.geometry_channels_in_training
+        if geometry:
+            cam_center = torch.linalg.inv(viewmat[0])[:3, 3]
+            normals = orient_towards(gaussian_normals(quats, scales), means, cam_center)
+            channels += [z * z, normals @ viewmat[0, :3, :3].T, p["planarity"].detach()]
+        render_out, alpha, self.info = render.rasterization(
+            backend,
+            means=means,
+            quats=quats,
+            scales=scales,
+            opacities=torch.sigmoid(p["opacities"]).squeeze(-1),
+            colors=torch.cat(channels, dim=-1),
+            viewmats=viewmat,
+            Ks=K,
+            width=W,
+            height=H,
+            packed=False,
+            near_plane=0.01,
+            far_plane=1e10,
+            render_mode="RGB",
+            sh_degree=None,
+            sparse_grad=False,
+            absgrad=self.strategy.absgrad,
+            rasterize_mode=self.config.rasterize_mode,
+        )
+        if self.training:
+            self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
+        render_out, alpha = render_out[0], alpha[0]
+        background = self._get_background_color()
+        out_rgb = torch.clamp(render_out[..., :3] + (1 - alpha) * background, 0.0, 1.0)
+        if self.config.use_bilateral_grid and self.training:
+            if camera.metadata is not None and "cam_idx" in camera.metadata:
+                out_rgb = self._apply_bilateral_grid(out_rgb[None], camera.metadata["cam_idx"], H, W)[0]
+
+        safe_alpha = alpha.clamp_min(1e-10)
+        depth = render_out[..., 3:4] / safe_alpha
+        depth = torch.where(alpha > 0, depth, depth.detach().max())
+        outputs: Dict[str, Union[torch.Tensor, List]] = {
+            "rgb": out_rgb,
+            "depth": depth,
+            "accumulation": alpha,
+            "background": background.expand(H, W, 3) if not self.training else background,
+        }
+        if geometry:
+            outputs["depth_sq"] = render_out[..., 4:5] / safe_alpha
+            normal_cam = torch.nn.functional.normalize(render_out[..., 5:8], dim=-1)
+            outputs["normal_cam"] = normal_cam
+            outputs["normal"] = (normal_cam + 1.0) / 2.0  # nerfstudio's normal shading convention
+            outputs["planarity"] = render_out[..., 8:9] / safe_alpha
+        return outputs
+
+    @torch.no_grad()
+    def get_median_depth(self, camera: Cameras) -> torch.Tensor:
+        """Median depth [H, W, 1] of one camera at full resolution (0 where no surface)."""
+        assert camera.shape[0] == 1, "one camera at a time"
+        was_training = self.training
+        self.eval()
+        try:
+            viewmat, K, W, H = self._camera_tensors(camera.to(self.device))
+            return render.median_depth(
+                self.backend,
+                means=self.means,
+                quats=self.quats,
+                scales=torch.exp(self.scales),
+                opacities=torch.sigmoid(self.opacities).squeeze(-1),
+                viewmats=viewmat,
+                Ks=K,
+                width=W,
+                height=H,
+                rasterize_mode=self.config.rasterize_mode,
+            )[0]
+        finally:
+            self.train(was_training)
+
+    # ---------------------------------------------------------------- metrics
+    def get_image_metrics_and_images(
+        self, outputs: Dict[str, torch.Tensor], batch: Dict[str, torch.Tensor]
+    ) -> Tuple[Dict[str, float], Dict[str, torch.Tensor]]:
+        gt_rgb = self.composite_with_background(self.get_gt_img(batch["image"]), outputs["background"])
+        predicted_rgb = outputs["rgb"]
+        combined_rgb = torch.cat([gt_rgb, predicted_rgb], dim=1)
+        gt = torch.moveaxis(gt_rgb, -1, 0)[None, ...]
+        pred = torch.moveaxis(predicted_rgb, -1, 0)[None, ...]
+        metrics = {"psnr": float(self.psnr(gt, pred).item()), "ssim": float(self.ssim(gt, pred))}
+        lpips = self.lpips(gt, pred)
+        if lpips is not None:  # unavailable offline: reported by omission, never as 0
+            metrics["lpips"] = float(lpips)
+        return metrics, {"img": combined_rgb}

@@ -1,0 +1,83 @@
+"""Rasterizer dispatch: gsplat on CUDA, a pure-torch rasterizer on CPU, one signature.
+
+Both backends implement `gsplat.rendering.rasterization` (gsplat 1.4.0, pinhole, packed=False)
+and a median-depth renderer. The model only calls the functions here.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Optional
+
+import torch
+from torch import Tensor
+
+Backend = Literal["gsplat", "torch"]
+BackendChoice = Literal["auto", "gsplat", "torch"]
+
+
+def resolve_backend(choice: BackendChoice, device: torch.device | str) -> Backend:
+    """Pick the rasterizer for tensors on `device`.
+
+    `auto` means gsplat for CUDA tensors and the torch rasterizer otherwise. Asking for gsplat on a
+    CPU device is an error, since gsplat 1.4.0 has no CPU kernels.
+    """
+    dev = torch.device(device)
+    if choice == "auto":
+        return "gsplat" if dev.type == "cuda" else "torch"
+    if choice == "gsplat" and dev.type != "cuda":
+        raise ValueError(
+            "rasterizer 'gsplat' needs a CUDA device (gsplat 1.4.0 has no CPU kernels); "
+            "use --pipeline.model.rasterizer torch (or auto) on this machine"
+        )
+    if choice not in ("gsplat", "torch"):
+        raise ValueError(f"unknown rasterizer {choice!r}; choose auto, gsplat or torch")
+    return choice
+
+
+def rasterization(backend: Backend, **kwargs):
+    """Render with the chosen backend; arguments and returns as `gsplat.rendering.rasterization`."""
+    if backend == "gsplat":
+        from gsplat.rendering import rasterization as gsplat_rasterization
+
+        return gsplat_rasterization(**kwargs)
+    from stars_gs_ns.render.torch_rasterizer import rasterization as torch_rasterization
+
+    return torch_rasterization(**kwargs)
+
+
+def eval_sh(backend: Backend, degree: int, dirs: Tensor, coeffs: Tensor, masks: Optional[Tensor] = None) -> Tensor:
+    """View-dependent colour from SH coefficients (gsplat/3DGS convention, before the +0.5 shift).
+
+    Args:
+        dirs: [..., 3] viewing directions (need not be normalized).
+        coeffs: [..., K, 3] coefficients, K >= (degree + 1)^2.
+        masks: optional [...] bool; gsplat skips masked-out entries (they come back 0).
+    Returns:
+        [..., 3]
+    """
+    if backend == "gsplat":
+        from gsplat import spherical_harmonics
+
+        return spherical_harmonics(degree, dirs, coeffs, masks=masks)
+    from stars_gs_ns.render.sh import eval_sh as torch_eval_sh
+
+    out = torch_eval_sh(degree, dirs, coeffs)
+    if masks is not None:
+        out = out * masks[..., None].to(out.dtype)
+    return out
+
+
+def median_depth(backend: Backend, **kwargs) -> Tensor:
+    """Median depth [C, H, W, 1]: camera-space z where the transmittance first reaches 0.5.
+
+    Pixels whose transmittance never falls to 0.5 get 0. Keyword arguments: means, quats, scales,
+    opacities, viewmats, Ks, width, height and optionally near_plane, far_plane, eps2d,
+    rasterize_mode, tile_size.
+    """
+    if backend == "gsplat":
+        from stars_gs_ns.render.gsplat_median import median_depth as gsplat_median_depth
+
+        return gsplat_median_depth(**kwargs)
+    from stars_gs_ns.render.torch_rasterizer import median_depth as torch_median_depth
+
+    return torch_median_depth(**kwargs)

@@ -1,0 +1,332 @@
+"""A tiny deterministic COLMAP scene for tests and the CPU demo.
+
+Scene (units: metres, world frame z-up; this is also the frame of the written COLMAP model):
+
+* ground plane ``z = 0`` over ``[-5, 5] x [-5, 5]``;
+* a box standing on it, ``[-1.0, 1.0] x [-0.75, 0.75] x [0, 1.2]`` (top and four sides, no bottom);
+* both surfaces carry a procedural, high-frequency colour texture (sums of sines with periods of
+  ~0.3-2 m, different per surface) so photometric training has signal everywhere; rays that miss
+  the geometry get a constant sky colour.
+
+Cameras (one shared PINHOLE camera, ~60 deg horizontal field of view, principal point at the image
+centre): ``num_views - 2`` cameras on a ring of radius 5 m at 4 m height looking obliquely at the box
+(``num_views - 1`` when ``num_views < 6``), plus two (one) near-nadir views from ~7 m. Every view sees
+the box and the ground around it.
+
+Output layout in ``out_dir``::
+
+    images/view_XXX.png   rendered RGB images (2x2 supersampled ray casting with open3d)
+    sparse/0/             COLMAP model written by pycolmap (binary, or text with text_model=True);
+                          ``model_dir`` changes this sub-path, e.g. "colmap/sparse/0"
+    gt/mesh.ply           the true mesh (ground + box) in the COLMAP/world frame
+    gt/scene.json         scene parameters (box / ground extents, camera centres, units)
+
+Sparse points are sampled on the true surface (a third on the box, the rest on the ground within
+3 m of the box centre; exact positions, no 3D noise). A point is observed by a view when it projects
+inside the image, faces the camera (viewing angle < 80 deg) and the ray-cast depth along that pixel
+matches its depth (not occluded); each such observation survives a random "matching failure" with
+probability 0.9 and gets Gaussian pixel noise (sigma 0.3 px). Points seen by fewer than 2 views are
+dropped, so track lengths range from 2 to ``num_views``: box sides are seen by few ring views (tracks
+2-3), ground and box top by most views (tracks 5-10); with the defaults ~70% have track >= 5.
+``seed`` drives the camera jitter, point sampling, matching failures and pixel noise.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Dict, List, Tuple, Union
+
+import numpy as np
+
+# ---- scene constants (metres) ----
+GROUND_HALF = 5.0
+BOX_MIN = np.array([-1.0, -0.75, 0.0])
+BOX_MAX = np.array([1.0, 0.75, 1.2])
+SKY_RGB = np.array([0.62, 0.76, 0.92])
+H_FOV_DEG = 60.0
+RING_RADIUS = 5.0
+RING_HEIGHT = 4.0
+NADIR_HEIGHT = 7.0
+LOOK_AT = np.array([0.0, 0.0, 0.4])
+PIXEL_NOISE_PX = 0.3
+KEEP_OBSERVATION_PROB = 0.9
+MAX_VIEW_ANGLE_DEG = 80.0
+
+SURFACE_GROUND = 0
+SURFACE_BOX = 1
+
+
+def _box_faces() -> List[Tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(origin, edge_u, edge_v) for the 5 visible box faces, with edge_u x edge_v pointing outward."""
+    x0, y0, z0 = BOX_MIN
+    x1, y1, z1 = BOX_MAX
+    dx, dy, dz = BOX_MAX - BOX_MIN
+    ex, ey, ez = np.array([dx, 0, 0]), np.array([0, dy, 0]), np.array([0, 0, dz])
+    return [
+        (np.array([x0, y0, z1]), ex, ey),  # top (+z)
+        (np.array([x0, y0, z0]), ez, ey),  # -x
+        (np.array([x1, y0, z0]), ey, ez),  # +x
+        (np.array([x0, y0, z0]), ex, ez),  # -y
+        (np.array([x0, y1, z0]), ez, ex),  # +y
+    ]
+
+
+def _quad_tris(o: np.ndarray, u: np.ndarray, v: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    verts = np.stack([o, o + u, o + u + v, o + v])
+    tris = np.array([[0, 1, 2], [0, 2, 3]])
+    return verts, tris
+
+
+def _meshes() -> Dict[int, Tuple[np.ndarray, np.ndarray]]:
+    """Vertices / triangles (outward / upward facing) per surface id."""
+    g = GROUND_HALF
+    ground = _quad_tris(np.array([-g, -g, 0.0]), np.array([2 * g, 0, 0]), np.array([0, 2 * g, 0]))
+    verts, tris = [], []
+    for o, u, v in _box_faces():
+        qv, qt = _quad_tris(o, u, v)
+        tris.append(qt + 4 * len(verts))
+        verts.append(qv)
+    box = (np.concatenate(verts), np.concatenate(tris))
+    return {SURFACE_GROUND: ground, SURFACE_BOX: box}
+
+
+def _texture(points: np.ndarray, surface: np.ndarray) -> np.ndarray:
+    """Procedural colour in [0, 1] for world points on a given surface (vectorised)."""
+    p = np.asarray(points, dtype=np.float64)
+    out = np.empty((len(p), 3))
+    tau = 2 * np.pi
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    g = surface == SURFACE_GROUND
+    if g.any():
+        xg, yg = x[g], y[g]
+        checker = ((np.floor(xg) + np.floor(yg)) % 2) * 0.12
+        r = 0.42 + 0.22 * np.sin(tau * xg / 1.3) * np.sin(tau * yg / 1.1) + 0.12 * np.sin(tau * (xg + 2 * yg) / 1.4)
+        gr = 0.48 + 0.2 * np.sin(tau * (xg - yg) / 0.9) + 0.1 * np.cos(tau * yg / 0.6) + checker
+        b = 0.30 + 0.15 * np.cos(tau * xg / 2.0) + 0.12 * np.sin(tau * (2 * xg - yg) / 1.5)
+        out[g] = np.stack([r, gr, b], 1)
+    bx = ~g
+    if bx.any():
+        xb, yb, zb = x[bx], y[bx], z[bx]
+        s = xb + yb  # varies along every vertical face and the top
+        stripes = 0.15 * (np.floor(zb / 0.3) % 2)
+        r = 0.70 + 0.2 * np.sin(tau * s / 0.6) * np.cos(tau * zb / 0.7) + stripes
+        gr = 0.32 + 0.18 * np.sin(tau * (xb - yb + zb) / 0.5)
+        b = 0.22 + 0.15 * np.cos(tau * (s - zb) / 0.8) + 0.1 * np.sin(tau * zb / 0.45)
+        out[bx] = np.stack([r, gr, b], 1)
+    return np.clip(out, 0.0, 1.0)
+
+
+def _look_at(center: np.ndarray, target: np.ndarray, up_hint: np.ndarray) -> np.ndarray:
+    """World-to-camera [R|t] (OpenCV / COLMAP: x right, y down, z forward)."""
+    fwd = target - center
+    fwd = fwd / np.linalg.norm(fwd)
+    right = np.cross(fwd, up_hint)
+    right = right / np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    R = np.stack([right, down, fwd])  # rows: camera axes in world coordinates
+    t = -R @ center
+    return np.concatenate([R, t[:, None]], 1)
+
+
+def _cameras(num_views: int, rng: np.random.Generator) -> List[np.ndarray]:
+    n_nadir = 2 if num_views >= 6 else 1
+    n_ring = num_views - n_nadir
+    poses = []
+    phase = rng.uniform(0, 2 * np.pi)
+    for i in range(n_ring):
+        a = phase + 2 * np.pi * i / n_ring + rng.normal(0, 0.05)
+        h = RING_HEIGHT + rng.normal(0, 0.2)
+        c = np.array([RING_RADIUS * np.cos(a), RING_RADIUS * np.sin(a), h])
+        poses.append(_look_at(c, LOOK_AT + rng.normal(0, 0.1, 3), np.array([0.0, 0.0, 1.0])))
+    nadir_offsets = [np.array([0.9, 0.5]), np.array([-0.7, -0.6])][:n_nadir]
+    for off in nadir_offsets:
+        c = np.array([off[0], off[1], NADIR_HEIGHT + rng.normal(0, 0.2)])
+        target = np.array([0.3 * off[0], 0.3 * off[1], 0.0])  # slight tilt: "near" nadir
+        poses.append(_look_at(c, target, np.array([0.0, 1.0, 0.0])))
+    return poses
+
+
+def _sample_surface(num_points: int, rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points, outward normals and surface ids: 1/3 on the box (area-weighted over faces), 2/3 on the ground."""
+    n_box = num_points // 3
+    n_ground = num_points - n_box
+    faces = _box_faces()
+    areas = np.array([np.linalg.norm(np.cross(u, v)) for _, u, v in faces])
+    face_idx = rng.choice(len(faces), size=n_box, p=areas / areas.sum())
+    uv = rng.uniform(0.02, 0.98, size=(n_box, 2))  # keep off the edges
+    box_pts = np.empty((n_box, 3))
+    box_nrm = np.empty((n_box, 3))
+    for k, (o, u, v) in enumerate(faces):
+        m = face_idx == k
+        box_pts[m] = o + uv[m, :1] * u + uv[m, 1:] * v
+        nrm = np.cross(u, v)
+        box_nrm[m] = nrm / np.linalg.norm(nrm)
+    # ground points in a 3 m radius disc around the box (inside every view), outside the box footprint
+    gpts = []
+    while sum(len(a) for a in gpts) < n_ground:
+        cand = rng.uniform(-3.0, 3.0, size=(2 * n_ground, 2))
+        inside_box = np.all((cand >= BOX_MIN[:2] - 0.02) & (cand <= BOX_MAX[:2] + 0.02), axis=1)
+        cand = cand[(np.linalg.norm(cand, axis=1) <= 3.0) & ~inside_box]
+        gpts.append(cand)
+    g2 = np.concatenate(gpts)[:n_ground]
+    ground_pts = np.concatenate([g2, np.zeros((n_ground, 1))], 1)
+    ground_nrm = np.tile([0.0, 0.0, 1.0], (n_ground, 1))
+    pts = np.concatenate([box_pts, ground_pts])
+    nrm = np.concatenate([box_nrm, ground_nrm])
+    sid = np.concatenate([np.full(n_box, SURFACE_BOX), np.full(n_ground, SURFACE_GROUND)])
+    return pts, nrm, sid
+
+
+def make_tiny_scene(
+    out_dir: Union[str, Path],
+    *,
+    seed: int = 0,
+    num_views: int = 10,
+    width: int = 64,
+    height: int = 48,
+    num_points: int = 600,
+    text_model: bool = False,
+    model_dir: str = "sparse/0",
+) -> Path:
+    """Write the tiny scene described in the module docstring to ``out_dir`` and return ``out_dir``.
+
+    Deterministic for a given set of arguments. ``model_dir`` is the model sub-path relative to
+    ``out_dir`` ("sparse/0" is COLMAP's layout, "colmap/sparse/0" is what ns-process-data writes).
+    """
+    import open3d as o3d
+    import pycolmap
+    from PIL import Image
+
+    if num_views < 3:
+        raise ValueError("make_tiny_scene needs num_views >= 3")
+    out = Path(out_dir)
+    rng = np.random.default_rng(seed)
+
+    # ---- geometry and ray-casting scene ----
+    meshes = _meshes()
+    rc = o3d.t.geometry.RaycastingScene()
+    geom_to_surface = {}
+    for sid, (v, t) in meshes.items():
+        gid = rc.add_triangles(v.astype(np.float32), t.astype(np.uint32))
+        geom_to_surface[int(gid)] = sid
+
+    fx = fy = 0.5 * width / math.tan(math.radians(H_FOV_DEG) / 2)
+    cx, cy = width / 2.0, height / 2.0
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    w2cs = _cameras(num_views, rng)
+    centers = [-(P[:, :3].T @ P[:, 3]) for P in w2cs]
+
+    def cast(origins: np.ndarray, dirs: np.ndarray):
+        rays = np.concatenate([origins, dirs], 1).astype(np.float32)
+        ans = rc.cast_rays(o3d.core.Tensor(rays))
+        return ans["t_hit"].numpy().astype(np.float64), ans["geometry_ids"].numpy().astype(np.int64)
+
+    # ---- render images (2x2 supersampling; COLMAP pixel convention: pixel centres at +0.5) ----
+    ss = 2
+    jj, ii = np.meshgrid((np.arange(width * ss) + 0.5) / ss, (np.arange(height * ss) + 0.5) / ss)
+    pix = np.stack([jj.ravel(), ii.ravel(), np.ones(jj.size)], 1)
+    dirs_cam = pix @ np.linalg.inv(K).T
+    img_dir = out / "images"
+    img_dir.mkdir(parents=True, exist_ok=True)
+    names = []
+    for k, P in enumerate(w2cs):
+        R = P[:, :3]
+        d = dirs_cam @ R  # camera -> world rotation is R^T; row-vector form
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        o = np.broadcast_to(centers[k], d.shape)
+        t_hit, gids = cast(o, d)
+        hit = np.isfinite(t_hit)
+        col = np.tile(SKY_RGB, (len(d), 1))
+        if hit.any():
+            hp = o[hit] + t_hit[hit, None] * d[hit]
+            surf = np.vectorize(geom_to_surface.get)(gids[hit])
+            col[hit] = _texture(hp, surf)
+        img = col.reshape(height, ss, width, ss, 3).mean(axis=(1, 3))
+        name = f"view_{k:03d}.png"
+        Image.fromarray(np.round(img * 255).astype(np.uint8)).save(img_dir / name)
+        names.append(name)
+
+    # ---- sparse points and visibility-based tracks ----
+    pts, nrm, sid = _sample_surface(num_points, rng)
+    obs_xy: List[List[np.ndarray]] = [[] for _ in w2cs]  # per view: list of xy
+    obs_pt: List[List[int]] = [[] for _ in w2cs]  # per view: point index
+    cos_max = math.cos(math.radians(MAX_VIEW_ANGLE_DEG))
+    for k, P in enumerate(w2cs):
+        pc = pts @ P[:, :3].T + P[:, 3]
+        z = pc[:, 2]
+        uv = (pc @ K.T)[:, :2] / np.maximum(z, 1e-9)[:, None]
+        inside = (z > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+        to_cam = centers[k] - pts
+        dist = np.linalg.norm(to_cam, axis=1)
+        facing = np.sum(to_cam * nrm, axis=1) / dist > cos_max
+        d = -to_cam / dist[:, None]
+        t_hit, _ = cast(np.broadcast_to(centers[k], d.shape), d)
+        visible = inside & facing & (np.abs(t_hit - dist) < 1e-3 * dist + 1e-3)
+        matched = rng.random(len(pts)) < KEEP_OBSERVATION_PROB
+        noisy = uv + rng.normal(0, PIXEL_NOISE_PX, size=uv.shape)
+        noisy[:, 0] = np.clip(noisy[:, 0], 0.0, width - 1e-3)
+        noisy[:, 1] = np.clip(noisy[:, 1], 0.0, height - 1e-3)
+        for i in np.flatnonzero(visible & matched):
+            obs_pt[k].append(int(i))
+            obs_xy[k].append(noisy[i])
+    track_len = np.zeros(len(pts), dtype=int)
+    for k in range(len(w2cs)):
+        for i in obs_pt[k]:
+            track_len[i] += 1
+    valid = track_len >= 2
+
+    # ---- COLMAP model ----
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera(model="PINHOLE", width=width, height=height, params=[fx, fy, cx, cy], camera_id=1)
+    rec.add_camera_with_trivial_rig(cam)
+    point2d_index: Dict[Tuple[int, int], int] = {}  # (view, point) -> point2D idx
+    for k, P in enumerate(w2cs):
+        keep = [j for j, i in enumerate(obs_pt[k]) if valid[i]]
+        xy = np.array([obs_xy[k][j] for j in keep], dtype=np.float64).reshape(-1, 2)
+        for new_j, j in enumerate(keep):
+            point2d_index[(k, obs_pt[k][j])] = new_j
+        image = pycolmap.Image(name=names[k], keypoints=xy, camera_id=1, image_id=k + 1)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(P))
+    colors = np.round(_texture(pts, sid) * 255).astype(np.uint8)
+    for i in np.flatnonzero(valid):
+        track = pycolmap.Track()
+        for k in range(len(w2cs)):
+            j = point2d_index.get((k, int(i)))
+            if j is not None:
+                track.add_element(k + 1, j)
+        rec.add_point3D(pts[i], track, colors[i])
+    rec.update_point_3d_errors()
+
+    model_path = out / model_dir
+    model_path.mkdir(parents=True, exist_ok=True)
+    if text_model:
+        rec.write_text(str(model_path))
+    else:
+        rec.write(str(model_path))
+
+    # ---- ground truth ----
+    gt = out / "gt"
+    gt.mkdir(parents=True, exist_ok=True)
+    all_v, all_t = [], []
+    for v, t in meshes.values():
+        all_t.append(t + sum(len(a) for a in all_v))
+        all_v.append(v)
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.concatenate(all_v)), o3d.utility.Vector3iVector(np.concatenate(all_t))
+    )
+    mesh.compute_triangle_normals()
+    o3d.io.write_triangle_mesh(str(gt / "mesh.ply"), mesh, write_ascii=False)
+    info = {
+        "units": "metres",
+        "up": [0.0, 0.0, 1.0],
+        "ground": {"z": 0.0, "half_extent": GROUND_HALF},
+        "box": {"min": BOX_MIN.tolist(), "max": BOX_MAX.tolist()},
+        "camera": {"model": "PINHOLE", "width": width, "height": height, "params": [fx, fy, cx, cy]},
+        "camera_centers": {names[k]: centers[k].tolist() for k in range(len(w2cs))},
+        "num_points": int(valid.sum()),
+        "seed": seed,
+    }
+    (gt / "scene.json").write_text(json.dumps(info, indent=2))
+    return out

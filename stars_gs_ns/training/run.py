@@ -1,0 +1,65 @@
+"""Run nerfstudio training and export in-process (used by `stars-gs demo` and benchmarks)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Dict, Optional
+
+
+def set_dotted(config: Any, key: str, value: Any) -> None:
+    """Set `a.b.c` on nested dataclasses, as ns-train's `--a.b.c` flags do (dashes allowed)."""
+    *parents, leaf = key.replace("-", "_").split(".")
+    obj = config
+    for name in parents:
+        obj = getattr(obj, name)
+    if not hasattr(obj, leaf):
+        raise AttributeError(f"{type(obj).__name__} has no option {leaf!r} (from {key!r})")
+    setattr(obj, leaf, value)
+
+
+def train_stars_gs(
+    data: Path,
+    output_dir: Path,
+    iterations: int,
+    rasterizer: str = "auto",
+    experiment_name: str = "run",
+    extra: Optional[Dict[str, Any]] = None,
+) -> Path:
+    """Train `stars-gs` on a COLMAP folder; returns the run's config.yml."""
+    from nerfstudio.scripts.train import main as ns_train_main
+
+    from method_configs.stars_gs import stars_gs_trainer_config
+
+    config = stars_gs_trainer_config()
+    config.data = Path(data)
+    config.pipeline.datamanager.data = Path(data)
+    config.output_dir = Path(output_dir)
+    config.experiment_name = experiment_name
+    config.timestamp = "latest"
+    config.max_num_iterations = iterations
+    config.steps_per_save = iterations
+    config.steps_per_eval_all_images = 10**9
+    config.vis = "tensorboard"
+    config.save_only_latest_checkpoint = True
+    config.pipeline.model.rasterizer = rasterizer
+    for key, value in (extra or {}).items():
+        set_dotted(config, key, value)
+    for name, group in config.optimizers.items():
+        sched = group.get("scheduler")
+        if sched is not None and hasattr(sched, "max_steps"):
+            sched.max_steps = iterations
+    ns_train_main(config)
+    return config.get_base_dir() / "config.yml"
+
+
+def export_gaussians(config_path: Path, ply_path: Path) -> Path:
+    """Write the Gaussians as nerfstudio's `ns-export gaussian-splat` does, to `ply_path`."""
+    from nerfstudio.scripts.exporter import ExportGaussianSplat
+
+    ply_path = Path(ply_path)
+    tmp_dir = ply_path.parent / f".{ply_path.name}.tmp"
+    ExportGaussianSplat(load_config=Path(config_path), output_dir=tmp_dir).main()
+    os.replace(tmp_dir / "splat.ply", ply_path)
+    tmp_dir.rmdir()
+    return ply_path

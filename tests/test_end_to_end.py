@@ -1,0 +1,149 @@
+"""ns-train stars-gs on CPU -> checkpoint -> eval_setup / ns-eval / ns-viewer / ns-export."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+BIN = Path(sys.executable).parent
+ITERS = 60
+
+
+def _run(args, **kw):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.run(args, capture_output=True, text=True, env=env, **kw)
+    assert proc.returncode == 0, f"{args[0]} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return proc
+
+
+def test_ns_train_lists_stars_gs():
+    out = _run([str(BIN / "ns-train"), "--help"]).stdout
+    assert "stars-gs" in out
+    opts = _run([str(BIN / "ns-train"), "stars-gs", "--help"]).stdout
+    assert "--pipeline.model.rasterizer" in opts
+    assert "stars-colmap" in opts  # our dataparser is registered and the default
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    args = [
+        str(BIN / "ns-train"), "stars-gs",
+        "--data", str(tiny_scene),
+        "--output-dir", str(out),
+        "--experiment-name", "tiny",
+        "--timestamp", "t0",
+        "--max-num-iterations", str(ITERS),
+        "--steps-per-save", str(ITERS),
+        "--steps-per-eval-all-images", "100000",
+        "--vis", "tensorboard",
+        "--machine.device-type", "cpu",
+        "--pipeline.model.num-downscales", "0",
+        "--pipeline.model.warmup-length", "10",
+        "--pipeline.model.refine-every", "20",
+        "--pipeline.model.densify-grad-thresh", "1e-9",  # every visible Gaussian grows
+        "--pipeline.model.sh-degree-interval", "20",
+    ]
+    t0 = time.time()
+    proc = _run(args, timeout=900)
+    config = out / "tiny" / "stars-gs" / "t0" / "config.yml"
+    assert config.exists(), proc.stdout[-2000:]
+    return config, time.time() - t0
+
+
+def test_checkpoint_and_densification(trained, tiny_scene):
+    config, _ = trained
+    ckpts = sorted((config.parent / "nerfstudio_models").glob("*.ckpt"))
+    assert ckpts, "no checkpoint written"
+    state = torch.load(ckpts[-1], map_location="cpu")  # default weights_only under torch >= 2.6
+    params = {k.split(".")[-1]: v for k, v in state["pipeline"].items() if ".gauss_params." in k}
+    n = params["means"].shape[0]
+    for name in ("planarity", "curvature", "scales", "quats", "opacities"):
+        assert params[name].shape[0] == n, name
+    assert torch.all((params["planarity"] >= 0) & (params["planarity"] <= 1))
+
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(tiny_scene / "sparse" / "0"))
+    seeds = sum(1 for p in rec.points3D.values() if p.track.length() >= 5)
+    # refinement at steps 20 and 40 with a near-zero growth threshold must have added Gaussians
+    assert n > seeds, (n, seeds)
+
+
+def test_eval_setup_and_outputs(trained):
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    config, _ = trained
+    _, pipeline, ckpt_path, step = eval_setup(config, test_mode="test")
+    model = pipeline.model
+    assert type(model).__name__ == "StarsGSModel"
+    assert model.backend == "torch"
+    cam = pipeline.datamanager.eval_dataset.cameras[0:1].to(model.device)
+    outs = model.get_outputs_for_camera(cam)
+    H, W = int(cam.height), int(cam.width)
+    for key, ch in (("rgb", 3), ("depth", 1), ("accumulation", 1), ("normal", 3), ("planarity", 1), ("depth_sq", 1)):
+        assert outs[key].shape == (H, W, ch), key
+    hit = outs["accumulation"][..., 0] > 0.5
+    assert hit.float().mean() > 0.5  # the scene fills the views
+    n = outs["normal_cam"][hit]
+    assert torch.allclose(n.norm(dim=-1), torch.ones_like(n[:, 0]), atol=1e-4)
+    # E[d^2] >= E[d]^2 (variance of depths under compositing weights is non-negative)
+    assert torch.all(outs["depth_sq"][hit] + 1e-4 >= outs["depth"][hit] ** 2)
+    median = model.get_median_depth(cam)
+    assert median.shape == (H, W, 1)
+    m = median[hit][:, 0]
+    assert torch.all(m > 0)
+    # median and expected depth agree on a trained opaque surface to within a few percent of depth
+    rel = ((m - outs["depth"][hit][:, 0]).abs() / outs["depth"][hit][:, 0]).median()
+    assert rel < 0.1, rel
+    metrics, _ = model.get_image_metrics_and_images(outs, pipeline.datamanager.eval_dataset[0])
+    assert metrics["psnr"] > 12.0  # well above an untrained render of the box scene
+    assert "lpips" not in metrics or 0.0 <= metrics["lpips"] <= 1.0
+
+
+def test_ns_eval_and_export(trained, tmp_path):
+    config, _ = trained
+    out_json = tmp_path / "eval.json"
+    _run([str(BIN / "ns-eval"), "--load-config", str(config), "--output-path", str(out_json)], timeout=600)
+    res = json.loads(out_json.read_text())
+    assert res["results"]["psnr"] > 12.0
+    _run([str(BIN / "ns-export"), "gaussian-splat", "--load-config", str(config), "--output-dir", str(tmp_path)],
+         timeout=600)
+    from plyfile import PlyData
+
+    ply = PlyData.read(str(tmp_path / "splat.ply"))
+    names = {p.name for p in ply["vertex"].properties}
+    expected = {"x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
+                "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"}
+    assert expected <= names, expected - names
+    xyz = np.stack([ply["vertex"][c] for c in "xyz"], -1)
+    assert np.isfinite(xyz).all() and len(xyz) > 100
+
+
+def test_ns_viewer_loads_checkpoint(trained):
+    config, _ = trained
+    proc = subprocess.Popen(
+        [str(BIN / "ns-viewer"), "--load-config", str(config), "--viewer.websocket-port", "7391"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+    seen = ""
+    try:
+        deadline = time.time() + 180
+        while time.time() < deadline and proc.poll() is None:
+            line = proc.stdout.readline()
+            seen += line
+            if "7391" in line or "Viewer" in line and "running" in line.lower():
+                break
+    finally:
+        proc.kill()
+        proc.wait()
+    assert "Traceback" not in seen, seen[-3000:]
+    assert "Loading latest checkpoint" in seen or "Done loading checkpoint" in seen, seen[-3000:]
