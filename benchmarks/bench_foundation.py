@@ -121,6 +121,21 @@ def train_and_eval(config, label: str, out: Path):
     return res
 
 
+def splatfacto_offline() -> None:
+    """splatfacto builds torchmetrics' LPIPS in populate_modules, which downloads AlexNet; the
+    device has no network, so stand in a module that reports LPIPS as NaN (= not measured)."""
+    import torchmetrics.image.lpip as lpip_module
+
+    class LPIPSUnavailable(torch.nn.Module):
+        def __init__(self, *args, **kwargs):
+            super().__init__()
+
+        def forward(self, a, b):
+            return torch.tensor(float("nan"))
+
+    lpip_module.LearnedPerceptualImagePatchSimilarity = LPIPSUnavailable
+
+
 def configs(data: Path, iterations: int):
     from nerfstudio.configs.method_configs import method_configs
     from nerfstudio.data.dataparsers.colmap_dataparser import ColmapDataParserConfig
@@ -156,6 +171,7 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     report = {"device": torch.cuda.get_device_name(0), "rasterizer_max_rel_err": compare_rasterizers()}
     if not args.skip_train:
+        splatfacto_offline()
         report["training"] = [train_and_eval(cfg, label, args.out) for label, cfg in configs(args.data, args.iterations)]
     (args.out / "bench_foundation.json").write_text(json.dumps(report, indent=2))
     print(f"\n== torch rasterizer vs gsplat ({report['device']}) ==")

@@ -23,6 +23,16 @@ FAR = 8.0
 NEAR = 0.01
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _single_thread():
+    """These tensors are small: one intra-op thread is as fast when the machine is idle and
+    far faster when other processes compete for the cores (OpenMP oversubscription)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 # --------------------------------------------------------------------------------------
 # scenes
 # --------------------------------------------------------------------------------------
@@ -491,6 +501,9 @@ def test_gradcheck_sh_and_covars():
         return _project_outputs(img, alpha)
 
     assert torch.autograd.gradcheck(f_cov, [covars], atol=1e-6, rtol=1e-4)
+    # like gsplat, only the upper triangle of `covars` is read (and receives gradient)
+    f_cov(covars).sum().backward()
+    assert (torch.tril(covars.grad, diagonal=-1) == 0).all() and (torch.triu(covars.grad, diagonal=1) != 0).any()
 
 
 def test_means2d_grad_and_absgrad_match_reference():

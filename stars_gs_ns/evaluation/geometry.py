@@ -40,8 +40,8 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Optional, Sequence, Tuple, Union
@@ -102,11 +102,12 @@ def _nn_distance(queries: np.ndarray, targets: np.ndarray) -> np.ndarray:
 
 
 def _atomic_target(path: Union[str, Path]) -> Tuple[Path, str]:
+    """``(path, temp name)``: a unique hidden temp file next to ``path`` (same filesystem, so
+    ``os.replace`` is atomic; created by ordinary ``open`` so the umask sets its permissions)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
-    os.close(fd)
-    return path, tmp
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:12]}.tmp"
+    return path, str(tmp)
 
 
 def _finish_atomic(tmp: str, path: Path) -> None:

@@ -84,7 +84,9 @@ def load_points(path: Path, what: str = "reference", flag: str = "--reference") 
     arr = np.asarray(arr[:, :3], dtype=np.float64)
     arr = arr[np.isfinite(arr).all(axis=1)]
     if len(arr) == 0:
-        raise StarsDataError(f"{what} {path} contains no (finite) points; check the file or export it again")
+        raise StarsDataError(
+            f"{what} {path} contains no readable points (empty, or not a valid {suffix}); check the file or export it again"
+        )
     return arr
 
 

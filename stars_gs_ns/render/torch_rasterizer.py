@@ -27,7 +27,7 @@ per block.
 from __future__ import annotations
 
 import math
-from typing import Dict, Iterator, NamedTuple, Optional, Tuple
+from typing import Dict, Iterator, Literal, NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -427,13 +427,13 @@ def rasterization(
     packed: bool = False,
     tile_size: int = 16,
     backgrounds: Optional[Tensor] = None,
-    render_mode: str = "RGB",
+    render_mode: Literal["RGB", "D", "ED", "RGB+D", "RGB+ED"] = "RGB",
     sparse_grad: bool = False,
     absgrad: bool = False,
-    rasterize_mode: str = "classic",
+    rasterize_mode: Literal["classic", "antialiased"] = "classic",
     channel_chunk: int = 32,
     distributed: bool = False,
-    camera_model: str = "pinhole",
+    camera_model: Literal["pinhole", "ortho", "fisheye"] = "pinhole",
     covars: Optional[Tensor] = None,
 ) -> Tuple[Tensor, Tensor, Dict]:
     """Rasterize N 3D Gaussians into C pinhole images; drop-in for gsplat 1.4.0 ``rasterization``.
@@ -582,7 +582,7 @@ def median_depth(
     near_plane: float = 0.01,
     far_plane: float = 1e10,
     eps2d: float = 0.3,
-    rasterize_mode: str = "classic",
+    rasterize_mode: Literal["classic", "antialiased"] = "classic",
     tile_size: int = 16,
 ) -> Tensor:
     """Per-pixel median depth: camera z of the first Gaussian (front to back, same

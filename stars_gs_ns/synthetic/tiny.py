@@ -40,11 +40,24 @@ from typing import Dict, List, Tuple, Union
 
 import numpy as np
 
+from stars_gs_ns.synthetic.common import (
+    SKY_RGB,
+    RayScene,
+    build_reconstruction,
+    camera_center,
+    intrinsics,
+    look_at,
+    observe_points,
+    render_view,
+    save_image,
+    write_mesh_ply,
+    write_reconstruction,
+)
+
 # ---- scene constants (metres) ----
 GROUND_HALF = 5.0
 BOX_MIN = np.array([-1.0, -0.75, 0.0])
 BOX_MAX = np.array([1.0, 0.75, 1.2])
-SKY_RGB = np.array([0.62, 0.76, 0.92])
 H_FOV_DEG = 60.0
 RING_RADIUS = 5.0
 RING_HEIGHT = 4.0
@@ -118,18 +131,6 @@ def _texture(points: np.ndarray, surface: np.ndarray) -> np.ndarray:
     return np.clip(out, 0.0, 1.0)
 
 
-def _look_at(center: np.ndarray, target: np.ndarray, up_hint: np.ndarray) -> np.ndarray:
-    """World-to-camera [R|t] (OpenCV / COLMAP: x right, y down, z forward)."""
-    fwd = target - center
-    fwd = fwd / np.linalg.norm(fwd)
-    right = np.cross(fwd, up_hint)
-    right = right / np.linalg.norm(right)
-    down = np.cross(fwd, right)
-    R = np.stack([right, down, fwd])  # rows: camera axes in world coordinates
-    t = -R @ center
-    return np.concatenate([R, t[:, None]], 1)
-
-
 def _cameras(num_views: int, rng: np.random.Generator) -> List[np.ndarray]:
     n_nadir = 2 if num_views >= 6 else 1
     n_ring = num_views - n_nadir
@@ -139,12 +140,12 @@ def _cameras(num_views: int, rng: np.random.Generator) -> List[np.ndarray]:
         a = phase + 2 * np.pi * i / n_ring + rng.normal(0, 0.05)
         h = RING_HEIGHT + rng.normal(0, 0.2)
         c = np.array([RING_RADIUS * np.cos(a), RING_RADIUS * np.sin(a), h])
-        poses.append(_look_at(c, LOOK_AT + rng.normal(0, 0.1, 3), np.array([0.0, 0.0, 1.0])))
+        poses.append(look_at(c, LOOK_AT + rng.normal(0, 0.1, 3), np.array([0.0, 0.0, 1.0])))
     nadir_offsets = [np.array([0.9, 0.5]), np.array([-0.7, -0.6])][:n_nadir]
     for off in nadir_offsets:
         c = np.array([off[0], off[1], NADIR_HEIGHT + rng.normal(0, 0.2)])
         target = np.array([0.3 * off[0], 0.3 * off[1], 0.0])  # slight tilt: "near" nadir
-        poses.append(_look_at(c, target, np.array([0.0, 1.0, 0.0])))
+        poses.append(look_at(c, target, np.array([0.0, 1.0, 0.0])))
     return poses
 
 
@@ -195,135 +196,59 @@ def make_tiny_scene(
     Deterministic for a given set of arguments. ``model_dir`` is the model sub-path relative to
     ``out_dir`` ("sparse/0" is COLMAP's layout, "colmap/sparse/0" is what ns-process-data writes).
     """
-    import open3d as o3d
-    import pycolmap
-    from PIL import Image
-
     if num_views < 3:
         raise ValueError("make_tiny_scene needs num_views >= 3")
     out = Path(out_dir)
     rng = np.random.default_rng(seed)
 
-    # ---- geometry and ray-casting scene ----
+    # ---- geometry and ray-casting scene (one geometry per surface, labelled with the surface id) ----
     meshes = _meshes()
-    rc = o3d.t.geometry.RaycastingScene()
-    geom_to_surface = {}
-    for sid, (v, t) in meshes.items():
-        gid = rc.add_triangles(v.astype(np.float32), t.astype(np.uint32))
-        geom_to_surface[int(gid)] = sid
+    scene = RayScene([(v, t, sid) for sid, (v, t) in meshes.items()])
 
     fx = fy = 0.5 * width / math.tan(math.radians(H_FOV_DEG) / 2)
-    cx, cy = width / 2.0, height / 2.0
-    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    K = intrinsics(fx, fy, width / 2.0, height / 2.0)
     w2cs = _cameras(num_views, rng)
-    centers = [-(P[:, :3].T @ P[:, 3]) for P in w2cs]
-
-    def cast(origins: np.ndarray, dirs: np.ndarray):
-        rays = np.concatenate([origins, dirs], 1).astype(np.float32)
-        ans = rc.cast_rays(o3d.core.Tensor(rays))
-        return ans["t_hit"].numpy().astype(np.float64), ans["geometry_ids"].numpy().astype(np.int64)
+    centers = [camera_center(P) for P in w2cs]
 
     # ---- render images (2x2 supersampling; COLMAP pixel convention: pixel centres at +0.5) ----
-    ss = 2
-    jj, ii = np.meshgrid((np.arange(width * ss) + 0.5) / ss, (np.arange(height * ss) + 0.5) / ss)
-    pix = np.stack([jj.ravel(), ii.ravel(), np.ones(jj.size)], 1)
-    dirs_cam = pix @ np.linalg.inv(K).T
     img_dir = out / "images"
     img_dir.mkdir(parents=True, exist_ok=True)
     names = []
     for k, P in enumerate(w2cs):
-        R = P[:, :3]
-        d = dirs_cam @ R  # camera -> world rotation is R^T; row-vector form
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        o = np.broadcast_to(centers[k], d.shape)
-        t_hit, gids = cast(o, d)
-        hit = np.isfinite(t_hit)
-        col = np.tile(SKY_RGB, (len(d), 1))
-        if hit.any():
-            hp = o[hit] + t_hit[hit, None] * d[hit]
-            surf = np.vectorize(geom_to_surface.get)(gids[hit])
-            col[hit] = _texture(hp, surf)
-        img = col.reshape(height, ss, width, ss, 3).mean(axis=(1, 3))
+        img, _ = render_view(scene, K, P, width, height, lambda h: _texture(h.points, h.labels), ss=2, background=SKY_RGB)
         name = f"view_{k:03d}.png"
-        Image.fromarray(np.round(img * 255).astype(np.uint8)).save(img_dir / name)
+        save_image(img_dir / name, img)
         names.append(name)
 
     # ---- sparse points and visibility-based tracks ----
     pts, nrm, sid = _sample_surface(num_points, rng)
-    obs_xy: List[List[np.ndarray]] = [[] for _ in w2cs]  # per view: list of xy
-    obs_pt: List[List[int]] = [[] for _ in w2cs]  # per view: point index
-    cos_max = math.cos(math.radians(MAX_VIEW_ANGLE_DEG))
-    for k, P in enumerate(w2cs):
-        pc = pts @ P[:, :3].T + P[:, 3]
-        z = pc[:, 2]
-        uv = (pc @ K.T)[:, :2] / np.maximum(z, 1e-9)[:, None]
-        inside = (z > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
-        to_cam = centers[k] - pts
-        dist = np.linalg.norm(to_cam, axis=1)
-        facing = np.sum(to_cam * nrm, axis=1) / dist > cos_max
-        d = -to_cam / dist[:, None]
-        t_hit, _ = cast(np.broadcast_to(centers[k], d.shape), d)
-        visible = inside & facing & (np.abs(t_hit - dist) < 1e-3 * dist + 1e-3)
-        matched = rng.random(len(pts)) < KEEP_OBSERVATION_PROB
-        noisy = uv + rng.normal(0, PIXEL_NOISE_PX, size=uv.shape)
-        noisy[:, 0] = np.clip(noisy[:, 0], 0.0, width - 1e-3)
-        noisy[:, 1] = np.clip(noisy[:, 1], 0.0, height - 1e-3)
-        for i in np.flatnonzero(visible & matched):
-            obs_pt[k].append(int(i))
-            obs_xy[k].append(noisy[i])
-    track_len = np.zeros(len(pts), dtype=int)
-    for k in range(len(w2cs)):
-        for i in obs_pt[k]:
-            track_len[i] += 1
-    valid = track_len >= 2
+    observations = [
+        observe_points(
+            scene, K, P, width, height, pts, nrm, rng,
+            view_index=k,
+            keep_prob=KEEP_OBSERVATION_PROB,
+            pixel_noise_px=PIXEL_NOISE_PX,
+            max_view_angle_deg=MAX_VIEW_ANGLE_DEG,
+        )
+        for k, P in enumerate(w2cs)
+    ]
 
-    # ---- COLMAP model ----
-    rec = pycolmap.Reconstruction()
-    cam = pycolmap.Camera(model="PINHOLE", width=width, height=height, params=[fx, fy, cx, cy], camera_id=1)
-    rec.add_camera_with_trivial_rig(cam)
-    point2d_index: Dict[Tuple[int, int], int] = {}  # (view, point) -> point2D idx
-    for k, P in enumerate(w2cs):
-        keep = [j for j, i in enumerate(obs_pt[k]) if valid[i]]
-        xy = np.array([obs_xy[k][j] for j in keep], dtype=np.float64).reshape(-1, 2)
-        for new_j, j in enumerate(keep):
-            point2d_index[(k, obs_pt[k][j])] = new_j
-        image = pycolmap.Image(name=names[k], keypoints=xy, camera_id=1, image_id=k + 1)
-        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(P))
+    # ---- COLMAP model (points seen by >= 2 views) ----
     colors = np.round(_texture(pts, sid) * 255).astype(np.uint8)
-    for i in np.flatnonzero(valid):
-        track = pycolmap.Track()
-        for k in range(len(w2cs)):
-            j = point2d_index.get((k, int(i)))
-            if j is not None:
-                track.add_element(k + 1, j)
-        rec.add_point3D(pts[i], track, colors[i])
-    rec.update_point_3d_errors()
-
-    model_path = out / model_dir
-    model_path.mkdir(parents=True, exist_ok=True)
-    if text_model:
-        rec.write_text(str(model_path))
-    else:
-        rec.write(str(model_path))
+    rec, valid = build_reconstruction(K, width, height, w2cs, names, observations, pts, colors, min_track=2)
+    write_reconstruction(rec, out / model_dir, text=text_model)
 
     # ---- ground truth ----
     gt = out / "gt"
     gt.mkdir(parents=True, exist_ok=True)
-    all_v, all_t = [], []
-    for v, t in meshes.values():
-        all_t.append(t + sum(len(a) for a in all_v))
-        all_v.append(v)
-    mesh = o3d.geometry.TriangleMesh(
-        o3d.utility.Vector3dVector(np.concatenate(all_v)), o3d.utility.Vector3iVector(np.concatenate(all_t))
-    )
-    mesh.compute_triangle_normals()
-    o3d.io.write_triangle_mesh(str(gt / "mesh.ply"), mesh, write_ascii=False)
+    all_v, all_t, _ = scene.merged()
+    write_mesh_ply(gt / "mesh.ply", all_v, all_t)
     info = {
         "units": "metres",
         "up": [0.0, 0.0, 1.0],
         "ground": {"z": 0.0, "half_extent": GROUND_HALF},
         "box": {"min": BOX_MIN.tolist(), "max": BOX_MAX.tolist()},
-        "camera": {"model": "PINHOLE", "width": width, "height": height, "params": [fx, fy, cx, cy]},
+        "camera": {"model": "PINHOLE", "width": width, "height": height, "params": [fx, fy, K[0, 2], K[1, 2]]},
         "camera_centers": {names[k]: centers[k].tolist() for k in range(len(w2cs))},
         "num_points": int(valid.sum()),
         "seed": seed,
