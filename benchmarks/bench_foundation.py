@@ -78,11 +78,13 @@ class StepTimer:
         self.times = []
         inner = trainer.train_iteration
 
+        sync = torch.cuda.synchronize if torch.cuda.is_available() else (lambda: None)
+
         def timed(step):
-            torch.cuda.synchronize()
+            sync()
             t0 = time.perf_counter()
             out = inner(step)
-            torch.cuda.synchronize()
+            sync()
             self.times.append(time.perf_counter() - t0)
             return out
 
@@ -167,16 +169,23 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("bench_out"))
     ap.add_argument("--iterations", type=int, default=7000)
     ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--only", default=None, help="comma-separated subset of the method labels to train")
+    ap.add_argument("--skip-raster", action="store_true")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    report = {"device": torch.cuda.get_device_name(0), "rasterizer_max_rel_err": compare_rasterizers()}
+    report = {"device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"}
+    if not args.skip_raster:
+        report["rasterizer_max_rel_err"] = compare_rasterizers()
     if not args.skip_train:
         splatfacto_offline()
-        report["training"] = [train_and_eval(cfg, label, args.out) for label, cfg in configs(args.data, args.iterations)]
+        wanted = None if args.only is None else set(args.only.split(","))
+        report["training"] = [train_and_eval(cfg, label, args.out) for label, cfg in configs(args.data, args.iterations)
+                              if wanted is None or label in wanted]
     (args.out / "bench_foundation.json").write_text(json.dumps(report, indent=2))
-    print(f"\n== torch rasterizer vs gsplat ({report['device']}) ==")
-    for k, v in report["rasterizer_max_rel_err"].items():
-        print(f"  {k:<45} {v:.2e}")
+    if "rasterizer_max_rel_err" in report:
+        print(f"\n== torch rasterizer vs gsplat ({report['device']}), max relative error ==")
+        for k, v in report["rasterizer_max_rel_err"].items():
+            print(f"  {k:<45} {v:.2e}")
     if "training" in report:
         base = report["training"][0]["ms_per_step"]
         print(f"\n== training, {args.iterations} iterations on {args.data.name} ==")

@@ -50,6 +50,7 @@ def trained(tiny_scene, tmp_path_factory):
         "--pipeline.model.warmup-length", "10",
         "--pipeline.model.refine-every", "20",
         "--pipeline.model.densify-grad-thresh", "1e-9",  # every visible Gaussian grows
+        "--pipeline.model.stop-split-at", "50",  # ... at steps 20 and 40 only, to keep CPU time low
         "--pipeline.model.sh-degree-interval", "20",
     ]
     t0 = time.time()

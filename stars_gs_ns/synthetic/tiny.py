@@ -2,14 +2,14 @@
 
 Scene (units: metres, world frame z-up; this is also the frame of the written COLMAP model):
 
-* ground plane ``z = 0`` over ``[-5, 5] x [-5, 5]``;
+* ground plane ``z = 0`` over ``[-14, 14] x [-14, 14]`` (no view sees past its edge);
 * a box standing on it, ``[-1.0, 1.0] x [-0.75, 0.75] x [0, 1.2]`` (top and four sides, no bottom);
 * both surfaces carry a procedural, high-frequency colour texture (sums of sines with periods of
   ~0.3-2 m, different per surface) so photometric training has signal everywhere; rays that miss
   the geometry get a constant sky colour.
 
 Cameras (one shared PINHOLE camera, ~60 deg horizontal field of view, principal point at the image
-centre): ``num_views - 2`` cameras on a ring of radius 5 m at 4 m height looking obliquely at the box
+centre): ``num_views - 2`` cameras on a ring of radius 3.5 m at 5.5 m height looking obliquely at the box
 (``num_views - 1`` when ``num_views < 6``), plus two (one) near-nadir views from ~7 m. Every view sees
 the box and the ground around it.
 
@@ -22,7 +22,7 @@ Output layout in ``out_dir``::
     gt/scene.json         scene parameters (box / ground extents, camera centres, units)
 
 Sparse points are sampled on the true surface (a third on the box, the rest on the ground within
-3 m of the box centre; exact positions, no 3D noise). A point is observed by a view when it projects
+4.5 m of the box centre; exact positions, no 3D noise). A point is observed by a view when it projects
 inside the image, faces the camera (viewing angle < 80 deg) and the ray-cast depth along that pixel
 matches its depth (not occluded); each such observation survives a random "matching failure" with
 probability 0.9 and gets Gaussian pixel noise (sigma 0.3 px). Points seen by fewer than 2 views are
@@ -55,14 +55,15 @@ from stars_gs_ns.synthetic.common import (
 )
 
 # ---- scene constants (metres) ----
-GROUND_HALF = 5.0
+GROUND_HALF = 14.0  # wide enough that no view sees past it (no sky in aerial views)
 BOX_MIN = np.array([-1.0, -0.75, 0.0])
 BOX_MAX = np.array([1.0, 0.75, 1.2])
 H_FOV_DEG = 60.0
-RING_RADIUS = 5.0
-RING_HEIGHT = 4.0
+RING_RADIUS = 3.5
+RING_HEIGHT = 5.5
 NADIR_HEIGHT = 7.0
 LOOK_AT = np.array([0.0, 0.0, 0.4])
+GROUND_POINT_RADIUS = 4.5
 PIXEL_NOISE_PX = 0.3
 KEEP_OBSERVATION_PROB = 0.9
 MAX_VIEW_ANGLE_DEG = 80.0
@@ -164,12 +165,12 @@ def _sample_surface(num_points: int, rng: np.random.Generator) -> Tuple[np.ndarr
         box_pts[m] = o + uv[m, :1] * u + uv[m, 1:] * v
         nrm = np.cross(u, v)
         box_nrm[m] = nrm / np.linalg.norm(nrm)
-    # ground points in a 3 m radius disc around the box (inside every view), outside the box footprint
+    # ground points in a disc around the box (what most views see), outside the box footprint
     gpts = []
     while sum(len(a) for a in gpts) < n_ground:
-        cand = rng.uniform(-3.0, 3.0, size=(2 * n_ground, 2))
+        cand = rng.uniform(-GROUND_POINT_RADIUS, GROUND_POINT_RADIUS, size=(2 * n_ground, 2))
         inside_box = np.all((cand >= BOX_MIN[:2] - 0.02) & (cand <= BOX_MAX[:2] + 0.02), axis=1)
-        cand = cand[(np.linalg.norm(cand, axis=1) <= 3.0) & ~inside_box]
+        cand = cand[(np.linalg.norm(cand, axis=1) <= GROUND_POINT_RADIUS) & ~inside_box]
         gpts.append(cand)
     g2 = np.concatenate(gpts)[:n_ground]
     ground_pts = np.concatenate([g2, np.zeros((n_ground, 1))], 1)
