@@ -55,17 +55,23 @@ def compare_rasterizers(seeds=(0, 1, 2), n=3000):
             outs[name] = dict(img=img[..., :5].detach(), depth=img[..., 5:].detach(), alpha=alpha.detach(),
                               grads=[t.grad for t in leaves])
             with torch.no_grad():
-                outs[name]["median"] = median_depth(name, means=means, quats=quats, scales=scales, opacities=opac,
-                                                    viewmats=view, Ks=K, width=W, height=H)
+                try:
+                    outs[name]["median"] = median_depth(name, means=means, quats=quats, scales=scales,
+                                                        opacities=opac, viewmats=view, Ks=K, width=W, height=H)
+                except Exception as err:  # report and go on to the training part
+                    worst["median depth ERROR " + name] = float("nan")
+                    print(f"median depth ({name}) failed: {err!r}")
+                    outs[name]["median"] = None
         a, b = outs["torch"], outs["gsplat"]
         upd("image", a["img"], b["img"])
         upd("alpha", a["alpha"], b["alpha"])
         upd("depth (ED)", a["depth"], b["depth"])
-        both = (a["median"] > 0) & (b["median"] > 0)
-        upd("median depth", a["median"][both], b["median"][both])
-        worst["median depth: pixels differing in hit/miss"] = max(
-            worst.get("median depth: pixels differing in hit/miss", 0.0),
-            ((a["median"] > 0) != (b["median"] > 0)).float().mean().item())
+        if a["median"] is not None and b["median"] is not None:
+            both = (a["median"] > 0) & (b["median"] > 0)
+            upd("median depth", a["median"][both], b["median"][both])
+            worst["median depth: share of pixels hit/miss differ"] = max(
+                worst.get("median depth: share of pixels hit/miss differ", 0.0),
+                ((a["median"] > 0) != (b["median"] > 0)).float().mean().item())
         for gname, ga, gb in zip(("means", "quats", "scales", "opacities", "colors"), a["grads"], b["grads"]):
             upd(f"grad {gname}", ga, gb)
     return worst
@@ -179,8 +185,12 @@ def main() -> None:
     if not args.skip_train:
         splatfacto_offline()
         wanted = None if args.only is None else set(args.only.split(","))
-        report["training"] = [train_and_eval(cfg, label, args.out) for label, cfg in configs(args.data, args.iterations)
-                              if wanted is None or label in wanted]
+        report["training"] = []
+        for label, cfg in configs(args.data, args.iterations):
+            if wanted is None or label in wanted:
+                report["training"].append(train_and_eval(cfg, label, args.out))
+                print("RESULT", json.dumps(report["training"][-1]), flush=True)
+                (args.out / "bench_foundation.json").write_text(json.dumps(report, indent=2))
     (args.out / "bench_foundation.json").write_text(json.dumps(report, indent=2))
     if "rasterizer_max_rel_err" in report:
         print(f"\n== torch rasterizer vs gsplat ({report['device']}), max relative error ==")
