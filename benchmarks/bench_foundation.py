@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 import time
 from pathlib import Path
 
@@ -99,7 +100,7 @@ class StepTimer:
 
 def train_and_eval(config, label: str, out: Path):
     config.set_timestamp()
-    config.output_dir = out / "runs"
+    config.output_dir = Path(tempfile.gettempdir()) / "bench_runs"  # keep $OUT small: only the report returns
     config.experiment_name = label
     config.vis = "tensorboard"
     config.steps_per_eval_image = 10**9
