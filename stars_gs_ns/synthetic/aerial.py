@@ -42,18 +42,23 @@ corner, so every pixel of every view sees geometry (no sky).
 
 Sparse model (``sparse/0``): sampled surface points with visibility-based tracks
 -----------------------------------------------------------------------------
-Points are sampled uniformly (area-weighted) on the true surfaces in and around the site. A point is
-observed by a view when it projects into the image, faces the camera (< 80 deg) and a ray cast from
-the camera towards it hits it (depth test: not occluded); the observation is kept ("matched") with
-a probability that falls with the viewing angle and distance and depends on a per-point
-distinctiveness (lower on canopies and repetitive facades). Observations get Gaussian pixel noise
-(``pixel_noise_px``); the stored 3D position gets a 3D jitter (``point_jitter_gsd`` x nadir GSD per
-axis, norm clipped at 3 sigma: ``gt/meta.json`` ``sparse.jitter_bound_m``). Points seen by fewer
-than two views are dropped. Why this instead of running a feature matcher on the renders: it is
-deterministic and fast (no SIFT / matching / bundle adjustment), the points' true positions and error
-bounds are known, and since tracks come from real visibility and overlap, track lengths vary as on
-real surveys (short on facades, under trees and at the site edge; long on open ground and roofs), so
-the ``tau_track`` filter behaves as on real data.
+"Detections" are random pixels of every view, back-projected onto the true surface by ray casting
+(about ``num_points`` in all), so point density follows image coverage as in real SfM: dense on open ground
+and roofs, facades mostly from obliques, more points where views overlap, few at the site edge. A point
+is observed by a view when it projects into the image, faces the camera (< 80 deg) and a ray cast
+from the camera towards it hits it (depth test: not occluded). Each such observation is kept
+("matched") with probability ``q * sqrt(angle term) * exp(-(dtheta / 70 deg)^2) * sqrt(scale ratio)``:
+``q`` a per-point distinctiveness (lower on canopies, repetitive facades, thin metal), ``dtheta`` and the
+scale ratio the viewpoint and distance change from the detecting view (descriptors only match across
+moderate viewpoint changes). Observations get Gaussian pixel noise (``pixel_noise_px``); the stored 3D
+position gets a 3D jitter (``point_jitter_gsd`` x nadir GSD per axis, norm clipped at 3 sigma:
+``gt/meta.json`` ``sparse.jitter_bound_m``). Points seen by fewer than two views are dropped.
+
+Why this instead of running a feature matcher and mapper on the renders: it is deterministic and fast
+(no SIFT extraction, matching or bundle adjustment; the poses stay exact), the true positions and
+error bounds of the points are known, and since tracks come from real visibility, overlap and viewpoint
+change, track lengths vary as on real surveys (``tiny``: mean ~4.5, ~40 % with track >= 5; the real
+75-image ``caliterra`` model: mean 6.6, 52 %), so the ``tau_track`` filter behaves as on real data.
 
 Ground truth (``gt/``)
 ----------------------
@@ -195,18 +200,18 @@ PRESETS: Dict[str, Dict[str, Any]] = {
         site_size=60.0, block_size=30.0, road_width=7.0, sidewalk_width=2.0, lot_max=13.0, setback=1.2,
         building_height=(5.0, 13.0), tree_spacing=6.0, street_tree_spacing=12.0, pole_spacing=18.0,
         canopy_radius=(1.6, 2.6), terrain_amplitude=1.0, terrain_cell=1.0,
-        num_views=16, width=96, height=72, altitude=40.0, forward_overlap=0.75, side_overlap=0.6,
+        num_views=16, width=96, height=72, altitude=50.0, forward_overlap=0.75, side_overlap=0.6,
         supersample=2, num_points=3000, lidar_density=16.0, lidar_altitude=100.0,
     ),
     # CPU demo: well under a minute. 120 m site, 4 blocks, ~12 buildings, 32 views at 200x150.
     "small": dict(
-        site_size=120.0, block_size=55.0, lot_max=16.0, building_height=(6.0, 18.0),
+        site_size=120.0, block_size=55.0, lot_max=28.0, building_height=(6.0, 18.0),
         num_views=32, width=200, height=150, altitude=60.0, supersample=2, num_points=12000,
         lidar_density=20.0, lidar_altitude=150.0,
     ),
     # GPU benchmarks: 400 m site, ~25 blocks, dozens of buildings incl. towers, 200 views at 800x600.
     "city": dict(
-        site_size=400.0, block_size=75.0, road_width=10.0, sidewalk_width=3.0, lot_max=24.0, setback=2.0,
+        site_size=400.0, block_size=75.0, road_width=10.0, sidewalk_width=3.0, lot_max=34.0, setback=2.0,
         building_height=(7.0, 24.0), tower_fraction=0.15, tower_height=(30.0, 55.0), tree_spacing=8.0,
         street_tree_spacing=16.0, pole_spacing=28.0, canopy_radius=(2.0, 3.6), terrain_amplitude=4.0,
         terrain_cell=2.0, num_views=200, width=800, height=600, altitude=150.0, forward_overlap=0.75,
@@ -240,7 +245,9 @@ def _validate(p: AerialParams) -> None:
         raise ValueError(f"image_format must be 'png' or 'jpg', got {p.image_format!r}")
     tallest = max(p.building_height[1], p.tower_height[1] if p.tower_fraction > 0 else 0.0)
     if p.altitude < 1.5 * tallest + 10:
-        raise ValueError(f"altitude {p.altitude} m is too low for buildings up to {tallest} m (>= {1.5 * tallest + 10:.0f})")
+        raise ValueError(
+            f"altitude {p.altitude} m is too low for buildings up to {tallest} m (>= {1.5 * tallest + 10:.0f})"
+        )
     fx = p.width * p.focal_mm / p.sensor_width_mm
     diag = math.degrees(math.atan(0.5 * math.hypot(p.width, p.height) / fx))
     if p.oblique_tilt_deg + diag > 84:
@@ -295,7 +302,9 @@ def value_noise3(p: np.ndarray, seed: int) -> np.ndarray:
         for dy in (0, 1):
             for dz in (0, 1):
                 h = _hash2(i[:, 0] + dx, _hash2(i[:, 1] + dy, i[:, 2] + dz, seed), seed + 1)
-                wt = (w[:, 0] if dx else 1 - w[:, 0]) * (w[:, 1] if dy else 1 - w[:, 1]) * (w[:, 2] if dz else 1 - w[:, 2])
+                wx = w[:, 0] if dx else 1 - w[:, 0]
+                wy = w[:, 1] if dy else 1 - w[:, 1]
+                wt = wx * wy * (w[:, 2] if dz else 1 - w[:, 2])
                 out += wt * _TABLE[h]
     return out
 
@@ -314,7 +323,7 @@ def fbm(a: np.ndarray, b: np.ndarray, footprint: np.ndarray, wavelengths: Sequen
         m = w > 0
         n = value_noise2(a[m] / lam + 17.3 * k, b[m] / lam - 9.1 * k, seed + k)
         out[m] += amp * w[m] * (n - 0.5)
-    return out / total * 1.6
+    return out / total * 2.0
 
 
 def _lod(feature: float, footprint: np.ndarray) -> np.ndarray:
@@ -334,7 +343,8 @@ class Terrain:
         ang = rng.uniform(0, np.pi, size=k)
         amp = rng.uniform(0.5, 1.0, size=k)
         amp = amp / amp.sum() * amplitude
-        waves = np.stack([amp, 2 * np.pi * np.cos(ang) / lam, 2 * np.pi * np.sin(ang) / lam, rng.uniform(0, 2 * np.pi, k)], 1)
+        kx, ky = 2 * np.pi * np.cos(ang) / lam, 2 * np.pi * np.sin(ang) / lam
+        waves = np.stack([amp, kx, ky, rng.uniform(0, 2 * np.pi, k)], 1)
         return Terrain(amplitude, waves)
 
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -391,7 +401,17 @@ class MeshBuilder:
             a, b = poly[i], poly[(i + 1) % m]
             self.polygon(np.array([[a[0], a[1], zb], [b[0], b[1], zb], [b[0], b[1], z1], [a[0], a[1], z1]]), lab)
 
-    def prism(self, poly: np.ndarray, z0: float, z1: float, wall_lab: int, top_lab: Optional[int], bottom_lab: Optional[int] = None, **kw) -> None:
+    def prism(
+        self,
+        poly: np.ndarray,
+        z0: float,
+        z1: float,
+        wall_lab: int,
+        top_lab: Optional[int],
+        bottom_lab: Optional[int] = None,
+        **kw,
+    ) -> None:
+        """Walls plus optional top (up) and bottom (down) caps of a convex counter-clockwise polygon."""
         self.walls(poly, z0, z1, wall_lab, **kw)
         if top_lab is not None:
             self.polygon(np.column_stack([poly, np.full(len(poly), z1)]), top_lab)
@@ -507,7 +527,8 @@ def _plan(p: AerialParams, rng: np.random.Generator) -> Layout:
     S = p.site_size
     xs = _road_positions(rng, S, p.block_size)
     ys = _road_positions(rng, S, p.block_size)
-    roads = [Road("x", c, p.road_width, p.sidewalk_width) for c in xs] + [Road("y", c, p.road_width, p.sidewalk_width) for c in ys]
+    roads = [Road("x", c, p.road_width, p.sidewalk_width) for c in xs]
+    roads += [Road("y", c, p.road_width, p.sidewalk_width) for c in ys]
     hw = p.road_width / 2 + p.sidewalk_width
     x_int = _intervals(S, [(c - hw, c + hw) for c in xs], 1.0)
     y_int = _intervals(S, [(c - hw, c + hw) for c in ys], 1.0)
@@ -539,24 +560,34 @@ def _plan(p: AerialParams, rng: np.random.Generator) -> Layout:
     free = [lot for lot in lots if not lot.use]
     order = rng.permutation(len(free))
     free = [free[i] for i in order]
-    forced = ["dome", "wing", "gabled", "flat", "park", "flat"]
+    # every scene has each building kind, a park and bare ground: most demanding kinds first, each on a
+    # random lot that fits it (else the best available lot, if a building still fits there at all)
+    forced = ["dome", "wing", "gabled", "flat", "flat", "park"]
     if not any(lot.use == "bare" for lot in lots):
         forced.append("bare")
+    for kind in forced:
+        avail = [lot for lot in free if not lot.use]
+        if not avail:
+            break
+        fit = [lot for lot in avail if _fits(kind, lot, p)]
+        if fit:
+            fit[0].use = kind
+            continue
+        key = (lambda l: min(l.w, l.d)) if kind == "dome" else (lambda l: (max(l.w, l.d), min(l.w, l.d)))
+        best = max(avail, key=key)
+        if min(best.w, best.d) - 2 * p.setback >= 4.0 or kind in ("park", "bare"):
+            best.use = kind
+    missing = sorted({"dome", "wing", "gabled", "flat"} - {lot.use for lot in lots})
+    if missing:
+        raise ValueError(
+            f"site too small for every building kind (missing {missing}); increase site_size or lower setback"
+        )
     kinds = ["flat", "gabled", "wing", "dome", "park", "bare"]
     weights = np.array([0.32, 0.26, 0.14, 0.05, 0.15, 0.08])
     for lot in free:
-        for k in list(forced):
-            if _fits(k, lot, p):
-                lot.use = k
-                forced.remove(k)
-                break
         if not lot.use:
             k = kinds[int(rng.choice(len(kinds), p=weights))]
             lot.use = k if _fits(k, lot, p) else ("flat" if _fits("flat", lot, p) else "park")
-    if forced and [k for k in forced if k not in ("park", "bare")]:
-        raise ValueError(
-            f"site too small for every building kind (missing {forced}); increase site_size or lower setback/lot_max"
-        )
     return Layout(roads=roads, lots=lots, overpass=overpass)
 
 
@@ -580,21 +611,18 @@ def _fit_rotated(w_l: float, d_l: float, yaw: float) -> float:
 
 
 # ---------------------------------------------------------------------------- objects
-def _add_building(mb: MeshBuilder, lay: Layout, lot: Lot, p: AerialParams, terr: Terrain, rng: np.random.Generator, inst: int) -> None:
+def _add_building(
+    mb: MeshBuilder, lay: Layout, lot: Lot, p: AerialParams, terr: Terrain, rng: np.random.Generator, inst: int
+) -> None:
     sb = p.setback + rng.uniform(0.0, 1.2)
     w_l, d_l = max(lot.w - 2 * sb, 4.0), max(lot.d - 2 * sb, 4.0)
     cx, cy = 0.5 * (lot.x0 + lot.x1), 0.5 * (lot.y0 + lot.y1)
     kind = lot.use
     yaw = 0.0
     if kind in ("flat", "gabled") and rng.random() < 0.3:
-        yaw = math.radians(rng.uniform(-14, 14))
-    elif rng.random() < 0.5:
-        yaw = math.pi / 2 if kind == "gabled" else 0.0  # ridge across the long side sometimes
+        yaw = math.radians(rng.uniform(-14, 14))  # not aligned with the street grid
     scale = _fit_rotated(w_l, d_l, yaw)
-    if abs(yaw - math.pi / 2) < 1e-9:
-        w, d = d_l, w_l  # rotated by 90 deg: swap to keep the footprint inside
-    else:
-        w, d = w_l * scale, d_l * scale
+    w, d = w_l * scale, d_l * scale
     fac, roof_flat = label(FACADE, inst), label(ROOF_FLAT, inst)
     info: Dict[str, Any] = {"type": kind, "instance": inst}
     if kind == "dome":
@@ -631,7 +659,8 @@ def _add_building(mb: MeshBuilder, lay: Layout, lot: Lot, p: AerialParams, terr:
         z0 = gmin - 0.5
         eave = gmax + rng.uniform(p.building_height[0], max(p.building_height[0] + 1, 0.75 * p.building_height[1]))
         pitch = math.radians(rng.uniform(25, 40))
-        ridge_along_x = w >= d
+        # ridge along the long side; on near-square footprints either way
+        ridge_along_x = (w >= d) != (max(w, d) < 1.25 * min(w, d) and rng.random() < 0.5)
         L, D = (w, d) if ridge_along_x else (d, w)
         ry = yaw if ridge_along_x else yaw + math.pi / 2  # local frame: ridge along local x
         zr = eave + 0.5 * D * math.tan(pitch)
@@ -643,7 +672,8 @@ def _add_building(mb: MeshBuilder, lay: Layout, lot: Lot, p: AerialParams, terr:
         for a_i, b_i in ((1, 2), (3, 0)):
             a, b = wp[a_i], wp[b_i]
             mid = 0.5 * (a + b)
-            mb.polygon(np.array([[a[0], a[1], z0], [b[0], b[1], z0], [b[0], b[1], eave], [mid[0], mid[1], zr], [a[0], a[1], eave]]), fac)
+            pent = [[a[0], a[1], z0], [b[0], b[1], z0], [b[0], b[1], eave], [mid[0], mid[1], zr], [a[0], a[1], eave]]
+            mb.polygon(np.array(pent), fac)
         # roof planes with overhang o on every side
         ze = eave - o * math.tan(pitch)
         tile = label(ROOF_TILE, inst)
@@ -667,7 +697,8 @@ def _add_building(mb: MeshBuilder, lay: Layout, lot: Lot, p: AerialParams, terr:
         h_wing = h_main * rng.uniform(0.35, 0.6)
         D_wing = D * rng.uniform(0.7, 1.0)
         main_loc = np.array([[-L / 2, -D / 2], [-L / 2 + f * L, -D / 2], [-L / 2 + f * L, D / 2], [-L / 2, D / 2]])
-        wing_loc = np.array([[-L / 2 + f * L, -D / 2], [L / 2, -D / 2], [L / 2, -D / 2 + D_wing], [-L / 2 + f * L, -D / 2 + D_wing]])
+        xs_ = -L / 2 + f * L
+        wing_loc = np.array([[xs_, -D / 2], [L / 2, -D / 2], [L / 2, -D / 2 + D_wing], [xs_, -D / 2 + D_wing]])
         mp, wp = _to_world(main_loc, cx, cy, ry), _to_world(wing_loc, cx, cy, ry)
         gmin, gmax = terr.range_over(np.concatenate([mp, wp]))
         z0 = gmin - 0.5
@@ -676,7 +707,8 @@ def _add_building(mb: MeshBuilder, lay: Layout, lot: Lot, p: AerialParams, terr:
         mb.walls(mp, z0, z_main, fac, skip=(1,))
         a, b = mp[1], mp[2]
         c = wp[3]  # end of the shared segment on main's edge 1
-        mb.polygon(np.array([[a[0], a[1], z_wing], [c[0], c[1], z_wing], [c[0], c[1], z_main], [a[0], a[1], z_main]]), fac)
+        upper = [[a[0], a[1], z_wing], [c[0], c[1], z_wing], [c[0], c[1], z_main], [a[0], a[1], z_main]]
+        mb.polygon(np.array(upper), fac)
         if D_wing < D - 1e-6:
             mb.polygon(np.array([[c[0], c[1], z0], [b[0], b[1], z0], [b[0], b[1], z_main], [c[0], c[1], z_main]]), fac)
         mb.polygon(np.column_stack([mp, np.full(4, z_main)]), roof_flat)
@@ -698,7 +730,10 @@ def _add_building(mb: MeshBuilder, lay: Layout, lot: Lot, p: AerialParams, terr:
     lay.buildings.append(info)
 
 
-def _rooftop_units(mb: MeshBuilder, poly: np.ndarray, z: float, rng: np.random.Generator, inst: int, p: AerialParams) -> None:
+def _rooftop_units(
+    mb: MeshBuilder, poly: np.ndarray, z: float, rng: np.random.Generator, inst: int, p: AerialParams
+) -> None:
+    """0-2 boxes (HVAC units, stair houses) on a flat roof ``poly`` at height ``z``."""
     c = poly.mean(0)
     ex, ey = poly[1] - poly[0], poly[3] - poly[0]
     w, d = np.linalg.norm(ex), np.linalg.norm(ey)
@@ -710,10 +745,14 @@ def _rooftop_units(mb: MeshBuilder, poly: np.ndarray, z: float, rng: np.random.G
         ox = rng.uniform(-(w - uw) / 2 + 1, (w - uw) / 2 - 1)
         oy = rng.uniform(-(d - ud) / 2 + 1, (d - ud) / 2 - 1)
         q = _to_world(np.array([[ox, oy]]), c[0], c[1], yaw)[0]
-        mb.prism(_rect(q[0], q[1], uw, ud, yaw), z - 0.05, z + rng.uniform(0.8, 1.8), label(METAL, inst), label(METAL, inst))
+        metal = label(METAL, inst)
+        mb.prism(_rect(q[0], q[1], uw, ud, yaw), z - 0.05, z + rng.uniform(0.8, 1.8), metal, metal)
 
 
-def _tree(mb: MeshBuilder, x: float, y: float, r: float, terr: Terrain, rng: np.random.Generator, inst: int, ico) -> Dict[str, Any]:
+def _tree(
+    mb: MeshBuilder, x: float, y: float, r: float, terr: Terrain, rng: np.random.Generator, inst: int, ico
+) -> Dict[str, Any]:
+    """A trunk and an irregular canopy (squashed icosphere, radii displaced by 3D value noise)."""
     g = float(terr.height(x, y))
     trunk_h = rng.uniform(1.8, 3.5)
     rz = r * rng.uniform(0.75, 1.15)
@@ -729,13 +768,17 @@ def _tree(mb: MeshBuilder, x: float, y: float, r: float, terr: Terrain, rng: np.
     return {"center": [x, y, cz], "radius": r, "ground_z": g}
 
 
-def _pole(mb: MeshBuilder, x: float, y: float, toward: np.ndarray, terr: Terrain, rng: np.random.Generator, inst: int) -> Dict[str, Any]:
+def _pole(
+    mb: MeshBuilder, x: float, y: float, toward: np.ndarray, terr: Terrain, rng: np.random.Generator, inst: int
+) -> Dict[str, Any]:
+    """A street light: thin octagonal pole with a lamp arm pointing ``toward`` the road."""
     g = float(terr.height(x, y))
     h = rng.uniform(7.0, 9.0)
     mb.prism(_ngon(x, y, 0.14, 8), g - 0.3, g + h, label(METAL, inst), label(METAL, inst))
     yaw = math.atan2(toward[1], toward[0])
     q = _to_world(np.array([[0.8, 0.0]]), x, y, yaw)[0]
-    mb.prism(_rect(q[0], q[1], 1.8, 0.3, yaw), g + h - 0.35, g + h - 0.1, label(METAL, inst), label(METAL, inst), label(METAL, inst))
+    metal = label(METAL, inst)
+    mb.prism(_rect(q[0], q[1], 1.8, 0.3, yaw), g + h - 0.35, g + h - 0.1, metal, metal, metal)
     return {"xy": [x, y], "height": h, "ground_z": g}
 
 
@@ -763,9 +806,26 @@ def _add_overpass(mb: MeshBuilder, lay: Layout, terr: Terrain, inst: int) -> Non
     o.update(deck_bottom_z=bottom, deck_top_z=top, deck_polygon=deck.tolist())
 
 
-def _place_vegetation_and_poles(mb: MeshBuilder, lay: Layout, p: AerialParams, terr: Terrain, rng: np.random.Generator, inst0: int) -> int:
-    ico_mesh = __import__("trimesh").creation.icosphere(subdivisions=2)
-    ico = (np.asarray(ico_mesh.vertices, dtype=np.float64), np.asarray(ico_mesh.faces, dtype=np.int64))
+def _icosphere(subdivisions: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Unit icosphere ``(vertices [V, 3], outward triangles [T, 3])`` from open3d."""
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh.create_icosahedron(radius=1.0).subdivide_midpoint(number_of_iterations=subdivisions)
+    v = np.asarray(m.vertices, dtype=np.float64)
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    f = np.asarray(m.triangles, dtype=np.int64)
+    c = v[f].mean(1)
+    nrm = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    inward = np.sum(nrm * c, axis=1) < 0
+    f[inward] = f[inward][:, ::-1]
+    return v, f
+
+
+def _place_vegetation_and_poles(
+    mb: MeshBuilder, lay: Layout, p: AerialParams, terr: Terrain, rng: np.random.Generator, inst0: int
+) -> int:
+    """Park and street trees, street lights; returns the last instance id used."""
+    ico = _icosphere(2)
     inst = inst0
     S = p.site_size
     o = lay.overpass
@@ -847,7 +907,10 @@ def _axis_coords(S: float, extent: float, cell: float, features: List[float]) ->
     return xs
 
 
-def _terrain_mesh(lay: Layout, p: AerialParams, terr: Terrain, extent: float, rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _terrain_mesh(
+    lay: Layout, p: AerialParams, terr: Terrain, extent: float, rng: np.random.Generator
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Heightfield over ``[-extent, extent]^2``: ``(vertices, triangles, materials)``, cells under buildings removed."""
     S = p.site_size
     fx, fy = [], []
     for r in lay.roads:
@@ -874,7 +937,7 @@ def _terrain_mesh(lay: Layout, p: AerialParams, terr: Terrain, extent: float, rn
     mat = np.full(len(a), GRASS, dtype=np.int64)
     far = (np.abs(CX) > S / 2) | (np.abs(CY) > S / 2)
     fields = value_noise2(CX / 90.0, CY / 90.0, int(rng.integers(1 << 20)))
-    mat[far & (fields > 0.62)] = SOIL
+    mat[far & (fields > 0.75)] = SOIL
     for lot in lay.lots:
         if lot.use == "bare":
             mat[(CX > lot.x0) & (CX < lot.x1) & (CY > lot.y0) & (CY < lot.y1)] = SOIL
@@ -889,7 +952,8 @@ def _terrain_mesh(lay: Layout, p: AerialParams, terr: Terrain, extent: float, rn
     corners = [verts[k][:, :2] for k in (a, b, c, d)]
     for kind, fp in lay.footprints:
         if kind == "circle":
-            inside = np.all([np.hypot(q[:, 0] - fp[0], q[:, 1] - fp[1]) < fp[2] * math.cos(math.pi / 40) - 0.05 for q in corners], axis=0)
+            r_in = fp[2] * math.cos(math.pi / 40) - 0.05  # inscribed radius of the 40-gon
+            inside = np.all([np.hypot(q[:, 0] - fp[0], q[:, 1] - fp[1]) < r_in for q in corners], axis=0)
         else:
             inside = np.all([_inside_convex(fp, q, margin=0.05) for q in corners], axis=0)
         keep &= ~inside
@@ -950,7 +1014,13 @@ def _camera_layout(p: AerialParams, fx: float, s: float) -> List[Tuple[str, np.n
         for x in line:
             out.append(("nadir" if j % 2 == 0 else "nadir_r", np.array([x, y, H]), np.array([x, y, 0.0])))
     tilt = math.radians(p.oblique_tilt_deg)
-    for name, dvec in (("oblique_px", (1.0, 0.0)), ("oblique_nx", (-1.0, 0.0)), ("oblique_py", (0.0, 1.0)), ("oblique_ny", (0.0, -1.0))):
+    passes = (
+        ("oblique_px", (1.0, 0.0)),
+        ("oblique_nx", (-1.0, 0.0)),
+        ("oblique_py", (0.0, 1.0)),
+        ("oblique_ny", (0.0, -1.0)),
+    )
+    for name, dvec in passes:
         dvec = np.array(dvec)
         perp = np.array([-dvec[1], dvec[0]])
         for j, c in enumerate(across):
@@ -1042,12 +1112,22 @@ for _m, _b, _a1, _a2 in (
     (CONCRETE, (0.68, 0.67, 0.64), (0.14, 0.14, 0.13), (0.05, 0.05, 0.05)),
 ):
     _BASE[_m], _AMP1[_m], _AMP2[_m] = _b, _a1, _a2
+# how strongly the per-object colour tint applies (buildings vary a lot, infrastructure little)
+_TINT = np.full(16, 0.3)
+_TINT[[FACADE, ROOF_FLAT, ROOF_TILE]] = 1.0
+_TINT[CANOPY] = 0.6
 _OCT1 = (0.06, 0.15, 0.4, 1.1, 3.0)
 _OCT2 = (0.3, 2.0, 8.0, 25.0)
 
 
 def _frac(x: np.ndarray) -> np.ndarray:
     return x - np.floor(x)
+
+
+def _line_dist(x: np.ndarray, period: float) -> np.ndarray:
+    """Distance (in periods) to the nearest grid line ``x = k * period``."""
+    f = _frac(x / period)
+    return np.minimum(f, 1 - f)
 
 
 class AerialShader:
@@ -1084,7 +1164,8 @@ class AerialShader:
         tiles = mat == ROOF_TILE
         if tiles.any():
             base[tiles] = self.tile_pal[self.tile_idx[inst[tiles]]]
-        col = base * self.tints[inst] + _AMP1[mat] * n1[:, None] + _AMP2[mat] * n2[:, None]
+        tint = 1.0 + (self.tints[inst] - 1.0) * _TINT[mat][:, None]
+        col = base * tint + _AMP1[mat] * n1[:, None] + _AMP2[mat] * n2[:, None]
         self._patterns(col, mat, x, y, z, u, fp, n1)
         return np.clip(col, 0.0, 1.0)
 
@@ -1108,7 +1189,8 @@ class AerialShader:
                 edge = np.abs(np.abs(off) - (r.width / 2 - 0.35)) < 0.07
                 lane = (centre | edge) & inr & ~in_cross
                 hw = others[0].width / 2 if others else 0
-                zebra = inr & (cross_d > hw + 0.8) & (cross_d < hw + 3.8) & (np.abs(off) < r.width / 2 - 0.3) & (_frac(off / 1.0) < 0.5)
+                zebra = inr & (cross_d > hw + 0.8) & (cross_d < hw + 3.8)
+                zebra &= (np.abs(off) < r.width / 2 - 0.3) & (_frac(off / 1.0) < 0.5)
                 paint = np.maximum(paint, np.where(lane, _lod(0.15, f), 0.0))
                 paint = np.maximum(paint, np.where(zebra, _lod(0.5, f), 0.0))
             paint = np.maximum(paint, 0.0)
@@ -1117,12 +1199,12 @@ class AerialShader:
             blend(idx[sel], (0.88, 0.88, 0.84), 0.9 * paint[sel])
         m = mat == PAVEMENT
         if m.any():
-            j = (np.minimum(_frac(x[m] / 1.2), 1 - _frac(x[m] / 1.2)) < 0.025) | (np.minimum(_frac(y[m] / 1.2), 1 - _frac(y[m] / 1.2)) < 0.025)
+            j = (_line_dist(x[m], 1.2) < 0.025) | (_line_dist(y[m], 1.2) < 0.025)
             s = np.where(j, 0.5 * _lod(0.06, fp[m]), 0.0)
             blend(np.flatnonzero(m), (0.35, 0.35, 0.34), s)
         m = mat == ROOF_FLAT
         if m.any():
-            seam = (np.minimum(_frac(x[m] / 4.0), 1 - _frac(x[m] / 4.0)) < 0.02) | (np.minimum(_frac(y[m] / 4.0), 1 - _frac(y[m] / 4.0)) < 0.02)
+            seam = (_line_dist(x[m], 4.0) < 0.02) | (_line_dist(y[m], 4.0) < 0.02)
             blend(np.flatnonzero(m), (0.35, 0.34, 0.33), np.where(seam, 0.6 * _lod(0.16, fp[m]), 0.0))
         m = mat == ROOF_TILE
         if m.any():
@@ -1173,26 +1255,39 @@ class AerialShader:
 
 
 # ---------------------------------------------------------------------------- sparse points / lidar
-def _sample_surface(V: np.ndarray, T: np.ndarray, lab: np.ndarray, region: float, n: int, rng: np.random.Generator):
-    tri = V[T]
-    cen = tri.mean(1)
-    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    area = 0.5 * np.linalg.norm(nrm, axis=1)
-    ok = (np.abs(cen[:, 0]) < region) & (np.abs(cen[:, 1]) < region) & (area > 1e-8)
-    w = np.where(ok, area, 0.0)
-    idx = rng.choice(len(T), size=n, p=w / w.sum())
-    r1, r2 = rng.random(n), rng.random(n)
-    s = np.sqrt(r1)
-    bary = np.column_stack([1 - s, s * (1 - r2), s * r2])
-    pts = np.einsum("nk,nkd->nd", bary, tri[idx])
-    nn = nrm[idx] / np.linalg.norm(nrm[idx], axis=1, keepdims=True)
-    return pts, nn, lab[idx]
+def _detect_points(
+    scene: RayScene, plan: "CameraPlan", width: int, height: int, n_total: int, region: float, rng: np.random.Generator
+):
+    """"Feature detections": uniformly random pixels of every view, back-projected onto the surface by ray
+    casting (front faces within ``|x|, |y| < region``). Point density thus follows image coverage as in
+    real SfM (open ground and roofs dense, facades mostly from obliques, more points where views overlap).
+    Returns ``(points [N, 3], outward unit normals [N, 3], labels [N], detecting view [N])``."""
+    n_per = int(math.ceil(n_total / len(plan.w2cs)))
+    Kinv = np.linalg.inv(plan.K)
+    pts, nrm, lab, src = [], [], [], []
+    for k, w2c in enumerate(plan.w2cs):
+        uv = rng.random((n_per, 2)) * np.array([width, height])
+        d = np.column_stack([uv, np.ones(n_per)]) @ Kinv.T @ w2c[:, :3]
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        o = np.broadcast_to(camera_center(w2c), d.shape)
+        res = scene.cast(o, d)
+        t = np.where(res.hit, res.t, 0.0)
+        q = o + t[:, None] * d
+        n = res.normal / np.maximum(np.linalg.norm(res.normal, axis=1, keepdims=True), 1e-12)
+        ok = res.hit & (np.abs(q[:, 0]) < region) & (np.abs(q[:, 1]) < region) & (np.sum(n * d, axis=1) < 0)
+        pts.append(q[ok])
+        nrm.append(n[ok])
+        lab.append(res.label[ok])
+        src.append(np.full(int(ok.sum()), k, dtype=np.int64))
+    return np.concatenate(pts), np.concatenate(nrm), np.concatenate(lab), np.concatenate(src)
 
 
-_DISTINCT = np.full(16, 0.85)
-_DISTINCT[[CANOPY]] = 0.45  # leaves: weak, unstable features
-_DISTINCT[[FACADE]] = 0.7  # repetitive windows
-_DISTINCT[[METAL]] = 0.5
+VIEWPOINT_SIGMA_DEG = 70.0
+"""Matching probability falls as exp(-(angle / sigma)^2) with the viewpoint change from the detecting view."""
+_DISTINCT = np.full(16, 1.0)
+_DISTINCT[CANOPY] = 0.55  # leaves: weak, unstable features
+_DISTINCT[FACADE] = 0.8  # repetitive windows
+_DISTINCT[METAL] = 0.6
 
 
 def _lidar(scene: RayScene, p: AerialParams, rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -1202,7 +1297,7 @@ def _lidar(scene: RayScene, p: AerialParams, rng: np.random.Generator) -> Tuple[
     th = math.radians(p.lidar_scan_deg)
     swath_half = Hl * math.tan(th)
     spacing = 2 * swath_half * 0.7
-    n_lines = max(1, int(math.ceil((2 * half - 2 * swath_half) / spacing - 1e-9)) + 1) if 2 * half > 2 * swath_half else 1
+    n_lines = int(math.ceil((2 * half - 2 * swath_half) / spacing - 1e-9)) + 1 if half > swath_half else 1
     ys = np.linspace(-half + swath_half, half - swath_half, n_lines) if n_lines > 1 else np.zeros(1)
     ds = 1.0 / math.sqrt(p.lidar_density)
     s_along = np.arange(-half, half + 1e-9, ds)
@@ -1254,6 +1349,116 @@ def _r(x, nd: int = 4):
     return x
 
 
+@dataclass
+class AerialScene:
+    """Everything :func:`make_aerial_scene` derives from ``(params, seed)`` before writing files."""
+
+    params: AerialParams
+    seed: int
+    layout: Layout
+    terrain: Terrain
+    cameras: CameraPlan
+    vertices: np.ndarray
+    triangles: np.ndarray
+    labels: np.ndarray
+    """``[T]`` per-triangle label ``instance << MATERIAL_BITS | material``."""
+    terrain_extent: float
+    raycaster: RayScene
+    shader: "AerialShader"
+
+    @property
+    def materials(self) -> np.ndarray:
+        return self.labels & ((1 << MATERIAL_BITS) - 1)
+
+
+def build_scene(p: AerialParams, seed: int) -> AerialScene:
+    """Layout, objects, cameras and terrain for ``(p, seed)`` (no rendering, no files)."""
+    rng_layout = np.random.default_rng([seed, 1])
+    rng_cams = np.random.default_rng([seed, 2])
+    rng_terr = np.random.default_rng([seed, 3])
+    terr = Terrain.random(rng_terr, p.site_size, p.terrain_amplitude)
+    lay = _plan(p, rng_layout)
+    mb = MeshBuilder()
+    inst = 0
+    for lot in lay.lots:
+        if lot.use in ("flat", "gabled", "wing", "dome"):
+            inst += 1
+            _add_building(mb, lay, lot, p, terr, rng_layout, inst)
+    inst += 1
+    lay.overpass["instance"] = inst
+    _add_overpass(mb, lay, terr, inst)
+    _place_vegetation_and_poles(mb, lay, p, terr, rng_layout, inst)
+    # cameras first, then a terrain that reaches past every image corner
+    plan = _plan_cameras(p, rng_cams)
+    extent = 1.08 * _view_extent(plan, p, -p.terrain_amplitude) + 10.0
+    tv, tt, tm = _terrain_mesh(lay, p, terr, extent, rng_terr)
+    ov, ot, ol = mb.arrays()
+    V = np.concatenate([tv, ov])
+    T = np.concatenate([tt, ot + len(tv)])
+    L = np.concatenate([tm, ol])
+    rc = RayScene([(V, T, L)])
+    shader = AerialShader(rc, lay.roads, seed, shadows=p.shadows)
+    return AerialScene(p, seed, lay, terr, plan, V, T, L, extent, rc, shader)
+
+
+def sparse_model(sc: AerialScene, names: Sequence[str], progress: bool = False):
+    """The synthetic SfM model (see the module docstring): ``(pycolmap.Reconstruction, info dict)``."""
+    from tqdm import tqdm
+
+    p, plan = sc.params, sc.cameras
+    rng = np.random.default_rng([sc.seed, 4])
+    region = p.site_size / 2 + 0.15 * p.site_size
+    pts, nrm, plab, src = _detect_points(sc.raycaster, plan, p.width, p.height, p.num_points, region, rng)
+    pmat = plab & ((1 << MATERIAL_BITS) - 1)
+    quality = rng.uniform(0.7, 1.0, len(pts)) * _DISTINCT[pmat]
+    centers = np.array([camera_center(w) for w in plan.w2cs])
+    to_src = centers[src] - pts
+    d_src = np.linalg.norm(to_src, axis=1)
+    to_src /= d_src[:, None]
+    sig = math.radians(VIEWPOINT_SIGMA_DEG)
+
+    def keep_prob(view: int, cos_view: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        # matching survives moderate viewpoint / scale changes relative to the detecting view only
+        to_k = (centers[view] - pts) / np.maximum(dist, 1e-9)[:, None]
+        ang = np.arccos(np.clip(np.sum(to_k * to_src, axis=1), -1.0, 1.0))
+        scale = np.minimum(dist, d_src) / np.maximum(np.maximum(dist, d_src), 1e-9)
+        g = np.clip((cos_view - 0.17) / 0.4, 0.0, 1.0)
+        return quality * np.sqrt(g) * np.exp(-((ang / sig) ** 2)) * np.sqrt(scale)
+
+    obs = []
+    bar = tqdm(plan.w2cs, desc="aerial tracks", unit="view", disable=not progress, leave=False)
+    for k, w2c in enumerate(bar):
+        obs.append(
+            observe_points(
+                sc.raycaster, plan.K, w2c, p.width, p.height, pts, nrm, rng,
+                view_index=k, keep_prob=keep_prob, pixel_noise_px=p.pixel_noise_px,
+                max_view_angle_deg=80.0, depth_tol=(2e-4, 0.02),
+            )
+        )
+    gsd = p.altitude / plan.K[0, 0]
+    sigma = p.point_jitter_gsd * gsd
+    e = rng.normal(0, sigma, pts.shape)
+    en = np.linalg.norm(e, axis=1, keepdims=True)
+    e = np.where(en > 3 * sigma, e * (3 * sigma / np.maximum(en, 1e-12)), e)
+    colors = sc.shader.albedo(pts, nrm, plab, np.zeros(len(pts))) * sc.shader.light(pts, nrm)[:, None]
+    colors = np.clip(np.round(colors * 255), 0, 255).astype(np.uint8)
+    rec, valid = build_reconstruction(plan.K, p.width, p.height, plan.w2cs, names, obs, pts + e, colors, min_track=2)
+    tracks = np.array([pt.track.length() for pt in rec.points3D.values()], dtype=np.int64)
+    info = {
+        "num_detections": int(len(pts)),
+        "num_points": int(valid.sum()),
+        "mean_track_length": float(tracks.mean()) if len(tracks) else 0.0,
+        "num_track_ge_5": int((tracks >= 5).sum()),
+        "gsd_m": gsd,
+        "jitter_sigma_m": sigma,
+        "jitter_bound_m": 3 * sigma,
+        "pixel_noise_px": p.pixel_noise_px,
+        "viewpoint_sigma_deg": VIEWPOINT_SIGMA_DEG,
+        "min_track": 2,
+    }
+    return rec, info
+
+
 def make_aerial_scene(
     out_dir: Union[str, Path],
     *,
@@ -1276,36 +1481,9 @@ def make_aerial_scene(
     seed = int(seed)
     out = Path(out_dir)
     with atomic_output_dir(out, _is_generated_scene) as tmp:
-        rng_layout = np.random.default_rng([seed, 1])
-        rng_cams = np.random.default_rng([seed, 2])
-        rng_terr = np.random.default_rng([seed, 3])
-        rng_pts = np.random.default_rng([seed, 4])
-        rng_lidar = np.random.default_rng([seed, 5])
-
-        # ---- layout and objects ----
-        terr = Terrain.random(rng_terr, p.site_size, p.terrain_amplitude)
-        lay = _plan(p, rng_layout)
-        mb = MeshBuilder()
-        inst = 0
-        for lot in lay.lots:
-            if lot.use in ("flat", "gabled", "wing", "dome"):
-                inst += 1
-                _add_building(mb, lay, lot, p, terr, rng_layout, inst)
-        inst += 1
-        lay.overpass["instance"] = inst
-        _add_overpass(mb, lay, terr, inst)
-        inst = _place_vegetation_and_poles(mb, lay, p, terr, rng_layout, inst)
-
-        # ---- cameras, then terrain reaching past every image corner ----
-        plan = _plan_cameras(p, rng_cams)
-        extent = 1.08 * _view_extent(plan, p, -p.terrain_amplitude) + 10.0
-        tv, tt, tm = _terrain_mesh(lay, p, terr, extent, rng_terr)
-        ov, ot, ol = mb.arrays()
-        V = np.concatenate([tv, ov])
-        T = np.concatenate([tt, ot + len(tv)])
-        L = np.concatenate([tm, ol])
-        scene = RayScene([(V, T, L)])
-        shader = AerialShader(scene, lay.roads, seed, shadows=p.shadows)
+        sc = build_scene(p, seed)
+        plan, V, T, L = sc.cameras, sc.vertices, sc.triangles, sc.labels
+        lay, extent = sc.layout, sc.terrain_extent
 
         # ---- images ----
         img_dir = tmp / "images"
@@ -1314,52 +1492,25 @@ def make_aerial_scene(
         hit_frac: List[float] = []
         bar = tqdm(plan.w2cs, desc=f"aerial[{preset}] rendering", unit="view", disable=not progress, leave=False)
         for k, w2c in enumerate(bar):
-            img, frac = render_view(scene, plan.K, w2c, p.width, p.height, shader, ss=p.supersample, background=SKY_RGB)
+            img, frac = render_view(
+                sc.raycaster, plan.K, w2c, p.width, p.height, sc.shader, ss=p.supersample, background=SKY_RGB
+            )
             name = f"img_{k:04d}_{plan.kinds[k]}.{p.image_format}"
             save_image(img_dir / name, img)
             names.append(name)
             hit_frac.append(frac)
         bar.close()
 
-        # ---- sparse model: sampled surface points with visibility-based tracks ----
-        region = p.site_size / 2 + 0.15 * p.site_size
-        pts, nrm, plab = _sample_surface(V, T, L, region, p.num_points, rng_pts)
-        pmat = plab & ((1 << MATERIAL_BITS) - 1)
-        quality = rng_pts.uniform(0.45, 1.0, len(pts)) * _DISTINCT[pmat]
-        H = p.altitude
-
-        def keep_prob(view: int, cos_view: np.ndarray, dist: np.ndarray) -> np.ndarray:
-            g = np.clip((cos_view - 0.2) / 0.45, 0.0, 1.0)
-            h = np.clip(1.7 * H / np.maximum(dist, 1e-6), 0.25, 1.0)
-            return quality * np.sqrt(g) * h
-
-        obs = []
-        for k, w2c in enumerate(tqdm(plan.w2cs, desc=f"aerial[{preset}] tracks", unit="view", disable=not progress, leave=False)):
-            obs.append(
-                observe_points(
-                    scene, plan.K, w2c, p.width, p.height, pts, nrm, rng_pts,
-                    view_index=k, keep_prob=keep_prob, pixel_noise_px=p.pixel_noise_px,
-                    max_view_angle_deg=80.0, depth_tol=(2e-4, 0.02),
-                )
-            )
-        gsd = p.altitude / plan.K[0, 0]
-        sigma = p.point_jitter_gsd * gsd
-        e = rng_pts.normal(0, sigma, pts.shape)
-        en = np.linalg.norm(e, axis=1, keepdims=True)
-        e = np.where(en > 3 * sigma, e * (3 * sigma / np.maximum(en, 1e-12)), e)
-        xyz = pts + e
-        colors = np.round(shader.albedo(pts, nrm, plab, np.zeros(len(pts))) * shader.light(pts, nrm)[:, None] * 255)
-        colors = np.clip(colors, 0, 255).astype(np.uint8)
-        rec, valid = build_reconstruction(plan.K, p.width, p.height, plan.w2cs, names, obs, xyz, colors, min_track=2)
+        # ---- sparse model ----
+        rec, sparse_info = sparse_model(sc, names, progress=progress)
         write_reconstruction(rec, tmp / "sparse" / "0")
-        tracks = np.array([pt.track.length() for pt in rec.points3D.values()], dtype=np.int64)
 
         # ---- ground truth ----
         gt = tmp / "gt"
         gt.mkdir()
         write_mesh_ply(gt / "mesh.ply", V, T)
-        np.save(gt / "mesh_materials.npy", (L & ((1 << MATERIAL_BITS) - 1)).astype(np.uint8))
-        lp, ln, lm = _lidar(scene, p, rng_lidar)
+        np.save(gt / "mesh_materials.npy", sc.materials.astype(np.uint8))
+        lp, ln, lm = _lidar(sc.raycaster, p, np.random.default_rng([seed, 5]))
         write_point_cloud_ply(gt / "lidar.ply", lp, ln, {"material": lm})
 
         S2 = p.site_size / 2
@@ -1386,7 +1537,7 @@ def make_aerial_scene(
             "num_cameras": len(plan.w2cs),
             "camera": {"model": "PINHOLE", "width": p.width, "height": p.height,
                        "params": [plan.K[0, 0], plan.K[1, 1], plan.K[0, 2], plan.K[1, 2]]},
-            "gsd_m": gsd,
+            "gsd_m": sparse_info["gsd_m"],
             "sun_direction": SUN.tolist(),
             "materials": {str(k): v for k, v in MATERIALS.items()},
             "stats": {
@@ -1400,14 +1551,14 @@ def make_aerial_scene(
                 "num_triangles": int(len(T)),
                 "num_nadir": int(sum(k == "nadir" for k in plan.kinds)),
                 "num_oblique": int(sum(k != "nadir" for k in plan.kinds)),
-                "num_sparse_points": int(valid.sum()),
-                "mean_track_length": float(tracks.mean()) if len(tracks) else 0.0,
+                "num_sparse_points": sparse_info["num_points"],
+                "num_sparse_points_track_ge_5": sparse_info["num_track_ge_5"],
+                "mean_track_length": sparse_info["mean_track_length"],
                 "num_lidar_points": int(len(lp)),
                 "min_hit_fraction": float(min(hit_frac)),
                 "site_area_by_material_m2": mat_area,
             },
-            "sparse": {"pixel_noise_px": p.pixel_noise_px, "jitter_sigma_m": sigma, "jitter_bound_m": 3 * sigma,
-                       "min_track": 2},
+            "sparse": sparse_info,
             "lidar": {"altitude_m": p.lidar_altitude, "scan_angle_deg": p.lidar_scan_deg,
                       "pulse_density_per_line_m2": p.lidar_density, "range_noise_m": p.lidar_noise_m,
                       "returns": "first"},
@@ -1416,7 +1567,9 @@ def make_aerial_scene(
             "trees": lay.trees,
             "poles": lay.poles,
             "roads": [dataclasses.asdict(r) for r in lay.roads],
-            "cameras": [{"name": n, "kind": k, "center": camera_center(w)} for n, k, w in zip(names, plan.kinds, plan.w2cs)],
+            "cameras": [
+                {"name": n, "kind": k, "center": camera_center(w)} for n, k, w in zip(names, plan.kinds, plan.w2cs)
+            ],
         }
         (gt / "meta.json").write_text(json.dumps(_r(meta), indent=1))
     return out

@@ -124,7 +124,9 @@ class RayScene:
         self._offset = np.zeros(n_geom + 1, dtype=np.int64)
         for gid, off in offsets.items():
             self._offset[gid] = off
-        self._labels = np.concatenate([labels_by_geom[g] for g in sorted(labels_by_geom)]) if n_tri else np.zeros(0, np.int64)
+        self._labels = np.zeros(0, np.int64)
+        if n_tri:
+            self._labels = np.concatenate([labels_by_geom[g] for g in sorted(labels_by_geom)])
 
     @property
     def num_triangles(self) -> int:

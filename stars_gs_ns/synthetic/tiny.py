@@ -181,6 +181,10 @@ def _sample_surface(num_points: int, rng: np.random.Generator) -> Tuple[np.ndarr
     return pts, nrm, sid
 
 
+def _shade(hits) -> np.ndarray:
+    return _texture(hits.points, hits.labels)
+
+
 def make_tiny_scene(
     out_dir: Union[str, Path],
     *,
@@ -216,7 +220,7 @@ def make_tiny_scene(
     img_dir.mkdir(parents=True, exist_ok=True)
     names = []
     for k, P in enumerate(w2cs):
-        img, _ = render_view(scene, K, P, width, height, lambda h: _texture(h.points, h.labels), ss=2, background=SKY_RGB)
+        img, _ = render_view(scene, K, P, width, height, _shade, ss=2, background=SKY_RGB)
         name = f"view_{k:03d}.png"
         save_image(img_dir / name, img)
         names.append(name)
