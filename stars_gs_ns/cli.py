@@ -3,104 +3,213 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Union
+from typing import Dict, Literal, Optional, Union
 
 import tyro
 from typing_extensions import Annotated
 
+from stars_gs_ns.evaluation.geometry_cli import EvalGeometry
+from stars_gs_ns.export.mesh import ExportMesh
+from stars_gs_ns.export.tsdf import TSDFParams
+from stars_gs_ns.synthetic.synth_cli import Synth
+
+# Demo schedule per preset: (iterations on CPU, iterations on GPU, TSDF voxel in metres).
+DEMO_PRESETS: Dict[str, tuple] = {
+    "tiny": (150, 3000, 0.25),
+    "small": (1000, 7000, 0.3),
+    "city": (1000, 30000, 1.0),
+}
+
 
 @dataclass
-class Scene:
-    """Write the built-in tiny COLMAP scene (textured box on a plane) to a folder."""
+class EvalImages:
+    """PSNR / SSIM (and LPIPS when its weights are on disk) of a trained run on its eval split."""
+
+    load_config: Path
+    output_path: Optional[Path] = None
+    """Write the metrics as JSON here (default: print only)."""
+
+    def main(self) -> None:
+        from stars_gs_ns.evaluation.images import evaluate_images
+
+        metrics = evaluate_images(self.load_config)
+        if "lpips" not in metrics:
+            metrics["lpips"] = "unavailable (no local AlexNet weights)"
+        for k, v in metrics.items():
+            print(f"  {k:<18} {v}")
+        if self.output_path is not None:
+            tmp = self.output_path.with_name(f".{self.output_path.name}.tmp")
+            tmp.write_text(json.dumps(metrics, indent=2))
+            os.replace(tmp, self.output_path)
+
+
+@dataclass
+class TinyScene:
+    """Write the built-in tiny COLMAP scene (textured box on a plane; used by the tests)."""
 
     output_dir: Path = Path("runs/tiny-scene")
     seed: int = 0
-    num_views: int = 10
-    width: int = 64
-    height: int = 48
 
     def main(self) -> None:
         from stars_gs_ns.synthetic.tiny import make_tiny_scene
 
-        path = make_tiny_scene(
-            self.output_dir, seed=self.seed, num_views=self.num_views, width=self.width, height=self.height
-        )
+        path = make_tiny_scene(self.output_dir, seed=self.seed)
         print(f"scene written to {path}  (train: ns-train stars-gs --data {path})")
 
 
 @dataclass
 class Demo:
-    """Generate the built-in scene, train stars-gs on it, export the Gaussians, print a summary."""
+    """The embedded default: synthetic aerial scene -> stars-gs -> median-depth TSDF mesh -> P/R/F1."""
 
+    preset: Literal["tiny", "small", "city"] = "small"
+    """tiny: seconds (CI); small: the CPU demo (minutes); city: GPU benchmark scale."""
     output_dir: Path = Path("runs/demo")
-    """Everything goes here: scene/, the nerfstudio run, splat.ply, summary.json."""
+    """Everything goes here: scene/, train/, mesh.ply, geometry.png, summary.json."""
     iterations: Optional[int] = None
-    """Training iterations (default: 300 on CPU, 3000 on a GPU)."""
+    """Training iterations (default: per preset, shorter on CPU)."""
     seed: int = 0
-    rasterizer: str = "auto"
-    """auto | gsplat | torch"""
+    method: Literal["stars-gs", "splatfacto"] = "stars-gs"
+    """splatfacto trains the same model with STARS-GS features off (the baseline)."""
+    rasterizer: Literal["auto", "gsplat", "torch"] = "auto"
+    tsdf: TSDFParams = field(default_factory=lambda: TSDFParams(voxel_size=0.0))
+    """TSDF options; voxel-size 0 means the preset's default."""
 
-    def main(self) -> None:
+    def main(self) -> Dict[str, object]:
         import torch
 
-        from stars_gs_ns.training.run import export_gaussians, train_stars_gs
-        from stars_gs_ns.synthetic.tiny import make_tiny_scene
+        from stars_gs_ns.evaluation.geometry_cli import EvalGeometry
+        from stars_gs_ns.evaluation.images import evaluate_images
+        from stars_gs_ns.export.mesh import extract_mesh
+        from stars_gs_ns.synthetic.aerial import make_aerial_scene
+        from stars_gs_ns.training.run import train_stars_gs
 
         cuda = torch.cuda.is_available()
-        iterations = self.iterations or (3000 if cuda else 300)
-        t0 = time.time()
-        scene = make_tiny_scene(self.output_dir / "scene", seed=self.seed)
-        t_scene = time.time() - t0
-        config_path = train_stars_gs(
+        cpu_iters, gpu_iters, voxel = DEMO_PRESETS[self.preset]
+        iterations = self.iterations or (gpu_iters if cuda else cpu_iters)
+        tsdf = TSDFParams(**{**vars(self.tsdf), "voxel_size": self.tsdf.voxel_size or voxel})
+        out = self.output_dir
+        times = {}
+        t = time.time()
+        scene = out / "scene"
+        if not (scene / "gt" / "meta.json").exists():
+            make_aerial_scene(scene, preset=self.preset, seed=self.seed)
+        times["scene"] = time.time() - t
+        t = time.time()
+        config = train_stars_gs(
             data=scene,
-            output_dir=self.output_dir / "train",
+            output_dir=out / "train",
             iterations=iterations,
             rasterizer=self.rasterizer,
-            extra={"pipeline.model.num_downscales": 0, "pipeline.model.warmup_length": min(500, iterations // 5),
-                   "pipeline.model.refine_every": min(100, max(10, iterations // 20))},
+            experiment_name=self.method,
+            extra=short_schedule(iterations),
+            baseline=self.method == "splatfacto",
         )
-        t_train = time.time() - t0 - t_scene
-        ply = export_gaussians(config_path, self.output_dir / "splat.ply")
-        from stars_gs_ns.evaluation.images import evaluate_images
-
-        metrics = evaluate_images(config_path)
+        times["train"] = time.time() - t
+        t = time.time()
+        mesh_info = extract_mesh(config, out / "mesh.ply", tsdf)
+        times["mesh"] = time.time() - t
+        t = time.time()
+        geo = EvalGeometry(
+            mesh=out / "mesh.ply", reference=scene / "gt" / "lidar.ply", crop=scene / "gt" / "meta.json",
+            output_dir=out, seed=self.seed,
+        ).main()
+        images = evaluate_images(config)
+        times["eval"] = time.time() - t
         summary = {
-            "scene": str(scene),
-            "config": str(config_path),
-            "gaussians_ply": str(ply),
-            "iterations": iterations,
+            "preset": self.preset,
+            "method": self.method,
             "device": "cuda" if cuda else "cpu",
-            "seconds_scene": round(t_scene, 1),
-            "seconds_train": round(t_train, 1),
-            **metrics,
+            "iterations": iterations,
+            "precision": round(geo.precision, 4),
+            "recall": round(geo.recall, 4),
+            "f1": round(geo.f1, 4),
+            "tau_m": round(geo.tau, 4),
+            "psnr": images.get("psnr"),
+            "ssim": images.get("ssim"),
+            "lpips": images.get("lpips", "unavailable"),
+            "mesh_triangles": mesh_info["triangles"],
+            "seconds": {k: round(v, 1) for k, v in times.items()},
+            "mesh": str(out / "mesh.ply"),
+            "report_png": str(out / "geometry.png"),
+            "config": str(config),
         }
-        out = self.output_dir / "summary.json"
-        out.write_text(json.dumps(summary, indent=2))
-        rows = [(k, v) for k, v in summary.items()]
-        width = max(len(k) for k, _ in rows)
-        print("\nstars-gs demo")
-        for k, v in rows:
-            print(f"  {k:<{width}}  {v}")
-        print(f"\n  viewer: ns-viewer --load-config {config_path}")
+        tmp = out / ".summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2))
+        os.replace(tmp, out / "summary.json")
+        print_summary(summary)
+        return summary
+
+
+def short_schedule(iterations: int) -> Dict[str, object]:
+    """Splatfacto's 30k-step schedule compressed to `iterations` (densification windows, SH)."""
+    if iterations >= 30000:
+        return {}
+    f = iterations / 30000.0
+    return {
+        "pipeline.model.warmup_length": max(10, int(500 * f)),
+        "pipeline.model.refine_every": max(10, int(100 * f)),
+        "pipeline.model.stop_split_at": max(20, int(15000 * f)),
+        "pipeline.model.reset_alpha_every": 30,
+        "pipeline.model.sh_degree_interval": max(10, int(1000 * f)),
+        "pipeline.model.resolution_schedule": max(50, int(3000 * f)),
+        "pipeline.model.stop_screen_size_at": max(20, int(4000 * f)),
+    }
+
+
+def print_summary(summary: Dict[str, object]) -> None:
+    rows = [(k, v) for k, v in summary.items() if k not in ("seconds",)]
+    width = max(len(k) for k, _ in rows)
+    print(f"\nstars-gs demo ({summary['preset']}, {summary['method']}, {summary['device']})")
+    for k, v in rows:
+        print(f"  {k:<{width}}  {v}")
+    print(f"  {'seconds':<{width}}  {summary['seconds']}")
+    print(f"\n  look at: {summary['report_png']}")
+    print(f"  viewer:  ns-viewer --load-config {summary['config']}")
+
+
+@dataclass
+class Eval:
+    """Evaluate a mesh (geometry) or a trained run (images)."""
+
+    cmd: Union[
+        Annotated[EvalGeometry, tyro.conf.subcommand("geometry")],
+        Annotated[EvalImages, tyro.conf.subcommand("images")],
+    ]
+
+    def main(self) -> None:
+        self.cmd.main()
+
+
+@dataclass
+class Export:
+    """Export a trained run."""
+
+    cmd: Annotated[ExportMesh, tyro.conf.subcommand("mesh")]
+
+    def main(self) -> None:
+        self.cmd.main()
 
 
 Commands = Union[
     Annotated[Demo, tyro.conf.subcommand("demo")],
-    Annotated[Scene, tyro.conf.subcommand("scene")],
+    Annotated[Synth, tyro.conf.subcommand("synth")],
+    Annotated[Eval, tyro.conf.subcommand("eval")],
+    Annotated[Export, tyro.conf.subcommand("export")],
+    Annotated[TinyScene, tyro.conf.subcommand("tiny-scene")],
 ]
 
 
 def entrypoint() -> None:
-    from stars_gs_ns.data.errors import StarsDataError
-
     cmd = tyro.cli(Commands)
     try:
         cmd.main()
-    except StarsDataError as err:
+    except (ValueError, FileNotFoundError, FileExistsError) as err:
+        # input problems (StarsDataError is a ValueError) get one line, not a traceback
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
 

@@ -254,25 +254,7 @@ class StarsGSModel(SplatfactoModel):
     @torch.no_grad()
     def get_median_depth(self, camera: Cameras) -> torch.Tensor:
         """Median depth [H, W, 1] of one camera at full resolution (0 where no surface)."""
-        assert camera.shape[0] == 1, "one camera at a time"
-        was_training = self.training
-        self.eval()
-        try:
-            viewmat, K, W, H = self._camera_tensors(camera.to(self.device))
-            return render.median_depth(
-                self.backend,
-                means=self.means,
-                quats=self.quats,
-                scales=torch.exp(self.scales),
-                opacities=torch.sigmoid(self.opacities).squeeze(-1),
-                viewmats=viewmat,
-                Ks=K,
-                width=W,
-                height=H,
-                rasterize_mode=self.config.rasterize_mode,
-            )[0]
-        finally:
-            self.train(was_training)
+        return splat_median_depth(self, camera, self.backend)
 
     # ---------------------------------------------------------------- metrics
     def get_image_metrics_and_images(
@@ -288,3 +270,27 @@ class StarsGSModel(SplatfactoModel):
         if lpips is not None:  # unavailable offline: reported by omission, never as 0
             metrics["lpips"] = float(lpips)
         return metrics, {"img": combined_rgb}
+
+
+@torch.no_grad()
+def splat_median_depth(model: SplatfactoModel, camera: Cameras, backend: Optional[render.Backend] = None) -> torch.Tensor:
+    """Median depth [H, W, 1] of one camera for any splatfacto-family model (0 where no surface).
+
+    Works on nerfstudio's own SplatfactoModel too, so baselines go through the same mesh extraction.
+    """
+    assert camera.shape[0] == 1, "one camera at a time"
+    camera = camera.to(model.device)
+    backend = backend or render.resolve_backend("auto", model.device)
+    K = camera.get_intrinsics_matrices().to(model.device)
+    return render.median_depth(
+        backend,
+        means=model.means,
+        quats=model.quats,
+        scales=torch.exp(model.scales),
+        opacities=torch.sigmoid(model.opacities).squeeze(-1),
+        viewmats=get_viewmat(camera.camera_to_worlds),
+        Ks=K,
+        width=int(camera.width.item()),
+        height=int(camera.height.item()),
+        rasterize_mode=model.config.rasterize_mode,
+    )[0]

@@ -25,13 +25,26 @@ def train_stars_gs(
     rasterizer: str = "auto",
     experiment_name: str = "run",
     extra: Optional[Dict[str, Any]] = None,
+    baseline: bool = False,
 ) -> Path:
-    """Train `stars-gs` on a COLMAP folder; returns the run's config.yml."""
+    """Train `stars-gs` (or, with `baseline`, nerfstudio's own splatfacto through our dataparser)
+    on a COLMAP folder; returns the run's config.yml."""
+    import torch
     from nerfstudio.scripts.train import main as ns_train_main
 
     from method_configs.stars_gs import stars_gs_trainer_config
 
-    config = stars_gs_trainer_config()
+    if baseline:
+        from nerfstudio.configs.method_configs import method_configs
+
+        from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
+
+        if not torch.cuda.is_available():
+            raise ValueError("the splatfacto baseline needs a CUDA GPU (nerfstudio's splatfacto has no CPU path)")
+        config = method_configs["splatfacto"]
+        config.pipeline.datamanager.dataparser = StarsColmapDataParserConfig(load_3D_points=True)
+    else:
+        config = stars_gs_trainer_config()
     config.data = Path(data)
     config.pipeline.datamanager.data = Path(data)
     config.output_dir = Path(output_dir)
@@ -42,7 +55,8 @@ def train_stars_gs(
     config.steps_per_eval_all_images = 10**9
     config.vis = "tensorboard"
     config.save_only_latest_checkpoint = True
-    config.pipeline.model.rasterizer = rasterizer
+    if not baseline:
+        config.pipeline.model.rasterizer = rasterizer
     for key, value in (extra or {}).items():
         set_dotted(config, key, value)
     for name, group in config.optimizers.items():
