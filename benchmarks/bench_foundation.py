@@ -78,6 +78,32 @@ def compare_rasterizers(seeds=(0, 1, 2), n=3000):
     return worst
 
 
+def channel_cost(n=300_000, W=800, H=600, reps=30):
+    """gsplat forward+backward ms for splatfacto's 4 channels (RGB+ED) vs our 9 (RGB, z, z^2, normal,
+    planarity): what rendering the geometry channels during training would cost."""
+    from gsplat.rendering import rasterization as gs_rast
+
+    means, quats, scales, opac, _, view, K = random_scene(n, 0, "cuda")
+    K = K.clone()
+    K[0, 0, 2], K[0, 1, 2], K[0, 0, 0], K[0, 1, 1] = W / 2, H / 2, 700.0, 700.0
+    scales = scales * 0.3
+    out = {}
+    for label, D in (("4 channels", 4), ("9 channels", 9)):
+        colors = torch.rand(n, D, device="cuda", requires_grad=True)
+        times = []
+        for i in range(reps + 5):
+            torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            img, alpha, _ = gs_rast(means=means, quats=quats, scales=scales, opacities=opac, colors=colors,
+                                    viewmats=view, Ks=K, width=W, height=H, packed=False)
+            img.sum().backward()
+            torch.cuda.synchronize()
+            if i >= 5:
+                times.append(time.perf_counter() - t0)
+        out[f"{label} fwd+bwd ms ({n // 1000}k G, {W}x{H})"] = 1000 * sum(times) / len(times)
+    return out
+
+
 class StepTimer:
     """Wraps Trainer.train_iteration to time each step with CUDA synchronization."""
 
@@ -183,6 +209,7 @@ def main() -> None:
     report = {"device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"}
     if not args.skip_raster:
         report["rasterizer_max_rel_err"] = compare_rasterizers()
+        report["channel_cost"] = channel_cost()
     if not args.skip_train:
         splatfacto_offline()
         wanted = None if args.only is None else set(args.only.split(","))
@@ -197,6 +224,10 @@ def main() -> None:
         print(f"\n== torch rasterizer vs gsplat ({report['device']}), max relative error ==")
         for k, v in report["rasterizer_max_rel_err"].items():
             print(f"  {k:<45} {v:.2e}")
+    if "channel_cost" in report:
+        print("\n== gsplat cost of the geometry channels ==")
+        for k, v in report["channel_cost"].items():
+            print(f"  {k:<45} {v:.2f}")
     if "training" in report:
         base = report["training"][0]["ms_per_step"]
         print(f"\n== training, {args.iterations} iterations on {args.data.name} ==")
