@@ -135,6 +135,7 @@ def train_and_eval(config, label: str, out: Path):
     config.steps_per_save = 10**9
     config.save_only_latest_checkpoint = True
     t0 = time.time()
+    config.save_config()
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     timer = StepTimer(trainer)
@@ -151,9 +152,38 @@ def train_and_eval(config, label: str, out: Path):
         ssim=float(metrics["ssim"]),
         gaussians=int(trainer.pipeline.model.num_points),
     )
+    res["config"] = str(config.get_base_dir() / "config.yml")
     del trainer
     torch.cuda.empty_cache()
     return res
+
+
+def mesh_sanity(config_path: str, data: Path):
+    """Mesh a run and score it against its own SfM points (no GT for real scenes: a pipeline check)."""
+    import numpy as np
+    import pycolmap
+
+    from stars_gs_ns.evaluation.geometry import evaluate_geometry
+    from stars_gs_ns.export.mesh import extract_mesh
+    from stars_gs_ns.export.tsdf import TSDFParams
+
+    rec = pycolmap.Reconstruction(str(data / "sparse" / "0"))
+    pts = np.array([p.xyz for p in rec.points3D.values() if p.track.length() >= 5])
+    extent = float(np.linalg.norm(np.percentile(pts, 95, 0) - np.percentile(pts, 5, 0)))
+    params = TSDFParams(voxel_size=extent / 400, weight_threshold=2.0)
+    mesh_path = Path(tempfile.gettempdir()) / "bench_mesh.ply"
+    info = extract_mesh(Path(config_path), mesh_path, params)
+    r = evaluate_geometry(_load_mesh(mesh_path), pts)
+    return dict(voxel=params.voxel_size, triangles=info["triangles"], mesh_s=info["seconds"],
+                precision=r.precision, recall=r.recall, f1=r.f1, tau=r.tau)
+
+
+def _load_mesh(path: Path):
+    import numpy as np
+    import open3d as o3d
+
+    m = o3d.io.read_triangle_mesh(str(path))
+    return np.asarray(m.vertices), np.asarray(m.triangles)
 
 
 def splatfacto_offline() -> None:
@@ -217,6 +247,12 @@ def main() -> None:
         for label, cfg in configs(args.data, args.iterations):
             if wanted is None or label in wanted:
                 report["training"].append(train_and_eval(cfg, label, args.out))
+                if label == "stars-gs":
+                    try:
+                        report["caliterra_mesh_vs_sfm"] = mesh_sanity(report["training"][-1]["config"], args.data)
+                    except Exception as err:
+                        report["caliterra_mesh_vs_sfm"] = {"error": repr(err)}
+                    print("MESH", json.dumps(report["caliterra_mesh_vs_sfm"]), flush=True)
                 print("RESULT", json.dumps(report["training"][-1]), flush=True)
                 (args.out / "bench_foundation.json").write_text(json.dumps(report, indent=2))
     (args.out / "bench_foundation.json").write_text(json.dumps(report, indent=2))
