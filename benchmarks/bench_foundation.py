@@ -161,14 +161,14 @@ def train_and_eval(config, label: str, out: Path):
 def mesh_sanity(config_path: str, data: Path):
     """Mesh a run and score it against its own SfM points (no GT for real scenes: a pipeline check)."""
     import numpy as np
-    import pycolmap
+    from nerfstudio.data.utils.colmap_parsing_utils import read_points3D_binary
 
     from stars_gs_ns.evaluation.geometry import evaluate_geometry
     from stars_gs_ns.export.mesh import extract_mesh
     from stars_gs_ns.export.tsdf import TSDFParams
 
-    rec = pycolmap.Reconstruction(str(data / "sparse" / "0"))
-    pts = np.array([p.xyz for p in rec.points3D.values() if p.track.length() >= 5])
+    points = read_points3D_binary(str(data / "sparse" / "0" / "points3D.bin"))  # no pycolmap on the device
+    pts = np.array([p.xyz for p in points.values() if len(p.image_ids) >= 5])
     extent = float(np.linalg.norm(np.percentile(pts, 95, 0) - np.percentile(pts, 5, 0)))
     params = TSDFParams(voxel_size=extent / 400, weight_threshold=2.0)
     mesh_path = Path(tempfile.gettempdir()) / "bench_mesh.ply"

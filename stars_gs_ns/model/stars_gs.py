@@ -196,22 +196,29 @@ class StarsGSModel(SplatfactoModel):
         means, quats, scales = p["means"], p["quats"], torch.exp(p["scales"])
         features = torch.cat((p["features_dc"][:, None, :], p["features_rest"]), dim=1)
 
-        rgb = self._gaussian_colors(means, features, viewmat, backend)
-        cam_means = means @ viewmat[0, :3, :3].T + viewmat[0, :3, 3]
-        z = cam_means[:, 2:3]
-        channels = [rgb, z]
         geometry = not self.training or self.config.geometry_channels_in_training
         if geometry:
+            # one pass: RGB, z, z^2, camera-space normal, planarity as feature channels
+            rgb = self._gaussian_colors(means, features, viewmat, backend)
+            z = (means @ viewmat[0, 2, :3] + viewmat[0, 2, 3])[:, None]
             cam_center = torch.linalg.inv(viewmat[0])[:3, 3]
             normals = orient_towards(gaussian_normals(quats, scales), means, cam_center)
-            channels += [z * z, normals @ viewmat[0, :3, :3].T, p["planarity"].detach()]
+            channels = [rgb, z, z * z, normals @ viewmat[0, :3, :3].T, p["planarity"].detach()]
+            colors, sh_degree, mode = torch.cat(channels, dim=-1), None, "RGB"
+        elif self.config.sh_degree > 0:
+            # nothing consumes geometry: splatfacto's own path (SH evaluated inside gsplat), same cost
+            sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
+            colors, mode = features, "RGB+ED" if self.config.output_depth_during_training else "RGB"
+        else:
+            colors, sh_degree = torch.sigmoid(features[:, 0, :]), None
+            mode = "RGB+ED" if self.config.output_depth_during_training else "RGB"
         render_out, alpha, self.info = render.rasterization(
             backend,
             means=means,
             quats=quats,
             scales=scales,
             opacities=torch.sigmoid(p["opacities"]).squeeze(-1),
-            colors=torch.cat(channels, dim=-1),
+            colors=colors,
             viewmats=viewmat,
             Ks=K,
             width=W,
@@ -219,8 +226,8 @@ class StarsGSModel(SplatfactoModel):
             packed=False,
             near_plane=0.01,
             far_plane=1e10,
-            render_mode="RGB",
-            sh_degree=None,
+            render_mode=mode,
+            sh_degree=sh_degree,
             sparse_grad=False,
             absgrad=self.strategy.absgrad,
             rasterize_mode=self.config.rasterize_mode,
@@ -235,14 +242,14 @@ class StarsGSModel(SplatfactoModel):
                 out_rgb = self._apply_bilateral_grid(out_rgb[None], camera.metadata["cam_idx"], H, W)[0]
 
         safe_alpha = alpha.clamp_min(1e-10)
-        depth = render_out[..., 3:4] / safe_alpha
-        depth = torch.where(alpha > 0, depth, depth.detach().max())
         outputs: Dict[str, Union[torch.Tensor, List]] = {
             "rgb": out_rgb,
-            "depth": depth,
             "accumulation": alpha,
             "background": background.expand(H, W, 3) if not self.training else background,
         }
+        if geometry or mode == "RGB+ED":
+            depth = render_out[..., 3:4] / safe_alpha if geometry else render_out[..., 3:4]
+            outputs["depth"] = torch.where(alpha > 0, depth, depth.detach().max())
         if geometry:
             outputs["depth_sq"] = render_out[..., 4:5] / safe_alpha
             normal_cam = torch.nn.functional.normalize(render_out[..., 5:8], dim=-1)
