@@ -247,14 +247,15 @@ def main() -> None:
         for label, cfg in configs(args.data, args.iterations):
             if wanted is None or label in wanted:
                 report["training"].append(train_and_eval(cfg, label, args.out))
-                if label == "stars-gs":
-                    try:
-                        report["caliterra_mesh_vs_sfm"] = mesh_sanity(report["training"][-1]["config"], args.data)
-                    except Exception as err:
-                        report["caliterra_mesh_vs_sfm"] = {"error": repr(err)}
-                    print("MESH", json.dumps(report["caliterra_mesh_vs_sfm"]), flush=True)
                 print("RESULT", json.dumps(report["training"][-1]), flush=True)
                 (args.out / "bench_foundation.json").write_text(json.dumps(report, indent=2))
+        stars = [r for r in report["training"] if r["method"] == "stars-gs"]
+        if stars:  # after the timed runs, so a slow mesh never costs the comparison
+            try:
+                report["mesh_vs_sfm_points"] = mesh_sanity(stars[0]["config"], args.data)
+            except Exception as err:
+                report["mesh_vs_sfm_points"] = {"error": repr(err)}
+            print("MESH", json.dumps(report["mesh_vs_sfm_points"]), flush=True)
     (args.out / "bench_foundation.json").write_text(json.dumps(report, indent=2))
     if "rasterizer_max_rel_err" in report:
         print(f"\n== torch rasterizer vs gsplat ({report['device']}), max relative error ==")
