@@ -76,6 +76,8 @@ class Demo:
     method: Literal["stars-gs", "splatfacto"] = "stars-gs"
     """splatfacto trains the same model with STARS-GS features off (the baseline)."""
     rasterizer: Literal["auto", "gsplat", "torch"] = "auto"
+    scene_dir: Optional[Path] = None
+    """Use (or create) the scene here instead of OUTPUT_DIR/scene, e.g. to share it between methods."""
     tsdf: TSDFParams = field(default_factory=lambda: TSDFParams(voxel_size=0.0))
     """TSDF options; voxel-size 0 means the preset's default."""
 
@@ -95,7 +97,7 @@ class Demo:
         out = self.output_dir
         times = {}
         t = time.time()
-        scene = out / "scene"
+        scene = self.scene_dir or out / "scene"
         if not (scene / "gt" / "meta.json").exists():
             make_aerial_scene(scene, preset=self.preset, seed=self.seed)
         times["scene"] = time.time() - t
