@@ -16,6 +16,7 @@ from typing_extensions import Annotated
 from stars_gs_ns.evaluation.geometry_cli import EvalGeometry
 from stars_gs_ns.export.mesh import ExportMesh
 from stars_gs_ns.export.tsdf import TSDFParams
+from stars_gs_ns.partition.pipeline import PartitionConfig
 from stars_gs_ns.synthetic.synth_cli import Synth
 
 # Demo schedule per preset: (iterations on CPU, iterations on GPU, TSDF voxel in metres).
@@ -148,18 +149,21 @@ class Demo:
 
 
 def short_schedule(iterations: int) -> Dict[str, object]:
-    """Splatfacto's 30k-step schedule compressed to `iterations` (densification windows, SH)."""
+    """Splatfacto's 30k-step schedule squeezed into `iterations`.
+
+    Densification keeps splatfacto's rhythm where it can (every 100 steps, at most 20 rounds):
+    refining every few steps would double the Gaussians each time and a CPU run would drown.
+    """
     if iterations >= 30000:
         return {}
-    f = iterations / 30000.0
+    clamp = lambda v, lo, hi: int(max(lo, min(hi, v)))  # noqa: E731
     return {
-        "pipeline.model.warmup_length": max(10, int(500 * f)),
-        "pipeline.model.refine_every": max(10, int(100 * f)),
-        "pipeline.model.stop_split_at": max(20, int(15000 * f)),
-        "pipeline.model.reset_alpha_every": 30,
-        "pipeline.model.sh_degree_interval": max(10, int(1000 * f)),
-        "pipeline.model.resolution_schedule": max(50, int(3000 * f)),
-        "pipeline.model.stop_screen_size_at": max(20, int(4000 * f)),
+        "pipeline.model.warmup_length": clamp(iterations // 15, 10, 500),
+        "pipeline.model.refine_every": clamp(iterations // 20, 10, 100),
+        "pipeline.model.stop_split_at": iterations // 2,
+        "pipeline.model.sh_degree_interval": clamp(iterations // 6, 10, 1000),
+        "pipeline.model.resolution_schedule": clamp(iterations // 6, 10, 3000),
+        "pipeline.model.stop_screen_size_at": clamp(iterations // 8, 10, 4000),
     }
 
 
@@ -172,6 +176,34 @@ def print_summary(summary: Dict[str, object]) -> None:
     print(f"  {'seconds':<{width}}  {summary['seconds']}")
     print(f"\n  look at: {summary['report_png']}")
     print(f"  viewer:  ns-viewer --load-config {summary['config']}")
+
+
+@dataclass
+class Partition:
+    """Structure-aware scene partitioning: writes DATA/partitions/ (partitions.json, masks, preview)."""
+
+    data: Path
+    """Dataset folder with images/ and a COLMAP model (sparse/0 or colmap/sparse/0)."""
+    config: Annotated[PartitionConfig, tyro.conf.arg(name="")] = field(default_factory=PartitionConfig)
+    output_dir: Optional[Path] = None
+    """Default: DATA/partitions."""
+
+    def main(self) -> None:
+        from stars_gs_ns.partition.pipeline import compute_partition, write_partition
+
+        result = compute_partition(self.data, self.config)
+        t0 = time.perf_counter()
+        out = write_partition(result, self.data, self.config, self.output_dir)
+        result.timings["write"] = time.perf_counter() - t0
+        print(f"\n{self.config.method} partition of {len(result.points):,} points -> {out}")
+        print(f"  {'region':>6} {'points':>8} {'views':>6} {'neighbours':>10}")
+        for rid, vs in sorted(result.region_views.items()):
+            nb = sorted({b.b for b in result.bands if b.a == rid} | {b.a for b in result.bands if b.b == rid})
+            print(f"  {rid:>6} {int((result.labels == rid).sum()):>8} {len(vs):>6} {str(nb):>10}")
+        for b in result.bands:
+            print(f"  band {b.a}-{b.b}: {len(b.point_index)} points, {len(b.views)} co-visible views")
+        print("  seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items()))
+        print(f"  look at: {out / 'preview.png'}")
 
 
 @dataclass
@@ -200,6 +232,7 @@ class Export:
 Commands = Union[
     Annotated[Demo, tyro.conf.subcommand("demo")],
     Annotated[Synth, tyro.conf.subcommand("synth")],
+    Annotated[Partition, tyro.conf.subcommand("partition")],
     Annotated[Eval, tyro.conf.subcommand("eval")],
     Annotated[Export, tyro.conf.subcommand("export")],
     Annotated[TinyScene, tyro.conf.subcommand("tiny-scene")],
