@@ -117,9 +117,12 @@ class Demo:
         mesh_info = extract_mesh(config, out / "mesh.ply", tsdf)
         times["mesh"] = time.time() - t
         t = time.time()
+        meta = json.loads((scene / "gt" / "meta.json").read_text())
+        # tau from the LiDAR thinned to the images' ground sample distance: a surface cannot be
+        # resolved finer than a pixel on the ground, however dense the reference is
         geo = EvalGeometry(
             mesh=out / "mesh.ply", reference=scene / "gt" / "lidar.ply", crop=scene / "gt" / "meta.json",
-            output_dir=out, seed=self.seed,
+            output_dir=out, seed=self.seed, reference_voxel=float(meta["gsd_m"]),
         ).main()
         images = evaluate_images(config)
         times["eval"] = time.time() - t
@@ -240,7 +243,7 @@ Commands = Union[
 
 
 def entrypoint() -> None:
-    cmd = tyro.cli(Commands)
+    cmd = tyro.cli(Commands, config=(tyro.conf.OmitSubcommandPrefixes, tyro.conf.OmitArgPrefixes))
     try:
         cmd.main()
     except (ValueError, FileNotFoundError, FileExistsError) as err:

@@ -551,6 +551,7 @@ def evaluate_geometry(
     footprint_alpha: Optional[float] = None,
     downsample: bool = True,
     icp_max_distance: Optional[float] = None,
+    reference_voxel: Optional[float] = None,
 ) -> GeometryResult:
     """Precision / Recall / F1 of a surface against a reference cloud (see the module docstring).
 
@@ -595,7 +596,7 @@ def evaluate_geometry(
 
     tau_estimated = tau is None
     if tau is None:
-        tau = estimate_tau(ref)
+        tau = estimate_tau(ref, downsample_voxel=reference_voxel)
     tau = float(tau)
     if not (tau > 0.0 and math.isfinite(tau)):
         raise ValueError(f"tau must be a positive distance, got {tau}")

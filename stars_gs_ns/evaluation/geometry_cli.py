@@ -193,6 +193,9 @@ class EvalGeometry:
     """Seed of the mesh surface sampling."""
     samples: Optional[int] = None
     """Points sampled on the mesh (default: #vertices + #faces)."""
+    reference_voxel: Optional[float] = None
+    """Downsample the reference at this voxel before estimating tau (the protocol's reference
+    downsampling); e.g. the survey's ground sample distance. Default: the reference as is."""
 
     def main(self):
         """Run the evaluation; returns the :class:`~stars_gs_ns.evaluation.geometry.GeometryResult`."""
@@ -208,7 +211,7 @@ class EvalGeometry:
         try:
             result = evaluate_geometry(
                 mesh_input, reference, tau=self.tau, crop_polygon=polygon, z_range=z_range,
-                icp=self.icp, seed=self.seed, n_samples=self.samples,
+                icp=self.icp, seed=self.seed, n_samples=self.samples, reference_voxel=self.reference_voxel,
             )
         except ValueError as err:
             raise StarsDataError(str(err)) from err
