@@ -91,4 +91,6 @@ def test_partition_cli(aerial, tmp_path):
     assert "preview.png" in proc.stdout and "band" in proc.stdout
     bad = subprocess.run([str(Path(sys.executable).parent / "stars-gs"), "partition", "--data", str(tmp_path / "nope")],
                          capture_output=True, text=True, timeout=300)
-    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "error:" in bad.stderr
+    errors = [line for line in bad.stderr.splitlines() if "error:" in line]
+    assert bad.returncode == 2 and len(errors) == 1 and "Traceback" not in bad.stderr
+    assert "no COLMAP model" in errors[0]

@@ -57,7 +57,8 @@ from scipy.spatial import cKDTree
 from stars_gs_ns.partition.types import Features, PointSet, Views
 
 FALLBACKS = ("knn", "isotropic")
-_CHUNK = 131072  # points per covariance / eigh batch (memory ~ chunk * k * 3 * 8 bytes per array)
+_CHUNK = 65536  # points per covariance / eigh batch (memory ~ chunk * k * 3 * 8 bytes per array)
+_DENSITY_SAMPLE = 65536  # points whose k-th neighbour distance sets the density floor (all below this)
 
 
 # ---------------------------------------------------------------------------- neighbourhoods
@@ -92,22 +93,30 @@ def neighbourhoods(
     if n == 0:
         e = np.zeros((0, k), np.int64)
         return e, e.astype(bool), np.zeros(0, np.int64), np.zeros(0, bool), r_max
-    # The k nearest within r_max are the k nearest filtered by distance: one unbounded query serves both.
-    dist, idx = cKDTree(xyz).query(xyz, k=k, workers=-1)
-    dist, idx = dist.reshape(n, k), idx.reshape(n, k).astype(np.int64)
-    if r_max is not None and density_quantile is not None:
-        r_max = max(float(r_max), float(np.quantile(dist[:, -1], float(density_quantile))))
+    tree = cKDTree(xyz, balanced_tree=False, compact_nodes=False)
     if r_max is None:
-        inside = np.ones((n, k), bool)
-    else:
-        r_max = float(r_max)
-        inside = dist <= r_max
-        inside[:, 0] = True  # the point itself (duplicates may come first: same distance 0)
+        _, idx = tree.query(xyz, k=k, workers=-1)
+        idx = idx.reshape(n, k).astype(np.int64)
+        return idx, np.ones((n, k), bool), np.full(n, k, np.int64), np.zeros(n, bool), None
+    r_max = float(r_max)
+    if density_quantile is not None:
+        # k-th neighbour distances of every point, or of an evenly strided sample of 65,536+ points
+        step = max(1, n // _DENSITY_SAMPLE)
+        dk = tree.query(xyz[::step], k=k, workers=-1)[0].reshape(-1, k)[:, -1]
+        r_max = max(r_max, float(np.quantile(dk, float(density_quantile))))
+    # the k nearest within r_max are the k nearest, filtered by distance; a bounded query prunes more
+    dist, idx = tree.query(xyz, k=k, distance_upper_bound=r_max, workers=-1)
+    dist, idx = dist.reshape(n, k), idx.reshape(n, k).astype(np.int64)
+    inside = np.isfinite(dist)
+    inside[:, 0] = True  # the point itself (always at distance 0)
+    idx = np.where(inside, idx, np.arange(n)[:, None])  # unused slots point at the point itself
     count = inside.sum(axis=1).astype(np.int64)
     fell_back = count < min(int(min_neighbours), k)
-    used = inside.copy()
-    if fallback == "knn":
-        used[fell_back] = True
+    used = inside
+    if fallback == "knn" and fell_back.any():
+        rows = np.flatnonzero(fell_back)
+        idx[rows] = tree.query(xyz[rows], k=k, workers=-1)[1].reshape(-1, k)
+        used[rows] = True
     return idx, used, count, fell_back, r_max
 
 
@@ -158,8 +167,16 @@ def local_shape(
     values (0, 1/3, 0, 1) and e3 from whatever neighbours they have (callers replace it).
     """
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
-    idx, used, count, fell_back, radius = neighbourhoods(xyz, k, r_max, min_neighbours, fallback, density_quantile)
-    evals, evecs = _eigen(xyz, idx, used)
+    # Work in a spatially coherent order (kd-tree leaf order): queries and gathers hit the cache.
+    perm = cKDTree(xyz, balanced_tree=False, compact_nodes=False).indices if len(xyz) > _CHUNK else np.arange(len(xyz))
+    xs = xyz[perm]
+    idx, used, count, fell_back, radius = neighbourhoods(xs, k, r_max, min_neighbours, fallback, density_quantile)
+    evals_s, evecs_s = _eigen(xs, idx, used)
+    evals, evecs = np.empty_like(evals_s), np.empty_like(evecs_s)
+    evals[perm], evecs[perm] = evals_s, evecs_s
+    count_s, fb_s = count, fell_back
+    count, fell_back = np.empty_like(count_s), np.empty_like(fb_s)
+    count[perm], fell_back[perm] = count_s, fb_s
     out = shape_features(evals, eps)
     if fallback == "isotropic" and fell_back.any():
         for key, val in (("planarity", 0.0), ("curvature", 1.0 / 3.0), ("linearity", 0.0), ("sphericity", 1.0)):

@@ -247,6 +247,20 @@ def align_disparity(pred: np.ndarray, z: np.ndarray, min_points: int = 10) -> Tu
     return a, b
 
 
+def bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``img`` [h, w] at continuous pixel coordinates (pixel centres at +0.5), clamped
+    at the border."""
+    h, w = img.shape[:2]
+    fx = np.clip(np.asarray(x, np.float64) - 0.5, 0, w - 1)
+    fy = np.clip(np.asarray(y, np.float64) - 0.5, 0, h - 1)
+    x0, y0 = np.minimum(fx.astype(np.int64), w - 2 if w > 1 else 0), np.minimum(fy.astype(np.int64), h - 2 if h > 1 else 0)
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    ax, ay = fx - x0, fy - y0
+    top = img[y0, x0] * (1 - ax) + img[y0, x1] * ax
+    bot = img[y1, x0] * (1 - ax) + img[y1, x1] * ax
+    return top * (1 - ay) + bot * ay
+
+
 def prediction_to_depth(pred: np.ndarray, kind: str, obs_xy: np.ndarray, obs_z: np.ndarray, width: int, height: int) -> np.ndarray:
     """z-depth [h, w] from a network prediction [h, w]: ``kind="depth"`` as is; ``"disparity"`` aligned to
     the SfM depths ``obs_z`` [N] observed at image pixels ``obs_xy`` [N, 2] (image of size width x height)."""
@@ -256,9 +270,7 @@ def prediction_to_depth(pred: np.ndarray, kind: str, obs_xy: np.ndarray, obs_z: 
     if kind != "disparity":
         raise ValueError(f"unknown prediction kind {kind!r}")
     h, w = pred.shape
-    col = np.clip(np.floor(obs_xy[:, 0] * (w / float(width))).astype(np.int64), 0, w - 1)
-    row = np.clip(np.floor(obs_xy[:, 1] * (h / float(height))).astype(np.int64), 0, h - 1)
-    a, b = align_disparity(pred[row, col], obs_z)
+    a, b = align_disparity(bilinear(pred, obs_xy[:, 0] * (w / float(width)), obs_xy[:, 1] * (h / float(height))), obs_z)
     den = pred - b
     scale = max(np.nanmax(np.abs(pred)), 1e-12)
     return np.where(den > 1e-6 * scale, a / np.where(den > 1e-6 * scale, den, 1.0), np.nan)
@@ -411,10 +423,9 @@ def depth_anything_normals(
     def get_map(v: int) -> Tuple[np.ndarray, np.ndarray]:
         nonlocal model
         stem = _map_stem(views.names[v])
-        cached = [cache / f"{stem}.{kind}.npy" for kind in ("disparity", "depth")]
-        hit = next((c for c in cached if c.is_file()), None)
+        hit = next((kd for kd in ("disparity", "depth") if (cache / f"{stem}.{kd}.npy").is_file()), None)
         if hit is not None:
-            pred, kind = np.load(hit), hit.suffixes[-2].lstrip(".")
+            pred, kind = np.load(cache / f"{stem}.{hit}.npy"), hit
         else:
             img_path = images_dir / views.names[v]
             if not img_path.is_file():

@@ -69,8 +69,12 @@ def fingerprint(model_dir: Path, config: PartitionConfig) -> Dict[str, str]:
     return {"model_sha256": h.hexdigest(), "params_sha256": params}
 
 
-def compute_partition(data_dir: Path, config: PartitionConfig, progress: bool = True) -> PartitionResult:
-    """Run every stage in memory; `write_partition` puts the result on disk."""
+def compute_partition(data_dir: Path, config: PartitionConfig, progress: bool = True,
+                      loaded: Optional[Tuple[PointSet, Views]] = None) -> PartitionResult:
+    """Run every stage in memory; `write_partition` puts the result on disk.
+
+    `loaded` skips reading the COLMAP model (benchmarks pass synthetic points and views).
+    """
     from tqdm import tqdm
 
     from stars_gs_ns.partition import baselines, features, io, rag, supervoxel, views as views_mod
@@ -84,62 +88,56 @@ def compute_partition(data_dir: Path, config: PartitionConfig, progress: bool = 
         bar.set_postfix_str(f"{name} {timings[name]:.1f}s")
         bar.update(1)
 
-    t0 = time.perf_counter()
-    points, views = io.load_colmap(Path(data_dir))
-    points = io.filter_by_track(points, config.tau_track)
-    if len(points) < max(3 * config.k_total, 20):
-        raise ValueError(
-            f"only {len(points)} points have track length >= {config.tau_track}; "
-            f"lower --tau-track or --k-total (needs >= {max(3 * config.k_total, 20)})"
-        )
-    tick("load", t0)
+    try:
+        t0 = time.perf_counter()
+        points, views = loaded if loaded is not None else io.load_colmap(Path(data_dir))
+        points = io.filter_by_track(points, config.tau_track)
+        if len(points) < max(3 * config.k_total, 20):
+            raise ValueError(
+                f"only {len(points)} points have track length >= {config.tau_track}; "
+                f"lower --tau-track or --k-total (needs >= {max(3 * config.k_total, 20)})"
+            )
+        tick("load", t0)
 
-    t0 = time.perf_counter()
-    diag = io.scene_diagonal(points.xyz)
-    feats = features.joint_features(points, views, k=config.knn, r_max=config.r_max_fraction * diag,
-                                    normal_source=config.normal_source, images_dir=Path(data_dir) / "images")
-    tick("features", t0)
+        t0 = time.perf_counter()
+        diag = io.scene_diagonal(points.xyz)
+        feats = features.joint_features(points, views, k=config.knn, r_max=config.r_max_fraction * diag,
+                                        normal_source=config.normal_source, images_dir=Path(data_dir) / "images")
+        tick("features", t0)
 
-    t0 = time.perf_counter()
-    seeds = np.zeros(0, np.int64)
-    if config.method == "structure":
-        seeds = supervoxel.place_seeds(points.xyz, feats.curvature, config.k_total, seed=config.seed)
-        seeds = supervoxel.relocate_seeds(points.xyz, feats.normal, feats.lab, seeds)
-        labels = supervoxel.assign_supervoxels(points.xyz, feats.normal, feats.lab, seeds, beta_z=config.beta_z)
-        labels = rag.merge_regions(points.xyz, feats.normal, labels, angle_deg=config.merge_angle_deg)
-    elif config.method == "grid":
-        labels, _ = baselines.grid_partition(points.xyz, views.centers, config.grid[0], config.grid[1])
-    elif config.method == "density":
-        labels = baselines.density_partition(points.xyz, config.k_total)
-    else:
-        raise ValueError(f"unknown --method {config.method!r}; choose structure, grid or density")
-    labels = relabel_contiguous(labels)
-    tick("regions", t0)
+        t0 = time.perf_counter()
+        seeds = np.zeros(0, np.int64)
+        if config.method == "structure":
+            seeds = supervoxel.place_seeds(points.xyz, feats.curvature, config.k_total, normals=feats.normal,
+                                           lab=feats.lab, seed=config.seed)
+            seeds = supervoxel.relocate_seeds(points.xyz, feats.normal, feats.lab, seeds)
+            labels = supervoxel.assign_supervoxels(points.xyz, feats.normal, feats.lab, seeds, beta_z=config.beta_z)
+            labels = rag.merge_regions(points.xyz, feats.normal, labels, angle_deg=config.merge_angle_deg)
+        elif config.method == "grid":
+            labels, _ = baselines.grid_partition(points.xyz, views.centers, config.grid[0], config.grid[1])
+        elif config.method == "density":
+            labels = baselines.density_partition(points.xyz, config.k_total)
+        else:
+            raise ValueError(f"unknown --method {config.method!r}; choose structure, grid or density")
+        labels = rag.relabel_contiguous(labels)
+        tick("regions", t0)
 
-    t0 = time.perf_counter()
-    region_views = views_mod.assign_views(points, views, labels, threshold=config.view_threshold)
-    empty = [r for r, vs in region_views.items() if not vs]
-    if empty:
-        raise ValueError(
-            f"region(s) {empty} got no views at --view-threshold {config.view_threshold}; "
-            "lower it or use fewer regions (--k-total)"
-        )
-    tick("views", t0)
+        t0 = time.perf_counter()
+        region_views = views_mod.assign_views(points, views, labels, threshold=config.view_threshold)
+        empty = [r for r, vs in region_views.items() if not vs]
+        if empty:
+            raise ValueError(
+                f"region(s) {empty} got no views at --view-threshold {config.view_threshold}; "
+                "lower it or use fewer regions (--k-total)"
+            )
+        tick("views", t0)
 
-    t0 = time.perf_counter()
-    bands = views_mod.overlap_bands(points, labels, grow=config.band_grow)
-    tick("bands", t0)
-    bar.close()
+        t0 = time.perf_counter()
+        bands = views_mod.overlap_bands(points, labels, grow=config.band_grow)
+        tick("bands", t0)
+    finally:
+        bar.close()
     return PartitionResult(points, views, feats, labels, region_views, bands, seeds, timings)
-
-
-def relabel_contiguous(labels: np.ndarray) -> np.ndarray:
-    """Region ids 0..R-1 ordered by each region's first point (deterministic)."""
-    _, first = np.unique(labels, return_index=True)
-    order = np.argsort(first)
-    mapping = np.empty(labels.max() + 1, np.int64)
-    mapping[np.unique(labels)[order]] = np.arange(len(order))
-    return mapping[labels]
 
 
 def write_partition(result: PartitionResult, data_dir: Path, config: PartitionConfig,

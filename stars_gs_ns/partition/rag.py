@@ -114,6 +114,8 @@ def region_adjacency(xyz: np.ndarray, labels: np.ndarray, eps: float) -> Set[Tup
         return set()
     ijk = np.floor((xyz - xyz.min(0)) / eps).astype(np.int64) + 1
     dims = ijk.max(0) + 2
+    if float(np.prod(dims.astype(np.float64))) * n_lab >= 2.0**62:
+        raise ValueError(f"eps={eps} is too small for the extent of xyz (cell hash would overflow)")
     key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
     comb = key * n_lab + lab
     ucomb, row_of_point = np.unique(comb, return_inverse=True)
@@ -217,6 +219,7 @@ def merge_regions(
     eps: Optional[float] = None,
     eps_factor: float = 3.0,
     adjacency: Optional[Set[Tuple[int, int]]] = None,
+    max_points: Optional[int] = None,
     return_info: bool = False,
 ):
     """Merge adjacent regions by the rule and order in the module docstring.
@@ -225,6 +228,10 @@ def merge_regions(
         xyz [P, 3]; normals [P, 3] (unsigned); labels [P] int (any values).
         angle_deg: normal angle threshold. eps: adjacency distance (default :func:`default_eps` with
         ``eps_factor``). adjacency: precomputed :func:`region_adjacency` of ``labels`` (skips that step).
+        max_points: optional cap (not part of the paper's rule, default off): a pair qualifies only if
+            the merged region has at most this many points. Without it the rule, which holds for any two
+            side-by-side regions whose mean normals are both near vertical, merges the connected ground of
+            an aerial scene (and everything whose mean normal the ground dominates) into one region.
         return_info: also return a dict with ``eps``, ``rounds``, ``merges`` (list of (a, b) input-label
         pairs in merge order) and ``adjacency`` (set of pairs of the output labels).
     Returns:
@@ -256,6 +263,8 @@ def merge_regions(
         nrm = _mean_normals(scatter[edges.ravel()]).reshape(-1, 2, 3)
         mu = (sum_xyz[edges.ravel()] / count[edges.ravel(), None]).reshape(-1, 2, 3)
         ok, cos, _ = merge_test(nrm[:, 0], mu[:, 0], nrm[:, 1], mu[:, 1], angle_deg)
+        if max_points is not None:
+            ok &= count[edges[:, 0]] + count[edges[:, 1]] <= max_points
         if not ok.any():
             break
         rounds += 1

@@ -6,9 +6,10 @@ they need not be unit length), ``lab [P, 3]`` CIELab colours, ``curvature [P]`` 
 
 Pipeline::
 
-    seeds = place_seeds(xyz, curvature, k_total=12)        # allocate_seeds + farthest point / Lloyd
-    seeds = relocate_seeds(xyz, normals, lab, seeds)       # to the lowest-gradient nearby point
-    labels = assign_supervoxels(xyz, normals, lab, seeds)  # [P] in 0..K-1
+    seeds = place_seeds(xyz, curvature, 12, normals=normals, lab=lab)  # allocate_seeds + FPS / Lloyd
+    seeds = relocate_seeds(xyz, normals, lab, seeds)                   # lowest-gradient nearby point
+    labels = assign_supervoxels(xyz, normals, lab, seeds)              # [P] in 0..K-1
+    # then stars_gs_ns.partition.rag.merge_regions(xyz, normals, labels)
 
 Interpretation choices (the method text leaves them open)
 -----------------------------------------------------------
@@ -23,14 +24,17 @@ Interpretation choices (the method text leaves them open)
 * **Seeds inside a voxel.** ``K_i`` seeds in a column start by farthest-point sampling of its points
   in XY, beginning at the point nearest the column's XY centroid, then a few Lloyd (k-means)
   iterations in XY spread them evenly (plain farthest-point sampling pushes seeds to the column
-  corners, next to the seeds of the neighbouring columns); each centre snaps to its nearest point.
+  corners, next to the seeds of the neighbouring columns). Each centre snaps to a point of its cluster:
+  the nearest in XY, or -- given normals / Lab -- the point best matching the cluster's dominant normal
+  and median colour near the centre (see :func:`place_seeds`).
 * **Gradients for relocation.** For a point with kNN neighbourhood N(p) (``k_grad`` neighbours):
   ``|grad N|^2 = mean_j (1 - (n_p . n_j)^2)`` (squared sine of the unsigned normal angle) and
   ``|grad C|^2 = mean_j |Lab_p - Lab_j|^2 / lab_scale^2``; G is their sum. Differences are not divided
   by the neighbour distance (that would favour sparse areas). A seed moves to the point of lowest G
-  among its ``k`` nearest points; candidates within 1e-9 of the lowest G count as equal and the one
-  nearest the original seed wins (exactly flat synthetic data has many G = 0 points). Seeds stay
-  distinct (processed in order; a taken point is skipped).
+  among the points within ``0.2 R_grid`` of it (at least its ``k`` nearest: a neighbourhood of a few
+  points could not get a seed off a tree canopy); candidates within 1e-9 of the lowest G count as
+  equal and the one nearest the original seed wins (exactly flat synthetic data has many G = 0
+  points). Seeds stay distinct (processed in order; a taken point is skipped).
 * **Normalization in D.** ``D^2 = (d_z / (2 R_grid))^2 + d_n^2 + (d_c / lab_scale)^2`` with
   ``d_z = sqrt(|dxy|^2 + beta_z dz^2)``, ``d_n = 1 - |N_P . N_S|`` (already in [0, 1]) and
   ``d_c = |Lab_P - Lab_S|`` with ``lab_scale = 100`` (the L* range). d_z / (2 R_grid) is in [0, 1]
@@ -46,7 +50,7 @@ Interpretation choices (the method text leaves them open)
 from __future__ import annotations
 
 import math
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -201,12 +205,11 @@ def choose_seed_grid(xyz: np.ndarray, k_total: int, cells: Optional[int] = None,
     return float(best)
 
 
-def _spread_in_voxel(xy: np.ndarray, count: int, iters: int) -> np.ndarray:
-    """Indices (into xy [N, 2]) of ``count`` well-spread points: farthest-point sampling from the point
-    nearest the centroid, Lloyd iterations on an evenly strided subsample, then snapping to distinct points."""
+def _spread_in_voxel(xy: np.ndarray, count: int, iters: int) -> Tuple[np.ndarray, np.ndarray]:
+    """``count`` well-spread centres in a voxel with points xy [N, 2]: farthest-point sampling from the
+    point nearest the centroid, then Lloyd iterations (on an evenly strided subsample of <= 20k points).
+    Returns (centres [count, 2], cluster [N] int: nearest centre of each point)."""
     n = len(xy)
-    if count >= n:
-        return np.arange(n)
     first = int(np.argmin(((xy - xy.mean(0)) ** 2).sum(1)))
     chosen = [first]
     d2 = ((xy - xy[first]) ** 2).sum(1)
@@ -214,26 +217,28 @@ def _spread_in_voxel(xy: np.ndarray, count: int, iters: int) -> np.ndarray:
         nxt = int(np.argmax(d2))
         chosen.append(nxt)
         d2 = np.minimum(d2, ((xy - xy[nxt]) ** 2).sum(1))
-    if count == 1:
-        return np.array(chosen)
     centres = xy[chosen].copy()
-    sub = xy[:: max(1, n // 20_000)]
-    for _ in range(iters):
-        a = np.argmin(((sub[:, None, :] - centres[None]) ** 2).sum(2), axis=1)
-        for c in range(count):
-            m = a == c
-            if m.any():
-                centres[c] = sub[m].mean(0)
-    tree = cKDTree(xy)
-    out, taken = [], set()
-    for c in range(count):
-        _, cand = tree.query(centres[c], k=min(n, count + 1))
-        for j in np.atleast_1d(cand):
-            if int(j) not in taken:
-                taken.add(int(j))
-                out.append(int(j))
-                break
-    return np.array(out)
+    if count > 1:
+        sub = xy[:: max(1, n // 20_000)]
+        for _ in range(iters):
+            a = np.argmin(((sub[:, None, :] - centres[None]) ** 2).sum(2), axis=1)
+            for c in range(count):
+                m = a == c
+                if m.any():
+                    centres[c] = sub[m].mean(0)
+    if count == 1:
+        return centres, np.zeros(n, np.int64)
+    cluster = np.empty(n, np.int64)
+    for a0 in range(0, n, 65536):
+        a1 = min(n, a0 + 65536)
+        cluster[a0:a1] = np.argmin(((xy[a0:a1, None, :] - centres[None]) ** 2).sum(2), axis=1)
+    return centres, cluster
+
+
+def _dominant_normal(n: np.ndarray) -> np.ndarray:
+    """Principal eigenvector [3] of the scatter of unit normals n [N, 3] (unsigned mean normal)."""
+    _, vec = np.linalg.eigh(n.T @ n)
+    return vec[:, -1]
 
 
 def place_seeds(
@@ -242,16 +247,30 @@ def place_seeds(
     k_total: int = 12,
     cells: Optional[int] = None,
     lloyd_iters: int = 5,
+    normals: Optional[np.ndarray] = None,
+    lab: Optional[np.ndarray] = None,
+    lab_scale: float = 100.0,
     return_voxels: bool = False,
+    seed: Optional[int] = None,
 ):
     """Initial seeds: coarse XY voxels (:func:`choose_seed_grid`), counts by :func:`allocate_seeds` on
-    the voxels' mean curvature, spread inside each voxel (see the module docstring).
+    the voxels' mean curvature, ``K_i`` centres spread inside each voxel (see the module docstring).
+
+    Each centre snaps to a point of its cluster (the voxel points nearest it in XY). Without ``normals``
+    / ``lab`` that is the point nearest the centre in XY. With them, the point minimizing
+    ``(dxy / (2 R_grid))^2 + (1 - |n . N_c|)^2 + (|Lab - Lab_c| / lab_scale)^2``, N_c the cluster's
+    unsigned mean normal and Lab_c its median colour (each term optional): the seed is a point typical
+    of the cluster's dominant surface near its centre, not whatever stands there (in a column of an
+    aerial scene the point nearest the XY centre is often a facade or a tree). Seeds are distinct.
 
     Args:
         xyz: [P, 3] positions. curvature: [P] per-point curvature (NaN ignored in the voxel means).
         k_total: number of seeds K (1 <= K <= P). cells: target number of non-empty voxels.
         lloyd_iters: Lloyd iterations spreading several seeds of one voxel.
+        normals: optional [P, 3] (unsigned). lab: optional [P, 3] CIELab.
         return_voxels: also return ``voxel_of_point [P]`` (voxel index 0..M-1) and ``counts [M]``.
+        seed: accepted for callers that pass a random seed; unused (placement draws no random numbers,
+            the result is a function of the inputs alone).
     Returns:
         seed_idx [K] int64 distinct point indices, grouped by voxel (voxels in cell-key order);
         with ``return_voxels``: ``(seed_idx, voxel_of_point, counts)``.
@@ -264,6 +283,9 @@ def place_seeds(
     curvature = np.asarray(curvature, dtype=np.float64).ravel()
     if curvature.shape != (p,):
         raise ValueError(f"curvature must have shape [{p}], got {curvature.shape}")
+    nrm = _unit(normals) if normals is not None else None
+    labv = np.asarray(lab, dtype=np.float64) if lab is not None else None
+    reach = 2.0 * grid_radius(xyz, k_total)
     side = choose_seed_grid(xyz, k_total, cells)
     lo = xyz[:, :2].min(0)
     keys = _grid_cells(xyz[:, :2], lo, side)
@@ -279,11 +301,27 @@ def place_seeds(
     order = np.argsort(vox, kind="stable")
     starts = np.concatenate([[0], np.cumsum(sizes)])
     seeds = []
+    taken = np.zeros(p, bool)
     for v in np.flatnonzero(counts):
         members = order[starts[v] : starts[v + 1]]
-        local = _spread_in_voxel(xyz[members, :2], int(counts[v]), lloyd_iters)
-        seeds.append(members[local])
-    seed_idx = np.concatenate(seeds).astype(np.int64)
+        centres, cluster = _spread_in_voxel(xyz[members, :2], int(counts[v]), lloyd_iters)
+        for c in range(len(centres)):
+            pts = members[cluster == c]
+            if len(pts) == 0:
+                pts = members
+            score = ((xyz[pts, :2] - centres[c]) ** 2).sum(1) / reach**2
+            if nrm is not None:
+                score = score + (1.0 - np.abs(nrm[pts] @ _dominant_normal(nrm[pts]))) ** 2
+            if labv is not None:
+                score = score + ((labv[pts] - np.median(labv[pts], axis=0)) ** 2).sum(1) / lab_scale**2
+            score = np.where(taken[pts], np.inf, score)
+            if not np.isfinite(score).any():  # whole cluster taken: any free voxel point
+                pts = members[~taken[members]]
+                score = ((xyz[pts, :2] - centres[c]) ** 2).sum(1)
+            j = int(pts[np.argmin(score)])
+            taken[j] = True
+            seeds.append(j)
+    seed_idx = np.asarray(seeds, dtype=np.int64)
     if return_voxels:
         return seed_idx, vox.astype(np.int64), counts
     return seed_idx
@@ -327,15 +365,21 @@ def relocate_seeds(
     lab: np.ndarray,
     seed_idx: np.ndarray,
     k: int = 32,
+    radius: Optional[float] = None,
     k_grad: int = 8,
     lab_scale: float = 100.0,
     tol: float = 1e-9,
+    max_candidates: int = 4096,
 ) -> np.ndarray:
-    """Move each seed to the lowest-gradient point among its ``k`` nearest points (itself included).
+    """Move each seed to the lowest-gradient point of its neighbourhood.
 
-    G from :func:`seed_gradient`. Candidates with G <= min G + ``tol`` count as tied; the tied candidate
-    nearest the original seed wins (then the lower index). Seeds are processed in order and stay
-    distinct: a point already taken by an earlier seed is skipped.
+    Neighbourhood: the points within ``radius`` of the seed (default ``0.2 R_grid``, see
+    :func:`grid_radius` with K = len(seed_idx); 0 disables it), but at least the ``k`` nearest points
+    (the seed included) and at most the ``max_candidates`` nearest. The radius is what lets a seed that
+    starts on a small curved object (a tree canopy: G > 0 everywhere on it) leave it; ``k`` guarantees a
+    neighbourhood in sparse areas. G from :func:`seed_gradient`. Candidates with G <= min G + ``tol``
+    count as tied; the tied candidate nearest the original seed wins (then the lower index). Seeds are
+    processed in order and stay distinct: a point already taken by an earlier seed is skipped.
 
     Args:
         xyz [P, 3], normals [P, 3], lab [P, 3], seed_idx [K] int.
@@ -347,16 +391,28 @@ def relocate_seeds(
     p = len(xyz)
     if len(seed_idx) == 0:
         return seed_idx.copy()
+    if radius is None:
+        radius = 0.2 * grid_radius(xyz, len(seed_idx))
     tree = cKDTree(xyz)
-    kk = min(int(k), p)
-    dist, cand = tree.query(xyz[seed_idx], k=kk)
-    dist, cand = dist.reshape(len(seed_idx), kk), cand.reshape(len(seed_idx), kk)
+    kk = min(max(int(k), 1), p)
+    if radius > 0:
+        cap = min(max(int(max_candidates), kk), p)
+        dist, cand = tree.query(xyz[seed_idx], k=cap)
+        dist, cand = dist.reshape(len(seed_idx), cap), cand.reshape(len(seed_idx), cap)
+        width = max(kk, int((dist <= radius).sum(1).max()))
+        dist, cand = dist[:, :width], cand[:, :width]
+        # beyond each seed's own neighbourhood: mark as unusable (inf distance)
+        outside = (dist > radius) & (np.arange(width)[None, :] >= kk)
+    else:
+        dist, cand = tree.query(xyz[seed_idx], k=kk)
+        dist, cand = dist.reshape(len(seed_idx), kk), cand.reshape(len(seed_idx), kk)
+        outside = np.zeros(cand.shape, bool)
     uniq, inv = np.unique(cand, return_inverse=True)
     g = seed_gradient(xyz, normals, lab, uniq, k_grad=k_grad, lab_scale=lab_scale, tree=tree)[inv.reshape(cand.shape)]
     out = np.empty_like(seed_idx)
     taken = set()
     for s in range(len(seed_idx)):
-        free = np.array([int(c) not in taken for c in cand[s]])
+        free = np.array([int(c) not in taken for c in cand[s]]) & ~outside[s]
         if not free.any():  # every candidate taken: keep the original point if free, else the first free point
             rest = np.setdiff1d(np.arange(p), np.fromiter(taken, np.int64))
             choice = int(seed_idx[s]) if int(seed_idx[s]) not in taken else int(rest[0])
@@ -431,6 +487,8 @@ def assign_supervoxels(
     inv_reach2 = (w_z / reach) ** 2 if reach > 0 else np.inf
     inv_lab2 = (w_c / float(lab_scale)) ** 2
     tree = cKDTree(s_xyz) if k > max_candidates else None
+    kc = k if tree is None else max_candidates
+    chunk = max(1024, min(int(chunk), 4_000_000 // max(kc, 1)))  # bounded [chunk, K, 3] temporaries
     for a in range(0, p, chunk):
         b = min(p, a + chunk)
         q = xyz[a:b] * scale
