@@ -13,11 +13,13 @@ from scipy.spatial import cKDTree
 from stars_gs_ns.partition.baselines import density_partition, grid_partition, points_in_bounds
 from stars_gs_ns.partition.rag import (
     default_eps,
+    keep_segments_whole,
     merge_regions,
     merge_test,
     region_adjacency,
     regions_from_labels,
     relabel_contiguous,
+    surface_segments,
 )
 from stars_gs_ns.partition.supervoxel import (
     allocate_seeds,
@@ -488,3 +490,44 @@ def test_end_to_end_tiny_aerial_roofs(tmp_path):
     # deterministic end to end
     seeds2 = relocate_seeds(xyz, nrm, lab, place_seeds(xyz, _curvature(xyz), 12, normals=nrm, lab=lab))
     assert np.array_equal(seeds, seeds2)
+
+
+@pytest.mark.parametrize("scene_seed", [0, 3])
+def test_capped_merge_and_whole_roofs_beat_the_grid(tmp_path, scene_seed):
+    """With the merge cap and whole surface pieces (our additions, PartitionConfig defaults), the
+    structure partition keeps several regions AND cuts no roof, while the camera grid cuts some."""
+    from stars_gs_ns.partition.rag import keep_segments_whole, surface_segments
+    from stars_gs_ns.synthetic.aerial import make_aerial_scene
+
+    scene = make_aerial_scene(tmp_path / "aerial", preset="tiny", seed=scene_seed, progress=False)
+    xyz, nrm, lab, mat, meta = _sample_scene(scene, 30000)
+    roofs = _roofs(xyz, mat, meta)
+    seeds = relocate_seeds(xyz, nrm, lab, place_seeds(xyz, _curvature(xyz), 12, normals=nrm, lab=lab))
+    merged = merge_regions(xyz, nrm, assign_supervoxels(xyz, nrm, lab, seeds), max_points=len(xyz) // 4)
+    final = keep_segments_whole(merged, surface_segments(xyz, nrm), max_fraction=0.25)
+    assert final.max() + 1 >= 4 and np.bincount(final).max() <= 0.4 * len(final)
+    share = {k: _largest_share(final, v) for k, v in roofs.items()}
+    assert all(s >= 0.95 for s in share.values()), share
+    cams = np.array([c["center"] for c in meta["cameras"]], float)
+    grid, _ = grid_partition(xyz, cams, 3, 4)
+    assert any(_largest_share(grid, v) < 0.95 for v in roofs.values())
+
+
+def test_surface_segments_split_roof_from_ground_and_join_gables():
+    ground = patch(0, 20, 0, 20, 0.0, 0.25)
+    g_n = np.tile(UP, (len(ground), 1))
+    # a gable: two planes tilted +-30 degrees meeting at a ridge at x = 10, 6 m up
+    ys = np.arange(5, 15, 0.25)
+    xs = np.arange(7, 13, 0.25)
+    X, Y = np.meshgrid(xs, ys)
+    Z = 6.0 - np.abs(X - 10.0) * np.tan(np.radians(30))
+    gable = np.c_[X.ravel(), Y.ravel(), Z.ravel()]
+    tilt = np.where((X.ravel() < 10)[:, None], [-np.sin(np.radians(30)), 0, np.cos(np.radians(30))],
+                    [np.sin(np.radians(30)), 0, np.cos(np.radians(30))])
+    xyz = np.vstack([ground, gable])
+    seg = surface_segments(xyz, np.vstack([g_n, tilt]), eps=0.6)
+    assert len(np.unique(seg[len(ground):])) == 1  # both gable planes: one piece
+    assert seg[0] != seg[len(ground)]  # roof apart from the ground
+    labels = np.r_[np.zeros(len(ground), int), (X.ravel() > 9).astype(int)]  # a border through the roof
+    whole = keep_segments_whole(labels, seg, max_fraction=0.5)
+    assert len(np.unique(whole[len(ground):])) == 1

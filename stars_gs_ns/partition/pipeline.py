@@ -38,6 +38,12 @@ class PartitionConfig:
     """view-direction | normal-maps:DIR | depth-anything-v2:CHECKPOINT"""
     beta_z: float = 2.0
     merge_angle_deg: float = 10.0
+    max_region_fraction: float = 0.25
+    """Merge cap (our addition): the RAG merge never makes a region larger than this share of the
+    points. Without it the paper's rule joins nearly all of an aerial scene (see rag.py)."""
+    keep_roofs_whole: bool = True
+    """Our addition: surface pieces (roofs) smaller than max_region_fraction go whole to the region
+    holding most of their points, so no border cuts a roof."""
     grid: Tuple[int, int] = (2, 2)
     """m x n cells of the camera-position grid baseline."""
     view_threshold: float = 0.3
@@ -112,7 +118,12 @@ def compute_partition(data_dir: Path, config: PartitionConfig, progress: bool = 
                                            lab=feats.lab, seed=config.seed)
             seeds = supervoxel.relocate_seeds(points.xyz, feats.normal, feats.lab, seeds)
             labels = supervoxel.assign_supervoxels(points.xyz, feats.normal, feats.lab, seeds, beta_z=config.beta_z)
-            labels = rag.merge_regions(points.xyz, feats.normal, labels, angle_deg=config.merge_angle_deg)
+            cap = int(np.ceil(config.max_region_fraction * len(points))) if config.max_region_fraction < 1 else None
+            labels = rag.merge_regions(points.xyz, feats.normal, labels, angle_deg=config.merge_angle_deg,
+                                       max_points=cap)
+            if config.keep_roofs_whole:
+                segments = rag.surface_segments(points.xyz, feats.normal)
+                labels = rag.keep_segments_whole(labels, segments, max_fraction=config.max_region_fraction)
         elif config.method == "grid":
             labels, _ = baselines.grid_partition(points.xyz, views.centers, config.grid[0], config.grid[1])
         elif config.method == "density":

@@ -334,3 +334,55 @@ def regions_from_labels(
                    seed_index=None if seeds is None else seeds.get(i))
         )
     return out
+
+
+def surface_segments(xyz: np.ndarray, normals: np.ndarray, eps: Optional[float] = None,
+                     smooth_deg: float = 10.0, max_tilt_deg: float = 70.0) -> np.ndarray:
+    """Connected surface pieces: components of the graph linking points closer than `eps` whose
+    (unsigned) normals differ by less than `smooth_deg` (one smooth surface: a flat roof, a dome)
+    or that both face upwards within `max_tilt_deg` of vertical (the two planes of a gable meet at
+    the ridge). Facades (steep normals) separate a roof from the ground, so each roof is a piece.
+
+    Args:
+        xyz [P, 3]; normals [P, 3] unit, unsigned.
+    Returns:
+        segment id [P] int64 (components in first-point order).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    xyz = _as_points(xyz)
+    n = len(xyz)
+    eps = default_eps(xyz) if eps is None else float(eps)
+    pairs = cKDTree(xyz).query_pairs(eps, output_type="ndarray")
+    if len(pairs):
+        i, j = pairs[:, 0], pairs[:, 1]
+        smooth = np.abs(np.einsum("ij,ij->i", normals[i], normals[j])) >= math.cos(math.radians(smooth_deg))
+        up = np.abs(normals[:, 2]) >= math.cos(math.radians(max_tilt_deg))
+        pairs = pairs[smooth | (up[i] & up[j])]
+    graph = coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])) if len(pairs) else
+                       (np.zeros(0, np.int8), (np.zeros(0, int), np.zeros(0, int))), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    return relabel_contiguous(comp)
+
+
+def keep_segments_whole(labels: np.ndarray, segments: np.ndarray, min_points: int = 20,
+                        max_fraction: float = 0.25) -> np.ndarray:
+    """Give every planar segment of `min_points`..`max_fraction` x P points the region label most of
+    its points have, so region borders do not cut a roof plane (an addition to the paper's
+    supervoxel + RAG steps: their borders follow normals and colour, but within a flat roof only
+    distance decides). Larger segments (the ground) stay split.
+
+    Args:
+        labels [P] region ids; segments [P] segment ids (see `surface_segments`).
+    Returns:
+        labels [P] int64, renumbered 0..R-1 in first-point order.
+    """
+    labels = np.asarray(labels, np.int64).copy()
+    segments = np.asarray(segments, np.int64)
+    size = np.bincount(segments)
+    cap = max_fraction * len(labels)
+    for s in np.flatnonzero((size >= min_points) & (size <= cap)):
+        idx = np.flatnonzero(segments == s)
+        labels[idx] = np.bincount(labels[idx]).argmax()
+    return relabel_contiguous(labels)
