@@ -156,3 +156,34 @@ def test_ns_viewer_loads_checkpoint(trained):
         proc.wait()
     assert "Traceback" not in seen, seen[-3000:]
     assert "Loading latest checkpoint" in seen or "Done loading checkpoint" in seen, seen[-3000:]
+
+
+def test_camera_recovered_from_ray_bundle():
+    from nerfstudio.cameras.cameras import Cameras
+
+    from stars_gs_ns.model.geometry import quat_to_rotmat
+    from stars_gs_ns.model.ray_bundle import camera_from_ray_bundle
+
+    R = quat_to_rotmat(torch.tensor([[0.3, -0.5, 0.2, 0.8]]))[0]
+    c2w = torch.cat([R, torch.tensor([[1.0], [2.0], [3.0]])], 1)[None]
+    cam = Cameras(camera_to_worlds=c2w, fx=55.0, fy=57.0, cx=31.0, cy=25.0, width=64, height=48)
+    rec = camera_from_ray_bundle(cam.generate_rays(camera_indices=0))
+    assert torch.allclose(rec.camera_to_worlds, c2w, atol=1e-5)
+    for a, b in ((rec.fx, 55.0), (rec.fy, 57.0), (rec.cx, 31.0), (rec.cy, 25.0)):
+        assert abs(float(a) - b) < 1e-3
+    bundle = cam.generate_rays(camera_indices=0)
+    bundle.origins = bundle.origins + torch.randn_like(bundle.origins)  # not one pinhole
+    with pytest.raises(ValueError, match="full-image pinhole"):
+        camera_from_ray_bundle(bundle)
+
+
+def test_ns_export_tsdf(trained, tmp_path):
+    """nerfstudio's stock TSDF exporter works on a stars-gs checkpoint (through the ray-bundle path)."""
+    config, _ = trained
+    _run([str(BIN / "ns-export"), "tsdf", "--load-config", str(config), "--output-dir", str(tmp_path),
+          "--resolution", "48", "--downscale-factor", "1", "--batch-size", "4", "--texture-method", "tsdf"],
+         timeout=600)
+    import open3d as o3d
+
+    mesh = o3d.io.read_triangle_mesh(str(tmp_path / "tsdf_mesh.ply"))
+    assert len(mesh.triangles) > 100

@@ -263,6 +263,20 @@ class StarsGSModel(SplatfactoModel):
         """Median depth [H, W, 1] of one camera at full resolution (0 where no surface)."""
         return splat_median_depth(self, camera, self.backend)
 
+    @torch.no_grad()
+    def get_outputs_for_camera_ray_bundle(self, camera_ray_bundle) -> Dict[str, torch.Tensor]:
+        """Render a full-image pinhole ray bundle with the rasterizer (what `ns-export tsdf` and
+        `poisson` call; splatfacto leaves this empty). `stars-gs export mesh` is the scalable path."""
+        from stars_gs_ns.model.ray_bundle import camera_from_ray_bundle
+
+        camera = camera_from_ray_bundle(camera_ray_bundle).to(self.device)
+        return self.get_outputs_for_camera(camera)
+
+    def get_rgba_image(self, outputs: Dict[str, torch.Tensor], output_name: str = "rgb") -> torch.Tensor:
+        """RGBA [H, W, 4]: the rendered colour with the accumulated opacity as alpha (nerfstudio's
+        base version reads a NeRF renderer this model does not have)."""
+        return torch.cat((outputs[output_name], outputs[output_name.replace("rgb", "accumulation")]), dim=-1)
+
     # ---------------------------------------------------------------- metrics
     def get_image_metrics_and_images(
         self, outputs: Dict[str, torch.Tensor], batch: Dict[str, torch.Tensor]
