@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -18,6 +17,7 @@ from stars_gs_ns.export.mesh import ExportMesh
 from stars_gs_ns.export.tsdf import TSDFParams
 from stars_gs_ns.partition.pipeline import PartitionConfig
 from stars_gs_ns.synthetic.synth_cli import Synth
+from stars_gs_ns.utils.atomic import atomic_write_text
 
 # Demo schedule per preset: (iterations on CPU, iterations on GPU, TSDF voxel in metres).
 DEMO_PRESETS: Dict[str, tuple] = {
@@ -44,9 +44,7 @@ class EvalImages:
         for k, v in metrics.items():
             print(f"  {k:<18} {v}")
         if self.output_path is not None:
-            tmp = self.output_path.with_name(f".{self.output_path.name}.tmp")
-            tmp.write_text(json.dumps(metrics, indent=2))
-            os.replace(tmp, self.output_path)
+            atomic_write_text(self.output_path, json.dumps(metrics, indent=2))
 
 
 @dataclass
@@ -144,9 +142,7 @@ class Demo:
             "report_png": str(out / "geometry.png"),
             "config": str(config),
         }
-        tmp = out / ".summary.json.tmp"
-        tmp.write_text(json.dumps(summary, indent=2))
-        os.replace(tmp, out / "summary.json")
+        atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
         print_summary(summary)
         return summary
 
@@ -193,6 +189,7 @@ class Partition:
 
     def main(self) -> None:
         from stars_gs_ns.partition.pipeline import compute_partition, write_partition
+        from stars_gs_ns.partition.views import band_neighbours
 
         result = compute_partition(self.data, self.config)
         t0 = time.perf_counter()
@@ -201,7 +198,7 @@ class Partition:
         print(f"\n{self.config.method} partition of {len(result.points):,} points -> {out}")
         print(f"  {'region':>6} {'points':>8} {'views':>6} {'neighbours':>10}")
         for rid, vs in sorted(result.region_views.items()):
-            nb = sorted({b.b for b in result.bands if b.a == rid} | {b.a for b in result.bands if b.b == rid})
+            nb = band_neighbours(result.bands, rid)
             print(f"  {rid:>6} {int((result.labels == rid).sum()):>8} {len(vs):>6} {str(nb):>10}")
         for b in result.bands:
             print(f"  band {b.a}-{b.b}: {len(b.point_index)} points, {len(b.views)} co-visible views")

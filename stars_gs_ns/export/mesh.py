@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from stars_gs_ns.export.tsdf import TSDFParams, fuse_views, model_views
+from stars_gs_ns.utils.atomic import atomic_write_text
 
 
 def write_mesh_atomic(mesh, path: Path) -> None:
@@ -46,10 +47,7 @@ def extract_mesh(config_path: Path, output_path: Path, params: TSDFParams, split
         "seconds": round(time.time() - t0, 1),
         "params": asdict(params),
     }
-    sidecar = Path(output_path).with_suffix(".json")
-    tmp = sidecar.with_name(f".{sidecar.name}.tmp")
-    tmp.write_text(json.dumps(info, indent=2))
-    os.replace(tmp, sidecar)
+    atomic_write_text(Path(output_path).with_suffix(".json"), json.dumps(info, indent=2))
     return info
 
 

@@ -142,13 +142,8 @@ def filter_by_track(points: PointSet, tau_track: int = 5, min_points: int = 3) -
 
 
 def subset_points(points: PointSet, mask: np.ndarray) -> PointSet:
-    """Vectorized :meth:`PointSet.subset`: the points where ``mask`` [P] bool is true, tracks kept."""
-    idx = np.flatnonzero(mask)
-    lengths = points.track_length[idx]
-    offsets = np.zeros(len(idx) + 1, np.int64)
-    offsets[1:] = np.cumsum(lengths)
-    rows = np.arange(offsets[-1], dtype=np.int64) + np.repeat(points.track_offsets[idx] - offsets[:-1], lengths)
-    return PointSet(points.xyz[idx], points.rgb[idx], points.ids[idx], offsets, points.track_views[rows], points.track_xy[rows])
+    """The points where ``mask`` [P] bool is true, tracks kept (:meth:`PointSet.subset`)."""
+    return points.subset(mask)
 
 
 def scene_diagonal(xyz: np.ndarray, quantile: float = 0.0) -> float:

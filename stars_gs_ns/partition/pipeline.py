@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -154,82 +153,72 @@ def compute_partition(data_dir: Path, config: PartitionConfig, progress: bool = 
 def write_partition(result: PartitionResult, data_dir: Path, config: PartitionConfig,
                     out_dir: Optional[Path] = None, progress: bool = True) -> Path:
     """Write partitions.json, masks/, regions/*.npz, regions.ply and preview.png atomically."""
+    import cv2
     from tqdm import tqdm
 
     from stars_gs_ns.partition import io
     from stars_gs_ns.partition.preview import write_preview, write_regions_ply
-    from stars_gs_ns.partition.views import hull_mask, project_region
+    from stars_gs_ns.partition.views import band_neighbours, hull_mask, project_region
+    from stars_gs_ns.utils.atomic import atomic_output_dir
 
     data_dir = Path(data_dir)
     out_dir = Path(out_dir) if out_dir is not None else data_dir / "partitions"
-    tmp = out_dir.with_name(f".{out_dir.name}.tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    (tmp / "masks").mkdir(parents=True)
-    (tmp / "regions").mkdir()
-    import cv2
+    with atomic_output_dir(out_dir, lambda d: (d / "partitions.json").exists()) as tmp:
+        (tmp / "masks").mkdir()
+        (tmp / "regions").mkdir()
 
-    pts, views, feats, labels = result.points, result.views, result.features, result.labels
-    regions = []
-    rids = sorted(result.region_views)
-    neighbours = {r: sorted({b.b for b in result.bands if b.a == r} | {b.a for b in result.bands if b.b == r})
-                  for r in rids}
-    for rid in tqdm(rids, desc="masks", unit="region", disable=not progress):
-        idx = np.flatnonzero(labels == rid)
-        xyz = pts.xyz[idx]
-        normal = feats.normal[idx].mean(0)
-        normal = normal / max(np.linalg.norm(normal), 1e-12)
-        masks = {}
-        for v in result.region_views[rid]:
-            uv, _ = project_region(views, v, xyz)
-            name = f"r{rid:03d}_{Path(views.names[v]).stem}.png"
-            cv2.imwrite(str(tmp / "masks" / name), hull_mask(uv, int(views.width[v]), int(views.height[v])))
-            masks[views.names[v]] = f"masks/{name}"
-        np.savez_compressed(
-            tmp / "regions" / f"region_{rid:03d}.npz",
-            point_ids=pts.ids[idx], xyz=xyz, planarity=feats.planarity[idx], curvature=feats.curvature[idx],
-            normal=feats.normal[idx],
-        )
-        seed = [int(pts.ids[s]) for s in result.seeds if labels[s] == rid]
-        regions.append({
-            "id": int(rid),
-            "n_points": int(len(idx)),
-            "point_ids": pts.ids[idx].tolist(),
-            "bounds": [xyz.min(0).tolist(), xyz.max(0).tolist()],
-            "normal": normal.tolist(),
-            "views": [views.names[v] for v in result.region_views[rid]],
-            "masks": masks,
-            "neighbours": neighbours[rid],
-            "seed_point_ids": seed,
-            "attributes": f"regions/region_{rid:03d}.npz",
-        })
-    doc = {
-        "schema": SCHEMA,
-        "version": SCHEMA_VERSION,
-        "frame": "colmap",
-        "method": config.method,
-        "params": asdict(config),
-        "fingerprint": fingerprint(io.find_model_dir(data_dir), config),
-        "n_points": int(len(pts)),
-        "regions": regions,
-        "bands": [
-            {"regions": [b.a, b.b], "n_points": int(len(b.point_index)), "point_ids": pts.ids[b.point_index].tolist(),
-             "views": [views.names[v] for v in b.views]}
-            for b in result.bands
-        ],
-    }
-    (tmp / "partitions.json").write_text(json.dumps(doc, indent=1))
-    write_regions_ply(tmp / "regions.ply", pts.xyz, labels)
-    write_preview(tmp / "preview.png", pts.xyz, labels, pts.xyz[result.seeds] if len(result.seeds) else None,
-                  [pts.xyz[b.point_index] for b in result.bands], views.centers, title=f"{config.method} partition")
-    old = out_dir.with_name(f".{out_dir.name}.old")
-    if out_dir.exists():
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(out_dir, old)
-    os.replace(tmp, out_dir)
-    if old.exists():
-        shutil.rmtree(old)
+        pts, views, feats, labels = result.points, result.views, result.features, result.labels
+        regions = []
+        rids = sorted(result.region_views)
+        neighbours = {r: band_neighbours(result.bands, r) for r in rids}
+        for rid in tqdm(rids, desc="masks", unit="region", disable=not progress):
+            idx = np.flatnonzero(labels == rid)
+            xyz = pts.xyz[idx]
+            normal = feats.normal[idx].mean(0)
+            normal = normal / max(np.linalg.norm(normal), 1e-12)
+            masks = {}
+            for v in result.region_views[rid]:
+                uv, _ = project_region(views, v, xyz)
+                name = f"r{rid:03d}_{Path(views.names[v]).stem}.png"
+                cv2.imwrite(str(tmp / "masks" / name), hull_mask(uv, int(views.width[v]), int(views.height[v])))
+                masks[views.names[v]] = f"masks/{name}"
+            np.savez_compressed(
+                tmp / "regions" / f"region_{rid:03d}.npz",
+                point_ids=pts.ids[idx], xyz=xyz, planarity=feats.planarity[idx], curvature=feats.curvature[idx],
+                normal=feats.normal[idx],
+            )
+            seed = [int(pts.ids[s]) for s in result.seeds if labels[s] == rid]
+            regions.append({
+                "id": int(rid),
+                "n_points": int(len(idx)),
+                "point_ids": pts.ids[idx].tolist(),
+                "bounds": [xyz.min(0).tolist(), xyz.max(0).tolist()],
+                "normal": normal.tolist(),
+                "views": [views.names[v] for v in result.region_views[rid]],
+                "masks": masks,
+                "neighbours": neighbours[rid],
+                "seed_point_ids": seed,
+                "attributes": f"regions/region_{rid:03d}.npz",
+            })
+        doc = {
+            "schema": SCHEMA,
+            "version": SCHEMA_VERSION,
+            "frame": "colmap",
+            "method": config.method,
+            "params": asdict(config),
+            "fingerprint": fingerprint(io.find_model_dir(data_dir), config),
+            "n_points": int(len(pts)),
+            "regions": regions,
+            "bands": [
+                {"regions": [b.a, b.b], "n_points": int(len(b.point_index)), "point_ids": pts.ids[b.point_index].tolist(),
+                 "views": [views.names[v] for v in b.views]}
+                for b in result.bands
+            ],
+        }
+        (tmp / "partitions.json").write_text(json.dumps(doc, indent=1))
+        write_regions_ply(tmp / "regions.ply", pts.xyz, labels)
+        write_preview(tmp / "preview.png", pts.xyz, labels, pts.xyz[result.seeds] if len(result.seeds) else None,
+                      [pts.xyz[b.point_index] for b in result.bands], views.centers, title=f"{config.method} partition")
     return out_dir
 
 

@@ -32,12 +32,19 @@ class PointSet:
     def track_length(self) -> np.ndarray:
         return np.diff(self.track_offsets)
 
+    def observation_rows(self, index: np.ndarray) -> np.ndarray:
+        """Track rows [T'] (into track_views / track_xy) of the points `index` [N], in that order."""
+        index = np.asarray(index, np.int64)
+        lengths = self.track_length[index]
+        starts = np.zeros(len(index), np.int64)
+        starts[1:] = np.cumsum(lengths)[:-1]
+        return np.arange(int(lengths.sum()), dtype=np.int64) + np.repeat(self.track_offsets[index] - starts, lengths)
+
     def subset(self, mask: np.ndarray) -> "PointSet":
         """Points where `mask` [P] bool is true, tracks kept."""
         idx = np.flatnonzero(mask)
-        lengths = self.track_length[idx]
-        rows = np.concatenate([np.arange(self.track_offsets[i], self.track_offsets[i + 1]) for i in idx]) if len(idx) else np.zeros(0, np.int64)
-        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        offsets = np.concatenate([[0], np.cumsum(self.track_length[idx])]).astype(np.int64)
+        rows = self.observation_rows(idx)
         return PointSet(self.xyz[idx], self.rgb[idx], self.ids[idx], offsets, self.track_views[rows], self.track_xy[rows])
 
 

@@ -108,11 +108,15 @@ def overlap_bands(points: PointSet, labels: np.ndarray, grow: float = 0.2, min_b
     return bands
 
 
+def band_neighbours(bands: List[Band], rid: int) -> List[int]:
+    """Sorted ids of the regions that share an overlap band with region `rid`."""
+    return sorted({b.b for b in bands if b.a == rid} | {b.a for b in bands if b.b == rid})
+
+
 def covisible_views(points: PointSet, index: np.ndarray, min_observations: int = 3) -> List[int]:
     """Views observing at least `min_observations` of the points `index` in the SfM tracks."""
-    rows = [np.arange(points.track_offsets[i], points.track_offsets[i + 1]) for i in index]
-    if not rows:
+    vids = points.track_views[points.observation_rows(index)]
+    if len(vids) == 0:
         return []
-    vids = points.track_views[np.concatenate(rows)]
     counts = np.bincount(vids)
     return [int(v) for v in np.flatnonzero(counts >= min_observations)]

@@ -19,16 +19,14 @@ Everything is deterministic for given inputs (random numbers only come from the 
 
 from __future__ import annotations
 
-import contextlib
 import math
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple, Union
+from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
+
+from stars_gs_ns.utils.atomic import atomic_output_dir  # noqa: F401  (re-exported for the generators)
 
 SKY_RGB = np.array([0.62, 0.76, 0.92])
 
@@ -391,43 +389,3 @@ def write_point_cloud_ply(
         pcd.point[name] = o3d.core.Tensor(np.ascontiguousarray(np.asarray(values, dtype=np.int32).reshape(-1, 1)))
     if not o3d.t.io.write_point_cloud(str(path), pcd, write_ascii=False):
         raise OSError(f"open3d could not write {path}")
-
-
-@contextlib.contextmanager
-def atomic_output_dir(out_dir: Union[str, Path], replace_if: Callable[[Path], bool]) -> Iterator[Path]:
-    """Yield a fresh temporary folder next to ``out_dir``; on success it replaces ``out_dir``.
-
-    On any exception (or KeyboardInterrupt) the temporary folder is removed and an existing ``out_dir``
-    is left untouched. An existing ``out_dir`` is only replaced when it is empty or ``replace_if(out_dir)``
-    is true (e.g. it holds an earlier generated scene); otherwise ``FileExistsError`` is raised before
-    anything is written.
-    """
-    out = Path(out_dir)
-    if out.exists():
-        if not out.is_dir():
-            raise FileExistsError(f"{out} exists and is not a folder; choose another output folder")
-        if any(out.iterdir()) and not replace_if(out):
-            raise FileExistsError(
-                f"{out} exists, is not empty and does not hold a generated scene; "
-                "choose another output folder or delete it"
-            )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        yield tmp
-        os.chmod(tmp, 0o755)  # mkdtemp makes it 0700
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-            old.rmdir()
-            os.replace(out, old)
-            try:
-                os.replace(tmp, out)
-            except BaseException:
-                os.replace(old, out)
-                raise
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
