@@ -158,21 +158,43 @@ def train_and_eval(config, label: str, out: Path):
     return res
 
 
-def mesh_sanity(config_path: str, data: Path):
-    """Mesh a run and score it against its own SfM points (no GT for real scenes: a pipeline check)."""
+def _sfm_points(data: Path):
     import numpy as np
     from nerfstudio.data.utils.colmap_parsing_utils import read_points3D_binary
 
-    from stars_gs_ns.evaluation.geometry import evaluate_geometry
-    from stars_gs_ns.export.mesh import extract_mesh
+    points = read_points3D_binary(str(data / "sparse" / "0" / "points3D.bin"))  # no pycolmap on the device
+    return np.array([p.xyz for p in points.values() if len(p.image_ids) >= 5])
+
+
+def _sanity_params(pts):
+    import numpy as np
+
     from stars_gs_ns.export.tsdf import TSDFParams
 
-    points = read_points3D_binary(str(data / "sparse" / "0" / "points3D.bin"))  # no pycolmap on the device
-    pts = np.array([p.xyz for p in points.values() if len(p.image_ids) >= 5])
     extent = float(np.linalg.norm(np.percentile(pts, 95, 0) - np.percentile(pts, 5, 0)))
-    params = TSDFParams(voxel_size=extent / 400, weight_threshold=2.0)
+    return TSDFParams(voxel_size=extent / 400, weight_threshold=2.0)
+
+
+def mesh_sanity(config_path: str, data: Path, out: Path, views: Path = None):
+    """Mesh a run and score it against its own SfM points (no GT for real scenes: a pipeline check).
+
+    Without open3d (the GPU machine) the views' median depths go to out/views_caliterra instead;
+    `--mesh-views out/views_caliterra` fuses and scores them on a machine that has it.
+    """
+    import importlib.util
+
+    from stars_gs_ns.evaluation.geometry import evaluate_geometry
+    from stars_gs_ns.export.mesh import export_views, extract_mesh
+
+    pts = _sfm_points(data)
+    params = _sanity_params(pts)
+    if views is None and importlib.util.find_spec("open3d") is None:
+        return {"views": export_views(Path(config_path), out / "views_caliterra", downscale=2, with_rgb=False)}
     mesh_path = Path(tempfile.gettempdir()) / "bench_mesh.ply"
-    info = extract_mesh(Path(config_path), mesh_path, params)
+    if views is not None:
+        info = extract_mesh(None, mesh_path, params, views=[views])
+    else:
+        info = extract_mesh(Path(config_path), mesh_path, params)
     r = evaluate_geometry(_load_mesh(mesh_path), pts)
     return dict(voxel=params.voxel_size, triangles=info["triangles"], mesh_s=info["seconds"],
                 precision=r.precision, recall=r.recall, f1=r.f1, tau=r.tau)
@@ -220,6 +242,12 @@ def configs(data: Path, iterations: int):
     stars = common(stars_gs_trainer_config())
     stars.pipeline.datamanager.dataparser.downscale_factor = 2
     yield "stars-gs", stars
+    # same seed points as splatfacto (no track-length filter): separates the skeleton's per-step
+    # cost from the effect of the filtered initialisation on the number of Gaussians
+    stars_all = common(stars_gs_trainer_config())
+    stars_all.pipeline.datamanager.dataparser.downscale_factor = 2
+    stars_all.pipeline.datamanager.dataparser.tau_track = 0
+    yield "stars-gs tau_track=0", stars_all
     stars_geo = common(stars_gs_trainer_config())
     stars_geo.pipeline.datamanager.dataparser.downscale_factor = 2
     stars_geo.pipeline.model.geometry_channels_in_training = True
@@ -234,7 +262,12 @@ def main() -> None:
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--only", default=None, help="comma-separated subset of the method labels to train")
     ap.add_argument("--skip-raster", action="store_true")
+    ap.add_argument("--mesh-views", type=Path, default=None,
+                    help="only fuse + score a Caliterra view archive written by an earlier run without open3d")
     args = ap.parse_args()
+    if args.mesh_views is not None:
+        print("MESH", json.dumps(mesh_sanity("", args.data, args.out, views=args.mesh_views)))
+        return
     args.out.mkdir(parents=True, exist_ok=True)
     report = {"device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"}
     if not args.skip_raster:
@@ -252,7 +285,7 @@ def main() -> None:
         stars = [r for r in report["training"] if r["method"] == "stars-gs"]
         if stars:  # after the timed runs, so a slow mesh never costs the comparison
             try:
-                report["mesh_vs_sfm_points"] = mesh_sanity(stars[0]["config"], args.data)
+                report["mesh_vs_sfm_points"] = mesh_sanity(stars[0]["config"], args.data, args.out)
             except Exception as err:
                 report["mesh_vs_sfm_points"] = {"error": repr(err)}
             print("MESH", json.dumps(report["mesh_vs_sfm_points"]), flush=True)
@@ -268,9 +301,11 @@ def main() -> None:
     if "training" in report:
         base = report["training"][0]["ms_per_step"]
         print(f"\n== training, {args.iterations} iterations on {args.data.name} ==")
-        print(f"  {'method':<28} {'ms/step':>8} {'ratio':>6} {'wall s':>7} {'PSNR':>6} {'SSIM':>6} {'#G':>8}")
+        base_g = base / report["training"][0]["gaussians"]
+        print(f"  {'method':<28} {'ms/step':>8} {'ratio':>6} {'per-G':>6} {'wall s':>7} {'PSNR':>6} {'SSIM':>6} {'#G':>8}")
         for r in report["training"]:
-            print(f"  {r['method']:<28} {r['ms_per_step']:8.2f} {r['ms_per_step'] / base:6.3f} {r['wall_s']:7.0f} "
+            print(f"  {r['method']:<28} {r['ms_per_step']:8.2f} {r['ms_per_step'] / base:6.3f} "
+                  f"{r['ms_per_step'] / r['gaussians'] / base_g:6.3f} {r['wall_s']:7.0f} "
                   f"{r['psnr']:6.2f} {r['ssim']:6.3f} {r['gaussians']:8d}")
 
 

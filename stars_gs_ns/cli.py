@@ -13,7 +13,7 @@ import tyro
 from typing_extensions import Annotated
 
 from stars_gs_ns.evaluation.geometry_cli import EvalGeometry
-from stars_gs_ns.export.mesh import ExportMesh
+from stars_gs_ns.export.mesh import ExportMesh, ExportViews
 from stars_gs_ns.export.tsdf import TSDFParams
 from stars_gs_ns.partition.pipeline import PartitionConfig
 from stars_gs_ns.synthetic.synth_cli import Synth
@@ -83,11 +83,9 @@ class Demo:
     def main(self) -> Dict[str, object]:
         import torch
 
-        from stars_gs_ns.evaluation.geometry_cli import EvalGeometry
         from stars_gs_ns.evaluation.images import evaluate_images
         from stars_gs_ns.export.mesh import extract_mesh
         from stars_gs_ns.synthetic.aerial import make_aerial_scene
-        from stars_gs_ns.training.run import train_stars_gs
 
         cuda = torch.cuda.is_available()
         cpu_iters, gpu_iters, voxel = DEMO_PRESETS[self.preset]
@@ -101,27 +99,13 @@ class Demo:
             make_aerial_scene(scene, preset=self.preset, seed=self.seed)
         times["scene"] = time.time() - t
         t = time.time()
-        config = train_stars_gs(
-            data=scene,
-            output_dir=out / "train",
-            iterations=iterations,
-            rasterizer=self.rasterizer,
-            experiment_name=self.method,
-            extra=short_schedule(iterations),
-            baseline=self.method == "splatfacto",
-        )
+        config = train_for_demo(scene, out / "train", iterations, self.method, self.rasterizer)
         times["train"] = time.time() - t
         t = time.time()
         mesh_info = extract_mesh(config, out / "mesh.ply", tsdf)
         times["mesh"] = time.time() - t
         t = time.time()
-        meta = json.loads((scene / "gt" / "meta.json").read_text())
-        # tau from the LiDAR thinned to the images' ground sample distance: a surface cannot be
-        # resolved finer than a pixel on the ground, however dense the reference is
-        geo = EvalGeometry(
-            mesh=out / "mesh.ply", reference=scene / "gt" / "lidar.ply", crop=scene / "gt" / "meta.json",
-            output_dir=out, seed=self.seed, reference_voxel=float(meta["gsd_m"]),
-        ).main()
+        geo = score_mesh(scene, out / "mesh.ply", out, self.seed)
         images = evaluate_images(config)
         times["eval"] = time.time() - t
         summary = {
@@ -145,6 +129,27 @@ class Demo:
         atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
         print_summary(summary)
         return summary
+
+
+def train_for_demo(scene: Path, output_dir: Path, iterations: int, method: str, rasterizer: str = "auto") -> Path:
+    """Train `method` (stars-gs, or the splatfacto baseline) on a generated scene with the demo schedule."""
+    from stars_gs_ns.training.run import train_stars_gs
+
+    return train_stars_gs(data=scene, output_dir=output_dir, iterations=iterations, rasterizer=rasterizer,
+                          experiment_name=method, extra=short_schedule(iterations), baseline=method == "splatfacto")
+
+
+def score_mesh(scene: Path, mesh: Path, output_dir: Path, seed: int = 0):
+    """P/R/F1 of `mesh` against a generated scene's LiDAR (writes geometry.json/png to output_dir)."""
+    from stars_gs_ns.evaluation.geometry_cli import EvalGeometry
+
+    meta = json.loads((scene / "gt" / "meta.json").read_text())
+    # tau from the LiDAR thinned to the images' ground sample distance: a surface cannot be
+    # resolved finer than a pixel on the ground, however dense the reference is
+    return EvalGeometry(
+        mesh=mesh, reference=scene / "gt" / "lidar.ply", crop=scene / "gt" / "meta.json",
+        output_dir=output_dir, seed=seed, reference_voxel=float(meta["gsd_m"]),
+    ).main()
 
 
 def short_schedule(iterations: int) -> Dict[str, object]:
@@ -223,7 +228,10 @@ class Eval:
 class Export:
     """Export a trained run."""
 
-    cmd: Annotated[ExportMesh, tyro.conf.subcommand("mesh")]
+    cmd: Union[
+        Annotated[ExportMesh, tyro.conf.subcommand("mesh")],
+        Annotated[ExportViews, tyro.conf.subcommand("views")],
+    ]
 
     def main(self) -> None:
         self.cmd.main()

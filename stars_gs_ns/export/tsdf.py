@@ -110,8 +110,13 @@ def remove_small_clusters(mesh, min_triangles: int):
 
 
 @torch.no_grad()
-def model_views(pipeline, params: TSDFParams, transform: np.ndarray, scale: float, split: str = "train"):
-    """Yield fusable views of a trained nerfstudio pipeline: median depth, colour, K, w2c (COLMAP frame)."""
+def model_views(pipeline, params: TSDFParams, transform: np.ndarray, scale: float, split: str = "train",
+                downscale: int = 1):
+    """Yield fusable views of a trained nerfstudio pipeline: median depth, colour, K, w2c (COLMAP frame).
+
+    `downscale` renders every view at 1/downscale of its resolution (a TSDF voxel usually spans
+    several pixels on the ground, so full resolution mostly costs time).
+    """
     from tqdm import tqdm
 
     from stars_gs_ns.model.stars_gs import splat_median_depth
@@ -120,8 +125,10 @@ def model_views(pipeline, params: TSDFParams, transform: np.ndarray, scale: floa
     dataset = pipeline.datamanager.train_dataset if split == "train" else pipeline.datamanager.eval_dataset
     cameras = dataset.cameras
     model.eval()
-    for i in tqdm(range(len(cameras)), desc="TSDF fusion", unit="view"):
+    for i in tqdm(range(len(cameras)), desc="median depth", unit="view"):
         cam = cameras[i : i + 1].to(model.device)
+        if downscale != 1:
+            cam.rescale_output_resolution(1.0 / downscale)
         outputs = model.get_outputs_for_camera(cam)
         median = splat_median_depth(model, cam)[..., 0]
         ok = (outputs["accumulation"][..., 0] >= params.alpha_min) & (median > 0)
