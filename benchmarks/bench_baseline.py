@@ -34,6 +34,9 @@ def gpu_stage(scene: Path, work: Path, methods, iterations: int, downscale: int,
     from stars_gs_ns.evaluation.images import evaluate_images
     from stars_gs_ns.export.mesh import export_views
 
+    from offline import splatfacto_offline
+
+    splatfacto_offline()
     iterations = iterations or DEMO_PRESETS[preset][1]
     rows = []
     for method in methods:

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import torch
 
+from offline import splatfacto_offline
+
 
 def random_scene(n: int, seed: int, device: str):
     g = torch.Generator(device="cpu").manual_seed(seed)
@@ -206,21 +208,6 @@ def _load_mesh(path: Path):
 
     m = o3d.io.read_triangle_mesh(str(path))
     return np.asarray(m.vertices), np.asarray(m.triangles)
-
-
-def splatfacto_offline() -> None:
-    """splatfacto builds torchmetrics' LPIPS in populate_modules, which downloads AlexNet; the
-    device has no network, so stand in a module that reports LPIPS as NaN (= not measured)."""
-    import torchmetrics.image.lpip as lpip_module
-
-    class LPIPSUnavailable(torch.nn.Module):
-        def __init__(self, *args, **kwargs):
-            super().__init__()
-
-        def forward(self, a, b):
-            return torch.tensor(float("nan"))
-
-    lpip_module.LearnedPerceptualImagePatchSimilarity = LPIPSUnavailable
 
 
 def configs(data: Path, iterations: int):

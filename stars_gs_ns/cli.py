@@ -13,6 +13,7 @@ import tyro
 from typing_extensions import Annotated
 
 from stars_gs_ns.evaluation.geometry_cli import EvalGeometry
+from stars_gs_ns.export.gaussians import ExportGaussians
 from stars_gs_ns.export.mesh import ExportMesh, ExportViews
 from stars_gs_ns.export.tsdf import TSDFParams
 from stars_gs_ns.partition.pipeline import PartitionConfig
@@ -231,6 +232,7 @@ class Export:
     cmd: Union[
         Annotated[ExportMesh, tyro.conf.subcommand("mesh")],
         Annotated[ExportViews, tyro.conf.subcommand("views")],
+        Annotated[ExportGaussians, tyro.conf.subcommand("gaussians")],
     ]
 
     def main(self) -> None:

@@ -137,6 +137,35 @@ def test_ns_eval_and_export(trained, tmp_path):
     assert np.isfinite(xyz).all() and len(xyz) > 100
 
 
+def test_stars_gs_export_gaussians_is_ns_export_in_the_colmap_frame(trained, tiny_scene, tmp_path):
+    import pycolmap
+    from plyfile import PlyData
+    from scipy.spatial import cKDTree
+
+    from stars_gs_ns.export.mesh import load_run
+
+    config, _ = trained
+    _run([str(BIN / "ns-export"), "gaussian-splat", "--load-config", str(config), "--output-dir", str(tmp_path / "ns")],
+         timeout=600)
+    _run([str(BIN / "stars-gs"), "export", "gaussians", "--load-config", str(config), "--output-dir",
+          str(tmp_path / "ours")], timeout=600)
+    ns = PlyData.read(str(tmp_path / "ns" / "splat.ply"))["vertex"]
+    ours = PlyData.read(str(tmp_path / "ours" / "splat.ply"))["vertex"]
+    assert [p.name for p in ours.properties] == [p.name for p in ns.properties]
+    assert len(ours.data) == len(ns.data)
+    _, transform, scale = load_run(config)
+    xyz_ns = np.stack([ns[c] for c in "xyz"], -1).astype(np.float64)
+    xyz = np.stack([ours[c] for c in "xyz"], -1).astype(np.float64)
+    R, t = transform[:, :3], transform[:, 3]
+    assert np.allclose(scale * (xyz @ R.T + t), xyz_ns, atol=1e-4)
+    assert np.allclose(ours["opacity"], ns["opacity"])
+    # the Gaussians sit on the scene's SfM points, which live in the COLMAP frame
+    sfm = np.array([p.xyz for p in pycolmap.Reconstruction(str(tiny_scene / "sparse" / "0")).points3D.values()])
+    extent = np.linalg.norm(sfm.max(0) - sfm.min(0))
+    dist, _ = cKDTree(sfm).query(xyz)
+    assert np.median(dist) < 0.05 * extent, (np.median(dist), extent)
+
+
 def test_ns_viewer_loads_checkpoint(trained):
     config, _ = trained
     proc = subprocess.Popen(

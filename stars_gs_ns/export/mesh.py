@@ -7,9 +7,11 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Optional, Sequence, Tuple
+from typing import Sequence, Tuple, Union
 
-from stars_gs_ns.export.tsdf import TSDFParams, fuse_views, model_views
+import numpy as np
+
+from stars_gs_ns.export.tsdf import TSDFParams, backproject, fuse_views, model_views, plan_grid
 from stars_gs_ns.export.views import read_view_archive, write_view_archive
 from stars_gs_ns.utils.atomic import atomic_write_text
 
@@ -36,32 +38,60 @@ def load_run(config_path: Path):
     return pipeline, outputs.dataparser_transform.cpu().numpy(), float(outputs.dataparser_scale)
 
 
-def extract_mesh(config_path: Optional[Path], output_path: Path, params: TSDFParams, split: str = "train",
-                 downscale: int = 1, views: Sequence[Path] = ()) -> dict:
-    """Fuse the median depths of a run's views (or of view archives) into `output_path` (+ `.json` sidecar).
+def sfm_points_colmap(pipeline, transform: np.ndarray, scale: float) -> np.ndarray:
+    """The run's seed SfM points [N, 3] mapped back to the COLMAP frame (empty if it has none)."""
+    xyz = pipeline.datamanager.train_dataparser_outputs.metadata.get("points3D_xyz")
+    if xyz is None:
+        return np.zeros((0, 3))
+    xyz = np.asarray(xyz.cpu().numpy() if hasattr(xyz, "cpu") else xyz, np.float64)
+    return (xyz / scale - transform[:, 3]) @ transform[:, :3]  # R^T (p / s - t)
 
-    With `views`, the archives written by :func:`export_views` are fused and no model is loaded.
+
+def _archive_samples(views: Sequence[Path], stride: int = 4) -> np.ndarray:
+    return np.concatenate([backproject(d, K, w2c, stride) for d, _, K, w2c in read_view_archive(list(views))] or
+                          [np.zeros((0, 3))])
+
+
+def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Path, params: TSDFParams,
+                 split: str = "train", downscale: int = 1, views: Sequence[Path] = ()) -> dict:
+    """Fuse the median depths of one or more runs' views (or of view archives) into one TSDF and write
+    `output_path` (+ `.json` sidecar). Several runs (e.g. one model per region) are stitched by the
+    shared TSDF. With `views`, the archives written by :func:`export_views` are fused, no model loaded.
     """
     t0 = time.time()
+    configs = [] if config_path is None else [Path(config_path)] if isinstance(config_path, (str, Path)) \
+        else [Path(c) for c in config_path]
     if views:
+        plan = plan_grid(_archive_samples(views), params)
         source = read_view_archive(list(views))
-    elif config_path is not None:
-        pipeline, transform, scale = load_run(config_path)
-        source = model_views(pipeline, params, transform, scale, split=split, downscale=downscale)
+    elif configs:
+        runs = [load_run(c) for c in configs]
+        plan = plan_grid(np.concatenate([sfm_points_colmap(*r) for r in runs]), params)
+
+        def source_fn():
+            for pipeline, transform, scale in runs:
+                yield from model_views(pipeline, params, transform, scale, split=split, downscale=downscale)
+
+        source = source_fn()
     else:
         raise ValueError("nothing to mesh: pass --load-config (a trained run) or --views (view archives)")
-    mesh = fuse_views(source, params)
+    print(plan.describe())
+    mesh = fuse_views(source, params, plan=plan)
     if len(mesh.triangles) == 0:
         raise ValueError(
-            "the TSDF produced an empty mesh; lower --weight-threshold or --alpha-min, or use a larger --voxel-size"
+            "the TSDF produced an empty mesh; lower --weight-threshold or --alpha-min, use a larger --voxel-size, "
+            "or check --crop"
         )
     write_mesh_atomic(mesh, Path(output_path))
     info = {
         "mesh": str(output_path),
         "frame": "colmap",
-        "config": str(config_path) if config_path is not None else None,
+        "configs": [str(c) for c in configs],
         "views": [str(v) for v in views],
         "downscale": downscale,
+        "grid": {"blocks_estimated": plan.blocks, "blocks_allocated": plan.allocated_blocks,
+                 "bytes_estimated": plan.bytes,
+                 "bounds": [plan.lo.tolist(), plan.hi.tolist()]},
         "vertices": len(mesh.vertices),
         "triangles": len(mesh.triangles),
         "seconds": round(time.time() - t0, 1),
@@ -89,8 +119,8 @@ def export_views(config_path: Path, out_dir: Path, split: str = "train", downsca
 class ExportMesh:
     """Median-depth TSDF mesh of a trained stars-gs (or any splatfacto-based) run, COLMAP frame."""
 
-    load_config: Optional[Path] = None
-    """config.yml of the run to render (or give --views)."""
+    load_config: Tuple[Path, ...] = ()
+    """config.yml of the run to render; several (e.g. region models) are stitched in one TSDF. Or give --views."""
     views: Tuple[Path, ...] = ()
     """View archives (`stars-gs export views`) to fuse instead of rendering; several are fused into one TSDF."""
     output_dir: Path = Path("exports")
@@ -99,8 +129,8 @@ class ExportMesh:
     params: TSDFParams = field(default_factory=TSDFParams)
 
     def main(self) -> None:
-        info = extract_mesh(self.load_config, self.output_dir / "mesh.ply", self.params, downscale=self.downscale,
-                            views=self.views)
+        info = extract_mesh(self.load_config or None, self.output_dir / "mesh.ply", self.params,
+                            downscale=self.downscale, views=self.views)
         print(f"mesh: {info['mesh']}  ({info['vertices']} vertices, {info['triangles']} triangles, "
               f"{info['seconds']} s)")
 

@@ -34,7 +34,150 @@ class TSDFParams:
     1 would mesh every voxel seen once, including one-view floaters."""
     min_cluster_triangles: int = 50
     """Remove connected components with fewer triangles."""
-    block_count: int = 200_000
+    crop: Optional[str] = None
+    """Fuse and keep only this COLMAP-frame box: 'xmin,ymin,zmin,xmax,ymax,zmax', or a partition
+    (DATA/partitions or its partitions.json: all regions' bounds; append ':ID' for one region)."""
+    block_count: int = 0
+    """Initial hash-map capacity in 8^3-voxel blocks; 0 sizes it from the scene (SfM points or
+    the depths themselves). The map grows when needed, up to the memory limit."""
+    max_memory_fraction: float = 0.8
+    """Refuse (before fusing) or stop (while fusing) when the grid would need more than this share
+    of the available RAM."""
+
+
+BLOCK_RESOLUTION = 8
+BYTES_PER_VOXEL = 4 + 4 + 12  # tsdf, weight, colour (float32)
+BLOCK_BYTES = BLOCK_RESOLUTION**3 * BYTES_PER_VOXEL
+
+
+def truncation(params: TSDFParams) -> float:
+    return params.sdf_trunc if params.sdf_trunc is not None else 4.0 * params.voxel_size
+
+
+def parse_crop(spec: str) -> Tuple[np.ndarray, np.ndarray]:
+    """(lo [3], hi [3]) of a --crop value: six numbers, or a partition folder/file with optional ':ID'."""
+    parts = [p.strip() for p in spec.split(",")]
+    if len(parts) == 6:
+        try:
+            v = np.array([float(p) for p in parts])
+        except ValueError:
+            v = None
+        if v is not None:
+            lo, hi = v[:3], v[3:]
+            if not (hi > lo).all():
+                raise ValueError(f"--crop {spec}: need xmin<xmax, ymin<ymax, zmin<zmax")
+            return lo, hi
+    from pathlib import Path
+
+    from stars_gs_ns.partition.pipeline import load_partition
+
+    path, _, rid = spec.partition(":") if not Path(spec).exists() else (spec, "", "")
+    if not Path(path).exists():
+        raise ValueError(f"--crop {spec!r} is neither 'xmin,ymin,zmin,xmax,ymax,zmax' nor an existing partition "
+                         "(DATA/partitions[:ID])")
+    regions = load_partition(Path(path))["regions"]
+    if rid:
+        regions = [r for r in regions if str(r["id"]) == rid]
+        if not regions:
+            raise ValueError(f"--crop {spec}: no region {rid} in {path}")
+    lo = np.min([r["bounds"][0] for r in regions], axis=0)
+    hi = np.max([r["bounds"][1] for r in regions], axis=0)
+    return np.asarray(lo, float), np.asarray(hi, float)
+
+
+@dataclass
+class GridPlan:
+    voxel: float
+    trunc: float
+    lo: np.ndarray
+    hi: np.ndarray
+    blocks: int
+    limit_bytes: int
+    allocated_blocks: int = 0
+    """Filled in by fuse_views: what the grid really allocated."""
+
+    @property
+    def bytes(self) -> int:
+        return self.blocks * BLOCK_BYTES
+
+    def describe(self) -> str:
+        ext = self.hi - self.lo
+        dims = np.ceil(ext / self.voxel).astype(int)
+        return (f"TSDF grid: voxel {self.voxel:g}, truncation {self.trunc:g}, bounds "
+                f"{ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} ({dims[0]} x {dims[1]} x {dims[2]} voxels if dense), "
+                f"~{self.blocks:,} surface blocks of {BLOCK_RESOLUTION}^3, ~{self.bytes / 2**30:.2f} GiB "
+                f"(limit {self.limit_bytes / 2**30:.1f} GiB)")
+
+
+def estimate_surface_blocks(points: np.ndarray, voxel: float, trunc: float) -> int:
+    """Blocks a TSDF allocates around the surfaces sampled by `points` [N, 3].
+
+    The surface area is measured by counting occupied cells at a cell size the samples resolve
+    (at least 4x their median spacing, so sparse samples do not undercount), then converted
+    to blocks: area / edge^2 columns, each (1 + 2 trunc / edge) blocks thick (the truncation band).
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, np.float64)
+    if len(pts) == 0:
+        return 0
+    if len(pts) > 200_000:
+        pts = pts[np.random.default_rng(0).choice(len(pts), 200_000, replace=False)]
+    edge = BLOCK_RESOLUTION * voxel
+    spacing = float(np.median(cKDTree(pts).query(pts, k=2)[0][:, 1])) if len(pts) > 1 else edge
+    cell = max(edge, 4.0 * spacing)
+    cells = len(np.unique(np.floor(pts / cell).astype(np.int64), axis=0))
+    return int(np.ceil(cells * (cell / edge) ** 2 * (1.0 + 2.0 * trunc / edge)))
+
+
+def plan_grid(points: np.ndarray, params: TSDFParams, available_bytes: Optional[int] = None) -> GridPlan:
+    """Size the grid from surface samples [N, 3] (COLMAP frame) and refuse what would not fit in RAM."""
+    import psutil
+
+    if params.voxel_size <= 0:
+        raise ValueError(f"--voxel-size must be > 0, got {params.voxel_size}")
+    trunc = truncation(params)
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    if params.crop:
+        lo, hi = parse_crop(params.crop)
+        pts = pts[((pts >= lo - trunc) & (pts <= hi + trunc)).all(1)]
+    if len(pts) == 0:
+        raise ValueError("no surface samples inside the crop box; check --crop against the scene's COLMAP bounds")
+    lo, hi = pts.min(0), pts.max(0)
+    # x2: SfM points and subsampled depths miss part of what full depth maps reach
+    blocks = 2 * estimate_surface_blocks(pts, params.voxel_size, trunc)
+    available = psutil.virtual_memory().available if available_bytes is None else available_bytes
+    plan = GridPlan(params.voxel_size, trunc, lo, hi, blocks, int(params.max_memory_fraction * available))
+    if plan.bytes > plan.limit_bytes:
+        raise ValueError(
+            f"the TSDF would need ~{plan.bytes / 2**30:.1f} GiB ({blocks:,} blocks at voxel {params.voxel_size:g}) "
+            f"but {plan.limit_bytes / 2**30:.1f} GiB may be used; raise --voxel-size (memory falls with its square) "
+            "or fuse a part with --crop"
+        )
+    return plan
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, w2c: np.ndarray, stride: int = 1) -> np.ndarray:
+    """World points [M, 3] of the valid pixels (depth > 0) of a view, every `stride`-th pixel."""
+    d = depth[::stride, ::stride]
+    v, u = np.nonzero(d > 0)
+    z = d[v, u].astype(np.float64)
+    u, v = u * stride, v * stride
+    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+    c2w = np.linalg.inv(w2c)
+    return cam @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+def crop_depth(depth: np.ndarray, K: np.ndarray, w2c: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Depth [H, W] with pixels whose surface point falls outside the box [lo, hi] set to 0."""
+    H, W = depth.shape
+    v, u = np.mgrid[0:H, 0:W]
+    z = depth.astype(np.float64)
+    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+    c2w = np.linalg.inv(w2c)
+    world = cam @ c2w[:3, :3].T + c2w[:3, 3]
+    inside = ((world >= lo) & (world <= hi)).all(-1)
+    return np.where(inside & (depth > 0), depth, 0.0).astype(np.float32)
 
 
 def colmap_camera_from_ns(c2w_ns: np.ndarray, transform: np.ndarray, scale: float) -> np.ndarray:
@@ -59,29 +202,37 @@ def fuse_views(
     views: Iterable[Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
     params: TSDFParams,
     device: str = "CPU:0",
+    plan: Optional[GridPlan] = None,
 ):
     """Fuse (depth [H, W] float32, rgb [H, W, 3] float32 in [0, 1], K [3, 3], w2c [4, 4]) views.
 
-    Depths are camera z in the frame of `w2c`; 0 marks an invalid pixel. Returns an open3d legacy
-    TriangleMesh (vertex colours), small clusters removed.
+    Depths are camera z in the frame of `w2c`; 0 marks an invalid pixel. Views are consumed one at
+    a time. `plan` (from :func:`plan_grid`) sizes the hash map and bounds its growth. Returns an
+    open3d legacy TriangleMesh (vertex colours), cropped and small clusters removed.
     """
     import open3d as o3d
     import open3d.core as o3c
 
     dev = o3c.Device(device)
-    trunc = params.sdf_trunc if params.sdf_trunc is not None else 4.0 * params.voxel_size
+    trunc = truncation(params)
+    blocks = params.block_count or (plan.blocks if plan is not None else 50_000)
+    limit = plan.limit_bytes if plan is not None else None
+    box = parse_crop(params.crop) if params.crop else None
     vbg = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight", "color"),
         attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
         attr_channels=((1), (1), (3)),
         voxel_size=params.voxel_size,
-        block_resolution=8,
-        block_count=params.block_count,
+        block_resolution=BLOCK_RESOLUTION,
+        block_count=max(int(blocks), 1000),
         device=dev,
     )
     depth_max = float(params.depth_trunc) if params.depth_trunc is not None else 1e9
     n = 0
     for depth, rgb, K, w2c in views:
+        if box is not None:
+            # samples just outside still shape the surface inside: keep the truncation band
+            depth = crop_depth(depth, K, w2c, box[0] - trunc, box[1] + trunc)
         depth_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth, np.float32))).to(dev)
         color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb, np.float32))).to(dev)
         intr = o3c.Tensor(np.asarray(K, np.float64))
@@ -92,9 +243,18 @@ def fuse_views(
         vbg.integrate(coords, depth_img, color_img, intr, intr, extr, depth_scale=1.0, depth_max=depth_max,
                       trunc_voxel_multiplier=trunc / params.voxel_size)
         n += 1
+        if limit is not None and vbg.hashmap().capacity() * BLOCK_BYTES > limit:
+            raise ValueError(
+                f"the TSDF grew past {limit / 2**30:.1f} GiB after {n} views ({vbg.hashmap().size():,} blocks); "
+                "raise --voxel-size or fuse a part with --crop"
+            )
     if n == 0:
         raise ValueError("no views to fuse; check the camera selection")
+    if plan is not None:
+        plan.allocated_blocks = int(vbg.hashmap().size())
     mesh = vbg.extract_triangle_mesh(weight_threshold=params.weight_threshold).to_legacy()
+    if box is not None and len(mesh.vertices):
+        mesh = mesh.crop(o3d.geometry.AxisAlignedBoundingBox(box[0], box[1]))
     return remove_small_clusters(mesh, params.min_cluster_triangles)
 
 

@@ -13,7 +13,7 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["eval_sh", "num_sh_bases", "MAX_SH_DEGREE"]
+__all__ = ["eval_sh", "num_sh_bases", "sh_bases", "MAX_SH_DEGREE"]
 
 MAX_SH_DEGREE = 4
 
@@ -46,7 +46,7 @@ def num_sh_bases(degree: int) -> int:
     return (degree + 1) ** 2
 
 
-def _sh_bases(degree: int, dirs: Tensor) -> Tensor:
+def sh_bases(degree: int, dirs: Tensor) -> Tensor:
     """SH basis values for unit directions.
 
     Args:
@@ -118,5 +118,5 @@ def eval_sh(degree: int, dirs: Tensor, coeffs: Tensor) -> Tensor:
     # instead of NaN; such directions only occur for degenerate inputs.
     norm = torch.linalg.vector_norm(dirs, dim=-1, keepdim=True)
     unit = dirs / norm.clamp_min(torch.finfo(dirs.dtype).tiny ** 0.5)
-    bases = _sh_bases(degree, unit)  # [..., n_bases]
+    bases = sh_bases(degree, unit)  # [..., n_bases]
     return torch.einsum("...k,...kc->...c", bases, coeffs[..., :n_bases, :])
