@@ -79,9 +79,13 @@ def run_one(method: str, folder: Path, n: int, block_count: int) -> dict:
             vol.integrate(rgbd, intr, w2c)
         mesh = vol.extract_triangle_mesh()
     else:
-        from stars_gs_ns.export.tsdf import TSDFParams, fuse_views
+        from stars_gs_ns.export.tsdf import TSDFParams, backproject, fuse_views, plan_grid
 
-        mesh = fuse_views(_load(folder, n), TSDFParams(voxel_size=VOXEL, block_count=block_count), "CPU:0")
+        params = TSDFParams(voxel_size=VOXEL, block_count=block_count)
+        plan = None
+        if block_count == 0:  # what `stars-gs export mesh --views` does: a pre-pass sizes the grid
+            plan = plan_grid(np.concatenate([backproject(d, K, T, 4) for d, _, K, T in _load(folder, n)]), params)
+        mesh = fuse_views(_load(folder, n), params, "CPU:0", plan=plan)
     seconds = time.perf_counter() - t0
     done.set()
     sampler.join()
@@ -102,8 +106,8 @@ def main() -> None:
     ap.add_argument("--views", type=int, nargs="+", default=[10, 40, 160])
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
-    ap.add_argument("--small-block-count", type=int, default=20_000,
-                    help="also run fuse_views with this TSDFParams.block_count (0: skip)")
+    ap.add_argument("--fixed-block-count", type=int, default=200_000,
+                    help="also run fuse_views with this fixed TSDFParams.block_count (0: skip)")
     ap.add_argument("--_child", nargs=4, metavar=("METHOD", "FOLDER", "N", "BLOCKS"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args._child:
@@ -113,12 +117,9 @@ def main() -> None:
 
     import open3d as o3d
 
-    from stars_gs_ns.export.tsdf import TSDFParams
-
-    default_blocks = TSDFParams().block_count
-    methods = [("legacy", 0, "legacy ScalableTSDFVolume"), ("tensor", default_blocks, f"fuse_views blocks={default_blocks}")]
-    if args.small_block_count:
-        methods.append(("tensor", args.small_block_count, f"fuse_views blocks={args.small_block_count}"))
+    methods = [("legacy", 0, "legacy ScalableTSDFVolume"), ("tensor", 0, "fuse_views (planned grid)")]
+    if args.fixed_block_count:
+        methods.append(("tensor", args.fixed_block_count, f"fuse_views blocks={args.fixed_block_count}"))
     print(f"open3d {o3d.__version__}, {args.width}x{args.height}, voxel {VOXEL} m, CPU")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -15,6 +15,7 @@ from typing_extensions import Annotated
 from stars_gs_ns.evaluation.geometry_cli import EvalGeometry
 from stars_gs_ns.export.gaussians import ExportGaussians
 from stars_gs_ns.export.mesh import ExportMesh, ExportViews
+from stars_gs_ns.export.regions import ExportRegions
 from stars_gs_ns.export.tsdf import TSDFParams
 from stars_gs_ns.partition.pipeline import PartitionConfig
 from stars_gs_ns.synthetic.synth_cli import Synth
@@ -233,6 +234,7 @@ class Export:
         Annotated[ExportMesh, tyro.conf.subcommand("mesh")],
         Annotated[ExportViews, tyro.conf.subcommand("views")],
         Annotated[ExportGaussians, tyro.conf.subcommand("gaussians")],
+        Annotated[ExportRegions, tyro.conf.subcommand("regions")],
     ]
 
     def main(self) -> None:

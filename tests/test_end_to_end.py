@@ -166,6 +166,27 @@ def test_stars_gs_export_gaussians_is_ns_export_in_the_colmap_frame(trained, tin
     assert np.median(dist) < 0.05 * extent, (np.median(dist), extent)
 
 
+def test_export_regions_colours_gaussians_by_partition(trained, tiny_scene, tmp_path):
+    from plyfile import PlyData
+
+    config, _ = trained
+    parts = tmp_path / "partitions"
+    _run([str(BIN / "stars-gs"), "partition", "--data", str(tiny_scene), "--output-dir", str(parts), "--k-total", "2"],
+         timeout=600)
+    _run([str(BIN / "stars-gs"), "export", "regions", "--load-config", str(config), "--partition", str(parts),
+          "--output-dir", str(tmp_path / "out")], timeout=600)
+    doc = json.loads((parts / "partitions.json").read_text())
+    ply = PlyData.read(str(tmp_path / "out" / "regions.ply"))["vertex"]
+    assert set(np.unique(ply["region"])) <= {r["id"] for r in doc["regions"]} and len(ply.data) > 100
+    # a Gaussian inside a region's SfM bounds mostly takes that region
+    xyz = np.stack([ply[c] for c in "xyz"], -1)
+    r0 = doc["regions"][0]
+    lo, hi = np.array(r0["bounds"][0]), np.array(r0["bounds"][1])
+    inside = ((xyz >= lo) & (xyz <= hi)).all(1)
+    assert inside.any() and (ply["region"][inside] == r0["id"]).mean() > 0.5
+    assert (tmp_path / "out" / "regions.png").stat().st_size > 10_000
+
+
 def test_ns_viewer_loads_checkpoint(trained):
     config, _ = trained
     proc = subprocess.Popen(

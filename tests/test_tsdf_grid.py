@@ -121,3 +121,28 @@ def test_two_view_sets_stitch_into_one_surface():
     stitched, half = score(fuse_views(both(), params)), score(fuse_views(views(east, K, W, H), params))
     assert stitched.f1 >= 0.95, (stitched.precision, stitched.recall)
     assert half.recall < stitched.recall - 0.05, (half.recall, stitched.recall)
+
+
+def _grid_mesh(n: int, offset: float):
+    """An n x n quad grid (2 (n-1)^2 triangles) at x offset `offset`, as one connected component."""
+    import open3d as o3d
+
+    u, v = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
+    verts = np.c_[u.ravel() + offset, v.ravel(), np.zeros(n * n)]
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    tris = np.concatenate([np.c_[a, b, c], np.c_[a, c, d]])
+    return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts), o3d.utility.Vector3iVector(tris))
+
+
+def test_cluster_filter_keeps_the_largest_and_drops_the_small():
+    from stars_gs_ns.export.tsdf import remove_small_clusters
+
+    def three():
+        return _grid_mesh(11, 0.0) + _grid_mesh(8, 100.0) + _grid_mesh(3, 200.0)  # 200, 98, 8 triangles
+
+    assert len(remove_small_clusters(three(), 1).triangles) == 306
+    assert len(remove_small_clusters(three(), 50).triangles) == 298
+    one = remove_small_clusters(three(), 1, keep_largest=1)
+    assert len(one.triangles) == 200 and np.asarray(one.vertices)[:, 0].max() <= 10.0
+    assert len(remove_small_clusters(three(), 50, keep_largest=5).triangles) == 298

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from stars_gs_ns.data.transforms import to_colmap_frame
 from stars_gs_ns.render.sh import num_sh_bases, sh_bases
 
 
@@ -88,8 +89,9 @@ def gaussians_to_colmap(params: Dict[str, Tensor], transform: np.ndarray, scale:
         The same keys in the COLMAP frame (opacities and features_dc are frame-independent).
     """
     T = torch.as_tensor(np.asarray(transform), dtype=torch.float64)
-    R, t = T[:, :3], T[:, 3]
-    means = ((params["means"].double() / scale - t) @ R).to(params["means"].dtype)  # R^T (p / s - t)
+    R = T[:, :3]
+    means = torch.as_tensor(to_colmap_frame(params["means"].detach().cpu().numpy(), transform, scale),
+                            dtype=params["means"].dtype)
     scales = params["scales"] - math.log(scale)
     q_inv = rotmat_to_quat(R.T).to(params["quats"].dtype)
     quats = quat_multiply(q_inv.expand_as(params["quats"]), torch.nn.functional.normalize(params["quats"], dim=-1))

@@ -11,6 +11,7 @@ from typing import Sequence, Tuple, Union
 
 import numpy as np
 
+from stars_gs_ns.data.transforms import to_colmap_frame
 from stars_gs_ns.export.tsdf import TSDFParams, backproject, fuse_views, model_views, plan_grid
 from stars_gs_ns.export.views import read_view_archive, write_view_archive
 from stars_gs_ns.utils.atomic import atomic_write_text
@@ -43,8 +44,7 @@ def sfm_points_colmap(pipeline, transform: np.ndarray, scale: float) -> np.ndarr
     xyz = pipeline.datamanager.train_dataparser_outputs.metadata.get("points3D_xyz")
     if xyz is None:
         return np.zeros((0, 3))
-    xyz = np.asarray(xyz.cpu().numpy() if hasattr(xyz, "cpu") else xyz, np.float64)
-    return (xyz / scale - transform[:, 3]) @ transform[:, :3]  # R^T (p / s - t)
+    return to_colmap_frame(xyz.cpu().numpy() if hasattr(xyz, "cpu") else xyz, transform, scale)
 
 
 def _archive_samples(views: Sequence[Path], stride: int = 4) -> np.ndarray:
@@ -53,7 +53,7 @@ def _archive_samples(views: Sequence[Path], stride: int = 4) -> np.ndarray:
 
 
 def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Path, params: TSDFParams,
-                 split: str = "train", downscale: int = 1, views: Sequence[Path] = ()) -> dict:
+                 split: str = "train", downscale: int = 1, views: Sequence[Path] = (), stride: int = 1) -> dict:
     """Fuse the median depths of one or more runs' views (or of view archives) into one TSDF and write
     `output_path` (+ `.json` sidecar). Several runs (e.g. one model per region) are stitched by the
     shared TSDF. With `views`, the archives written by :func:`export_views` are fused, no model loaded.
@@ -70,7 +70,8 @@ def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Pa
 
         def source_fn():
             for pipeline, transform, scale in runs:
-                yield from model_views(pipeline, params, transform, scale, split=split, downscale=downscale)
+                yield from model_views(pipeline, params, transform, scale, split=split, downscale=downscale,
+                                       stride=stride)
 
         source = source_fn()
     else:
@@ -126,11 +127,13 @@ class ExportMesh:
     output_dir: Path = Path("exports")
     downscale: int = 1
     """Render each view at 1/downscale resolution (ignored with --views)."""
+    view_stride: int = 1
+    """Use every N-th training view (ignored with --views)."""
     params: TSDFParams = field(default_factory=TSDFParams)
 
     def main(self) -> None:
         info = extract_mesh(self.load_config or None, self.output_dir / "mesh.ply", self.params,
-                            downscale=self.downscale, views=self.views)
+                            downscale=self.downscale, views=self.views, stride=self.view_stride)
         print(f"mesh: {info['mesh']}  ({info['vertices']} vertices, {info['triangles']} triangles, "
               f"{info['seconds']} s)")
 

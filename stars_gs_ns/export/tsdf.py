@@ -34,6 +34,10 @@ class TSDFParams:
     1 would mesh every voxel seen once, including one-view floaters."""
     min_cluster_triangles: int = 50
     """Remove connected components with fewer triangles."""
+    keep_largest: int = 0
+    """Keep only this many largest connected components (0: all above --min-cluster-triangles)."""
+    device: str = "auto"
+    """open3d device for fusion: auto (CUDA:0 when open3d has CUDA and a GPU, else CPU:0), CPU:0, CUDA:0."""
     crop: Optional[str] = None
     """Fuse and keep only this COLMAP-frame box: 'xmin,ymin,zmin,xmax,ymax,zmax', or a partition
     (DATA/partitions or its partitions.json: all regions' bounds; append ':ID' for one region)."""
@@ -201,7 +205,7 @@ def colmap_camera_from_ns(c2w_ns: np.ndarray, transform: np.ndarray, scale: floa
 def fuse_views(
     views: Iterable[Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
     params: TSDFParams,
-    device: str = "CPU:0",
+    device: Optional[str] = None,
     plan: Optional[GridPlan] = None,
 ):
     """Fuse (depth [H, W] float32, rgb [H, W, 3] float32 in [0, 1], K [3, 3], w2c [4, 4]) views.
@@ -213,7 +217,7 @@ def fuse_views(
     import open3d as o3d
     import open3d.core as o3c
 
-    dev = o3c.Device(device)
+    dev = o3c.Device(resolve_o3d_device(device or params.device))
     trunc = truncation(params)
     blocks = params.block_count or (plan.blocks if plan is not None else 50_000)
     limit = plan.limit_bytes if plan is not None else None
@@ -255,27 +259,41 @@ def fuse_views(
     mesh = vbg.extract_triangle_mesh(weight_threshold=params.weight_threshold).to_legacy()
     if box is not None and len(mesh.vertices):
         mesh = mesh.crop(o3d.geometry.AxisAlignedBoundingBox(box[0], box[1]))
-    return remove_small_clusters(mesh, params.min_cluster_triangles)
+    return remove_small_clusters(mesh, params.min_cluster_triangles, params.keep_largest)
 
 
-def remove_small_clusters(mesh, min_triangles: int):
-    """Drop connected components with fewer than `min_triangles` triangles (open3d legacy mesh)."""
-    if len(mesh.triangles) == 0 or min_triangles <= 1:
+def resolve_o3d_device(choice: str) -> str:
+    """'auto' -> 'CUDA:0' if this open3d build has CUDA and sees a GPU, else 'CPU:0'."""
+    if choice != "auto":
+        return choice
+    import open3d as o3d
+
+    return "CUDA:0" if o3d.core.cuda.is_available() else "CPU:0"
+
+
+def remove_small_clusters(mesh, min_triangles: int, keep_largest: int = 0):
+    """Drop connected components with fewer than `min_triangles` triangles and, with `keep_largest` > 0,
+    all but that many largest ones (open3d legacy mesh; the 2DGS / CityGaussianV2 post-processing)."""
+    if len(mesh.triangles) == 0 or (min_triangles <= 1 and keep_largest <= 0):
         return mesh
     clusters, counts, _ = mesh.cluster_connected_triangles()
     clusters, counts = np.asarray(clusters), np.asarray(counts)
-    mesh.remove_triangles_by_mask(counts[clusters] < min_triangles)
+    drop = counts < min_triangles
+    if keep_largest > 0 and len(counts) > keep_largest:
+        drop[np.argsort(-counts, kind="stable")[keep_largest:]] = True
+    mesh.remove_triangles_by_mask(drop[clusters])
     mesh.remove_unreferenced_vertices()
     return mesh
 
 
 @torch.no_grad()
 def model_views(pipeline, params: TSDFParams, transform: np.ndarray, scale: float, split: str = "train",
-                downscale: int = 1):
+                downscale: int = 1, stride: int = 1):
     """Yield fusable views of a trained nerfstudio pipeline: median depth, colour, K, w2c (COLMAP frame).
 
     `downscale` renders every view at 1/downscale of its resolution (a TSDF voxel usually spans
-    several pixels on the ground, so full resolution mostly costs time).
+    several pixels on the ground, so full resolution mostly costs time); `stride` uses every
+    stride-th view only.
     """
     from tqdm import tqdm
 
@@ -285,7 +303,7 @@ def model_views(pipeline, params: TSDFParams, transform: np.ndarray, scale: floa
     dataset = pipeline.datamanager.train_dataset if split == "train" else pipeline.datamanager.eval_dataset
     cameras = dataset.cameras
     model.eval()
-    for i in tqdm(range(len(cameras)), desc="median depth", unit="view"):
+    for i in tqdm(range(0, len(cameras), max(1, stride)), desc="median depth", unit="view"):
         cam = cameras[i : i + 1].to(model.device)
         if downscale != 1:
             cam.rescale_output_resolution(1.0 / downscale)

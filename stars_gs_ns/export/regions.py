@@ -1,0 +1,74 @@
+"""`stars-gs export regions`: the trained Gaussians coloured by partition region (COLMAP frame).
+
+Each Gaussian takes the region of its nearest partitioned SfM point, so one can see in any point
+cloud viewer (or the top-down PNG) which region will own which part of the model, and whether
+borders follow roofs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Tuple
+
+import numpy as np
+
+
+def load_region_points(partition_dir: Path) -> Tuple[np.ndarray, np.ndarray]:
+    """(xyz [N, 3] COLMAP frame, region id [N]) of the points of a partition folder."""
+    from stars_gs_ns.partition.pipeline import load_partition
+
+    partition_dir = Path(partition_dir)
+    if partition_dir.name == "partitions.json":
+        partition_dir = partition_dir.parent
+    doc = load_partition(partition_dir)
+    xyz, labels = [], []
+    for region in doc["regions"]:
+        f = partition_dir / "regions" / f"region_{int(region['id']):03d}.npz"
+        if not f.exists():
+            raise FileNotFoundError(f"{f} is missing; re-run `stars-gs partition` to regenerate the partition")
+        with np.load(f) as z:
+            xyz.append(z["xyz"])
+        labels.append(np.full(len(xyz[-1]), int(region["id"])))
+    return np.concatenate(xyz), np.concatenate(labels)
+
+
+def label_by_nearest(points: np.ndarray, ref_xyz: np.ndarray, ref_labels: np.ndarray) -> np.ndarray:
+    """Region id [M] of each of `points` [M, 3]: that of its nearest reference point."""
+    from scipy.spatial import cKDTree
+
+    _, idx = cKDTree(ref_xyz).query(points, k=1, workers=-1)
+    return ref_labels[idx]
+
+
+def export_regions(config_path: Path, partition: Path, output_dir: Path) -> dict:
+    """Write regions.ply (Gaussian centres coloured by region) and regions.png into `output_dir`."""
+    from stars_gs_ns.data.transforms import to_colmap_frame
+    from stars_gs_ns.export.mesh import load_run
+    from stars_gs_ns.partition.preview import write_preview, write_regions_ply
+
+    ref_xyz, ref_labels = load_region_points(partition)
+    pipeline, transform, scale = load_run(config_path)
+    means = to_colmap_frame(pipeline.model.means.detach().cpu().numpy(), transform, scale)
+    labels = label_by_nearest(means, ref_xyz, ref_labels)
+    output_dir = Path(output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    write_regions_ply(output_dir / "regions.ply", means.astype(np.float32), labels)
+    write_preview(output_dir / "regions.png", means, labels, None, [], title="Gaussians by region")
+    counts = {int(r): int((labels == r).sum()) for r in np.unique(labels)}
+    return {"ply": str(output_dir / "regions.ply"), "png": str(output_dir / "regions.png"), "gaussians": counts}
+
+
+@dataclass
+class ExportRegions:
+    """The trained Gaussians coloured by partition region: regions.ply + a top-down regions.png."""
+
+    load_config: Path
+    partition: Path
+    """The partition folder (DATA/partitions) written by `stars-gs partition`."""
+    output_dir: Path = Path("exports")
+
+    def main(self) -> None:
+        info = export_regions(self.load_config, self.partition, self.output_dir)
+        per = ", ".join(f"{r}: {n}" for r, n in info["gaussians"].items())
+        print(f"regions: {info['ply']}, look at {info['png']}  (Gaussians per region: {per})")
