@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -149,6 +151,7 @@ def train_and_eval(config, label: str, out: Path):
     res = dict(
         method=label,
         ms_per_step=1000 * sum(steps) / len(steps),
+        median_ms_per_step=1000 * sorted(steps)[len(steps) // 2],
         wall_s=wall,
         psnr=float(metrics["psnr"]),
         ssim=float(metrics["ssim"]),
@@ -247,7 +250,10 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("bench_out"))
     ap.add_argument("--iterations", type=int, default=7000)
     ap.add_argument("--skip-train", action="store_true")
-    ap.add_argument("--only", default=None, help="comma-separated subset of the method labels to train")
+    ap.add_argument("--only", default=None,
+                    help="comma-separated method labels to train, in this order; repeat labels to alternate runs")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--skip-raster", action="store_true")
     ap.add_argument("--mesh-views", type=Path, default=None,
                     help="only fuse + score a Caliterra view archive written by an earlier run without open3d")
@@ -256,19 +262,32 @@ def main() -> None:
         print("MESH", json.dumps(mesh_sanity("", args.data, args.out, views=args.mesh_views)))
         return
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.child:
+        splatfacto_offline()
+        cfg = dict(configs(args.data, args.iterations))[args.child]
+        Path(args.child_out).write_text(json.dumps(train_and_eval(cfg, args.child, args.out)))
+        return
     report = {"device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"}
     if not args.skip_raster:
         report["rasterizer_max_rel_err"] = compare_rasterizers()
         report["channel_cost"] = channel_cost()
     if not args.skip_train:
-        splatfacto_offline()
-        wanted = None if args.only is None else set(args.only.split(","))
+        labels = [label for label, _ in configs(args.data, args.iterations)]
+        order = args.only.split(",") if args.only else labels
+        unknown = set(order) - set(labels)
+        if unknown:
+            raise SystemExit(f"unknown method labels {sorted(unknown)}; choose from {labels}")
         report["training"] = []
-        for label, cfg in configs(args.data, args.iterations):
-            if wanted is None or label in wanted:
-                report["training"].append(train_and_eval(cfg, label, args.out))
-                print("RESULT", json.dumps(report["training"][-1]), flush=True)
-                (args.out / "bench_foundation.json").write_text(json.dumps(report, indent=2))
+        for i, label in enumerate(order):
+            # one process per run: no allocator, thread or GC state carried from an earlier run,
+            # and repeating a label in --only (A,B,A,B) shows run-order effects
+            out_json = Path(tempfile.gettempdir()) / f"bench_child_{i}.json"
+            cmd = [sys.executable, __file__, "--data", str(args.data), "--out", str(args.out), "--iterations",
+                   str(args.iterations), "--child", label, "--child-out", str(out_json)]
+            subprocess.run(cmd, check=True)
+            report["training"].append(json.loads(out_json.read_text()))
+            print("RESULT", json.dumps(report["training"][-1]), flush=True)
+            (args.out / "bench_foundation.json").write_text(json.dumps(report, indent=2))
         stars = [r for r in report["training"] if r["method"] == "stars-gs"]
         if stars:  # after the timed runs, so a slow mesh never costs the comparison
             try:
@@ -286,14 +305,28 @@ def main() -> None:
         for k, v in report["channel_cost"].items():
             print(f"  {k:<45} {v:.2f}")
     if "training" in report:
-        base = report["training"][0]["ms_per_step"]
-        print(f"\n== training, {args.iterations} iterations on {args.data.name} ==")
-        base_g = base / report["training"][0]["gaussians"]
-        print(f"  {'method':<28} {'ms/step':>8} {'ratio':>6} {'per-G':>6} {'wall s':>7} {'PSNR':>6} {'SSIM':>6} {'#G':>8}")
-        for r in report["training"]:
-            print(f"  {r['method']:<28} {r['ms_per_step']:8.2f} {r['ms_per_step'] / base:6.3f} "
-                  f"{r['ms_per_step'] / r['gaussians'] / base_g:6.3f} {r['wall_s']:7.0f} "
-                  f"{r['psnr']:6.2f} {r['ssim']:6.3f} {r['gaussians']:8d}")
+        print_training_table(report["training"], args.iterations, args.data.name)
+
+
+def print_training_table(rows, iterations: int, scene: str) -> None:
+    """One line per run, then per method the mean over its runs; ratios against the first method."""
+    by = {}
+    for r in rows:
+        by.setdefault(r["method"], []).append(r)
+    mean = lambda rs, k: sum(r[k] for r in rs) / len(rs)  # noqa: E731
+    base_label = rows[0]["method"]
+    base, base_med = mean(by[base_label], "ms_per_step"), mean(by[base_label], "median_ms_per_step")
+    base_g = base / mean(by[base_label], "gaussians")
+    print(f"\n== training, {iterations} iterations on {scene} (run order as listed) ==")
+    print(f"  {'method':<28} {'ms/step':>8} {'median':>7} {'ratio':>6} {'med.r':>6} {'per-G':>6} {'wall s':>7} "
+          f"{'PSNR':>6} {'SSIM':>6} {'#G':>8}")
+    lines = [(r["method"], [r]) for r in rows]
+    if len(rows) > len(by):
+        lines += [(f"{label} (mean of {len(rs)})", rs) for label, rs in by.items()]
+    for name, rs in lines:
+        ms, med, g = mean(rs, "ms_per_step"), mean(rs, "median_ms_per_step"), mean(rs, "gaussians")
+        print(f"  {name:<28} {ms:8.2f} {med:7.2f} {ms / base:6.3f} {med / base_med:6.3f} {ms / g / base_g:6.3f} "
+              f"{mean(rs, 'wall_s'):7.0f} {mean(rs, 'psnr'):6.2f} {mean(rs, 'ssim'):6.3f} {int(g):8d}")
 
 
 if __name__ == "__main__":
