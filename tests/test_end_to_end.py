@@ -166,6 +166,25 @@ def test_stars_gs_export_gaussians_is_ns_export_in_the_colmap_frame(trained, tin
     assert np.median(dist) < 0.05 * extent, (np.median(dist), extent)
 
 
+def test_stars_gs_export_mesh_lands_on_the_sfm_points(trained, tiny_scene, tmp_path):
+    """The mesh is written in the COLMAP frame: the scene's SfM points lie on it; the grid is printed."""
+    import open3d as o3d
+    import pycolmap
+    from scipy.spatial import cKDTree
+
+    config, _ = trained
+    proc = _run([str(BIN / "stars-gs"), "export", "mesh", "--load-config", str(config), "--output-dir",
+                 str(tmp_path), "--voxel-size", "0.05"], timeout=600)
+    assert "TSDF grid: voxel 0.05" in proc.stdout and "GiB" in proc.stdout
+    mesh = o3d.io.read_triangle_mesh(str(tmp_path / "mesh.ply"))
+    v = np.asarray(mesh.vertices)
+    sfm = np.array([p.xyz for p in pycolmap.Reconstruction(str(tiny_scene / "sparse" / "0")).points3D.values()])
+    dist, _ = cKDTree(v).query(sfm)
+    assert np.median(dist) < 3 * 0.05, np.median(dist)
+    info = json.loads((tmp_path / "mesh.json").read_text())
+    assert info["frame"] == "colmap" and 0 < info["grid"]["blocks_allocated"] <= info["grid"]["blocks_estimated"]
+
+
 def test_export_regions_colours_gaussians_by_partition(trained, tiny_scene, tmp_path):
     from plyfile import PlyData
 
