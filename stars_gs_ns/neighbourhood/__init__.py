@@ -1,0 +1,1 @@
+"""Neighbourhood-aware Gaussian organization (STARS-GS step 6): graph, losses, update modulation."""

@@ -1,0 +1,192 @@
+"""Neighbourhood losses of STARS-GS (DESIGN.md step 6) and the per-pixel depth-normal baseline.
+
+Graph losses act on a Gaussian graph given as ``edges`` [E, 2] (int64, i < j, unique):
+
+- ``normal_consistency_loss``: L_nor, neighbouring normals should be parallel.
+- ``tangent_plane_loss``: L_tan, a neighbour should lie in the pair's mean tangent plane.
+
+Normalization (a decision, not in the paper's notation)
+--------------------------------------------------------
+The paper writes both losses as sums over edges. A literal sum grows linearly with the number of
+edges E, which changes by orders of magnitude during densification (thousands -> millions of
+Gaussians) and between scenes and regions of different size. The photometric loss it is weighed
+against is a *mean* over pixels, so with a sum the effective weight of lambda_nbr would grow with
+the Gaussian count and lambda_nbr_max = 0.01 could only be right for one scene size. We therefore
+take the **mean over edges**: the loss then measures the typical per-edge disagreement, its value
+is independent of E for statistically identical geometry, and lambda_nbr_max = 0.01 keeps one
+meaning at any size. (Per-Gaussian gradients then scale like 1/E, matching how the per-Gaussian
+photometric gradient of a mean-over-pixels loss shrinks as Gaussians multiply.)
+
+L_nor is dimensionless. L_tan is a squared length, so in raw scene units its size depends on the
+unit and on how finely the scene is sampled (nerfstudio rescales scenes into a unit box, so an
+aerial city and a single building give residuals orders of magnitude apart). By default we divide
+it by the squared **median edge length** (detached): the residual becomes "out-of-plane offset
+relative to neighbour spacing", about sin^2 of the angle an edge makes with the tangent plane,
+which is the same order as L_nor (1 - cos t ~ t^2 / 2). One lambda then serves both terms, in any
+unit. The median is detached so the loss cannot be lowered by spreading the graph apart, and it
+is robust to a few long edges. Pass ``length_scale`` to use a fixed length instead (1.0 = raw units).
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Union
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+# Keeps divisions finite for degenerate inputs (coincident means, empty masks).
+_EPS = 1e-12
+
+
+def _empty_edge_loss(*tensors: Tensor) -> Tensor:
+    """Zero that stays attached to the inputs' autograd graph (mean over no edges would be NaN)."""
+    return sum((t * 0).sum() for t in tensors)
+
+
+def _aligned_pair_normals(normals: Tensor, edges: Tensor) -> tuple[Tensor, Tensor]:
+    """Unit normals of both edge ends, n_j flipped to agree with n_i.
+
+    n and -n describe the same plane, and Gaussian normals have arbitrary sign; without the flip,
+    (n_i + n_j)/2 of two coplanar Gaussians with opposite signs would vanish.
+
+    Args:
+        normals: [N, 3]; edges: [E, 2].
+    Returns:
+        n_i [E, 3], n_j [E, 3] with n_i . n_j >= 0.
+    """
+    n = F.normalize(normals, dim=-1)
+    n_i, n_j = n[edges[:, 0]], n[edges[:, 1]]
+    # The sign is piecewise constant: it carries no gradient, only orientation.
+    sign = torch.where((n_i * n_j).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(n.dtype)
+    return n_i, sign * n_j
+
+
+def median_edge_length(means: Tensor, edges: Tensor) -> Tensor:
+    """Median Euclidean length of the edges, detached, clamped away from zero.
+
+    Args:
+        means: [N, 3]; edges: [E, 2] with E > 0.
+    Returns:
+        scalar tensor.
+    """
+    lengths = (means[edges[:, 1]] - means[edges[:, 0]]).detach().norm(dim=-1)
+    return lengths.median().clamp_min(_EPS)
+
+
+def normal_consistency_loss(normals: Tensor, edges: Tensor) -> Tensor:
+    """L_nor = mean over edges of (1 - |n_i . n_j|).
+
+    Sign-invariant (|.|), zero iff all connected normals are parallel or anti-parallel.
+    Normals are normalized here, so non-unit inputs are fine.
+
+    Args:
+        normals: [N, 3] Gaussian normals (e.g. `model.geometry.gaussian_normals`).
+        edges: [E, 2] int64 node pairs.
+    Returns:
+        scalar tensor (0 when E == 0).
+    """
+    if edges.numel() == 0:
+        return _empty_edge_loss(normals)
+    n = F.normalize(normals, dim=-1)
+    cos = (n[edges[:, 0]] * n[edges[:, 1]]).sum(-1)
+    return (1.0 - cos.abs()).mean()
+
+
+def tangent_plane_loss(
+    means: Tensor,
+    normals: Tensor,
+    edges: Tensor,
+    length_scale: Optional[Union[float, Tensor]] = None,
+) -> Tensor:
+    """L_tan = mean over edges of ((mu_j - mu_i) . n_avg)^2 / length_scale^2.
+
+    n_avg = (n_i + s n_j) / 2 with s = sign(n_i . n_j): n_j is flipped to agree with n_i first,
+    because n and -n are the same plane and the plain average of opposite-signed coplanar normals
+    would be zero (the edge would then escape the loss). n_avg is not renormalized, as in the paper.
+
+    Args:
+        means: [N, 3] Gaussian centres.
+        normals: [N, 3] Gaussian normals (any sign; normalized here).
+        edges: [E, 2] int64 node pairs.
+        length_scale: None -> median edge length (detached, see module docstring); a float or
+            scalar tensor -> that fixed length (1.0 gives raw squared scene units).
+    Returns:
+        scalar tensor (0 when E == 0).
+    """
+    if edges.numel() == 0:
+        return _empty_edge_loss(means, normals)
+    n_i, n_j = _aligned_pair_normals(normals, edges)
+    n_avg = 0.5 * (n_i + n_j)
+    offset = ((means[edges[:, 1]] - means[edges[:, 0]]) * n_avg).sum(-1)
+    scale = median_edge_length(means, edges) if length_scale is None else length_scale
+    return (offset**2).mean() / (scale**2)
+
+
+def backproject_depth(depth: Tensor, K: Tensor) -> Tensor:
+    """Camera-frame points of a z-depth map (OpenCV camera: x right, y down, z forward).
+
+    Pixel (u, v) has its centre at (u + 0.5, v + 0.5), as in gsplat's rasterizer.
+
+    Args:
+        depth: [H, W, 1] z-depth; K: [3, 3] pinhole intrinsics (no skew).
+    Returns:
+        [H, W, 3] points.
+    """
+    H, W = depth.shape[:2]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    u = torch.arange(W, device=depth.device, dtype=depth.dtype) + 0.5
+    v = torch.arange(H, device=depth.device, dtype=depth.dtype) + 0.5
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    rays = torch.stack([(uu - cx) / fx, (vv - cy) / fy, torch.ones_like(uu)], dim=-1)
+    return depth * rays
+
+
+def depth_normals(depth: Tensor, K: Tensor) -> Tensor:
+    """Normals of the surface a depth map describes, by central finite differences.
+
+    Defined on interior pixels only (each needs its four neighbours).
+
+    Args:
+        depth: [H, W, 1] z-depth; K: [3, 3].
+    Returns:
+        [H - 2, W - 2, 3] unit normals, facing the camera.
+    """
+    points = backproject_depth(depth, K)
+    d_u = points[1:-1, 2:] - points[1:-1, :-2]
+    d_v = points[2:, 1:-1] - points[:-2, 1:-1]
+    # d_v x d_u (not d_u x d_v) so that the normal faces the camera (-z for a fronto-parallel plane).
+    return F.normalize(torch.cross(d_v, d_u, dim=-1), dim=-1)
+
+
+def depth_normal_consistency_loss(
+    depth: Tensor,
+    normal_cam: Tensor,
+    K: Tensor,
+    alpha: Optional[Tensor] = None,
+) -> Tensor:
+    """Per-pixel depth-normal consistency (the 2DGS/PGSR-style baseline for the ablation).
+
+    Normal from the rendered depth (back-projection + central differences) against the rendered
+    normal: mean of (1 - |cos|) over interior pixels, weighted by alpha. |cos| because rendered
+    Gaussian normals have arbitrary sign. Alpha is detached: the loss must not be lowered by
+    making pixels transparent. A pixel counts only if it and its four neighbours have positive depth
+    (a difference across an empty pixel is no surface).
+
+    Args:
+        depth: [H, W, 1] rendered z-depth (camera frame, OpenCV convention).
+        normal_cam: [H, W, 3] rendered normal in the same camera frame (any length; normalized).
+        K: [3, 3] intrinsics of the render.
+        alpha: [H, W, 1] accumulated opacity, or None for all ones.
+    Returns:
+        scalar tensor.
+    """
+    n_depth = depth_normals(depth, K)
+    n_render = F.normalize(normal_cam[1:-1, 1:-1], dim=-1)
+    error = 1.0 - (n_depth * n_render).sum(-1, keepdim=True).abs()
+    filled = depth[..., 0] > 0
+    valid = (
+        filled[1:-1, 1:-1] & filled[1:-1, 2:] & filled[1:-1, :-2] & filled[2:, 1:-1] & filled[:-2, 1:-1]
+    )[..., None].to(depth.dtype)
+    weight = valid if alpha is None else valid * alpha[1:-1, 1:-1].detach()
+    return (weight * error).sum() / weight.sum().clamp_min(_EPS)

@@ -1,0 +1,238 @@
+"""Update modulation with a provisional update (DESIGN.md step 6).
+
+Each Gaussian i takes a provisional step; the normal n_hat_i that step would give is compared with
+the sign-aligned mean normal nbar_i of its graph neighbours, and the *update* of its geometric
+parameters (means, scales, quats) is scaled by w_i = exp(-||n_hat_i - nbar_i||):
+
+    p_i <- p_i_old + w_i (p_i_provisional - p_i_old)
+
+Why the update and not the gradient: Adam divides the first moment by the root of the second, so
+a per-Gaussian gradient scale that is constant over time cancels exactly (g -> w g gives
+m -> w m, sqrt(v) -> w sqrt(v)); scaling the gradient would change nothing. Scaling the committed
+displacement cannot be normalized away.
+
+How it meets the optimizers: splatfacto keeps one Adam per parameter group (nerfstudio's
+`Optimizers.optimizers`: name -> optimizer holding one [N, ...] tensor). The real optimizer step
+*is* the provisional update: we snapshot the geometric tensors, let every optimizer step (its
+state advances exactly once, as without modulation), read the provisional normals from the stepped
+quats/scales, and pull the geometric tensors back towards the snapshot by (1 - w_i). So Adam's
+exp_avg / exp_avg_sq / step are those of the unmodulated run for the same gradients.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Literal, Mapping, Optional, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from torch.optim import Optimizer
+
+from stars_gs_ns.model.geometry import gaussian_normals
+
+# Below this length a neighbour sum is treated as "no consensus" (cancelling or absent neighbours).
+_EPS = 1e-12
+
+
+def provisional_normals(quats: Tensor, scales: Tensor, quat_update: Tensor, scale_update: Tensor) -> Tensor:
+    """Normal each Gaussian would have after applying the given parameter updates.
+
+    Args:
+        quats: [N, 4] current (w, x, y, z) quaternions, unnormalized as splatfacto stores them.
+        scales: [N, 3] current (log) scales.
+        quat_update: [N, 4]; scale_update: [N, 3] additive updates (e.g. an optimizer's step).
+    Returns:
+        [N, 3] unit normals (shortest principal axis, arbitrary sign).
+    """
+    return gaussian_normals(quats + quat_update, scales + scale_update)
+
+
+def _flip_to(reference: Tensor, vectors: Tensor) -> Tensor:
+    """Flip rows of `vectors` [M, 3] whose dot product with `reference` [M, 3] is negative."""
+    dot = (reference * vectors).sum(-1, keepdim=True)
+    return torch.where(dot < 0, -vectors, vectors)
+
+
+def neighbour_mean_normals(normals: Tensor, edges: Tensor) -> Tensor:
+    """Mean normal of each node's graph neighbours, sign-aligned to the node's own normal.
+
+    Each neighbour normal is flipped to agree with n_i before summing (n and -n are the same
+    plane), then the sum is normalized. Nodes without edges, or whose aligned neighbour normals
+    cancel, get their own normal (no evidence against it, so no damping).
+
+    Args:
+        normals: [N, 3] normals (any length, any sign).
+        edges: [E, 2] int64 node pairs, each edge used in both directions.
+    Returns:
+        [N, 3] unit vectors.
+    """
+    n = F.normalize(normals, dim=-1)
+    if edges.numel() == 0:
+        return n.clone()
+    i, j = edges[:, 0], edges[:, 1]
+    acc = torch.zeros_like(n)
+    acc = acc.index_add(0, i, _flip_to(n[i], n[j]))
+    acc = acc.index_add(0, j, _flip_to(n[j], n[i]))
+    length = acc.norm(dim=-1, keepdim=True)
+    return torch.where(length > _EPS, acc / length.clamp_min(_EPS), n)
+
+
+def modulation_weights(n_hat: Tensor, n_bar: Tensor) -> Tensor:
+    """w_i = exp(-||n_hat_i - s_i nbar_i||_2), s_i = sign(n_hat_i . nbar_i).
+
+    Both inputs are normalized; after the sign alignment the Euclidean norm is the chord length
+    2 sin(theta_i / 2) of the angle theta_i in [0, 90 deg] between the two planes, so
+    w lies in [exp(-sqrt 2), 1] ~ [0.243, 1] and is exactly 1 when the normals agree.
+
+    Args:
+        n_hat: [N, 3] provisional normals; n_bar: [N, 3] neighbourhood mean normals.
+    Returns:
+        [N] weights.
+    """
+    a = F.normalize(n_hat, dim=-1)
+    b = _flip_to(a, F.normalize(n_bar, dim=-1))
+    return torch.exp(-(a - b).norm(dim=-1))
+
+
+def _param(optimizer: Optimizer) -> Tensor:
+    """The single parameter tensor of a splatfacto-style optimizer (read fresh: densification
+    swaps the tensor inside param_groups)."""
+    return optimizer.param_groups[0]["params"][0]
+
+
+def _lerp_rows(old: Tensor, new: Tensor, w: Tensor) -> Tensor:
+    """old + w_i (new - old) row-wise. torch.lerp returns `new` exactly where w == 1 (it evaluates
+    new - (1 - w)(new - old) for w >= 0.5), which keeps w = 1 bit-identical to the plain step."""
+    return torch.lerp(old, new, w.to(new.dtype).view(-1, *([1] * (new.dim() - 1))))
+
+
+@dataclass
+class ModulatedStep:
+    """Provisional-update modulation around splatfacto's per-group Adam optimizers.
+
+    Use either `step(optimizers, edges)` where you own the training loop, or `attach(optimizers,
+    edges_fn)` to run the same logic from optimizer step hooks (nerfstudio's trainer calls
+    `optimizer.step()` itself; hooks survive densification).
+    """
+
+    means: str = "means"
+    scales: str = "scales"
+    quats: str = "quats"
+    enabled: bool = True
+    """False: optimizers step as usual, nothing is touched (bit-identical to no modulation)."""
+    neighbours_from: Literal["provisional", "current"] = "provisional"
+    """Which normals form nbar: the neighbours' provisional normals (a neighbourhood turning
+    together is not damped) or their pre-step normals."""
+    last_weights: Optional[Tensor] = field(default=None, repr=False)
+    """[N] weights of the last commit, for logging."""
+
+    @property
+    def names(self) -> Tuple[str, str, str]:
+        return (self.means, self.scales, self.quats)
+
+    def snapshot(self, optimizers: Mapping[str, Optimizer]) -> Dict[str, Tensor]:
+        """Copies of the geometric tensors before the step: name -> [N, ...]."""
+        return {name: _param(optimizers[name]).detach().clone() for name in self.names}
+
+    @torch.no_grad()
+    def weights(self, optimizers: Mapping[str, Optimizer], snapshot: Mapping[str, Tensor], edges: Tensor) -> Tensor:
+        """w [N] from the stepped (provisional) quats/scales in `optimizers` and the pre-step `snapshot`."""
+        old_q, old_s = snapshot[self.quats], snapshot[self.scales]
+        new_q, new_s = _param(optimizers[self.quats]), _param(optimizers[self.scales])
+        n_hat = provisional_normals(old_q, old_s, new_q - old_q, new_s - old_s)
+        source = n_hat if self.neighbours_from == "provisional" else gaussian_normals(old_q, old_s)
+        return modulation_weights(n_hat, neighbour_mean_normals(source, edges))
+
+    @torch.no_grad()
+    def commit(
+        self, optimizers: Mapping[str, Optimizer], snapshot: Mapping[str, Tensor], edges: Optional[Tensor]
+    ) -> Optional[Tensor]:
+        """Replace each stepped geometric tensor by old + w (stepped - old), in place.
+
+        Args:
+            optimizers: name -> optimizer, already stepped.
+            snapshot: from `snapshot()` before the step.
+            edges: [E, 2] graph over the current N Gaussians; None or empty -> nothing changes.
+        Returns:
+            [N] weights, or None when nothing was modulated.
+        """
+        if not self.enabled or edges is None or edges.numel() == 0:
+            return None
+        if any(_param(optimizers[n]).shape != snapshot[n].shape for n in self.names):
+            return None  # Gaussians were added or removed in between: the snapshot is stale.
+        w = self.weights(optimizers, snapshot, edges)
+        for name in self.names:
+            param = _param(optimizers[name])
+            param.copy_(_lerp_rows(snapshot[name], param, w))
+        self.last_weights = w
+        return w
+
+    def step(
+        self,
+        optimizers: Mapping[str, Optimizer],
+        edges: Optional[Tensor],
+        step_fn: Optional[Callable[[], None]] = None,
+    ) -> Optional[Tensor]:
+        """Snapshot, step every optimizer (the provisional update), commit the modulated update.
+
+        Args:
+            optimizers: name -> optimizer (all of them are stepped, only geometric ones modulated).
+            edges: [E, 2] graph, or None.
+            step_fn: performs the real step instead of `opt.step()` for each optimizer (e.g.
+                nerfstudio's `Optimizers.optimizer_scaler_step_all(grad_scaler)`).
+        Returns:
+            [N] weights, or None when disabled / no graph.
+        """
+        snap = self.snapshot(optimizers) if self.enabled else None
+        if step_fn is None:
+            for opt in optimizers.values():
+                opt.step()
+        else:
+            step_fn()
+        return None if snap is None else self.commit(optimizers, snap, edges)
+
+    def attach(
+        self, optimizers: Mapping[str, Optimizer], edges_fn: Callable[[], Optional[Tensor]]
+    ) -> List[torch.utils.hooks.RemovableHandle]:
+        """Run the modulation from step hooks of the geometric optimizers.
+
+        A pre-hook snapshots each geometric tensor just before its optimizer steps; once all three
+        have stepped, the last post-hook commits with `edges_fn()`. If a round is left incomplete
+        (e.g. a grad scaler skipped one optimizer) it is dropped at the next round's first pre-hook,
+        so that iteration is simply unmodulated. `enabled` is read at every step.
+
+        Returns:
+            hook handles (call `.remove()` to detach).
+        """
+        snap: Dict[str, Tensor] = {}
+        stepped: set = set()
+
+        def pre_hook(name: str):
+            def hook(opt, args, kwargs):
+                if not self.enabled:
+                    return
+                if name in snap:  # a new round began before the previous one finished
+                    snap.clear()
+                    stepped.clear()
+                snap[name] = _param(opt).detach().clone()
+
+            return hook
+
+        def post_hook(name: str):
+            def hook(opt, args, kwargs):
+                if not self.enabled or name not in snap:
+                    return
+                stepped.add(name)
+                if stepped == set(self.names):
+                    self.commit(optimizers, dict(snap), edges_fn())
+                    snap.clear()
+                    stepped.clear()
+
+            return hook
+
+        handles = []
+        for name in self.names:
+            handles.append(optimizers[name].register_step_pre_hook(pre_hook(name)))
+            handles.append(optimizers[name].register_step_post_hook(post_hook(name)))
+        return handles

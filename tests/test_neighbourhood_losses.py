@@ -1,0 +1,345 @@
+"""Neighbourhood losses (L_nor, L_tan, depth-normal baseline) and provisional-update modulation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from stars_gs_ns.model.geometry import gaussian_normals
+from stars_gs_ns.neighbourhood.losses import (
+    depth_normal_consistency_loss,
+    depth_normals,
+    normal_consistency_loss,
+    tangent_plane_loss,
+)
+from stars_gs_ns.neighbourhood.modulation import (
+    ModulatedStep,
+    modulation_weights,
+    neighbour_mean_normals,
+    provisional_normals,
+)
+
+
+def knn_edges(points: torch.Tensor, k: int) -> torch.Tensor:
+    """Symmetric kNN graph as unique (i < j) pairs [E, 2]; a test helper independent of graph.py."""
+    pts = points.detach().cpu().numpy()
+    _, idx = cKDTree(pts).query(pts, k=k + 1)
+    i = np.repeat(np.arange(len(pts)), k)
+    j = idx[:, 1:].reshape(-1)
+    pairs = np.unique(np.sort(np.stack([i, j], axis=1), axis=1), axis=0)
+    return torch.from_numpy(pairs).long()
+
+
+def noisy_plane(n: int, side: float, sigma: float, tilt: float, seed: int, dtype=torch.float64):
+    """n points uniform on [0, side]^2 at z ~ N(0, sigma), normals ~ +-z tilted by ~tilt rad, random signs."""
+    g = torch.Generator().manual_seed(seed)
+    xy = torch.rand(n, 2, generator=g, dtype=dtype) * side
+    z = torch.randn(n, 1, generator=g, dtype=dtype) * sigma
+    normals = torch.cat([torch.randn(n, 2, generator=g, dtype=dtype) * tilt, torch.ones(n, 1, dtype=dtype)], 1)
+    signs = torch.where(torch.rand(n, 1, generator=g) < 0.5, -1.0, 1.0).to(dtype)
+    return torch.cat([xy, z], 1), torch.nn.functional.normalize(normals, dim=-1) * signs
+
+
+# ----------------------------------------------------------------------------- graph losses
+
+
+def test_graph_losses_zero_on_coplanar_with_flipped_normals():
+    means, _ = noisy_plane(300, 1.0, 0.0, 0.0, seed=0)
+    signs = torch.where(torch.arange(300) % 3 == 0, -1.0, 1.0).double()[:, None]
+    normals = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(300, 3) * signs
+    edges = knn_edges(means, 8)
+    assert (normals[edges[:, 0], 2] * normals[edges[:, 1], 2] < 0).any()  # flipped pairs exist
+    assert normal_consistency_loss(normals, edges).item() <= 1e-10
+    assert tangent_plane_loss(means, normals, edges).item() <= 1e-10
+
+    # Same configuration from quaternions: a 180 deg turn about x flips the shortest axis to -z.
+    quats = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64).repeat(300, 1)
+    quats[::2] = torch.tensor([0.0, 1.0, 0.0, 0.0], dtype=torch.float64)
+    scales = torch.tensor([0.0, -0.5, -4.0], dtype=torch.float64).repeat(300, 1)
+    n_q = gaussian_normals(quats, scales)
+    assert normal_consistency_loss(n_q, edges).item() <= 1e-10
+    assert tangent_plane_loss(means, n_q, edges).item() <= 1e-10
+
+    lifted = means.clone()
+    lifted[7, 2] = 0.05  # one Gaussian out of the plane
+    assert tangent_plane_loss(lifted, normals, edges).item() > 1e-6
+    tilted = normals.clone()
+    tilted[7] = torch.tensor([math.sin(0.2), 0.0, math.cos(0.2)], dtype=torch.float64)
+    assert normal_consistency_loss(tilted, edges).item() > 1e-6
+    assert tangent_plane_loss(means, tilted, edges).item() > 1e-6
+
+
+def test_graph_losses_gradcheck():
+    g = torch.Generator().manual_seed(1)
+    means = torch.randn(7, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    normals = torch.randn(7, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    edges = torch.tensor([[0, 1], [0, 2], [1, 2], [1, 3], [2, 4], [3, 5], [4, 6], [5, 6]])
+    assert torch.autograd.gradcheck(lambda n: normal_consistency_loss(n, edges), (normals,))
+    assert torch.autograd.gradcheck(lambda m, n: tangent_plane_loss(m, n, edges, length_scale=0.7), (means, normals))
+    # Default (median) scale is detached from the means; in the normals it is exact.
+    assert torch.autograd.gradcheck(lambda n: tangent_plane_loss(means.detach(), n, edges), (normals,))
+
+
+def test_tangent_gradient_pulls_lifted_gaussian_into_plane():
+    means, _ = noisy_plane(200, 1.0, 0.0, 0.0, seed=2)
+    normals = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).repeat(200, 1)
+    normals[1::2] *= -1
+    lifted = 5
+    means[lifted, 2] = 0.03
+    edges = knn_edges(means, 8)
+    means.requires_grad_(True)
+    loss = tangent_plane_loss(means, normals, edges)
+    (grad,) = torch.autograd.grad(loss, means)
+    # Normals are +-z, so the only force is along z, and it pushes the lifted Gaussian down.
+    assert grad[:, :2].abs().max().item() == 0.0
+    assert grad[lifted, 2].item() > 0
+    with torch.no_grad():
+        stepped = means - 0.1 * 0.03 / grad[lifted, 2] * grad
+    assert 0 < stepped[lifted, 2].item() < 0.03
+    assert tangent_plane_loss(stepped, normals, edges).item() < loss.item()
+
+
+def test_loss_is_independent_of_edge_count_and_unit():
+    # Same density, same noise, 10x the area: 10x the edges, statistically identical geometry.
+    small = noisy_plane(1_000, 1.0, 0.005, 0.05, seed=3)
+    large = noisy_plane(10_000, math.sqrt(10.0), 0.005, 0.05, seed=4)
+    e_small, e_large = knn_edges(small[0], 8), knn_edges(large[0], 8)
+    assert len(e_large) > 9 * len(e_small)
+    nor = [normal_consistency_loss(n, e).item() for (_, n), e in ((small, e_small), (large, e_large))]
+    tan = [tangent_plane_loss(m, n, e).item() for (m, n), e in ((small, e_small), (large, e_large))]
+    assert nor[0] > 0 and tan[0] > 0
+    assert abs(nor[1] / nor[0] - 1) < 0.2
+    assert abs(tan[1] / tan[0] - 1) < 0.2
+    # A sum would have grown with the edges (that is what the mean avoids).
+    assert nor[1] * len(e_large) > 8 * nor[0] * len(e_small)
+    # Scale-free: the same scene in millimetres instead of metres.
+    m, n = small
+    assert tangent_plane_loss(1000 * m, n, e_small).item() == pytest.approx(tan[0], rel=1e-9)
+
+
+def test_empty_graph_gives_zero_with_gradient():
+    means = torch.randn(4, 3, requires_grad=True)
+    normals = torch.randn(4, 3, requires_grad=True)
+    edges = torch.zeros(0, 2, dtype=torch.long)
+    loss = normal_consistency_loss(normals, edges) + tangent_plane_loss(means, normals, edges)
+    loss.backward()
+    assert loss.item() == 0.0 and torch.equal(normals.grad, torch.zeros_like(normals))
+
+
+# ----------------------------------------------------------------------------- depth-normal baseline
+
+
+def plane_depth(H: int, W: int, normal: torch.Tensor, offset: float, K: torch.Tensor) -> torch.Tensor:
+    """z-depth [H, W, 1] of the plane {X : normal . X = offset} seen by a pinhole camera K at the origin."""
+    u = torch.arange(W, dtype=torch.float64) + 0.5
+    v = torch.arange(H, dtype=torch.float64) + 0.5
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    rays = torch.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], torch.ones_like(uu)], -1)
+    return (offset / (rays @ normal))[..., None]
+
+
+def test_depth_normal_consistency_on_plane():
+    H, W = 24, 32
+    K = torch.tensor([[40.0, 0, 16.0], [0, 40.0, 12.0], [0, 0, 1]], dtype=torch.float64)
+    normal = torch.nn.functional.normalize(torch.tensor([0.3, -0.2, -1.0], dtype=torch.float64), dim=0)
+    depth = plane_depth(H, W, normal, -3.0, K)  # the plane faces the camera, ~3 units away
+    assert (depth > 0).all()
+    true = normal.expand(H, W, 3).clone()
+    assert depth_normal_consistency_loss(depth, true, K).item() < 1e-10
+    assert depth_normal_consistency_loss(depth, -true, K).item() < 1e-10  # sign-invariant
+    assert torch.allclose(depth_normals(depth, K), normal.expand(H - 2, W - 2, 3), atol=1e-9)
+
+    wrong = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64).expand(H, W, 3)
+    assert depth_normal_consistency_loss(depth, wrong, K).item() > 0.5
+
+    # Alpha masks out the wrong half; gradients reach the depth.
+    mixed = true.clone()
+    mixed[:, W // 2 :] = wrong[:, W // 2 :]
+    alpha = torch.ones(H, W, 1, dtype=torch.float64)
+    alpha[:, W // 2 - 1 :] = 0.0
+    d = depth.clone().requires_grad_(True)
+    loss = depth_normal_consistency_loss(d, mixed, K, alpha)
+    assert loss.item() < 1e-10
+    depth_normal_consistency_loss(d, wrong, K).backward()
+    assert d.grad.abs().sum().item() > 0
+
+
+# ----------------------------------------------------------------------------- modulation
+
+
+def test_neighbour_mean_normals_and_weights():
+    normals = torch.tensor([[0, 0, 1.0], [0, 0, -1.0], [0, 0.1, 1.0], [1.0, 0, 0]])
+    edges = torch.tensor([[0, 1], [0, 2], [1, 2]])  # node 3 is isolated
+    n_bar = neighbour_mean_normals(normals, edges)
+    # Node 1 (-z) sees +z neighbours flipped to -z; node 3 keeps its own normal.
+    assert n_bar[1, 2].item() < -0.99 and torch.allclose(n_bar[3], normals[3])
+    assert torch.allclose(n_bar.norm(dim=-1), torch.ones(4))
+    w = modulation_weights(normals, n_bar)
+    assert torch.allclose(w[3], torch.tensor(1.0)) and (w <= 1).all() and (w >= math.exp(-math.sqrt(2)) - 1e-6).all()
+    # Opposite sign is the same plane; a 90 deg turn is the strongest damping.
+    z = torch.tensor([[0, 0, 1.0]])
+    assert modulation_weights(-z, z).item() == 1.0
+    assert modulation_weights(torch.tensor([[1.0, 0, 0]]), z).item() == pytest.approx(math.exp(-math.sqrt(2)))
+
+
+def _scene(dtype=torch.float64):
+    """Four flat Gaussians with normal +z around two test Gaussians: A (normal +z) and B (tilted 60 deg).
+
+    Returns params name -> [N, ...] and the graph: A and B both connect to all four neighbours.
+    """
+    n = 6
+    means = torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [0.5, 0.5, 0], [0.5, 0.5, 0.0]], dtype=dtype)
+    scales = torch.tensor([0.0, -0.3, -4.0], dtype=dtype).repeat(n, 1)
+    quats = torch.tensor([1.0, 0, 0, 0], dtype=dtype).repeat(n, 1)
+    half = math.radians(60) / 2
+    quats[5] = torch.tensor([math.cos(half), math.sin(half), 0, 0], dtype=dtype)  # turn about x
+    opacities = torch.zeros(n, 1, dtype=dtype)
+    edges = torch.tensor([[i, j] for j in (4, 5) for i in range(4)])
+    return {"means": means, "scales": scales, "quats": quats, "opacities": opacities}, edges
+
+
+def _optimizers(params):
+    """splatfacto layout: one Adam per group, each holding one tensor (nerfstudio's eps=1e-15)."""
+    lrs = {"means": 1e-2, "scales": 5e-3, "quats": 1e-3, "opacities": 5e-2}
+    tensors = {k: torch.nn.Parameter(v.clone()) for k, v in params.items()}
+    return tensors, {k: torch.optim.Adam([t], lr=lrs[k], eps=1e-15) for k, t in tensors.items()}
+
+
+def _set_grads(tensors, grads, row_scale=None):
+    for k, t in tensors.items():
+        g = grads[k].clone()
+        if row_scale is not None and k in ("means", "scales", "quats"):
+            g = g * row_scale.to(g.dtype).view(-1, *([1] * (g.dim() - 1)))
+        t.grad = g
+
+
+def _grads(params, seed=5, geometric_rows=(4, 5)):
+    """Identical random gradient rows for A and B; zero for the neighbours (Adam then leaves them put)."""
+    g = torch.Generator().manual_seed(seed)
+    out = {}
+    for k, v in params.items():
+        grad = torch.zeros_like(v)
+        row = torch.randn(v.shape[1:], generator=g, dtype=v.dtype)
+        for r in geometric_rows:
+            grad[r] = row
+        out[k] = grad
+    return out
+
+
+def test_modulated_adam_scales_update_not_gradient():
+    params, edges = _scene()
+    grads = _grads(params)
+    steps = 3
+
+    plain_t, plain_o = _optimizers(params)
+    mod_t, mod_o = _optimizers(params)
+    gscaled_t, gscaled_o = _optimizers(params)
+    modulator = ModulatedStep()
+    w_first = None
+
+    for _ in range(steps):
+        before_plain = {k: v.detach().clone() for k, v in plain_t.items()}
+        before_mod = {k: v.detach().clone() for k, v in mod_t.items()}
+        _set_grads(plain_t, grads)
+        for o in plain_o.values():
+            o.step()
+        _set_grads(mod_t, grads)
+        w = modulator.step(mod_o, edges)
+
+        # The weights are those of the provisional normals of an unmodulated step from the same state.
+        dq = plain_t["quats"].detach() - before_plain["quats"]
+        ds = plain_t["scales"].detach() - before_plain["scales"]
+        n_hat = provisional_normals(before_mod["quats"], before_mod["scales"], dq, ds)
+        assert torch.allclose(w, modulation_weights(n_hat, neighbour_mean_normals(n_hat, edges)), rtol=1e-6)
+        assert w[4].item() > 0.99 and w[5].item() < 0.5  # A agrees, B disagrees
+
+        for k in ("means", "scales", "quats"):
+            d_plain = plain_t[k].detach() - before_plain[k]
+            d_mod = mod_t[k].detach() - before_mod[k]
+            # Identical gradients give A and B identical Adam steps ...
+            assert torch.allclose(d_plain[4], d_plain[5], rtol=1e-12, atol=0)
+            # ... the committed displacement is that step times w_i, so B / A = w_B / w_A exactly.
+            assert torch.allclose(d_mod, w[:, None] * d_plain, rtol=1e-9, atol=1e-18)
+            ratio = d_mod[5].norm() / d_mod[4].norm()
+            assert ratio.item() == pytest.approx((w[5] / w[4]).item(), rel=1e-9)
+            assert ratio.item() < 0.5
+        # Non-geometric groups step as usual.
+        assert torch.equal(mod_t["opacities"], plain_t["opacities"])
+
+        # Scaling the *gradient* by w instead (held constant, as a per-Gaussian weight): Adam
+        # normalizes it away and the step is that of plain Adam, not w times it.
+        w_first = w.clone() if w_first is None else w_first
+        before_g = {k: v.detach().clone() for k, v in gscaled_t.items()}
+        _set_grads(gscaled_t, grads, row_scale=w_first)
+        for o in gscaled_o.values():
+            o.step()
+        for k in ("means", "scales", "quats"):
+            d_g = gscaled_t[k].detach() - before_g[k]
+            d_plain = plain_t[k].detach() - before_plain[k]
+            assert torch.allclose(d_g, d_plain, rtol=1e-9, atol=1e-18)
+            assert not torch.allclose(d_g[5], w_first[5] * d_plain[5], rtol=1e-3)
+
+    # Adam's state advanced exactly as without modulation.
+    for k in plain_o:
+        s_plain = plain_o[k].state[plain_t[k]]
+        s_mod = mod_o[k].state[mod_t[k]]
+        assert torch.equal(s_plain["step"], s_mod["step"]) and s_mod["step"].item() == steps
+        assert torch.equal(s_plain["exp_avg"], s_mod["exp_avg"])
+        assert torch.equal(s_plain["exp_avg_sq"], s_mod["exp_avg_sq"])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_disabled_or_unit_weights_are_bit_identical(dtype):
+    params, edges = _scene(dtype)
+    grads = _grads(params)
+
+    plain_t, plain_o = _optimizers(params)
+    off_t, off_o = _optimizers(params)
+    nograph_t, nograph_o = _optimizers(params)
+    for _ in range(2):
+        for t, o in ((plain_t, plain_o), (off_t, off_o), (nograph_t, nograph_o)):
+            _set_grads(t, grads)
+        for o in plain_o.values():
+            o.step()
+        assert ModulatedStep(enabled=False).step(off_o, edges) is None
+        assert ModulatedStep().step(nograph_o, None) is None
+    for k in plain_t:
+        assert torch.equal(off_t[k], plain_t[k]) and torch.equal(nograph_t[k], plain_t[k])
+
+    # w == 1 everywhere (flat Gaussians that only translate): the commit must not perturb a bit.
+    flat = {k: v.clone() for k, v in params.items()}
+    flat["quats"][5] = flat["quats"][0]
+    only_means = {k: (v if k == "means" else torch.zeros_like(v)) for k, v in _grads(flat).items()}
+    plain_t, plain_o = _optimizers(flat)
+    mod_t, mod_o = _optimizers(flat)
+    _set_grads(plain_t, only_means)
+    _set_grads(mod_t, only_means)
+    for o in plain_o.values():
+        o.step()
+    w = ModulatedStep().step(mod_o, edges)
+    assert torch.equal(w, torch.ones_like(w))
+    assert not torch.equal(mod_t["means"], flat["means"])
+    for k in plain_t:
+        assert torch.equal(mod_t[k], plain_t[k])
+
+
+def test_hooks_match_explicit_step():
+    params, edges = _scene()
+    grads = _grads(params)
+    explicit_t, explicit_o = _optimizers(params)
+    hooked_t, hooked_o = _optimizers(params)
+    handles = ModulatedStep().attach(hooked_o, lambda: edges)
+    for _ in range(2):
+        _set_grads(explicit_t, grads)
+        ModulatedStep().step(explicit_o, edges)
+        _set_grads(hooked_t, grads)
+        for o in hooked_o.values():  # how nerfstudio's Optimizers.optimizer_step_all steps
+            o.step()
+    for k in explicit_t:
+        assert torch.equal(hooked_t[k], explicit_t[k])
+    for h in handles:
+        h.remove()
