@@ -232,6 +232,12 @@ def configs(data: Path, iterations: int):
     stars = common(stars_gs_trainer_config())
     stars.pipeline.datamanager.dataparser.downscale_factor = 2
     yield "stars-gs", stars
+    # issue A's skeleton: issue D's initialisation and neighbourhood constraints off
+    skeleton = common(stars_gs_trainer_config())
+    skeleton.pipeline.datamanager.dataparser.downscale_factor = 2
+    skeleton.pipeline.model.neighbourhood = "off"
+    skeleton.pipeline.model.align_init_to_normals = False
+    yield "stars-gs skeleton", skeleton
     # same seed points as splatfacto (no track-length filter): separates the skeleton's per-step
     # cost from the effect of the filtered initialisation on the number of Gaussians
     stars_all = common(stars_gs_trainer_config())

@@ -137,8 +137,22 @@ def train_for_demo(scene: Path, output_dir: Path, iterations: int, method: str, 
     """Train `method` (stars-gs, or the splatfacto baseline) on a generated scene with the demo schedule."""
     from stars_gs_ns.training.run import train_stars_gs
 
+    extra = short_schedule(iterations)
+    if method != "splatfacto":
+        extra.update(neighbourhood_schedule(iterations))
     return train_stars_gs(data=scene, output_dir=output_dir, iterations=iterations, rasterizer=rasterizer,
-                          experiment_name=method, extra=short_schedule(iterations), baseline=method == "splatfacto")
+                          experiment_name=method, extra=extra, baseline=method == "splatfacto")
+
+
+def neighbourhood_schedule(iterations: int) -> Dict[str, object]:
+    """The paper's neighbourhood schedule (on at 7k, ramp over 15k of 30k steps) scaled to `iterations`."""
+    if iterations >= 30000:
+        return {}
+    return {
+        "pipeline.model.nbr_start_step": int(iterations * 7000 / 30000),
+        "pipeline.model.nbr_ramp_steps": max(1, int(iterations * 15000 / 30000)),
+        "pipeline.model.nbr_rebuild_every": max(10, int(iterations * 3000 / 30000)),
+    }
 
 
 def score_mesh(scene: Path, mesh: Path, output_dir: Path, seed: int = 0):

@@ -45,3 +45,15 @@ def orient_towards(normals: Tensor, means: Tensor, cam_center: Tensor) -> Tensor
     """Flip normals [N, 3] so that they face the camera centre [3] from the means [N, 3]."""
     facing = ((cam_center[None, :] - means) * normals).sum(-1, keepdim=True)
     return torch.where(facing < 0, -normals, normals)
+
+
+def quats_from_normals(normals: Tensor) -> Tensor:
+    """(w, x, y, z) quaternions [N, 4] whose rotation takes the local z axis to each normal [N, 3].
+
+    Normals are sign-free, so each is first flipped into the z >= 0 hemisphere; the half-angle
+    form q = normalize([1 + z.n, z x n]) is then never degenerate.
+    """
+    n = torch.nn.functional.normalize(normals, dim=-1)
+    n = torch.where(n[:, 2:3] < 0, -n, n)
+    q = torch.stack([1.0 + n[:, 2], -n[:, 1], n[:, 0], torch.zeros_like(n[:, 0])], dim=-1)
+    return torch.nn.functional.normalize(q, dim=-1)

@@ -7,6 +7,7 @@ The model wires pure pieces together: rasterizer dispatch (`stars_gs_ns.render`)
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Dict, List, Literal, Optional, Tuple, Type, Union
 
@@ -28,7 +29,15 @@ from nerfstudio.utils.rich_utils import CONSOLE
 
 from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
-from stars_gs_ns.model.geometry import gaussian_normals, orient_towards
+from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quats_from_normals
+from stars_gs_ns.neighbourhood.graph import build_graph, interpolate_attributes, update_graph_after_densify
+from stars_gs_ns.neighbourhood.losses import (
+    depth_normal_consistency_loss,
+    normal_consistency_loss,
+    tangent_plane_loss,
+)
+from stars_gs_ns.neighbourhood.modulation import ModulatedStep
+from stars_gs_ns.neighbourhood.schedule import neighbourhood_weight
 from stars_gs_ns.partition.features import covariance_features
 from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
 
@@ -50,7 +59,31 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """Render depth^2, normal and planarity during training even when no loss uses them
     (evaluation and the viewer always get them). Later losses switch them on as they need them."""
     feature_knn: int = 16
-    """Neighbours used to derive planarity and curvature of the seed points."""
+    """Neighbours used to derive planarity, curvature and normals of the seed points."""
+    align_init_to_normals: bool = True
+    """Seed Gaussians get their shortest axis along the seed points' normal (scales flattened
+    along it by init_flatten); off: splatfacto's random rotations and isotropic scales."""
+    init_flatten: float = 0.2
+    """Scale along the normal relative to the in-plane scales at initialisation."""
+    neighbourhood: Literal["graph", "depth-normal", "off"] = "graph"
+    """Neighbourhood constraints: the geometry-aware graph (L_nor + L_tan + update modulation), the
+    conventional per-pixel depth-normal consistency (ablation), or none (ablation)."""
+    nbr_k: int = 20
+    """Nearest Gaussians considered per node."""
+    nbr_r_max: float = 0.0
+    """Neighbour radius (training-frame units); 0: 3 x the median largest Gaussian scale, re-read at
+    each full rebuild."""
+    nbr_keep_fraction: float = 0.5
+    """Share of each node's best-scoring candidate edges kept (then symmetric union)."""
+    nbr_lambda_max: float = 0.01
+    nbr_start_step: int = 7000
+    nbr_ramp_steps: int = 15000
+    """lambda_nbr ramps linearly from 0.5 to 1 x nbr_lambda_max over this many steps after the start."""
+    nbr_modulation: bool = True
+    """Scale each Gaussian's committed geometric update by w = exp(-|n_hat - n_bar|)."""
+    nbr_rebuild_every: int = 3000
+    """Full graph rebuild every this many steps (safety net for the incremental updates); 0: never."""
+    nbr_backend: Literal["auto", "open3d", "grid", "brute"] = "auto"
 
 
 class StarsGSModel(SplatfactoModel):
@@ -81,11 +114,16 @@ class StarsGSModel(SplatfactoModel):
         else:
             features_dc, features_rest = torch.rand(n, 3), torch.zeros((n, dim_sh - 1, 3))
         shape = covariance_features(means.numpy(), k=cfg.feature_knn)
+        scales = torch.log(avg_dist.repeat(1, 3))
+        quats = random_quat_tensor(n)
+        if cfg.align_init_to_normals and self.seed_points is not None and not cfg.random_init:
+            quats = quats_from_normals(torch.from_numpy(shape["normal"]).float())
+            scales[:, 2] += math.log(cfg.init_flatten)  # local z = the normal: the shortest axis
         self.gauss_params = torch.nn.ParameterDict(
             {
                 "means": Parameter(means),
-                "scales": Parameter(torch.log(avg_dist.repeat(1, 3))),
-                "quats": Parameter(random_quat_tensor(n)),
+                "scales": Parameter(scales),
+                "quats": Parameter(quats),
                 "features_dc": Parameter(features_dc),
                 "features_rest": Parameter(features_rest),
                 "opacities": Parameter(torch.logit(0.1 * torch.ones(n, 1))),
@@ -132,6 +170,10 @@ class StarsGSModel(SplatfactoModel):
             verbose=True,
         )
         self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
+        self.nbr_edges: Optional[torch.Tensor] = None  # [E, 2] over the current Gaussians
+        self._nbr_built_at = -1
+        self._modulator = ModulatedStep(enabled=False)
+        self._modulated_optimizers = None
 
     def get_gaussian_param_groups(self) -> Dict[str, List[Parameter]]:
         groups = super().get_gaussian_param_groups()
@@ -196,7 +238,9 @@ class StarsGSModel(SplatfactoModel):
         means, quats, scales = p["means"], p["quats"], torch.exp(p["scales"])
         features = torch.cat((p["features_dc"][:, None, :], p["features_rest"]), dim=1)
 
-        geometry = not self.training or self.config.geometry_channels_in_training
+        geometry = not self.training or self.config.geometry_channels_in_training or (
+            self.config.neighbourhood == "depth-normal" and self.neighbourhood_weight() > 0)
+        self.last_K = K[0]
         if geometry:
             # one pass: RGB, z, z^2, camera-space normal, planarity as feature channels
             rgb = self._gaussian_colors(means, features, viewmat, backend)
@@ -257,6 +301,100 @@ class StarsGSModel(SplatfactoModel):
             outputs["normal"] = (normal_cam + 1.0) / 2.0  # nerfstudio's normal shading convention
             outputs["planarity"] = render_out[..., 8:9] / safe_alpha
         return outputs
+
+    # ---------------------------------------------------------------- neighbourhood (DESIGN step 6)
+    def neighbourhood_weight(self, step: Optional[int] = None) -> float:
+        cfg = self.config
+        if cfg.neighbourhood == "off":
+            return 0.0
+        return neighbourhood_weight(self.step if step is None else step, cfg.nbr_start_step, cfg.nbr_ramp_steps,
+                                    cfg.nbr_lambda_max)
+
+    def gaussian_normals(self) -> torch.Tensor:
+        """[N, 3] differentiable normals (shortest axes) of all Gaussians."""
+        return gaussian_normals(self.quats, torch.exp(self.scales))
+
+    def nbr_radius(self) -> float:
+        if self.config.nbr_r_max > 0:
+            return float(self.config.nbr_r_max)
+        return 3.0 * float(torch.exp(self.scales.detach()).amax(-1).median())
+
+    @torch.no_grad()
+    def rebuild_graph(self) -> torch.Tensor:
+        cfg = self.config
+        self._nbr_r = self.nbr_radius()
+        self.nbr_edges = build_graph(self.means.detach(), self.gaussian_normals().detach(), self.planarity[:, 0],
+                                     k=cfg.nbr_k, r_max=self._nbr_r, keep_fraction=cfg.nbr_keep_fraction,
+                                     backend=cfg.nbr_backend)
+        self._nbr_built_at = self.step
+        return self.nbr_edges
+
+    def current_edges(self) -> Optional[torch.Tensor]:
+        """The graph over the current Gaussians, rebuilt when missing, stale or due."""
+        if self.config.neighbourhood != "graph" or self.neighbourhood_weight() <= 0:
+            return None
+        every = self.config.nbr_rebuild_every
+        stale = self.nbr_edges is None or (self.nbr_edges.numel() and int(self.nbr_edges.max()) >= self.num_points)
+        if stale or (every > 0 and self.step - self._nbr_built_at >= every):
+            self.rebuild_graph()
+        return self.nbr_edges
+
+    def step_cb(self, optimizers, step):
+        super().step_cb(optimizers, step)
+        active = self.config.nbr_modulation and self.current_edges() is not None
+        if active and self._modulated_optimizers is not optimizers.optimizers:
+            # hooks on the optimizers themselves: nerfstudio's trainer calls optimizer.step()
+            self._modulator.attach(optimizers.optimizers, lambda: self.nbr_edges)
+            self._modulated_optimizers = optimizers.optimizers
+        self._modulator.enabled = active
+
+    def step_post_backward(self, step):
+        if self.nbr_edges is None or self.config.neighbourhood != "graph":
+            return super().step_post_backward(step)
+        # Track each Gaussian's parent through gsplat's duplicate/split/prune: a temporary column
+        # of row indices is carried along like any other attribute (float64: exact to 2^53).
+        ids = Parameter(torch.arange(self.num_points, device=self.device, dtype=torch.float64)[:, None],
+                        requires_grad=False)
+        self.gauss_params["parent_id"] = ids
+        optimizers = dict(self.optimizers, parent_id=torch.optim.Adam([ids], lr=0.0))
+        try:
+            self.strategy.step_post_backward(params=self.gauss_params, optimizers=optimizers,
+                                             state=self.strategy_state, step=self.step, info=self.info, packed=False)
+        finally:
+            parent = self.gauss_params.pop("parent_id").detach()[:, 0].round().long()
+        if len(parent) != len(ids) or not torch.equal(parent, torch.arange(len(ids), device=parent.device)):
+            self._after_densify(parent, n_old=len(ids))
+
+    @torch.no_grad()
+    def _after_densify(self, parent: torch.Tensor, n_old: int) -> None:
+        """Dynamic graph: children inherit (attributes copied by the strategy), candidates come from
+        the parent's neighbourhood, then fresh Gaussians re-estimate planarity/curvature from it."""
+        cfg = self.config
+        self.nbr_edges = update_graph_after_densify(
+            self.nbr_edges, parent, self.means.detach(), self.gaussian_normals().detach(), self.planarity[:, 0],
+            k=cfg.nbr_k, r_max=getattr(self, "_nbr_r", self.nbr_radius()), keep_fraction=cfg.nbr_keep_fraction,
+        )
+        copies = torch.bincount(parent, minlength=n_old)
+        fresh = torch.nonzero(copies[parent] >= 2).squeeze(-1)
+        if len(fresh):
+            for name in STRUCTURE_ATTRIBUTES:
+                values = self.gauss_params[name].data
+                values[fresh] = interpolate_attributes(self.nbr_edges, values, fresh)
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
+        loss = super().get_loss_dict(outputs, batch, metrics_dict)
+        lam = self.neighbourhood_weight() if self.training else 0.0
+        if lam <= 0:
+            return loss
+        if self.config.neighbourhood == "graph":
+            edges = self.current_edges()
+            normals = self.gaussian_normals()
+            loss["nbr_normal"] = lam * normal_consistency_loss(normals, edges)
+            loss["nbr_tangent"] = lam * tangent_plane_loss(self.means, normals, edges)
+        elif self.config.neighbourhood == "depth-normal" and "normal_cam" in outputs:
+            loss["depth_normal"] = lam * depth_normal_consistency_loss(
+                outputs["depth"], outputs["normal_cam"], self.last_K, outputs["accumulation"])
+        return loss
 
     @torch.no_grad()
     def get_median_depth(self, camera: Cameras) -> torch.Tensor:

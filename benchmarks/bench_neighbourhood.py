@@ -1,0 +1,101 @@
+"""Issue D training overhead: stars-gs steps with the neighbourhood constraints on vs off, equal Gaussian count.
+
+    python benchmarks/bench_neighbourhood.py --gaussians 1000000 --steps 50      # GPU
+    python benchmarks/bench_neighbourhood.py --gaussians 20000 --steps 5 --width 160 --height 120   # CPU smoke
+
+A synthetic 2.5D surface (ground + boxes) of N seed points, one nadir camera; densification is off
+so both variants keep exactly N Gaussians. Each step: render, loss (+ L_nor/L_tan), backward,
+Adam (+ provisional-update modulation). Prints ms/step for off / graph / depth-normal and the ratio,
+plus the one-off graph build time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+
+def surface(n: int, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    xy = torch.rand(n, 2, generator=g) * 2 - 1
+    z = torch.zeros(n)
+    for cx, cy, h in ((-0.4, -0.3, 0.3), (0.3, 0.2, 0.5), (0.5, -0.5, 0.2)):
+        inside = ((xy[:, 0] - cx).abs() < 0.15) & ((xy[:, 1] - cy).abs() < 0.15)
+        z[inside] = h
+    return torch.cat([xy, z[:, None] + 0.002 * torch.randn(n, 1, generator=g)], 1)
+
+
+def make_model(n: int, mode: str, device: str):
+    from nerfstudio.data.scene_box import SceneBox
+    from nerfstudio.engine.optimizers import Optimizers
+
+    from method_configs.stars_gs import stars_gs_optimizers
+    from stars_gs_ns.model.stars_gs import StarsGSModelConfig
+
+    xyz = surface(n)
+    rgb = (torch.rand(n, 3) * 255).to(torch.uint8)
+    cfg = StarsGSModelConfig(neighbourhood=mode, nbr_start_step=0, nbr_ramp_steps=1, warmup_length=10**9,
+                             refine_every=10**9, num_downscales=0, sh_degree=3, nbr_rebuild_every=0)
+    model = cfg.setup(scene_box=SceneBox(torch.tensor([[-2.0, -2, -2], [2, 2, 2]])), num_train_data=1,
+                      seed_points=(xyz, rgb)).to(device)
+    return model, Optimizers(stars_gs_optimizers(10**6), model.get_param_groups())
+
+
+def camera(W: int, H: int, device: str):
+    from nerfstudio.cameras.cameras import Cameras
+
+    c2w = torch.tensor([[[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 2.5]]])
+    f = 0.5 * W / 0.45
+    return Cameras(camera_to_worlds=c2w, fx=f, fy=f, cx=W / 2, cy=H / 2, width=W, height=H).to(device)
+
+
+def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str) -> dict:
+    model, opts = make_model(n, mode, device)
+    cam = camera(W, H, device)
+    image = torch.full((H, W, 3), 0.5, device=device)
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    model.train()
+    build = 0.0
+    times = []
+    for step in range(steps + 3):
+        sync()
+        t0 = time.perf_counter()
+        model.step_cb(opts, step)  # builds the graph on the first active step
+        if step == 0:
+            sync()
+            build = time.perf_counter() - t0
+            t0 = time.perf_counter()
+        out = model.get_outputs(cam)
+        loss = sum(model.get_loss_dict(out, {"image": image}).values())
+        loss.backward()
+        opts.optimizer_step_all()
+        opts.zero_grad_all()
+        model.step_post_backward(step)
+        sync()
+        if step >= 3:  # warm-up: allocator, kernels
+            times.append(time.perf_counter() - t0)
+    edges = 0 if model.nbr_edges is None else len(model.nbr_edges)
+    return dict(mode=mode, ms=1000 * sum(times) / len(times), build_s=build if mode == "graph" else 0.0, edges=edges)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--gaussians", type=int, default=1_000_000)
+    ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--width", type=int, default=800)
+    ap.add_argument("--height", type=int, default=600)
+    args = ap.parse_args()
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    rows = [time_mode(args.gaussians, m, args.steps, args.width, args.height, device)
+            for m in ("off", "graph", "depth-normal")]
+    name = torch.cuda.get_device_name(0) if device == "cuda" else "cpu"
+    print(f"\n== neighbourhood overhead, {args.gaussians:,} Gaussians, {args.width}x{args.height}, {name} ==")
+    print(f"  {'mode':<14} {'ms/step':>8} {'ratio':>6} {'edges':>10} {'graph build s':>14}")
+    for r in rows:
+        print(f"  {r['mode']:<14} {r['ms']:8.2f} {r['ms'] / rows[0]['ms']:6.3f} {r['edges']:>10,} {r['build_s']:14.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""StarsGSModel with issue D switched on: init alignment, graph through densification, losses, modulation."""
+
+from __future__ import annotations
+
+import torch
+from test_model_parts import _nadir_camera
+
+from stars_gs_ns.model.geometry import gaussian_normals, quats_from_normals
+from stars_gs_ns.neighbourhood.schedule import neighbourhood_weight
+
+
+def _model(n=80, seed=0, **overrides):
+    from nerfstudio.data.scene_box import SceneBox
+    from nerfstudio.engine.optimizers import Optimizers
+
+    from method_configs.stars_gs import stars_gs_optimizers
+    from stars_gs_ns.model.stars_gs import StarsGSModelConfig
+
+    g = torch.Generator().manual_seed(seed)
+    # a gently tilted, slightly noisy plane: seed normals are well defined
+    xy = torch.rand(n, 2, generator=g) * 2 - 1
+    z = 0.3 * xy[:, :1] + 0.005 * torch.randn(n, 1, generator=g)
+    xyz = torch.cat([xy, z], 1)
+    rgb = (torch.rand(n, 3, generator=g) * 255).to(torch.uint8)
+    kw = dict(warmup_length=1, refine_every=3, densify_grad_thresh=1e-12, num_downscales=0, cull_alpha_thresh=0.0,
+              sh_degree=1, rasterizer="torch", nbr_start_step=0, nbr_ramp_steps=4, nbr_k=8, nbr_lambda_max=1.0,
+              nbr_rebuild_every=0, stop_split_at=10)
+    kw.update(overrides)
+    model = StarsGSModelConfig(**kw).setup(scene_box=SceneBox(torch.tensor([[-2.0, -2, -2], [2, 2, 2]])),
+                                           num_train_data=1, seed_points=(xyz, rgb))
+    opts = Optimizers(stars_gs_optimizers(100), model.get_param_groups())
+    return model, opts
+
+
+def test_quats_from_normals_put_the_local_z_axis_on_the_normal():
+    n = torch.nn.functional.normalize(torch.randn(200, 3), dim=-1)
+    n[0] = torch.tensor([0.0, 0.0, -1.0])  # the degenerate direction of the half-angle formula
+    q = quats_from_normals(n)
+    scales = torch.tensor([[1.0, 1.0, 0.1]]).expand(200, 3)
+    got = gaussian_normals(q, scales)
+    assert torch.allclose((got * n).sum(-1).abs(), torch.ones(200), atol=1e-5)
+
+
+def test_initial_shortest_axes_follow_the_seed_normals():
+    model, _ = _model()
+    normals = model.gaussian_normals().detach()
+    plane_normal = torch.nn.functional.normalize(torch.tensor([-0.3, 0.0, 1.0]), dim=0)
+    assert (normals @ plane_normal).abs().median() > 0.97
+    s = torch.exp(model.scales.detach())
+    assert torch.allclose(s[:, 2], 0.2 * s[:, 0]) and torch.equal(s.argmin(-1), torch.full((80,), 2))
+    off, _ = _model(align_init_to_normals=False)
+    assert (off.gaussian_normals().detach() @ plane_normal).abs().median() < 0.9  # random rotations
+
+
+def test_schedule_ramps_from_half_to_full():
+    assert neighbourhood_weight(6999, 7000, 15000, 0.01) == 0.0
+    assert neighbourhood_weight(7000, 7000, 15000, 0.01) == 0.005
+    assert abs(neighbourhood_weight(14500, 7000, 15000, 0.01) - 0.0075) < 1e-12
+    assert neighbourhood_weight(40000, 7000, 15000, 0.01) == 0.01
+
+
+def _train(model, opts, steps, cam):
+    model.train()
+    losses = []
+    for step in range(steps):
+        model.step_cb(opts, step)
+        out = model.get_outputs(cam)
+        loss_dict = model.get_loss_dict(out, {"image": torch.full((32, 48, 3), 0.5)})
+        sum(loss_dict.values()).backward()
+        opts.optimizer_step_all()
+        opts.zero_grad_all()
+        model.step_post_backward(step)
+        losses.append({k: float(v) for k, v in loss_dict.items()})
+        e = model.nbr_edges
+        assert e is not None and (e.numel() == 0 or (int(e.min()) >= 0 and int(e.max()) < model.num_points))
+    return losses
+
+
+def test_graph_follows_densification_and_losses_decrease():
+    model, opts = _model()
+    # scramble the rotations so the constraints have something to do
+    model.gauss_params["quats"].data = torch.randn(80, 4, generator=torch.Generator().manual_seed(3))
+    cam = _nadir_camera()
+    n0 = model.num_points
+    losses = _train(model, opts, 24, cam)
+    assert model.num_points > n0  # densification happened with the graph alive
+    assert "nbr_normal" in losses[0] and "nbr_tangent" in losses[0]
+    lam = [neighbourhood_weight(s, 0, 4, 1.0) for s in range(24)]
+    nor = [d["nbr_normal"] / w for d, w in zip(losses, lam)]
+    assert sum(nor[-4:]) / 4 < 0.8 * sum(nor[:4]) / 4, nor
+    # after every Gaussian doubled twice, the incremental graph is still local (edges within the
+    # radius) and about as connected as a rebuild; its candidate restriction is tested in
+    # test_neighbourhood_graph against the documented rule
+    inc = model.nbr_edges
+    r = model._nbr_r
+    assert (model.means[inc[:, 0]] - model.means[inc[:, 1]]).norm(dim=-1).max() < r
+    rebuilt = model.rebuild_graph()
+    assert 0.3 * len(rebuilt) < len(inc) < 3 * len(rebuilt), (len(inc), len(rebuilt))
+
+
+def test_modulation_off_or_constraints_off_train_like_the_skeleton():
+    """neighbourhood='off' and align off: identical parameters to a model with only the flag values
+    that do not touch the update (the skeleton path)."""
+    cam = _nadir_camera()
+    torch.manual_seed(0)
+    a, oa = _model(neighbourhood="off", align_init_to_normals=False)
+    torch.manual_seed(0)
+    b, ob = _model(neighbourhood="graph", nbr_lambda_max=0.0, nbr_modulation=False, align_init_to_normals=False)
+    for m, o in ((a, oa), (b, ob)):
+        torch.manual_seed(1)
+        _train_plain(m, o, 6, cam)
+    for name in ("means", "scales", "quats", "opacities"):
+        assert torch.equal(a.gauss_params[name], b.gauss_params[name]), name
+
+
+def _train_plain(model, opts, steps, cam):
+    model.train()
+    for step in range(steps):
+        model.step_cb(opts, step)
+        out = model.get_outputs(cam)
+        sum(model.get_loss_dict(out, {"image": torch.full((32, 48, 3), 0.5)}).values()).backward()
+        opts.optimizer_step_all()
+        opts.zero_grad_all()
+        model.step_post_backward(step)
+
+
+def test_modulation_damps_updates_of_disagreeing_gaussians():
+    model, opts = _model(nbr_lambda_max=1e-9)  # losses negligible: isolate the modulation
+    cam = _nadir_camera()
+    _train_plain(model, opts, 2, cam)
+    w = model._modulator.last_weights
+    assert w is not None and w.shape == (model.num_points,)
+    assert (w <= 1).all() and (w > 0.2).all() and (w < 0.999).any()
