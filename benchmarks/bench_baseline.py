@@ -61,10 +61,11 @@ def mesh_stage(scene: Path, work: Path, rows, out: Path, voxel: float, seed: int
         method = r["method"]
         mesh = work / f"mesh_{method}.ply"
         info = extract_mesh(None, mesh, TSDFParams(voxel_size=voxel), views=[work / f"views_{method}"])
-        geo = score_mesh(scene, mesh, work / f"eval_{method}", seed)
+        geo = score_mesh(scene, mesh, work / f"eval_{method}", seed, split_by_planarity=True)
         shutil.copy(work / f"eval_{method}" / "geometry.png", out / f"geometry_{method}.png")
         r.update(precision=round(geo.precision, 4), recall=round(geo.recall, 4), f1=round(geo.f1, 4),
-                 tau_m=round(geo.tau, 4), voxel=voxel, triangles=info["triangles"], fuse_s=info["seconds"])
+                 tau_m=round(geo.tau, 4), voxel=voxel, triangles=info["triangles"], fuse_s=info["seconds"],
+                 by_planarity=geo.by_planarity)
     return rows
 
 
@@ -114,6 +115,10 @@ def main() -> None:
     for r in rows:
         print(f"  {r['method']:<12} {r['iterations']:>6} {r['precision']:6.3f} {r['recall']:6.3f} {r['f1']:6.3f} "
               f"{r['psnr']:6.2f} {r['ssim']:6.3f} {r['train_s']:8.0f}")
+    print("  by planarity (median split of the LiDAR's k-NN planarity): F1 low / high")
+    for r in rows:
+        b = r["by_planarity"]
+        print(f"  {r['method']:<12} {b['low']['f1']:6.3f} / {b['high']['f1']:6.3f}")
 
 
 if __name__ == "__main__":

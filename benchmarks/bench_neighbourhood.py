@@ -1,11 +1,12 @@
-"""Issue D training overhead: stars-gs steps with the neighbourhood constraints on vs off, equal Gaussian count.
+"""Issues D/E training overhead: stars-gs steps with the neighbourhood constraints and/or the surface
+regularizer on vs off, equal Gaussian count.
 
     python benchmarks/bench_neighbourhood.py --gaussians 1000000 --steps 50      # GPU
     python benchmarks/bench_neighbourhood.py --gaussians 20000 --steps 5 --width 160 --height 120   # CPU smoke
 
 A synthetic 2.5D surface (ground + boxes) of N seed points, one nadir camera; densification is off
 so both variants keep exactly N Gaussians. Each step: render, loss (+ L_nor/L_tan), backward,
-Adam (+ provisional-update modulation). Prints ms/step for off / graph / depth-normal and the ratio,
+Adam (+ provisional-update modulation). Prints ms/step for off / graph / depth-normal / surface / graph+surface and the ratio,
 plus the one-off graph build time.
 """
 
@@ -27,6 +28,15 @@ def surface(n: int, seed: int = 0) -> torch.Tensor:
     return torch.cat([xy, z[:, None] + 0.002 * torch.randn(n, 1, generator=g)], 1)
 
 
+VARIANTS = {
+    "off": dict(neighbourhood="off", surface_reg="none"),
+    "graph": dict(neighbourhood="graph", surface_reg="none"),
+    "depth-normal": dict(neighbourhood="depth-normal", surface_reg="none"),
+    "surface": dict(neighbourhood="off", surface_reg="adaptive"),
+    "graph+surface": dict(neighbourhood="graph", surface_reg="adaptive"),
+}
+
+
 def make_model(n: int, mode: str, device: str):
     from nerfstudio.data.scene_box import SceneBox
     from nerfstudio.engine.optimizers import Optimizers
@@ -36,8 +46,9 @@ def make_model(n: int, mode: str, device: str):
 
     xyz = surface(n)
     rgb = (torch.rand(n, 3) * 255).to(torch.uint8)
-    cfg = StarsGSModelConfig(neighbourhood=mode, nbr_start_step=0, nbr_ramp_steps=1, warmup_length=10**9,
-                             refine_every=10**9, num_downscales=0, sh_degree=3, nbr_rebuild_every=0)
+    cfg = StarsGSModelConfig(nbr_start_step=0, nbr_ramp_steps=1, surf_start_step=0, surf_ramp_steps=1,
+                             warmup_length=10**9, refine_every=10**9, num_downscales=0, sh_degree=3,
+                             nbr_rebuild_every=0, **VARIANTS[mode])
     model = cfg.setup(scene_box=SceneBox(torch.tensor([[-2.0, -2, -2], [2, 2, 2]])), num_train_data=1,
                       seed_points=(xyz, rgb)).to(device)
     return model, Optimizers(stars_gs_optimizers(10**6), model.get_param_groups())
@@ -59,11 +70,11 @@ def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str) -> dic
     model.train()
     build = 0.0
     times = []
-    for step in range(steps + 3):
+    for step in range(1, steps + 4):  # gsplat resets opacities at step 0
         sync()
         t0 = time.perf_counter()
         model.step_cb(opts, step)  # builds the graph on the first active step
-        if step == 0:
+        if step == 1:
             sync()
             build = time.perf_counter() - t0
             t0 = time.perf_counter()
@@ -74,10 +85,10 @@ def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str) -> dic
         opts.zero_grad_all()
         model.step_post_backward(step)
         sync()
-        if step >= 3:  # warm-up: allocator, kernels
+        if step >= 4:  # warm-up: allocator, kernels
             times.append(time.perf_counter() - t0)
     edges = 0 if model.nbr_edges is None else len(model.nbr_edges)
-    return dict(mode=mode, ms=1000 * sum(times) / len(times), build_s=build if mode == "graph" else 0.0, edges=edges)
+    return dict(mode=mode, ms=1000 * sum(times) / len(times), build_s=build if "graph" in mode else 0.0, edges=edges)
 
 
 def main() -> None:
@@ -89,7 +100,7 @@ def main() -> None:
     args = ap.parse_args()
     device = "cuda" if torch.cuda.is_available() else "cpu"
     rows = [time_mode(args.gaussians, m, args.steps, args.width, args.height, device)
-            for m in ("off", "graph", "depth-normal")]
+            for m in VARIANTS]
     name = torch.cuda.get_device_name(0) if device == "cuda" else "cpu"
     print(f"\n== neighbourhood overhead, {args.gaussians:,} Gaussians, {args.width}x{args.height}, {name} ==")
     print(f"  {'mode':<14} {'ms/step':>8} {'ratio':>6} {'edges':>10} {'graph build s':>14}")

@@ -145,17 +145,21 @@ def train_for_demo(scene: Path, output_dir: Path, iterations: int, method: str, 
 
 
 def neighbourhood_schedule(iterations: int) -> Dict[str, object]:
-    """The paper's neighbourhood schedule (on at 7k, ramp over 15k of 30k steps) scaled to `iterations`."""
+    """The paper's schedules (neighbourhood on at 7k, ramp over 15k; surface on at 15k, ramp over
+    7k; of 30k steps) scaled to `iterations`."""
     if iterations >= 30000:
         return {}
+    at = lambda v: int(iterations * v / 30000)  # noqa: E731
     return {
-        "pipeline.model.nbr_start_step": int(iterations * 7000 / 30000),
-        "pipeline.model.nbr_ramp_steps": max(1, int(iterations * 15000 / 30000)),
-        "pipeline.model.nbr_rebuild_every": max(10, int(iterations * 3000 / 30000)),
+        "pipeline.model.nbr_start_step": at(7000),
+        "pipeline.model.nbr_ramp_steps": max(1, at(15000)),
+        "pipeline.model.nbr_rebuild_every": max(10, at(3000)),
+        "pipeline.model.surf_start_step": at(15000),
+        "pipeline.model.surf_ramp_steps": max(1, at(7000)),
     }
 
 
-def score_mesh(scene: Path, mesh: Path, output_dir: Path, seed: int = 0):
+def score_mesh(scene: Path, mesh: Path, output_dir: Path, seed: int = 0, split_by_planarity: bool = False):
     """P/R/F1 of `mesh` against a generated scene's LiDAR (writes geometry.json/png to output_dir)."""
     from stars_gs_ns.evaluation.geometry_cli import EvalGeometry
 
@@ -164,7 +168,7 @@ def score_mesh(scene: Path, mesh: Path, output_dir: Path, seed: int = 0):
     # resolved finer than a pixel on the ground, however dense the reference is
     return EvalGeometry(
         mesh=mesh, reference=scene / "gt" / "lidar.ply", crop=scene / "gt" / "meta.json",
-        output_dir=output_dir, seed=seed, reference_voxel=float(meta["gsd_m"]),
+        output_dir=output_dir, seed=seed, reference_voxel=float(meta["gsd_m"]), split_by_planarity=split_by_planarity,
     ).main()
 
 

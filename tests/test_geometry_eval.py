@@ -388,3 +388,25 @@ def test_two_million_reference_one_million_mesh_points_under_20s():
     assert res.n_reference > 1_500_000 and res.n_mesh > 900_000
     assert 0.5 < res.precision <= 1.0 and 0.3 < res.recall <= 1.0
     assert seconds < 20.0
+
+
+def test_split_by_planarity_separates_flat_and_rough_surfaces():
+    """Reference = a flat roof + a rough tree crown; the mesh has only the roof: the high-planarity
+    half is mostly found, the low-planarity half mostly missed (the median split puts a few crown
+    points with planar-looking neighbourhoods in the high half and vice versa)."""
+    import numpy as np
+
+    from stars_gs_ns.evaluation.geometry import evaluate_geometry, split_by_planarity
+
+    rng = np.random.default_rng(0)
+    roof = np.c_[rng.uniform(0, 10, (4000, 2)), np.full(4000, 5.0)]
+    crown = rng.normal([20.0, 5.0, 5.0], 1.5, (4000, 3))
+    mesh_pts = np.c_[rng.uniform(0, 10, (8000, 2)), np.full(8000, 5.0)]
+    res = evaluate_geometry(mesh_pts, np.r_[roof, crown], tau=0.3, use_footprint=False)
+    halves = split_by_planarity(res)
+    assert halves["high"]["recall"] > 0.7 and halves["low"]["recall"] < 0.3, halves
+    assert halves["high"]["f1"] > halves["low"]["f1"] + 0.5
+    assert halves["high"]["precision"] > 0.9
+    assert abs(halves["high"]["n_reference"] - halves["low"]["n_reference"]) <= 1 + 0.01 * res.n_reference
+    assert halves["high"]["n_mesh"] + halves["low"]["n_mesh"] == res.n_mesh
+    assert 0 <= halves["low"]["planarity_median"] <= 1

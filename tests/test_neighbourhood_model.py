@@ -6,7 +6,7 @@ import torch
 from test_model_parts import _nadir_camera
 
 from stars_gs_ns.model.geometry import gaussian_normals, quats_from_normals
-from stars_gs_ns.neighbourhood.schedule import neighbourhood_weight
+from stars_gs_ns.utils.schedule import ramp_weight
 
 
 def _model(n=80, seed=0, **overrides):
@@ -53,10 +53,10 @@ def test_initial_shortest_axes_follow_the_seed_normals():
 
 
 def test_schedule_ramps_from_half_to_full():
-    assert neighbourhood_weight(6999, 7000, 15000, 0.01) == 0.0
-    assert neighbourhood_weight(7000, 7000, 15000, 0.01) == 0.005
-    assert abs(neighbourhood_weight(14500, 7000, 15000, 0.01) - 0.0075) < 1e-12
-    assert neighbourhood_weight(40000, 7000, 15000, 0.01) == 0.01
+    assert ramp_weight(6999, 7000, 15000, 0.01) == 0.0
+    assert ramp_weight(7000, 7000, 15000, 0.01) == 0.005
+    assert abs(ramp_weight(14500, 7000, 15000, 0.01) - 0.0075) < 1e-12
+    assert ramp_weight(40000, 7000, 15000, 0.01) == 0.01
 
 
 def _train(model, opts, steps, cam):
@@ -77,6 +77,7 @@ def _train(model, opts, steps, cam):
 
 
 def test_graph_follows_densification_and_losses_decrease():
+    torch.manual_seed(0)
     model, opts = _model()
     # scramble the rotations so the constraints have something to do
     model.gauss_params["quats"].data = torch.randn(80, 4, generator=torch.Generator().manual_seed(3))
@@ -85,7 +86,7 @@ def test_graph_follows_densification_and_losses_decrease():
     losses = _train(model, opts, 24, cam)
     assert model.num_points > n0  # densification happened with the graph alive
     assert "nbr_normal" in losses[0] and "nbr_tangent" in losses[0]
-    lam = [neighbourhood_weight(s, 0, 4, 1.0) for s in range(24)]
+    lam = [ramp_weight(s, 0, 4, 1.0) for s in range(24)]
     nor = [d["nbr_normal"] / w for d, w in zip(losses, lam)]
     assert sum(nor[-4:]) / 4 < 0.8 * sum(nor[:4]) / 4, nor
     # after every Gaussian doubled twice, the incremental graph is still local (edges within the
@@ -93,7 +94,8 @@ def test_graph_follows_densification_and_losses_decrease():
     # test_neighbourhood_graph against the documented rule
     inc = model.nbr_edges
     r = model._nbr_r
-    assert (model.means[inc[:, 0]] - model.means[inc[:, 1]]).norm(dim=-1).max() < r
+    # within the radius when made; the Gaussians have moved a little since the last update
+    assert (model.means[inc[:, 0]] - model.means[inc[:, 1]]).norm(dim=-1).max() < 1.5 * r
     rebuilt = model.rebuild_graph()
     assert 0.3 * len(rebuilt) < len(inc) < 3 * len(rebuilt), (len(inc), len(rebuilt))
 
@@ -131,3 +133,37 @@ def test_modulation_damps_updates_of_disagreeing_gaussians():
     w = model._modulator.last_weights
     assert w is not None and w.shape == (model.num_points,)
     assert (w <= 1).all() and (w > 0.2).all() and (w < 0.999).any()
+
+
+def test_partition_normals_initialise_the_seed_gaussians(tiny_scene, tmp_path):
+    """With a partition, seed Gaussians take its robust normals (COLMAP frame rotated into the
+    training frame) and its planarity/curvature, matched by COLMAP point id."""
+    import numpy as np
+    from nerfstudio.data.scene_box import SceneBox
+
+    from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
+    from stars_gs_ns.export.regions import load_partition_points
+    from stars_gs_ns.model.stars_gs import StarsGSModelConfig
+    from stars_gs_ns.partition.pipeline import PartitionConfig, compute_partition, write_partition
+
+    parts = tmp_path / "partitions"
+    write_partition(compute_partition(tiny_scene, PartitionConfig(k_total=2)), tiny_scene, PartitionConfig(k_total=2),
+                    parts)
+    out = StarsColmapDataParserConfig(data=tiny_scene, tau_track=2).setup().get_dataparser_outputs("train")
+    meta = out.metadata
+    seeds = (meta["points3D_xyz"], meta["points3D_rgb"])
+    model = StarsGSModelConfig(rasterizer="torch", partition=parts).setup(
+        scene_box=SceneBox(torch.tensor([[-2.0, -2, -2], [2, 2, 2]])), num_train_data=1, seed_points=seeds,
+        metadata=meta)
+    part = load_partition_points(parts)
+    by_id = {int(i): k for k, i in enumerate(part["point_ids"])}
+    rows = [(s, by_id[int(i)]) for s, i in enumerate(meta["points3D_ids"].tolist()) if int(i) in by_id]
+    assert len(rows) > 0.5 * len(meta["points3D_ids"])
+    s_idx, p_idx = map(np.array, zip(*rows))
+    R = meta["colmap_to_ns_rotation"].double().numpy()
+    want = torch.from_numpy(part["normal"][p_idx] @ R.T).float()
+    got = model.gaussian_normals().detach()[s_idx]
+    assert torch.allclose((got * torch.nn.functional.normalize(want, dim=-1)).sum(-1).abs(), torch.ones(len(s_idx)),
+                          atol=1e-4)
+    assert np.allclose(model.planarity.detach().numpy()[s_idx, 0], part["planarity"][p_idx], atol=1e-6)
+    assert np.allclose(model.curvature.detach().numpy()[s_idx, 0], part["curvature"][p_idx], atol=1e-6)

@@ -224,6 +224,8 @@ class StarsColmapDataParser(ColmapDataParser):
                for k, v in out.items()}
         out["points3D_ids"] = torch.from_numpy(ids[keep])
         out["points3D_track_length"] = torch.from_numpy(track[keep])
+        # COLMAP -> training-frame rotation: directions (e.g. a partition's robust normals) map with it
+        out["colmap_to_ns_rotation"] = transform_matrix[:3, :3].detach().clone().float()
         CONSOLE.log(f"Kept {kept} of {n} SfM points with track length >= {tau} from {colmap_path}")
         return out
 

@@ -467,6 +467,8 @@ class GeometryResult:
     """``[4, 4]`` rigid transform applied to the mesh points by ICP (None without ICP)."""
     seed: int = 0
     seconds: Dict[str, float] = field(default_factory=dict)
+    by_planarity: Optional[Dict[str, Dict[str, float]]] = None
+    """Filled by :func:`split_by_planarity` when asked for (``eval geometry --split-by-planarity``)."""
 
     def to_dict(self) -> Dict[str, Any]:
         """JSON-ready summary (scalars, crop and distance statistics; no per-point arrays)."""
@@ -501,6 +503,7 @@ class GeometryResult:
             "transform": None if self.transform is None else np.asarray(self.transform).tolist(),
             "seed": int(self.seed),
             "seconds": {k: round(float(v), 3) for k, v in self.seconds.items()},
+            "by_planarity": self.by_planarity,
         }
 
 
@@ -677,6 +680,33 @@ def evaluate_geometry(
         seed=int(seed),
         seconds=seconds,
     )
+
+
+def split_by_planarity(result: GeometryResult, k: int = 16) -> Dict[str, Dict[str, float]]:
+    """P/R/F1 on the low- and high-planarity halves of the scored reference (the paper's regional table).
+
+    The reference points of ``result`` (cropped, downsampled) get their k-NN planarity; the median
+    splits them. Recall of a half: its reference points within tau of the mesh. Precision of a half:
+    the mesh points whose nearest reference point lies in it, within tau of the reference.
+
+    Returns:
+        {"low": {...}, "high": {...}} with precision, recall, f1, planarity_median, n_reference, n_mesh.
+    """
+    from stars_gs_ns.partition.features import covariance_features
+
+    ref = result.reference_points
+    planarity = covariance_features(ref, k=min(k, len(ref)))["planarity"]
+    median = float(np.median(planarity))
+    high = planarity >= median
+    _, nearest = _kdtree(ref).query(result.mesh_points, k=1, workers=-1)
+    out = {}
+    for name, mask in (("low", ~high), ("high", high)):
+        mesh_in = mask[nearest]
+        p = float(np.mean(result.mesh_dist[mesh_in] <= result.tau)) if mesh_in.any() else 0.0
+        r = float(np.mean(result.reference_dist[mask] <= result.tau)) if mask.any() else 0.0
+        out[name] = dict(precision=p, recall=r, f1=0.0 if p + r == 0 else 2 * p * r / (p + r),
+                         planarity_median=median, n_reference=int(mask.sum()), n_mesh=int(mesh_in.sum()))
+    return out
 
 
 # --------------------------------------------------------------------------------------------

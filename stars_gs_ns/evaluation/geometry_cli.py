@@ -197,9 +197,17 @@ class EvalGeometry:
     """Downsample the reference at this voxel before estimating tau (the protocol's reference
     downsampling); e.g. the survey's ground sample distance. Default: the reference as is."""
 
+    split_by_planarity: bool = False
+    """Also report P/R/F1 on the low- and high-planarity halves of the reference (median split)."""
+
     def main(self):
         """Run the evaluation; returns the :class:`~stars_gs_ns.evaluation.geometry.GeometryResult`."""
-        from stars_gs_ns.evaluation.geometry import evaluate_geometry, save_result_json, write_report_png
+        from stars_gs_ns.evaluation.geometry import (
+            evaluate_geometry,
+            save_result_json,
+            split_by_planarity,
+            write_report_png,
+        )
 
         if self.tau is not None and not (float(self.tau) > 0 and np.isfinite(self.tau)):
             raise StarsDataError(f"--tau must be a positive distance, got {self.tau}; omit it to estimate tau")
@@ -223,6 +231,8 @@ class EvalGeometry:
             "reference": str(self.reference),
             "crop_file": None if self.crop is None else str(self.crop),
         }
+        if self.split_by_planarity:
+            result.by_planarity = split_by_planarity(result)
         json_path = save_result_json(result, out_dir / "geometry.json", extra=extra)
         png_path = write_report_png(result, out_dir / "geometry.png", title=f"{Path(self.mesh).name} vs {Path(self.reference).name}")
 
@@ -239,6 +249,9 @@ class EvalGeometry:
             ("json", str(json_path)),
             ("report", str(png_path)),
         ]
+        for half, r in (result.by_planarity or {}).items():
+            rows.insert(3, (f"{half} planarity", f"P {r['precision']:.4f}  R {r['recall']:.4f}  F1 {r['f1']:.4f}  "
+                                                 f"({r['n_reference']:,} reference points)"))
         width = max(len(k) for k, _ in rows)
         print("\ngeometry (CityGaussianV2 protocol)")
         for key, value in rows:

@@ -9,28 +9,37 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Tuple
+from typing import Dict, Tuple
 
 import numpy as np
 
 
-def load_region_points(partition_dir: Path) -> Tuple[np.ndarray, np.ndarray]:
-    """(xyz [N, 3] COLMAP frame, region id [N]) of the points of a partition folder."""
+def load_partition_points(partition_dir: Path) -> Dict[str, np.ndarray]:
+    """Per-point arrays of a partition folder, all regions concatenated: point_ids [N], xyz [N, 3]
+    (COLMAP frame), normal [N, 3], planarity [N], curvature [N], region [N]."""
     from stars_gs_ns.partition.pipeline import load_partition
 
     partition_dir = Path(partition_dir)
     if partition_dir.name == "partitions.json":
         partition_dir = partition_dir.parent
     doc = load_partition(partition_dir)
-    xyz, labels = [], []
+    keys = ("point_ids", "xyz", "normal", "planarity", "curvature")
+    parts: Dict[str, list] = {k: [] for k in keys + ("region",)}
     for region in doc["regions"]:
         f = partition_dir / "regions" / f"region_{int(region['id']):03d}.npz"
         if not f.exists():
             raise FileNotFoundError(f"{f} is missing; re-run `stars-gs partition` to regenerate the partition")
         with np.load(f) as z:
-            xyz.append(z["xyz"])
-        labels.append(np.full(len(xyz[-1]), int(region["id"])))
-    return np.concatenate(xyz), np.concatenate(labels)
+            for k in keys:
+                parts[k].append(z[k])
+        parts["region"].append(np.full(len(parts["xyz"][-1]), int(region["id"])))
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def load_region_points(partition_dir: Path) -> Tuple[np.ndarray, np.ndarray]:
+    """(xyz [N, 3] COLMAP frame, region id [N]) of the points of a partition folder."""
+    p = load_partition_points(partition_dir)
+    return p["xyz"], p["region"]
 
 
 def label_by_nearest(points: np.ndarray, ref_xyz: np.ndarray, ref_labels: np.ndarray) -> np.ndarray:

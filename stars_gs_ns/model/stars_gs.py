@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple, Type, Union
 
 import torch
@@ -37,7 +38,8 @@ from stars_gs_ns.neighbourhood.losses import (
     tangent_plane_loss,
 )
 from stars_gs_ns.neighbourhood.modulation import ModulatedStep
-from stars_gs_ns.neighbourhood.schedule import neighbourhood_weight
+from stars_gs_ns.utils.schedule import ramp_weight
+from stars_gs_ns.regularization.surface import binarization_loss, depth_variance, depth_variance_loss
 from stars_gs_ns.partition.features import covariance_features
 from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
 
@@ -63,6 +65,9 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     align_init_to_normals: bool = True
     """Seed Gaussians get their shortest axis along the seed points' normal (scales flattened
     along it by init_flatten); off: splatfacto's random rotations and isotropic scales."""
+    partition: Optional[Path] = None
+    """A partition folder (`stars-gs partition`): its robust normals, planarity and curvature
+    initialise the seed Gaussians they cover (matched by COLMAP point id); others use kNN features."""
     init_flatten: float = 0.2
     """Scale along the normal relative to the in-plane scales at initialisation."""
     neighbourhood: Literal["graph", "depth-normal", "off"] = "graph"
@@ -84,6 +89,15 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     nbr_rebuild_every: int = 3000
     """Full graph rebuild every this many steps (safety net for the incremental updates); 0: never."""
     nbr_backend: Literal["auto", "open3d", "grid", "brute"] = "auto"
+    surface_reg: Literal["adaptive", "uniform", "none"] = "adaptive"
+    """Surface regularization L_bin + L_var: curvature/planarity-adaptive weights, uniform weights
+    (ablation) or off (ablation)."""
+    surf_lambda_max: float = 0.01
+    surf_start_step: int = 15000
+    surf_ramp_steps: int = 7000
+    """lambda_surf ramps linearly from 0.5 to 1 x surf_lambda_max over this many steps after the start."""
+    surf_alpha_threshold: float = 0.5
+    """Pixels with more accumulated opacity are surface pixels for the depth-variance term."""
 
 
 class StarsGSModel(SplatfactoModel):
@@ -114,6 +128,8 @@ class StarsGSModel(SplatfactoModel):
         else:
             features_dc, features_rest = torch.rand(n, 3), torch.zeros((n, dim_sh - 1, 3))
         shape = covariance_features(means.numpy(), k=cfg.feature_knn)
+        if cfg.partition is not None and self.seed_points is not None and not cfg.random_init:
+            self._apply_partition_features(shape, cfg.partition)
         scales = torch.log(avg_dist.repeat(1, 3))
         quats = random_quat_tensor(n)
         if cfg.align_init_to_normals and self.seed_points is not None and not cfg.random_init:
@@ -174,6 +190,28 @@ class StarsGSModel(SplatfactoModel):
         self._nbr_built_at = -1
         self._modulator = ModulatedStep(enabled=False)
         self._modulated_optimizers = None
+
+    def _apply_partition_features(self, shape: Dict[str, "np.ndarray"], partition: Path) -> None:
+        """Overwrite kNN features of seed points with the partition's (robust normals rotated into
+        the training frame)."""
+        import numpy as np
+
+        from stars_gs_ns.export.regions import load_partition_points
+
+        meta = self.kwargs.get("metadata") or {}
+        if "points3D_ids" not in meta or "colmap_to_ns_rotation" not in meta:
+            raise ValueError("--pipeline.model.partition needs the stars-colmap dataparser (COLMAP point ids)")
+        seed_ids = np.asarray(meta["points3D_ids"])
+        part = load_partition_points(partition)
+        order = np.argsort(part["point_ids"])
+        pos = np.clip(np.searchsorted(part["point_ids"], seed_ids, sorter=order), 0, len(order) - 1)
+        rows = order[pos]
+        hit = part["point_ids"][rows] == seed_ids
+        R = np.asarray(meta["colmap_to_ns_rotation"], np.float64)
+        shape["normal"][hit] = part["normal"][rows[hit]] @ R.T
+        shape["planarity"][hit] = part["planarity"][rows[hit]]
+        shape["curvature"][hit] = part["curvature"][rows[hit]]
+        CONSOLE.log(f"Partition features for {int(hit.sum())} of {len(seed_ids)} seed Gaussians from {partition}")
 
     def get_gaussian_param_groups(self) -> Dict[str, List[Parameter]]:
         groups = super().get_gaussian_param_groups()
@@ -238,7 +276,7 @@ class StarsGSModel(SplatfactoModel):
         means, quats, scales = p["means"], p["quats"], torch.exp(p["scales"])
         features = torch.cat((p["features_dc"][:, None, :], p["features_rest"]), dim=1)
 
-        geometry = not self.training or self.config.geometry_channels_in_training or (
+        geometry = not self.training or self.config.geometry_channels_in_training or self.surface_weight() > 0 or (
             self.config.neighbourhood == "depth-normal" and self.neighbourhood_weight() > 0)
         self.last_K = K[0]
         if geometry:
@@ -300,15 +338,20 @@ class StarsGSModel(SplatfactoModel):
             outputs["normal_cam"] = normal_cam
             outputs["normal"] = (normal_cam + 1.0) / 2.0  # nerfstudio's normal shading convention
             outputs["planarity"] = render_out[..., 8:9] / safe_alpha
+            outputs["depth_variance"] = depth_variance(outputs["depth"], outputs["depth_sq"])
         return outputs
 
     # ---------------------------------------------------------------- neighbourhood (DESIGN step 6)
     def neighbourhood_weight(self, step: Optional[int] = None) -> float:
         cfg = self.config
-        if cfg.neighbourhood == "off":
-            return 0.0
-        return neighbourhood_weight(self.step if step is None else step, cfg.nbr_start_step, cfg.nbr_ramp_steps,
-                                    cfg.nbr_lambda_max)
+        return self._ramp(cfg.neighbourhood == "off", cfg.nbr_start_step, cfg.nbr_ramp_steps, cfg.nbr_lambda_max, step)
+
+    def surface_weight(self, step: Optional[int] = None) -> float:
+        cfg = self.config
+        return self._ramp(cfg.surface_reg == "none", cfg.surf_start_step, cfg.surf_ramp_steps, cfg.surf_lambda_max, step)
+
+    def _ramp(self, off: bool, start: int, ramp: int, lam_max: float, step: Optional[int]) -> float:
+        return 0.0 if off else ramp_weight(self.step if step is None else step, start, ramp, lam_max)
 
     def gaussian_normals(self) -> torch.Tensor:
         """[N, 3] differentiable normals (shortest axes) of all Gaussians."""
@@ -383,6 +426,16 @@ class StarsGSModel(SplatfactoModel):
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
         loss = super().get_loss_dict(outputs, batch, metrics_dict)
+        surf = self.surface_weight() if self.training else 0.0
+        if surf > 0 and "depth_sq" in outputs:
+            radii = self.info["radii"]
+            visible = radii.reshape(radii.shape[0], radii.shape[1], -1).amax(-1)[0] > 0
+            mode = self.config.surface_reg
+            loss["surf_bin"] = surf * binarization_loss(torch.sigmoid(self.opacities)[:, 0], visible,
+                                                        self.curvature[:, 0], mode)
+            loss["surf_var"] = surf * depth_variance_loss(outputs["depth"], outputs["depth_sq"], outputs["planarity"],
+                                                          outputs["accumulation"], mode,
+                                                          self.config.surf_alpha_threshold)
         lam = self.neighbourhood_weight() if self.training else 0.0
         if lam <= 0:
             return loss

@@ -1,0 +1,1 @@
+"""Surface regularizers (STARS-GS step 6): opacity binarization and depth variance."""

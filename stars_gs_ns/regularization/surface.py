@@ -1,0 +1,76 @@
+"""Adaptive surface regularization (STARS-GS step 6, paper section 3.4): L_surf = L_bin + L_var.
+
+* L_bin pushes the opacities of the Gaussians seen in the current view towards 0 or 1 (their
+  binary entropy), more strongly where the local surface is curved: M_adapt = (1 + c) / mean(1 + c).
+* L_var shrinks the per-pixel depth variance E[d^2] - E[d]^2 (from the same rasterizer pass as the
+  colour) on surface pixels, more strongly where the rendered planarity R is high:
+  W_adapt = (1 + R) / mean(1 + R).
+
+Both are means over their sets (visible Gaussians S, surface pixels U), so lambda_surf does not
+depend on the number of Gaussians or the image size. Weights are detached: they say where to
+regularize, they are not themselves optimized.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+Mode = Literal["none", "uniform", "adaptive"]
+
+
+def opacity_entropy(alpha: Tensor, eps: float = 1e-6) -> Tensor:
+    """Phi(alpha) = -[alpha log(alpha + eps) + (1 - alpha) log(1 - alpha + eps)], elementwise [...]."""
+    return -(alpha * torch.log(alpha + eps) + (1.0 - alpha) * torch.log(1.0 - alpha + eps))
+
+
+def adaptive_weights(values: Tensor, mode: Mode) -> Tensor:
+    """(1 + v) / mean(1 + v) over the given set [M] (ones for 'uniform'); detached, mean 1."""
+    if mode == "uniform" or values.numel() == 0:
+        return torch.ones_like(values)
+    w = 1.0 + values.detach().clamp_min(0.0)
+    return w / w.mean()
+
+
+def binarization_loss(opacities: Tensor, visible: Tensor, curvature: Tensor, mode: Mode = "adaptive",
+                      eps: float = 1e-6) -> Tensor:
+    """L_bin = mean over S of M_adapt(g) Phi(alpha_g).
+
+    Args:
+        opacities: [N] activated opacities in (0, 1).
+        visible: [N] bool, the Gaussians that contribute to the current view (S).
+        curvature: [N] per-Gaussian curvature c_g (>= 0).
+    Returns:
+        scalar (0 for mode 'none' or an empty S, still attached to the graph).
+    """
+    if mode == "none" or not bool(visible.any()):
+        return opacities.sum() * 0.0
+    a = opacities[visible]
+    return (adaptive_weights(curvature[visible], mode) * opacity_entropy(a, eps)).mean()
+
+
+def depth_variance(depth: Tensor, depth_sq: Tensor) -> Tensor:
+    """Var(d) = E[d^2] - E[d]^2 per pixel [H, W, 1] from alpha-normalized E[d] and E[d^2], clamped at 0."""
+    return (depth_sq - depth * depth).clamp_min(0.0)
+
+
+def depth_variance_loss(depth: Tensor, depth_sq: Tensor, planarity: Tensor, accumulation: Tensor,
+                        mode: Mode = "adaptive", alpha_threshold: float = 0.5) -> Tensor:
+    """L_var = mean over U of W_adapt(u) Var(d)_u, U = pixels with accumulation > alpha_threshold.
+
+    Args:
+        depth, depth_sq: [H, W, 1] alpha-normalized E[d] and E[d^2] (one rasterizer pass).
+        planarity: [H, W, 1] alpha-normalized composited planarity R_u.
+        accumulation: [H, W, 1] accumulated opacity.
+    Returns:
+        scalar (0 for mode 'none' or no surface pixel).
+    """
+    if mode == "none":
+        return depth.sum() * 0.0
+    surface = (accumulation.detach() > alpha_threshold)[..., 0]
+    if not bool(surface.any()):
+        return depth.sum() * 0.0
+    var = depth_variance(depth, depth_sq)[..., 0][surface]
+    return (adaptive_weights(planarity[..., 0][surface], mode) * var).mean()
