@@ -187,6 +187,7 @@ class StarsGSModel(SplatfactoModel):
         )
         self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
         self.nbr_edges: Optional[torch.Tensor] = None  # [E, 2] over the current Gaussians
+        self._nbr_nodes = -1  # number of Gaussians nbr_edges indexes
         self._nbr_built_at = -1
         self._modulator = ModulatedStep(enabled=False)
         self._modulated_optimizers = None
@@ -370,6 +371,7 @@ class StarsGSModel(SplatfactoModel):
                                      k=cfg.nbr_k, r_max=self._nbr_r, keep_fraction=cfg.nbr_keep_fraction,
                                      backend=cfg.nbr_backend)
         self._nbr_built_at = self.step
+        self._nbr_nodes = self.num_points
         return self.nbr_edges
 
     def current_edges(self) -> Optional[torch.Tensor]:
@@ -377,7 +379,9 @@ class StarsGSModel(SplatfactoModel):
         if self.config.neighbourhood != "graph" or self.neighbourhood_weight() <= 0:
             return None
         every = self.config.nbr_rebuild_every
-        stale = self.nbr_edges is None or (self.nbr_edges.numel() and int(self.nbr_edges.max()) >= self.num_points)
+        # the graph is over the Gaussians it was built/updated for; any other change of count
+        # (e.g. a checkpoint load) makes it stale. Compared on the host: no GPU sync per step.
+        stale = self.nbr_edges is None or self._nbr_nodes != self.num_points
         if stale or (every > 0 and self.step - self._nbr_built_at >= every):
             self.rebuild_graph()
         return self.nbr_edges
@@ -413,6 +417,7 @@ class StarsGSModel(SplatfactoModel):
         """Dynamic graph: children inherit (attributes copied by the strategy), candidates come from
         the parent's neighbourhood, then fresh Gaussians re-estimate planarity/curvature from it."""
         cfg = self.config
+        self._nbr_nodes = self.num_points
         self.nbr_edges = update_graph_after_densify(
             self.nbr_edges, parent, self.means.detach(), self.gaussian_normals().detach(), self.planarity[:, 0],
             k=cfg.nbr_k, r_max=getattr(self, "_nbr_r", self.nbr_radius()), keep_fraction=cfg.nbr_keep_fraction,

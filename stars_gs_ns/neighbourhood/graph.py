@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from stars_gs_ns.neighbourhood.knn import pair_distances, radius_knn, ragged_topk
+from stars_gs_ns.neighbourhood.losses import align_signs
 
 # --------------------------------------------------------------------------------------------- scoring
 
@@ -306,8 +307,7 @@ def interpolate_attributes(edges: Tensor, values: Tensor, nodes: Tensor, axial: 
     dst = torch.cat([edges[:, 1], edges[:, 0]])
     contrib = v[dst]
     if axial:
-        sign = torch.sign((contrib * v[src]).sum(-1, keepdim=True))
-        contrib = contrib * torch.where(sign == 0, torch.ones_like(sign), sign)
+        contrib = align_signs(v[src], contrib)
     acc = torch.zeros_like(v).index_add_(0, src, contrib)
     deg = torch.bincount(src, minlength=n).to(v.dtype)
     mean = acc[nodes] / deg[nodes].clamp(min=1)[:, None]

@@ -44,6 +44,13 @@ def _empty_edge_loss(*tensors: Tensor) -> Tensor:
     return sum((t * 0).sum() for t in tensors)
 
 
+def align_signs(reference: Tensor, vectors: Tensor) -> Tensor:
+    """Rows of `vectors` [M, C] flipped where their dot product with `reference` [M, C] is negative
+    (n and -n are the same plane). The sign is piecewise constant: it carries no gradient."""
+    dot = (reference * vectors).sum(-1, keepdim=True)
+    return torch.where(dot < 0, -vectors, vectors)
+
+
 def _aligned_pair_normals(normals: Tensor, edges: Tensor) -> tuple[Tensor, Tensor]:
     """Unit normals of both edge ends, n_j flipped to agree with n_i.
 
@@ -57,9 +64,7 @@ def _aligned_pair_normals(normals: Tensor, edges: Tensor) -> tuple[Tensor, Tenso
     """
     n = F.normalize(normals, dim=-1)
     n_i, n_j = n[edges[:, 0]], n[edges[:, 1]]
-    # The sign is piecewise constant: it carries no gradient, only orientation.
-    sign = torch.where((n_i * n_j).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(n.dtype)
-    return n_i, sign * n_j
+    return n_i, align_signs(n_i, n_j)
 
 
 def median_edge_length(means: Tensor, edges: Tensor) -> Tensor:

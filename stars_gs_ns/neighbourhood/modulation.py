@@ -30,6 +30,7 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from stars_gs_ns.model.geometry import gaussian_normals
+from stars_gs_ns.neighbourhood.losses import align_signs
 
 # Below this length a neighbour sum is treated as "no consensus" (cancelling or absent neighbours).
 _EPS = 1e-12
@@ -46,12 +47,6 @@ def provisional_normals(quats: Tensor, scales: Tensor, quat_update: Tensor, scal
         [N, 3] unit normals (shortest principal axis, arbitrary sign).
     """
     return gaussian_normals(quats + quat_update, scales + scale_update)
-
-
-def _flip_to(reference: Tensor, vectors: Tensor) -> Tensor:
-    """Flip rows of `vectors` [M, 3] whose dot product with `reference` [M, 3] is negative."""
-    dot = (reference * vectors).sum(-1, keepdim=True)
-    return torch.where(dot < 0, -vectors, vectors)
 
 
 def neighbour_mean_normals(normals: Tensor, edges: Tensor) -> Tensor:
@@ -72,8 +67,8 @@ def neighbour_mean_normals(normals: Tensor, edges: Tensor) -> Tensor:
         return n.clone()
     i, j = edges[:, 0], edges[:, 1]
     acc = torch.zeros_like(n)
-    acc = acc.index_add(0, i, _flip_to(n[i], n[j]))
-    acc = acc.index_add(0, j, _flip_to(n[j], n[i]))
+    acc = acc.index_add(0, i, align_signs(n[i], n[j]))
+    acc = acc.index_add(0, j, align_signs(n[j], n[i]))
     length = acc.norm(dim=-1, keepdim=True)
     return torch.where(length > _EPS, acc / length.clamp_min(_EPS), n)
 
@@ -91,7 +86,7 @@ def modulation_weights(n_hat: Tensor, n_bar: Tensor) -> Tensor:
         [N] weights.
     """
     a = F.normalize(n_hat, dim=-1)
-    b = _flip_to(a, F.normalize(n_bar, dim=-1))
+    b = align_signs(a, F.normalize(n_bar, dim=-1))
     return torch.exp(-(a - b).norm(dim=-1))
 
 
