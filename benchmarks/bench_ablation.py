@@ -17,28 +17,25 @@ import tempfile
 import time
 from pathlib import Path
 
+# the issue D/E ablation grid, as stars-gs method names (stars_gs_ns.training.ablations)
 VARIANTS = {
-    "skeleton": {"pipeline.model.neighbourhood": "off", "pipeline.model.surface_reg": "none",
-                 "pipeline.model.align_init_to_normals": False},
-    "d_only": {"pipeline.model.surface_reg": "none"},
-    "e_only": {"pipeline.model.neighbourhood": "off", "pipeline.model.align_init_to_normals": False},
-    "full": {},
+    "skeleton": "stars-gs-skeleton",
+    "d_only": "stars-gs-no-surface",
+    "e_only": "stars-gs-no-neighbourhood",
+    "full": "stars-gs",
+    "uniform": "stars-gs-uniform-surface",
+    "depth_normal": "stars-gs-depth-normal",
 }
 
 
 def run_variant(scene: Path, out: Path, variant: str, iterations: int, voxel: float, seed: int) -> dict:
-    from stars_gs_ns.cli import neighbourhood_schedule, score_mesh, short_schedule
+    from stars_gs_ns.cli import score_mesh, train_for_demo
     from stars_gs_ns.evaluation.images import evaluate_images
     from stars_gs_ns.export.mesh import extract_mesh
     from stars_gs_ns.export.tsdf import TSDFParams
-    from stars_gs_ns.training.run import train_stars_gs
 
-    extra = short_schedule(iterations)
-    extra.update(neighbourhood_schedule(iterations))
-    extra.update(VARIANTS[variant])
     t = time.time()
-    config = train_stars_gs(data=scene, output_dir=out / "train", iterations=iterations, experiment_name=variant,
-                            extra=extra)
+    config = train_for_demo(scene, out / "train", iterations, VARIANTS[variant])
     train_s = time.time() - t
     extract_mesh(config, out / f"mesh_{variant}.ply", TSDFParams(voxel_size=voxel))
     geo = score_mesh(scene, out / f"mesh_{variant}.ply", out / f"eval_{variant}", seed, split_by_planarity=True)

@@ -22,9 +22,55 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
+
+
+def gpu_stage_parallel(scene: Path, work: Path, methods, iterations: int, downscale: int, preset: str):
+    """One process per method, all at once on the one GPU (small scenes leave it mostly idle).
+
+    Train times then include the other runs' contention: compare them only within one such call.
+    Each finished method's row is kept even if another one fails or the call is cut short.
+    """
+    import signal
+
+    # a `timeout` around this script must not leave orphaned trainings writing behind it
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    procs = {}
+    try:
+        return _run_parallel(procs, scene, work, methods, iterations, downscale, preset)
+    finally:
+        for proc, _ in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+
+
+def _run_parallel(procs, scene, work, methods, iterations, downscale, preset):
+    for m in methods:
+        cmd = [sys.executable, __file__, "--stage", "gpu", "--scene", str(scene), "--work", str(work),
+               "--methods", m, "--downscale", str(downscale), "--preset", preset, "--rows-file",
+               str(work / f"gpu_rows_{m}.json"), "--out", str(work / f"out_{m}")]
+        cmd += ["--iterations", str(iterations)] if iterations else []
+        log = open(work / f"log_{m}.txt", "w")
+        procs[m] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log)
+    rows, failed = [], []
+    for m, (proc, log) in procs.items():
+        rc = proc.wait()
+        log.close()
+        if rc != 0:
+            failed.append(f"{m} (rc {rc}, log {work / f'log_{m}.txt'})")
+            continue
+        rows += json.loads((work / f"gpu_rows_{m}.json").read_text())
+        print("RESULT", json.dumps(rows[-1]), flush=True)
+        (work / "gpu_rows.json").write_text(json.dumps(rows, indent=2))  # survives a cut-short call
+    if failed:
+        print("FAILED:", ", ".join(failed), flush=True)
+    for r in rows:
+        r["concurrent_with"] = len(methods)
+    return rows
 
 
 def gpu_stage(scene: Path, work: Path, methods, iterations: int, downscale: int, preset: str):
@@ -81,6 +127,9 @@ def main() -> None:
     ap.add_argument("--voxel", type=float, default=None, help="TSDF voxel (m); default: the preset's")
     ap.add_argument("--work", type=Path, default=None, help="runs and view archives (default: a temp folder)")
     ap.add_argument("--out", type=Path, default=Path("bench_out"))
+    ap.add_argument("--parallel", action="store_true",
+                    help="GPU stage: train all methods at once, one process each (train times then contend)")
+    ap.add_argument("--rows-file", type=Path, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
 
     from stars_gs_ns.cli import DEMO_PRESETS
@@ -94,31 +143,38 @@ def main() -> None:
 
         make_aerial_scene(scene, preset=args.preset, seed=args.seed)
     if args.stage in ("all", "gpu"):
-        rows = gpu_stage(scene, work, args.methods.split(","), args.iterations, args.downscale, args.preset)
-        (work / "gpu_rows.json").write_text(json.dumps(rows, indent=2))
+        methods = args.methods.split(",")
+        from stars_gs_ns.training.ablations import METHODS
+
+        unknown = [m for m in methods if m not in METHODS]
+        if unknown:
+            raise SystemExit(f"unknown methods {unknown}; choose from {', '.join(METHODS)}")
+        stage = gpu_stage_parallel if args.parallel and len(methods) > 1 else gpu_stage
+        rows = stage(scene, work, methods, args.iterations, args.downscale, args.preset)
+        (args.rows_file or work / "gpu_rows.json").write_text(json.dumps(rows, indent=2))
         (args.out / "bench_baseline_gpu.json").write_text(json.dumps(rows, indent=2))
     else:
         rows = json.loads((work / "gpu_rows.json").read_text())
     if args.stage == "gpu":
         print(f"\n== {args.preset}: images and median-depth rendering ({rows[0]['device']}) ==")
-        print(f"  {'method':<12} {'iters':>6} {'PSNR':>6} {'SSIM':>6} {'train s':>8} {'depth ms/view':>14} {'size':>9}")
+        print(f"  {'method':<26} {'iters':>6} {'PSNR':>6} {'SSIM':>6} {'train s':>8} {'depth ms/view':>14} {'size':>9}")
         for r in rows:
             size = "x".join(map(str, r["render"]["size"]))
-            print(f"  {r['method']:<12} {r['iterations']:>6} {r['psnr']:6.2f} {r['ssim']:6.3f} {r['train_s']:8.0f} "
+            print(f"  {r['method']:<26} {r['iterations']:>6} {r['psnr']:6.2f} {r['ssim']:6.3f} {r['train_s']:8.0f} "
                   f"{r['render']['ms_per_view']:14.1f} {size:>9}")
         return
     rows = mesh_stage(scene, work, rows, args.out, args.voxel or DEMO_PRESETS[args.preset][2], args.seed)
     (args.out / "bench_baseline.json").write_text(json.dumps(rows, indent=2))
     print(f"\n== {args.preset} preset, seed {args.seed}: P/R/F1 vs LiDAR (tau {rows[0]['tau_m']} m, "
           f"voxel {rows[0]['voxel']} m; trained on {rows[0]['device']}) ==")
-    print(f"  {'method':<12} {'iters':>6} {'P':>6} {'R':>6} {'F1':>6} {'PSNR':>6} {'SSIM':>6} {'train s':>8}")
+    print(f"  {'method':<26} {'iters':>6} {'P':>6} {'R':>6} {'F1':>6} {'PSNR':>6} {'SSIM':>6} {'train s':>8}")
     for r in rows:
-        print(f"  {r['method']:<12} {r['iterations']:>6} {r['precision']:6.3f} {r['recall']:6.3f} {r['f1']:6.3f} "
+        print(f"  {r['method']:<26} {r['iterations']:>6} {r['precision']:6.3f} {r['recall']:6.3f} {r['f1']:6.3f} "
               f"{r['psnr']:6.2f} {r['ssim']:6.3f} {r['train_s']:8.0f}")
     print("  by planarity (median split of the LiDAR's k-NN planarity): F1 low / high")
     for r in rows:
         b = r["by_planarity"]
-        print(f"  {r['method']:<12} {b['low']['f1']:6.3f} / {b['high']['f1']:6.3f}")
+        print(f"  {r['method']:<26} {b['low']['f1']:6.3f} / {b['high']['f1']:6.3f}")
 
 
 if __name__ == "__main__":

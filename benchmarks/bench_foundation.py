@@ -109,26 +109,53 @@ def channel_cost(n=300_000, W=800, H=600, reps=30):
 
 
 class StepTimer:
-    """Wraps Trainer.train_iteration to time each step with CUDA synchronization."""
+    """Wraps Trainer.train_iteration to time each step with CUDA synchronization, recording the
+    Gaussian count it ran with; steps in `profile_window` run under torch.profiler (and are left
+    out of the timing)."""
 
-    def __init__(self, trainer):
-        self.times = []
+    def __init__(self, trainer, profile_window=None):
+        self.times, self.counts, self.profile = [], [], None
         inner = trainer.train_iteration
-
+        model = trainer.pipeline.model
         sync = torch.cuda.synchronize if torch.cuda.is_available() else (lambda: None)
+        lo, hi = profile_window or (-1, -1)
+        prof = None
 
         def timed(step):
+            nonlocal prof
+            if step == lo:
+                prof = torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU,
+                                                          torch.profiler.ProfilerActivity.CUDA])
+                prof.__enter__()
+            n = model.num_points
             sync()
             t0 = time.perf_counter()
             out = inner(step)
             sync()
-            self.times.append(time.perf_counter() - t0)
+            if prof is None:
+                self.times.append(time.perf_counter() - t0)
+                self.counts.append(n)
+            if step == hi - 1 and prof is not None:
+                prof.__exit__(None, None, None)
+                self.profile = "\n".join(
+                    prof.key_averages().table(sort_by=key, row_limit=18)
+                    for key in ("self_cuda_time_total", "cpu_time_total"))
+                prof = None
             return out
 
         trainer.train_iteration = timed
 
+    def cost_fit(self, skip: int = 100):
+        """Least-squares step time = a + b * N over the timed steps: (a in ms, b in ms per 1M Gaussians)."""
+        skip = skip if len(self.times) > 2 * skip else 0
+        t = torch.tensor(self.times[skip:], dtype=torch.float64) * 1000
+        n = torch.tensor(self.counts[skip:], dtype=torch.float64) / 1e6
+        A = torch.stack([torch.ones_like(n), n], 1)
+        a, b = torch.linalg.lstsq(A, t[:, None]).solution[:, 0].tolist()
+        return a, b, float(n.mean() * 1e6)
 
-def train_and_eval(config, label: str, out: Path):
+
+def train_and_eval(config, label: str, out: Path, profile_window=None):
     config.set_timestamp()
     config.output_dir = Path(tempfile.gettempdir()) / "bench_runs"  # keep $OUT small: only the report returns
     config.experiment_name = label
@@ -142,12 +169,15 @@ def train_and_eval(config, label: str, out: Path):
     config.save_config()
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
-    timer = StepTimer(trainer)
+    timer = StepTimer(trainer, profile_window)
     trainer.train()
     wall = time.time() - t0
     trainer.pipeline.eval()
     metrics = trainer.pipeline.get_average_eval_image_metrics(step=config.max_num_iterations)
     steps = timer.times[100:] or timer.times
+    fixed_ms, ms_per_mg, mean_g = timer.cost_fit()
+    if timer.profile:
+        (out / f"profile_{label.replace(' ', '_')}.txt").write_text(timer.profile)
     res = dict(
         method=label,
         ms_per_step=1000 * sum(steps) / len(steps),
@@ -156,6 +186,9 @@ def train_and_eval(config, label: str, out: Path):
         psnr=float(metrics["psnr"]),
         ssim=float(metrics["ssim"]),
         gaussians=int(trainer.pipeline.model.num_points),
+        mean_gaussians=mean_g,
+        fixed_ms=fixed_ms,
+        ms_per_million=ms_per_mg,
     )
     res["config"] = str(config.get_base_dir() / "config.yml")
     del trainer
@@ -237,7 +270,15 @@ def configs(data: Path, iterations: int):
     skeleton.pipeline.datamanager.dataparser.downscale_factor = 2
     skeleton.pipeline.model.neighbourhood = "off"
     skeleton.pipeline.model.align_init_to_normals = False
+    skeleton.pipeline.model.surface_reg = "none"
     yield "stars-gs skeleton", skeleton
+    skeleton_all = common(stars_gs_trainer_config())
+    skeleton_all.pipeline.datamanager.dataparser.downscale_factor = 2
+    skeleton_all.pipeline.datamanager.dataparser.tau_track = 0
+    skeleton_all.pipeline.model.neighbourhood = "off"
+    skeleton_all.pipeline.model.align_init_to_normals = False
+    skeleton_all.pipeline.model.surface_reg = "none"
+    yield "stars-gs skeleton tau_track=0", skeleton_all
     # same seed points as splatfacto (no track-length filter): separates the skeleton's per-step
     # cost from the effect of the filtered initialisation on the number of Gaussians
     stars_all = common(stars_gs_trainer_config())
@@ -261,6 +302,8 @@ def main() -> None:
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--skip-raster", action="store_true")
+    ap.add_argument("--profile", default=None, metavar="A:B",
+                    help="run steps A..B-1 of each training under torch.profiler; tables go to OUT/profile_*.txt")
     ap.add_argument("--mesh-views", type=Path, default=None,
                     help="only fuse + score a Caliterra view archive written by an earlier run without open3d")
     args = ap.parse_args()
@@ -271,7 +314,8 @@ def main() -> None:
     if args.child:
         splatfacto_offline()
         cfg = dict(configs(args.data, args.iterations))[args.child]
-        Path(args.child_out).write_text(json.dumps(train_and_eval(cfg, args.child, args.out)))
+        window = tuple(int(v) for v in args.profile.split(":")) if args.profile else None
+        Path(args.child_out).write_text(json.dumps(train_and_eval(cfg, args.child, args.out, window)))
         return
     report = {"device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"}
     if not args.skip_raster:
@@ -290,6 +334,7 @@ def main() -> None:
             out_json = Path(tempfile.gettempdir()) / f"bench_child_{i}.json"
             cmd = [sys.executable, __file__, "--data", str(args.data), "--out", str(args.out), "--iterations",
                    str(args.iterations), "--child", label, "--child-out", str(out_json)]
+            cmd += ["--profile", args.profile] if args.profile and i < len(set(order)) else []
             subprocess.run(cmd, check=True)
             report["training"].append(json.loads(out_json.read_text()))
             print("RESULT", json.dumps(report["training"][-1]), flush=True)
@@ -315,24 +360,29 @@ def main() -> None:
 
 
 def print_training_table(rows, iterations: int, scene: str) -> None:
-    """One line per run, then per method the mean over its runs; ratios against the first method."""
+    """One line per run, then per method the mean over its runs; ratios against the first method.
+
+    per-G divides by the mean Gaussian count over the timed steps (step cost scales with it);
+    fixed / per-1M are the least-squares fit step = fixed + per-1M x N over those steps.
+    """
     by = {}
     for r in rows:
         by.setdefault(r["method"], []).append(r)
     mean = lambda rs, k: sum(r[k] for r in rs) / len(rs)  # noqa: E731
     base_label = rows[0]["method"]
     base, base_med = mean(by[base_label], "ms_per_step"), mean(by[base_label], "median_ms_per_step")
-    base_g = base / mean(by[base_label], "gaussians")
+    base_g = base / mean(by[base_label], "mean_gaussians")
     print(f"\n== training, {iterations} iterations on {scene} (run order as listed) ==")
-    print(f"  {'method':<28} {'ms/step':>8} {'median':>7} {'ratio':>6} {'med.r':>6} {'per-G':>6} {'wall s':>7} "
-          f"{'PSNR':>6} {'SSIM':>6} {'#G':>8}")
+    print(f"  {'method':<28} {'ms/step':>8} {'median':>7} {'ratio':>6} {'med.r':>6} {'per-G':>6} {'fixed':>6} "
+          f"{'per-1M':>7} {'wall s':>7} {'PSNR':>6} {'SSIM':>6} {'mean #G':>8} {'final #G':>8}")
     lines = [(r["method"], [r]) for r in rows]
     if len(rows) > len(by):
         lines += [(f"{label} (mean of {len(rs)})", rs) for label, rs in by.items()]
     for name, rs in lines:
-        ms, med, g = mean(rs, "ms_per_step"), mean(rs, "median_ms_per_step"), mean(rs, "gaussians")
+        ms, med, g = mean(rs, "ms_per_step"), mean(rs, "median_ms_per_step"), mean(rs, "mean_gaussians")
         print(f"  {name:<28} {ms:8.2f} {med:7.2f} {ms / base:6.3f} {med / base_med:6.3f} {ms / g / base_g:6.3f} "
-              f"{mean(rs, 'wall_s'):7.0f} {mean(rs, 'psnr'):6.2f} {mean(rs, 'ssim'):6.3f} {int(g):8d}")
+              f"{mean(rs, 'fixed_ms'):6.2f} {mean(rs, 'ms_per_million'):7.2f} {mean(rs, 'wall_s'):7.0f} "
+              f"{mean(rs, 'psnr'):6.2f} {mean(rs, 'ssim'):6.3f} {int(g):8d} {int(mean(rs, 'gaussians')):8d}")
 
 
 if __name__ == "__main__":

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import torch
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
-from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanagerConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
+from stars_gs_ns.data.datamanager import StarsGSDataManagerConfig
 from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
 from stars_gs_ns.model.stars_gs import STRUCTURE_ATTRIBUTES, StarsGSModelConfig
 from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
@@ -71,7 +71,7 @@ def stars_gs_trainer_config() -> TrainerConfig:
         # A CPU-only machine trains through the torch rasterizer without extra flags.
         machine=MachineConfig(device_type="cuda" if torch.cuda.is_available() else "cpu"),
         pipeline=VanillaPipelineConfig(
-            datamanager=FullImageDatamanagerConfig(
+            datamanager=StarsGSDataManagerConfig(
                 dataparser=StarsColmapDataParserConfig(load_3D_points=True),
                 cache_images_type="uint8",
             ),

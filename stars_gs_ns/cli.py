@@ -17,6 +17,7 @@ from stars_gs_ns.export.gaussians import ExportGaussians
 from stars_gs_ns.export.mesh import ExportMesh, ExportViews
 from stars_gs_ns.export.regions import ExportRegions
 from stars_gs_ns.export.tsdf import TSDFParams
+from stars_gs_ns.orchestrate.pipeline import Train
 from stars_gs_ns.partition.pipeline import PartitionConfig
 from stars_gs_ns.synthetic.synth_cli import Synth
 from stars_gs_ns.utils.atomic import atomic_write_text
@@ -134,12 +135,15 @@ class Demo:
 
 
 def train_for_demo(scene: Path, output_dir: Path, iterations: int, method: str, rasterizer: str = "auto") -> Path:
-    """Train `method` (stars-gs, or the splatfacto baseline) on a generated scene with the demo schedule."""
+    """Train `method` (splatfacto, stars-gs or stars-gs-<ablation>) on a generated scene with the
+    demo schedule."""
+    from stars_gs_ns.training.ablations import method_overrides
     from stars_gs_ns.training.run import train_stars_gs
 
     extra = short_schedule(iterations)
     if method != "splatfacto":
         extra.update(neighbourhood_schedule(iterations))
+        extra.update(method_overrides(method))
     return train_stars_gs(data=scene, output_dir=output_dir, iterations=iterations, rasterizer=rasterizer,
                           experiment_name=method, extra=extra, baseline=method == "splatfacto")
 
@@ -263,6 +267,7 @@ Commands = Union[
     Annotated[Demo, tyro.conf.subcommand("demo")],
     Annotated[Synth, tyro.conf.subcommand("synth")],
     Annotated[Partition, tyro.conf.subcommand("partition")],
+    Annotated[Train, tyro.conf.subcommand("train")],
     Annotated[Eval, tyro.conf.subcommand("eval")],
     Annotated[Export, tyro.conf.subcommand("export")],
     Annotated[TinyScene, tyro.conf.subcommand("tiny-scene")],

@@ -128,8 +128,10 @@ class StarsGSModel(SplatfactoModel):
         else:
             features_dc, features_rest = torch.rand(n, 3), torch.zeros((n, dim_sh - 1, 3))
         shape = covariance_features(means.numpy(), k=cfg.feature_knn)
-        if cfg.partition is not None and self.seed_points is not None and not cfg.random_init:
-            self._apply_partition_features(shape, cfg.partition)
+        # region training (StarsGSDataManager) names its partition in the metadata
+        partition = cfg.partition or (self.kwargs.get("metadata") or {}).get("partition_dir")
+        if partition is not None and self.seed_points is not None and not cfg.random_init:
+            self._apply_partition_features(shape, Path(partition))
         scales = torch.log(avg_dist.repeat(1, 3))
         quats = random_quat_tensor(n)
         if cfg.align_init_to_normals and self.seed_points is not None and not cfg.random_init:
@@ -430,7 +432,10 @@ class StarsGSModel(SplatfactoModel):
                 values[fresh] = interpolate_attributes(self.nbr_edges, values, fresh)
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
-        loss = super().get_loss_dict(outputs, batch, metrics_dict)
+        if "mask" in batch:
+            loss = self._masked_loss_dict(outputs, batch)
+        else:
+            loss = super().get_loss_dict(outputs, batch, metrics_dict)
         surf = self.surface_weight() if self.training else 0.0
         if surf > 0 and "depth_sq" in outputs:
             radii = self.info["radii"]
@@ -452,6 +457,31 @@ class StarsGSModel(SplatfactoModel):
         elif self.config.neighbourhood == "depth-normal" and "normal_cam" in outputs:
             loss["depth_normal"] = lam * depth_normal_consistency_loss(
                 outputs["depth"], outputs["normal_cam"], self.last_K, outputs["accumulation"])
+        return loss
+
+    def get_metrics_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:
+        metrics = super().get_metrics_dict(outputs, batch)
+        if "mask" in batch:  # region runs: training PSNR over the region's pixels
+            metrics["psnr"] = masked_psnr(outputs["rgb"], self.composite_with_background(
+                self.get_gt_img(batch["image"]), outputs["background"]),
+                self._region_mask(batch))
+        return metrics
+
+    def _region_mask(self, batch) -> torch.Tensor:
+        """The batch's mask at the current resolution: a coarse pixel of the early downscaled steps
+        counts only when its whole block is inside (its averaged colour must not mix in outside)."""
+        return self._downscale_if_required(batch["mask"].float()).to(self.device) > 1.0 - 1e-6
+
+    def _masked_loss_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:
+        """Splatfacto's L1 + SSIM loss inside a region mask, normalized by the mask's area."""
+        if self.config.use_scale_regularization or self.config.use_bilateral_grid:
+            raise ValueError("region masks do not support use_scale_regularization / use_bilateral_grid; "
+                             "turn them off for region training")
+        gt = self.composite_with_background(self.get_gt_img(batch["image"]), outputs["background"])
+        mask = self._region_mask(batch)
+        loss = {"main_loss": masked_photometric_loss(outputs["rgb"], gt, mask, self.ssim, self.config.ssim_lambda)}
+        if self.training:
+            self.camera_optimizer.get_loss_dict(loss)
         return loss
 
     @torch.no_grad()
@@ -483,10 +513,40 @@ class StarsGSModel(SplatfactoModel):
         gt = torch.moveaxis(gt_rgb, -1, 0)[None, ...]
         pred = torch.moveaxis(predicted_rgb, -1, 0)[None, ...]
         metrics = {"psnr": float(self.psnr(gt, pred).item()), "ssim": float(self.ssim(gt, pred))}
+        if "mask" in batch:  # region runs: PSNR over the region's pixels
+            metrics["psnr"] = float(masked_psnr(predicted_rgb, gt_rgb, batch["mask"].to(self.device).bool()))
         lpips = self.lpips(gt, pred)
         if lpips is not None:  # unavailable offline: reported by omission, never as 0
             metrics["lpips"] = float(lpips)
         return metrics, {"img": combined_rgb}
+
+
+def masked_psnr(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """PSNR (data range 1) over the pixels of `mask`. pred, gt: [H, W, 3]; mask: [H, W, 1] bool."""
+    m = mask[..., 0]
+    mse = ((pred - gt)[m] ** 2).mean() if m.any() else ((pred - gt) ** 2).mean()
+    return -10.0 * torch.log10(mse.clamp_min(1e-10))
+
+
+def masked_photometric_loss(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, ssim, ssim_lambda: float
+                            ) -> torch.Tensor:
+    """(1 - l) L1 + l (1 - SSIM) over the pixels of `mask`, as a mean over those pixels.
+
+    Args:
+        pred, gt: [H, W, 3] images.
+        mask: [H, W, 1] bool.
+        ssim: an SSIM module (pytorch_msssim, size_average=True).
+    Outside pixels are zeroed in both images, so they cannot change the loss; SSIM's windows that
+    straddle the mask edge see zeros there. Both terms are divided by the mask's share of pixels,
+    so a small region is not down-weighted against a large one.
+    """
+    m = mask.to(pred.dtype)
+    area = m.sum().clamp_min(1.0)
+    l1 = ((pred - gt).abs() * m).sum() / (3.0 * area)
+    share = area / m.numel()
+    pm, gm = (pred * m).permute(2, 0, 1)[None], (gt * m).permute(2, 0, 1)[None]
+    sim = (1.0 - ssim(gm, pm)) / share
+    return (1.0 - ssim_lambda) * l1 + ssim_lambda * sim
 
 
 @torch.no_grad()

@@ -18,7 +18,17 @@ def set_dotted(config: Any, key: str, value: Any) -> None:
     setattr(obj, leaf, value)
 
 
-def train_stars_gs(
+def train_stars_gs(data: Path, output_dir: Path, iterations: int, **options) -> Path:
+    """Train `stars-gs` (or, with `baseline=True`, nerfstudio's own splatfacto through our
+    dataparser) on a COLMAP folder; returns the run's config.yml. Options as `build_config`."""
+    from nerfstudio.scripts.train import main as ns_train_main
+
+    config = build_config(data, output_dir, iterations, **options)
+    ns_train_main(config)
+    return config.get_base_dir() / "config.yml"
+
+
+def build_config(
     data: Path,
     output_dir: Path,
     iterations: int,
@@ -26,11 +36,11 @@ def train_stars_gs(
     experiment_name: str = "run",
     extra: Optional[Dict[str, Any]] = None,
     baseline: bool = False,
-) -> Path:
-    """Train `stars-gs` (or, with `baseline`, nerfstudio's own splatfacto through our dataparser)
-    on a COLMAP folder; returns the run's config.yml."""
+):
+    """The TrainerConfig `train_stars_gs` runs: the stars-gs method (or splatfacto with
+    `baseline`) on `data`, `iterations` steps, outputs under `output_dir/experiment_name`;
+    `extra` holds dotted overrides (`pipeline.model.sh_degree`: 1)."""
     import torch
-    from nerfstudio.scripts.train import main as ns_train_main
 
     from method_configs.stars_gs import stars_gs_trainer_config
 
@@ -63,8 +73,7 @@ def train_stars_gs(
         sched = group.get("scheduler")
         if sched is not None and hasattr(sched, "max_steps"):
             sched.max_steps = iterations
-    ns_train_main(config)
-    return config.get_base_dir() / "config.yml"
+    return config
 
 
 def export_gaussians(config_path: Path, ply_path: Path) -> Path:

@@ -1,0 +1,176 @@
+"""StarsGSDataManager: nerfstudio's full-image datamanager restricted to one partition region.
+
+With `partition_file` and `region_id` set (DESIGN.md step 5), training uses only the region's
+assigned views, each batch carries the region's convex-hull mask (`batch["mask"]`, bool [H, W, 1]
+at the cached image size) and the seed points are the region's SfM points. Without them it is
+exactly FullImageDatamanager. The camera frame is the dataparser's frame over *all* images, so
+every region of one scene trains in the same coordinates and their Gaussians can be merged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path, PurePosixPath
+from typing import Dict, List, Literal, Optional, Sequence, Type
+
+import numpy as np
+import torch
+from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager, FullImageDatamanagerConfig
+from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
+from nerfstudio.utils.rich_utils import CONSOLE
+
+
+@dataclass
+class StarsGSDataManagerConfig(FullImageDatamanagerConfig):
+    """Full-image datamanager that can train one region of a `stars-gs partition`."""
+
+    _target: Type = field(default_factory=lambda: StarsGSDataManager)
+    partition_file: Optional[Path] = None
+    """partitions.json (or its folder) written by `stars-gs partition`; None: the whole scene."""
+    region_id: Optional[int] = None
+    """Region of partition_file to train (its views, hull masks and seed points)."""
+
+
+def match_views(image_filenames: Sequence[Path], view_names: Sequence[str]) -> List[int]:
+    """Indices of `image_filenames` whose path ends with one of the COLMAP image names.
+
+    COLMAP names are relative to the image folder (e.g. `a/img.jpg`); the dataparser's paths point
+    into `images/` or a downscaled copy such as `images_2/`, so names are compared as path tails.
+    """
+    names = {PurePosixPath(n).parts: n for n in view_names}
+    depth = max((len(k) for k in names), default=0)
+    out = []
+    for i, f in enumerate(image_filenames):
+        parts = PurePosixPath(Path(f).as_posix()).parts
+        if any(parts[-d:] in names for d in range(1, min(depth, len(parts)) + 1)):
+            out.append(i)
+    return out
+
+
+def subset_outputs(outputs: DataparserOutputs, index: Sequence[int]) -> DataparserOutputs:
+    """DataparserOutputs restricted to the images `index` (per-image metadata lists too)."""
+    index = list(index)
+    n = len(outputs.image_filenames)
+    pick = lambda seq: None if seq is None else [seq[i] for i in index]  # noqa: E731
+    metadata = dict(outputs.metadata)
+    for key, value in outputs.metadata.items():
+        if isinstance(value, list) and len(value) == n and key.endswith("filenames"):
+            metadata[key] = pick(value)
+    return dataclasses.replace(
+        outputs,
+        image_filenames=pick(outputs.image_filenames),
+        cameras=outputs.cameras[torch.tensor(index, dtype=torch.long)],
+        mask_filenames=pick(outputs.mask_filenames),
+        metadata=metadata,
+    )
+
+
+def subset_points(metadata: Dict, point_ids: np.ndarray) -> Dict:
+    """Metadata whose `points3D_*` arrays keep only the SfM points in `point_ids` (needs the
+    stars-colmap dataparser's `points3D_ids`)."""
+    if "points3D_ids" not in metadata:
+        raise ValueError("region training needs the stars-colmap dataparser (it records COLMAP point ids)")
+    ids = np.asarray(metadata["points3D_ids"])
+    keep = np.isin(ids, np.asarray(point_ids))
+    if not keep.any():
+        raise ValueError("none of the region's points survived the dataparser's track filter; "
+                         "re-run `stars-gs partition` with the same --tau-track as training")
+    out = dict(metadata)
+    n = len(ids)
+    for key, value in metadata.items():
+        if key.startswith("points3D_") and hasattr(value, "__len__") and len(value) == n:
+            out[key] = value[torch.from_numpy(keep)] if torch.is_tensor(value) else np.asarray(value)[keep]
+    return out
+
+
+class StarsGSDataManager(FullImageDatamanager):
+    """See the module docstring. Config: :class:`StarsGSDataManagerConfig`."""
+
+    config: StarsGSDataManagerConfig
+
+    def __init__(self, config: StarsGSDataManagerConfig, device="cpu", test_mode: Literal["test", "val", "inference"] = "val",
+                 world_size: int = 1, local_rank: int = 0, **kwargs):
+        self.region = None
+        if (config.partition_file is None) != (config.region_id is None):
+            raise ValueError("give both --pipeline.datamanager.partition-file and --pipeline.datamanager.region-id "
+                             "(or neither, to train the whole scene)")
+        if config.partition_file is not None:
+            from stars_gs_ns.partition.pipeline import load_partition
+
+            self.partition_dir = Path(config.partition_file)
+            self.partition_dir = self.partition_dir if self.partition_dir.is_dir() else self.partition_dir.parent
+            doc = load_partition(self.partition_dir)
+            regions = {r["id"]: r for r in doc["regions"]}
+            if config.region_id not in regions:
+                raise ValueError(f"region {config.region_id} is not in {self.partition_dir}; "
+                                 f"it has regions {sorted(regions)}")
+            self.region = regions[config.region_id]
+        super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
+                         **kwargs)
+
+    def _region_outputs(self, outputs: DataparserOutputs, split: str) -> DataparserOutputs:
+        index = match_views(outputs.image_filenames, self.region["views"])
+        if not index and split == "train":
+            raise ValueError(f"no training image matches region {self.region['id']}'s views; was the partition "
+                             f"made from this scene ({self.config.data})?")
+        if not index:  # a region without an eval image: evaluate on one of its training images
+            train = self.train_dataparser_outputs
+            index = match_views(train.image_filenames, self.region["views"])[:1]
+            outputs = train
+        return subset_outputs(outputs, index)
+
+    def create_train_dataset(self):
+        if self.region is not None:
+            full = self.train_dataparser_outputs
+            self.train_dataparser_outputs = self._region_outputs(full, "train")
+            self.train_dataparser_outputs.metadata.update(
+                subset_points(full.metadata, np.asarray(self.region["point_ids"])))
+            self.train_dataparser_outputs.metadata["partition_dir"] = self.partition_dir
+            CONSOLE.log(f"Region {self.region['id']}: {len(self.train_dataparser_outputs.image_filenames)} of "
+                        f"{len(full.image_filenames)} training images, "
+                        f"{len(self.train_dataparser_outputs.metadata['points3D_xyz'])} seed points")
+        return super().create_train_dataset()
+
+    def create_eval_dataset(self):
+        outputs = self.dataparser.get_dataparser_outputs(split=self.test_split)
+        if self.region is not None:
+            outputs = self._region_outputs(outputs, self.test_split)
+        return self.dataset_type(dataparser_outputs=outputs, scale_factor=self.config.camera_res_scale_factor)
+
+    @cached_property
+    def cached_train(self) -> List[Dict[str, torch.Tensor]]:
+        return self._with_masks(super().cached_train, self.train_dataset)
+
+    @cached_property
+    def cached_eval(self) -> List[Dict[str, torch.Tensor]]:
+        return self._with_masks(super().cached_eval, self.eval_dataset)
+
+    def _with_masks(self, cache: List[Dict[str, torch.Tensor]], dataset) -> List[Dict[str, torch.Tensor]]:
+        """Attach the region's hull mask (resized to the cached image) to each cached image; a mask
+        already there (undistortion's valid area, dataset masks) is intersected with it."""
+        if self.region is None:
+            return cache
+        names = self.region["masks"]
+        for data, path in zip(cache, dataset.image_filenames):
+            hit = match_views([path], list(names))
+            if not hit:
+                continue
+            name = next(n for n in names if match_views([path], [n]))
+            H, W = data["image"].shape[:2]
+            mask = region_mask(self.partition_dir / names[name], W, H).to(data["image"].device)
+            data["mask"] = mask if "mask" not in data else data["mask"].to(mask.device).bool() & mask
+        return cache
+
+
+def region_mask(path: Path, width: int, height: int) -> torch.Tensor:
+    """A hull mask PNG as bool [H, W, 1] at (width, height) (nearest-neighbour resize)."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise ValueError(f"cannot read region mask {path}; re-run `stars-gs partition`")
+    if img.shape != (height, width):
+        img = cv2.resize(img, (width, height), interpolation=cv2.INTER_NEAREST)
+    return torch.from_numpy(img > 127)[..., None]

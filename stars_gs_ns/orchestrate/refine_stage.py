@@ -1,0 +1,182 @@
+"""The refinement and merge stages of `stars-gs train` (file handling around `stars_gs_ns.regions`).
+
+Each adjacent pair's refinement is stored as `refine/pair_A_B.pt` (written atomically) holding the
+refined band rows of both models; pairs run in a fixed order and a pair starts from its regions'
+checkpoints plus the updates of the earlier pairs that touch them. The merge applies all updates
+to the region checkpoints and keeps each region's owned Gaussians (see `regions.merge`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+from typing import Dict, List, Tuple
+
+import numpy as np
+import torch
+
+from stars_gs_ns.regions.merge import PREFIX, merge_regions, partition_labels, write_merged_run
+from stars_gs_ns.regions.refine import GEOMETRIC, RefineConfig, apply_update, mean_l_ov, median_spacing, refine_pair
+from stars_gs_ns.regions.train import RegionJob
+
+
+def _key(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class SceneData:
+    """The whole scene in the regions' shared training frame: train cameras, images on demand,
+    SfM points with their COLMAP ids."""
+
+    def __init__(self, region_config: Path, device: torch.device):
+        import yaml
+        from nerfstudio.data.datasets.base_dataset import InputDataset
+
+        config = yaml.load(Path(region_config).read_text(), Loader=yaml.Loader)
+        dp = config.pipeline.datamanager.dataparser
+        dp.data = config.pipeline.datamanager.data
+        self.outputs = dp.setup().get_dataparser_outputs(split="train")
+        self.dataset = InputDataset(self.outputs)
+        meta = self.outputs.metadata
+        self.ids = np.asarray(meta["points3D_ids"])
+        self.xyz = np.asarray(meta["points3D_xyz"], np.float64)
+        self.device = device
+
+    def points(self, point_ids) -> np.ndarray:
+        return self.xyz[np.isin(self.ids, np.asarray(point_ids))]
+
+    def views(self, names: List[str]) -> Tuple[list, list]:
+        from stars_gs_ns.data.datamanager import match_views
+
+        idx = match_views(self.outputs.image_filenames, names)
+        cams = [self.outputs.cameras[i:i + 1].to(self.device) for i in idx]
+        imgs = [self.dataset.get_data(i, image_type="float32")["image"][..., :3].to(self.device) for i in idx]
+        return cams, imgs
+
+
+def load_region_model(config: Path):
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    _, pipeline, _, _ = eval_setup(Path(config), test_mode="inference")
+    pipeline.model.eval()
+    return pipeline.model
+
+
+def _pairs(partition: dict) -> List[Tuple[int, int, dict]]:
+    return sorted((min(b["regions"]), max(b["regions"]), b) for b in partition["bands"])
+
+
+def refine_all(out: Path, part_dir: Path, jobs: List[RegionJob], config: RefineConfig, manifest, quiet=False
+               ) -> List[Path]:
+    """Refine every adjacent pair (skipping pairs already refined from the same inputs); returns
+    the update files in order."""
+    from tqdm import tqdm
+
+    from stars_gs_ns.partition.pipeline import load_partition
+
+    partition = load_partition(part_dir)
+    results = {j.region_id: j.result() for j in jobs}
+    regions = {r["id"]: r for r in partition["regions"]}
+    folder = out / "refine"
+    folder.mkdir(exist_ok=True)
+    st = manifest.stage("refine")
+    st["state"] = "running"
+    manifest.save()
+    t_stage = time.time()
+    scene, files, keys = None, [], {}
+    for a, b, band in _pairs(partition):
+        path = folder / f"pair_{a:03d}_{b:03d}.pt"
+        earlier = [f for f in files if _touches(f, a, b)]
+        key = _key([results[a]["checkpoint"], results[b]["checkpoint"], vars(config), band["point_ids"][:50],
+                    len(band["point_ids"]), [keys[str(f)] for f in earlier]])
+        keys[str(path)] = key
+        rec = manifest.doc["pairs"].setdefault(f"{a}-{b}", {})
+        if path.exists() and torch.load(path, map_location="cpu", weights_only=False).get("key") == key:
+            files.append(path)
+            rec["state"] = "done"
+            continue
+        rec.update(state="running")
+        manifest.save()
+        t0 = time.time()
+        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        scene = scene or SceneData(Path(results[a]["config"]), device)
+        ma, mb = load_region_model(Path(results[a]["config"])), load_region_model(Path(results[b]["config"]))
+        for f in earlier:
+            _apply_file(f, {a: ma, b: mb})
+        cams, imgs = scene.views(band["views"])
+        band_xyz = scene.points(band["point_ids"])
+        spacing = (median_spacing(scene.points(regions[a]["point_ids"])),
+                   median_spacing(scene.points(regions[b]["point_ids"])))
+        before = mean_l_ov(ma, mb, band_xyz, cams, spacing, config)
+        bar = tqdm(total=config.refine_iterations, desc=f"refine {a}-{b}", unit="it", disable=quiet)
+
+        def tick(step, l_ov):
+            bar.n = step
+            bar.set_postfix(l_ov=f"{l_ov:.4f}")
+            bar.refresh()
+
+        res = refine_pair(ma, mb, band_xyz, cams, imgs, spacing, config, progress=tick)
+        bar.close()
+        apply_update(ma.gauss_params, res["a"])
+        apply_update(mb.gauss_params, res["b"])
+        after = mean_l_ov(ma, mb, band_xyz, cams, spacing, config)
+        doc = {"key": key, "regions": (a, b), "a": res["a"], "b": res["b"], "l_ov_before": before,
+               "l_ov_after": after, "band_gaussians": res["band"], "views": len(cams)}
+        tmp = path.with_name(f".{path.name}.tmp")
+        torch.save(doc, tmp)
+        os.replace(tmp, path)
+        files.append(path)
+        rec.update(state="done", l_ov_before=round(before, 5), l_ov_after=round(after, 5),
+                   band_gaussians=list(res["band"]), views=len(cams), seconds=round(time.time() - t0, 2))
+        manifest.save()
+        del ma, mb
+    st.update(state="done", seconds=round(time.time() - t_stage, 2), pairs=len(files))
+    manifest.save()
+    return files
+
+
+def _touches(path: Path, a: int, b: int) -> bool:
+    ra, rb = (int(v) for v in path.stem.split("_")[1:3])
+    return bool({ra, rb} & {a, b})
+
+
+def _apply_file(path: Path, models: Dict[int, object]) -> None:
+    doc = torch.load(path, map_location="cpu", weights_only=False)
+    ra, rb = doc["regions"]
+    for rid, upd in ((ra, doc["a"]), (rb, doc["b"])):
+        if rid in models:
+            apply_update(models[rid].gauss_params, upd)
+
+
+def _apply_to_state(state: Dict[str, torch.Tensor], update: Dict[str, torch.Tensor]) -> None:
+    idx = update["index"]
+    for k in GEOMETRIC:
+        state[PREFIX + k] = state[PREFIX + k].clone()
+        state[PREFIX + k][idx] = update[k].to(state[PREFIX + k].dtype)
+
+
+def merge_all(out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Path]) -> dict:
+    """Apply the refinement updates to the region checkpoints, keep the owned Gaussians, write the
+    merged run; returns {"config", "gaussians", "owned"}."""
+    from stars_gs_ns.partition.pipeline import load_partition
+
+    results = {j.region_id: j.result() for j in jobs}
+    states, steps = {}, []
+    for rid, res in results.items():
+        ckpt = torch.load(res["checkpoint"], map_location="cpu", weights_only=False)
+        states[rid] = dict(ckpt["pipeline"])
+        steps.append(int(ckpt["step"]))
+    for path in updates:
+        doc = torch.load(path, map_location="cpu", weights_only=False)
+        ra, rb = doc["regions"]
+        _apply_to_state(states[ra], doc["a"])
+        _apply_to_state(states[rb], doc["b"])
+    scene = SceneData(Path(results[min(results)]["config"]), torch.device("cpu"))
+    rows, labels = partition_labels(load_partition(part_dir), scene.ids)
+    merged, owned = merge_regions(states, scene.xyz[rows], labels)
+    config = write_merged_run(Path(results[min(results)]["config"]), merged, max(steps), out)
+    return {"config": str(config), "gaussians": int(merged[PREFIX + "means"].shape[0]),
+            "owned": {str(k): v for k, v in owned.items()}}

@@ -1,0 +1,201 @@
+"""Boundary refinement of two adjacent regions (DESIGN.md step 8, paper section 3.5).
+
+Both region models are loaded; every Gaussian outside the pair's overlap band is frozen (it is not
+even a leaf of the optimizer, so it stays bit-identical), and the band Gaussians of A and of B are
+refined together on the band's co-visible views:
+
+    L = L1_band(I_A, I) + L1_band(I_B, I)                       both still fit the images
+      + lambda_bd (|I_A - I_B|_1 + |D_A - D_B|_1)_band             and agree with each other
+      + lambda_sp (mean opacity of A's band + of B's band)          while shedding floaters
+
+"band pixels" are those a band Gaussian dominates in either model: the band indicator, rendered
+as an extra channel of the same pass, composites to more than half of the pixel's opacity. D is
+the alpha-normalized expected depth. A Gaussian is in the band when an SfM point of the band lies
+within `radius` of its centre (default: 3 x the median nearest-neighbour spacing of the region's
+SfM points). The result is a small update (band indices + refined values per model) that is
+applied on top of the region checkpoint, so a pair can be redone without touching the others.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+
+from stars_gs_ns import render
+
+GEOMETRIC = ("means", "scales", "quats", "features_dc", "features_rest", "opacities")
+LEARNING_RATES = {"means": 1.6e-5, "scales": 0.005, "quats": 0.001, "features_dc": 0.0025,
+                  "features_rest": 0.0025 / 20, "opacities": 0.05}
+"""splatfacto's rates (means at its decayed mid-training value: the band only needs small moves)."""
+
+
+@dataclass
+class RefineConfig:
+    refine_iterations: int = 3000
+    """Boundary-refinement steps per adjacent region pair."""
+    lambda_bd: float = 0.01
+    """Weight of L_ov (the two models' band renders agree)."""
+    lambda_sp: float = 0.01
+    """Weight of L_sparse (mean opacity of the band Gaussians)."""
+    band_radius_factor: float = 3.0
+    """Band radius = this x the median nearest-neighbour spacing of the region's SfM points."""
+
+
+def band_gaussians(means: torch.Tensor, band_xyz: np.ndarray, radius: float) -> torch.Tensor:
+    """Indices [M] (long) of the Gaussians whose centre lies within `radius` of a band point.
+
+    Args:
+        means: [N, 3] Gaussian centres.
+        band_xyz: [B, 3] band SfM points in the same frame.
+    """
+    from scipy.spatial import cKDTree
+
+    if len(band_xyz) == 0:
+        return torch.zeros(0, dtype=torch.long)
+    dist, _ = cKDTree(np.asarray(band_xyz, np.float64)).query(means.detach().cpu().numpy().astype(np.float64),
+                                                                distance_upper_bound=radius)
+    return torch.from_numpy(np.flatnonzero(np.isfinite(dist))).long()
+
+
+def median_spacing(xyz: np.ndarray) -> float:
+    """Median distance [scalar] from each point of xyz [P, 3] to its nearest other point."""
+    from scipy.spatial import cKDTree
+
+    if len(xyz) < 2:
+        return 1.0
+    d, _ = cKDTree(xyz).query(xyz, k=2)
+    return float(np.median(d[:, 1]))
+
+
+class BandParams(torch.nn.Module):
+    """A model's Gaussians with only the band rows trainable; `full(name)` assembles the tensor."""
+
+    def __init__(self, gauss_params: Dict[str, torch.Tensor], band: torch.Tensor):
+        super().__init__()
+        self.band = band.to(gauss_params["means"].device)
+        self.frozen = {k: gauss_params[k].detach() for k in GEOMETRIC}
+        self.train_params = torch.nn.ParameterDict(
+            {k: torch.nn.Parameter(self.frozen[k][self.band].clone()) for k in GEOMETRIC})
+
+    def full(self, name: str) -> torch.Tensor:
+        return self.frozen[name].index_put((self.band,), self.train_params[name])
+
+    def indicator(self) -> torch.Tensor:
+        ind = torch.zeros(len(self.frozen["means"]), 1, device=self.band.device)
+        ind[self.band] = 1.0
+        return ind
+
+    def update(self) -> Dict[str, torch.Tensor]:
+        """{"index": [M], name: [M, ...]} on the CPU: what refinement changed."""
+        out = {"index": self.band.cpu()}
+        out.update({k: v.detach().cpu().clone() for k, v in self.train_params.items()})
+        return out
+
+
+def apply_update(gauss_params, update: Dict[str, torch.Tensor]) -> None:
+    """Write a refinement update (from :meth:`BandParams.update`) into a model's parameters."""
+    idx = update["index"].to(gauss_params["means"].device)
+    with torch.no_grad():
+        for k in GEOMETRIC:
+            gauss_params[k].data[idx] = update[k].to(gauss_params[k].device)
+
+
+def render_band(model, params: BandParams, camera, backend: render.Backend) -> Dict[str, torch.Tensor]:
+    """RGB [H, W, 3], alpha-normalized depth [H, W, 1], alpha [H, W, 1] and band share [H, W, 1]
+    of one camera, in one rasterizer pass (RGB, z and the band indicator as channels)."""
+    from nerfstudio.models.splatfacto import get_viewmat
+
+    viewmat = get_viewmat(camera.camera_to_worlds)
+    K = camera.get_intrinsics_matrices().to(model.device)
+    W, H = int(camera.width.item()), int(camera.height.item())
+    means, quats, scales = params.full("means"), params.full("quats"), torch.exp(params.full("scales"))
+    features = torch.cat((params.full("features_dc")[:, None, :], params.full("features_rest")), dim=1)
+    rgb = model._gaussian_colors(means, features, viewmat, backend)
+    z = (means @ viewmat[0, 2, :3] + viewmat[0, 2, 3])[:, None]
+    colors = torch.cat([rgb, z, params.indicator()], dim=-1)
+    img, alpha, _ = render.rasterization(
+        backend, means=means, quats=quats, scales=scales, opacities=torch.sigmoid(params.full("opacities"))[:, 0],
+        colors=colors, viewmats=viewmat, Ks=K, width=W, height=H, packed=False, near_plane=0.01, far_plane=1e10,
+        render_mode="RGB", rasterize_mode=model.config.rasterize_mode)
+    img, alpha = img[0], alpha[0]
+    safe = alpha.clamp_min(1e-6)
+    return {"rgb": img[..., :3], "depth": img[..., 3:4] / safe, "alpha": alpha, "band": img[..., 4:5] / safe}
+
+
+def overlap_loss(a: Dict[str, torch.Tensor], b: Dict[str, torch.Tensor], pixels: torch.Tensor) -> torch.Tensor:
+    """L_ov = mean over band pixels of |I_A - I_B|_1 (summed over RGB) + |D_A - D_B|.
+
+    Args:
+        a, b: outputs of :func:`render_band` for the same camera.
+        pixels: [H, W] bool band pixels.
+    """
+    if not pixels.any():
+        return a["rgb"].sum() * 0.0
+    return (a["rgb"] - b["rgb"]).abs().sum(-1)[pixels].mean() + (a["depth"] - b["depth"]).abs()[..., 0][pixels].mean()
+
+
+def refine_pair(model_a, model_b, band_xyz: np.ndarray, cameras: Sequence, images: Sequence[torch.Tensor],
+                spacing: Tuple[float, float], config: RefineConfig, progress=None) -> Dict[str, object]:
+    """Refine the band of two region models on co-visible views (see the module docstring).
+
+    Args:
+        model_a, model_b: StarsGSModel (or any splatfacto-family model) in the same frame.
+        band_xyz: [B, 3] the band's SfM points in that frame.
+        cameras: one Cameras (shape [1]) per co-visible view; images: [H, W, 3] float in [0, 1].
+        spacing: (median SfM spacing of A's region, of B's) for the band radius.
+        progress: optional callable(step, l_ov) called every ~1 % of the steps.
+    Returns:
+        {"a": update, "b": update, "l_ov": [per-step L_ov], "band": (M_a, M_b)}; the models' own
+        parameters are left as they were (apply the updates with :func:`apply_update`).
+    """
+    if len(cameras) == 0:
+        raise ValueError("the band has no co-visible view; re-run `stars-gs partition` with a larger --band-grow")
+    backend = model_a.backend if hasattr(model_a, "backend") else render.resolve_backend("auto", model_a.device)
+    pa = BandParams(model_a.gauss_params, band_gaussians(model_a.means, band_xyz, config.band_radius_factor * spacing[0]))
+    pb = BandParams(model_b.gauss_params, band_gaussians(model_b.means, band_xyz, config.band_radius_factor * spacing[1]))
+    groups = [{"params": [p[k] for p in (pa.train_params, pb.train_params)], "lr": LEARNING_RATES[k]}
+              for k in GEOMETRIC]
+    opt = torch.optim.Adam(groups, eps=1e-15)
+    gen = torch.Generator().manual_seed(0)
+    history: List[float] = []
+    every = max(1, config.refine_iterations // 100)
+    for step in range(config.refine_iterations):
+        v = int(torch.randint(len(cameras), (1,), generator=gen))
+        cam, gt = cameras[v], images[v]
+        ra, rb = render_band(model_a, pa, cam, backend), render_band(model_b, pb, cam, backend)
+        with torch.no_grad():
+            pixels = ((ra["band"] > 0.5) & (ra["alpha"] > 0.1) | (rb["band"] > 0.5) & (rb["alpha"] > 0.1))[..., 0]
+        l_ov = overlap_loss(ra, rb, pixels)
+        if pixels.any():
+            l_img = (ra["rgb"] - gt).abs().sum(-1)[pixels].mean() + (rb["rgb"] - gt).abs().sum(-1)[pixels].mean()
+        else:
+            l_img = l_ov * 0.0
+        sparse = sum(torch.sigmoid(p.train_params["opacities"]).mean() for p in (pa, pb) if len(p.band))
+        loss = l_img + config.lambda_bd * l_ov + config.lambda_sp * sparse
+        opt.zero_grad(set_to_none=True)
+        if loss.requires_grad:
+            loss.backward()
+            opt.step()
+        history.append(float(l_ov))
+        if progress is not None and (step % every == 0 or step == config.refine_iterations - 1):
+            progress(step + 1, history[-1])
+    return {"a": pa.update(), "b": pb.update(), "l_ov": history, "band": (len(pa.band), len(pb.band))}
+
+
+def mean_l_ov(model_a, model_b, band_xyz, cameras, spacing, config: RefineConfig) -> float:
+    """L_ov averaged over all co-visible views (no gradient): the before/after figure."""
+    backend = model_a.backend if hasattr(model_a, "backend") else render.resolve_backend("auto", model_a.device)
+    pa = BandParams(model_a.gauss_params, band_gaussians(model_a.means, band_xyz, config.band_radius_factor * spacing[0]))
+    pb = BandParams(model_b.gauss_params, band_gaussians(model_b.means, band_xyz, config.band_radius_factor * spacing[1]))
+    vals = []
+    with torch.no_grad():
+        for cam in cameras:
+            ra, rb = render_band(model_a, pa, cam, backend), render_band(model_b, pb, cam, backend)
+            pixels = ((ra["band"] > 0.5) & (ra["alpha"] > 0.1) | (rb["band"] > 0.5) & (rb["alpha"] > 0.1))[..., 0]
+            if pixels.any():
+                vals.append(float(overlap_loss(ra, rb, pixels)))
+    return float(np.mean(vals)) if vals else math.nan

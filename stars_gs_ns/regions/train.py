@@ -1,0 +1,153 @@
+"""Train one partition region in its own process: `python -m stars_gs_ns.regions.train JOB.json`.
+
+A job is a small JSON document (:class:`RegionJob`), so that any executor (a local subprocess, a
+Ray task on another machine with the same shared storage) can run it. The job folder receives
+`progress.json` (step, PSNR, ETA; rewritten atomically every ~1 % of the steps), the nerfstudio run
+under `train/`, and last `done.json`: it is written only after the final checkpoint is on disk, so
+its presence is what marks a region finished.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Optional
+
+from stars_gs_ns.utils.atomic import atomic_write_text
+
+
+@dataclass
+class RegionJob:
+    data: str
+    """Scene folder (images + COLMAP model)."""
+    partition_dir: str
+    region_id: int
+    out_dir: str
+    """This region's folder; everything the job writes goes under it."""
+    iterations: int
+    extra: Dict[str, Any] = field(default_factory=dict)
+    """Dotted TrainerConfig overrides (schedules, ablations), as `ns-train` flags without `--`."""
+    rasterizer: str = "auto"
+    tag: str = ""
+    """Hash of the inputs not named above (the partition's fingerprint): a new tag retrains."""
+
+    @property
+    def folder(self) -> Path:
+        return Path(self.out_dir)
+
+    @property
+    def progress_path(self) -> Path:
+        return self.folder / "progress.json"
+
+    @property
+    def done_path(self) -> Path:
+        return self.folder / "done.json"
+
+    @property
+    def log_path(self) -> Path:
+        return self.folder / "train.log"
+
+    @property
+    def job_path(self) -> Path:
+        return self.folder / "job.json"
+
+    def write(self) -> Path:
+        atomic_write_text(self.job_path, json.dumps(asdict(self), indent=1))
+        return self.job_path
+
+    @classmethod
+    def read(cls, path: Path) -> "RegionJob":
+        return cls(**json.loads(Path(path).read_text()))
+
+    def result(self) -> Optional[Dict[str, Any]]:
+        """done.json of a finished job whose checkpoint still exists, else None."""
+        if not self.done_path.exists():
+            return None
+        done = json.loads(self.done_path.read_text())
+        return done if Path(done["checkpoint"]).exists() else None
+
+
+def region_config(job: RegionJob):
+    """The TrainerConfig of a region job (the stars-gs method with the partition's region)."""
+    from stars_gs_ns.training.run import build_config
+
+    extra = {"pipeline.datamanager.partition_file": Path(job.partition_dir),
+             "pipeline.datamanager.region_id": int(job.region_id), **job.extra}
+    config = build_config(Path(job.data), job.folder / "train", job.iterations, job.rasterizer,
+                          experiment_name=f"region_{job.region_id:03d}", extra=extra)
+    config.timestamp = "run"
+    return config
+
+
+def train_region(job: RegionJob) -> Dict[str, Any]:
+    """Train the region (from scratch: a half-finished earlier attempt is discarded) and write
+    done.json; returns its content."""
+    import torch
+    from nerfstudio.scripts.train import _set_random_seed
+
+    job.done_path.unlink(missing_ok=True)
+    shutil.rmtree(job.folder / "train", ignore_errors=True)
+    config = region_config(job)
+    config.save_config()
+    _set_random_seed(config.machine.seed)
+    t0 = time.time()
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    _report_progress(trainer, job, t0)
+    trainer.train()
+    trainer.pipeline.eval()
+    metrics = trainer.pipeline.get_average_eval_image_metrics(step=job.iterations)
+    ckpts = sorted((config.get_checkpoint_dir()).glob("step-*.ckpt"))
+    if not ckpts:
+        raise RuntimeError(f"training of region {job.region_id} wrote no checkpoint in {config.get_checkpoint_dir()}")
+    done = {
+        "region_id": job.region_id,
+        "config": str(config.get_base_dir() / "config.yml"),
+        "checkpoint": str(ckpts[-1]),
+        "seconds": round(time.time() - t0, 2),
+        "gaussians": int(trainer.pipeline.model.num_points),
+        "psnr": float(metrics["psnr"]),
+        "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",
+    }
+    atomic_write_text(job.done_path, json.dumps(done, indent=1))
+    return done
+
+
+def _report_progress(trainer, job: RegionJob, t0: float) -> None:
+    """Wrap Trainer.train_iteration to rewrite progress.json every ~1 % of the steps."""
+    inner = trainer.train_iteration
+    every = max(1, job.iterations // 100)
+
+    def step(i):
+        out = inner(i)
+        if i % every == 0 or i == job.iterations - 1:
+            psnr = out[2].get("psnr") if len(out) > 2 and isinstance(out[2], dict) else None
+            elapsed = time.time() - t0
+            done = i + 1
+            atomic_write_text(job.progress_path, json.dumps({
+                "step": done, "total": job.iterations, "elapsed_s": round(elapsed, 1),
+                "eta_s": round(elapsed / done * (job.iterations - done), 1),
+                "psnr": None if psnr is None else round(float(psnr), 2),
+                "gaussians": int(trainer.pipeline.model.num_points),
+            }))
+        return out
+
+    trainer.train_iteration = step
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m stars_gs_ns.regions.train JOB.json", file=sys.stderr)
+        return 2
+    done = train_region(RegionJob.read(Path(argv[0])))
+    print(json.dumps(done))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

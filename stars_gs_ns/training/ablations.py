@@ -1,0 +1,35 @@
+"""Named ablations of stars-gs (the paper's Table 7 rows that are model switches).
+
+Each entry is a set of dotted config overrides on top of the `stars-gs` method; method names are
+`stars-gs` (full) and `stars-gs-<ablation>`. Partition and boundary-refinement ablations belong to
+region training (`stars-gs train`), not to a single model.
+"""
+
+from __future__ import annotations
+
+from typing import Dict
+
+ABLATIONS: Dict[str, Dict[str, object]] = {
+    # issue D off: random rotations at init, no graph, no modulation
+    "no-neighbourhood": {"pipeline.model.neighbourhood": "off", "pipeline.model.align_init_to_normals": False},
+    # issue D's graph replaced by 2DGS/PGSR-style rendered depth-normal consistency
+    "depth-normal": {"pipeline.model.neighbourhood": "depth-normal"},
+    # issue E off / with weights 1
+    "no-surface": {"pipeline.model.surface_reg": "none"},
+    "uniform-surface": {"pipeline.model.surface_reg": "uniform"},
+    # issue A's skeleton: both off
+    "skeleton": {"pipeline.model.neighbourhood": "off", "pipeline.model.align_init_to_normals": False,
+                 "pipeline.model.surface_reg": "none"},
+}
+
+METHODS = ("splatfacto", "stars-gs", *(f"stars-gs-{name}" for name in ABLATIONS))
+
+
+def method_overrides(method: str) -> Dict[str, object]:
+    """Config overrides of a stars-gs method name ('stars-gs' or 'stars-gs-<ablation>')."""
+    if method == "stars-gs":
+        return {}
+    name = method[len("stars-gs-"):] if method.startswith("stars-gs-") else None
+    if name not in ABLATIONS:
+        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    return dict(ABLATIONS[name])

@@ -1,0 +1,215 @@
+"""Issue F on CPU: boundary refinement, merge and the `stars-gs train` orchestrator (local + Ray,
+failure reporting, kill-and-resume) on a tiny two-region aerial scene."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from stars_gs_ns.orchestrate.pipeline import Train
+from stars_gs_ns.partition.pipeline import PartitionConfig, load_partition
+from stars_gs_ns.regions.refine import GEOMETRIC, RefineConfig
+
+ITERS, REFINE_ITERS = 30, 10
+
+
+def _train(scene: Path, out: Path, **kw) -> Train:
+    return Train(data=scene, output_dir=out, partition=PartitionConfig(method="grid", grid=(2, 1)), iterations=ITERS,
+                 refine_config=RefineConfig(refine_iterations=REFINE_ITERS), mesh=False, quiet=True, **kw)
+
+
+def _cli_args(scene: Path, out: Path):
+    return [sys.executable, "-m", "stars_gs_ns.cli", "train", "--data", str(scene), "--output-dir", str(out),
+            "--method", "grid", "--grid", "2", "1", "--iterations", str(ITERS), "--refine-iterations",
+            str(REFINE_ITERS), "--no-mesh", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def aerial(tmp_path_factory) -> Path:
+    from stars_gs_ns.synthetic.aerial import make_aerial_scene
+
+    return make_aerial_scene(tmp_path_factory.mktemp("aerial") / "scene", preset="tiny", seed=0)
+
+
+@pytest.fixture(scope="module")
+def run(aerial, tmp_path_factory) -> Path:
+    """The whole chain with the local executor."""
+    out = tmp_path_factory.mktemp("run") / "out"
+    _train(aerial, out).main()
+    return out
+
+
+def _manifest(out: Path) -> dict:
+    return json.loads((out / "run.json").read_text())
+
+
+def _region_configs(out: Path):
+    doc = _manifest(out)
+    return {int(k): Path(v["config"]) for k, v in doc["regions"].items()}
+
+
+def test_local_run_finishes_every_stage_and_opens_like_a_trained_model(run, tmp_path):
+    from nerfstudio.scripts.exporter import ExportGaussianSplat
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    doc = _manifest(run)
+    assert [doc["stages"][s]["state"] for s in ("partition", "regions", "refine", "merge")] == ["done"] * 4
+    assert set(doc["regions"]) == {"0", "1"} and all(r["state"] == "done" for r in doc["regions"].values())
+    assert doc["pairs"]["0-1"]["state"] == "done"
+    merged = Path(doc["stages"]["merge"]["result"]["config"])
+    _, pipeline, _, _ = eval_setup(merged, test_mode="inference")
+    assert pipeline.model.num_points == doc["stages"]["merge"]["result"]["gaussians"]
+    ExportGaussianSplat(load_config=merged, output_dir=tmp_path).main()
+    header = (tmp_path / "splat.ply").read_bytes()[:2000].decode("latin-1")
+    assert f"element vertex {pipeline.model.num_points}" in header
+
+
+def _load(config: Path):
+    from stars_gs_ns.orchestrate.refine_stage import load_region_model
+
+    return load_region_model(config)
+
+
+def test_refinement_freezes_everything_outside_the_band_and_lowers_l_ov(run):
+    from stars_gs_ns.orchestrate.refine_stage import SceneData
+    from stars_gs_ns.regions.refine import apply_update, band_gaussians, mean_l_ov, median_spacing, refine_pair
+
+    configs = _region_configs(run)
+    part = load_partition(run / "partitions")
+    band = part["bands"][0]
+    scene = SceneData(configs[0], torch.device("cpu"))
+    ma, mb = _load(configs[0]), _load(configs[1])
+    before = {k: ma.gauss_params[k].detach().clone() for k in GEOMETRIC}
+    cams, imgs = scene.views(band["views"])
+    band_xyz = scene.points(band["point_ids"])
+    spacing = tuple(median_spacing(scene.points(r["point_ids"])) for r in part["regions"])
+    # the overlap term alone: does optimizing L_ov make the two renders agree?
+    cfg = RefineConfig(refine_iterations=40, lambda_bd=1.0)
+    l0 = mean_l_ov(ma, mb, band_xyz, cams, spacing, cfg)
+    res = refine_pair(ma, mb, band_xyz, cams, imgs, spacing, cfg)
+    for k in GEOMETRIC:  # refine_pair leaves the models as they were
+        assert torch.equal(ma.gauss_params[k].detach(), before[k])
+    apply_update(ma.gauss_params, res["a"])
+    apply_update(mb.gauss_params, res["b"])
+    l1 = mean_l_ov(ma, mb, band_xyz, cams, spacing, cfg)
+    assert l1 < 0.9 * l0, (l0, l1)
+    inside = band_gaussians(before["means"], band_xyz, cfg.band_radius_factor * spacing[0])
+    assert torch.equal(inside, res["a"]["index"]) and 0 < len(inside) < len(before["means"])
+    outside = torch.ones(len(before["means"]), dtype=torch.bool)
+    outside[inside] = False
+    for k in GEOMETRIC:
+        assert torch.equal(ma.gauss_params[k].detach()[outside], before[k][outside]), k  # bit-identical
+    assert not torch.equal(ma.gauss_params["features_dc"].detach()[inside], before["features_dc"][inside])
+
+
+def test_merge_keeps_owned_gaussians_and_renders_regions_as_well(run):
+    from stars_gs_ns.model.stars_gs import masked_psnr
+    from stars_gs_ns.orchestrate.refine_stage import SceneData, merge_all
+    from stars_gs_ns.regions.merge import PREFIX, partition_labels
+    from stars_gs_ns.regions.train import RegionJob
+
+    doc = _manifest(run)
+    jobs = [RegionJob.read(p) for p in sorted((run / "regions").glob("region_*/job.json"))]
+    part = load_partition(run / "partitions")
+    scene = SceneData(_region_configs(run)[0], torch.device("cpu"))
+    rows, labels = partition_labels(part, scene.ids)
+    pts = scene.xyz[rows]
+    owned = 0
+    for job in jobs:  # brute-force nearest labelled point
+        means = torch.load(job.result()["checkpoint"], map_location="cpu", weights_only=False)["pipeline"][
+            PREFIX + "means"].numpy()
+        d = ((means[:, None, :] - pts[None]) ** 2).sum(-1)
+        owned += int((labels[d.argmin(1)] == job.region_id).sum())
+    res = merge_all(run / "merge_check", run / "partitions", jobs, [])
+    assert res["gaussians"] == owned == sum(res["owned"].values())
+
+    # refined merge from the run itself: each region's views rendered by the merged model inside
+    # the region's masks are as good as by the region's own model
+    from stars_gs_ns.data.datamanager import match_views, region_mask
+
+    merged = _load(Path(doc["stages"]["merge"]["result"]["config"]))
+    for region in part["regions"]:
+        model = _load(_region_configs(run)[region["id"]])
+        names = list(region["masks"])[:6]
+        cams, imgs = scene.views(names)
+        idx = match_views(scene.outputs.image_filenames, names)
+        p_region, p_merged = [], []
+        for cam, img, i in zip(cams, imgs, idx):
+            name = next(n for n in names if match_views([scene.outputs.image_filenames[i]], [n]))
+            H, W = img.shape[:2]
+            mask = region_mask(run / "partitions" / region["masks"][name], W, H)
+            with torch.no_grad():
+                p_region.append(float(masked_psnr(model.get_outputs(cam)["rgb"], img, mask)))
+                p_merged.append(float(masked_psnr(merged.get_outputs(cam)["rgb"], img, mask)))
+        assert np.mean(p_merged) > np.mean(p_region) - 1.0, (region["id"], p_region, p_merged)
+
+
+def test_ray_executor_trains_regions_on_a_local_ray_instance(aerial, tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "ray"
+    merged = _train(aerial, out, executor="ray", max_parallel=2).main()
+    doc = _manifest(out)
+    assert all(r["state"] == "done" for r in doc["regions"].values())
+    assert merged.exists() and doc["stages"]["merge"]["state"] == "done"
+
+
+def test_failed_region_is_reported_others_finish_and_rerun_resumes(aerial, tmp_path):
+    scene = tmp_path / "scene"
+    shutil.copytree(aerial, scene)
+    out = tmp_path / "out"
+    t = _train(scene, out)
+    from stars_gs_ns.partition.pipeline import compute_partition, write_partition
+
+    write_partition(compute_partition(scene, t.partition, progress=False), scene, t.partition, out / "partitions",
+                    progress=False)
+    part = load_partition(out / "partitions")
+    bad = out / "partitions" / next(iter(part["regions"][1]["masks"].values()))
+    good_bytes = bad.read_bytes()
+    bad.write_bytes(b"not a png")
+    with pytest.raises(SystemExit) as err:
+        t.main()
+    log = out / "regions" / "region_001" / "train.log"
+    assert str(log) in str(err.value) and log.exists()
+    doc = _manifest(out)
+    assert doc["regions"]["0"]["state"] == "done" and doc["regions"]["1"]["state"] == "failed"
+    done0 = out / "regions" / "region_000" / "done.json"
+    stamp = done0.stat().st_mtime_ns
+    bad.write_bytes(good_bytes)
+    _train(scene, out).main()
+    assert done0.stat().st_mtime_ns == stamp  # region 0 was not retrained
+    assert _manifest(out)["regions"]["1"]["state"] == "done"
+
+
+def test_kill_after_first_region_then_resume(aerial, tmp_path):
+    out = tmp_path / "out"
+    proc = subprocess.Popen(_cli_args(aerial, out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    done0 = out / "regions" / "region_000" / "done.json"
+    try:
+        deadline = time.time() + 300
+        while not done0.exists() and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert done0.exists(), "the first region never finished"
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the orchestrator and its region process
+        proc.wait()
+    json.loads((out / "run.json").read_text())  # the manifest is never half-written
+    assert not (out / "regions" / "region_001" / "done.json").exists()
+    stamp = done0.stat().st_mtime_ns
+    ckpt = Path(json.loads(done0.read_text())["checkpoint"])
+    ckpt_stamp = ckpt.stat().st_mtime_ns
+    merged = _train(aerial, out).main()
+    assert done0.stat().st_mtime_ns == stamp and ckpt.stat().st_mtime_ns == ckpt_stamp
+    assert merged.exists()
+    doc = _manifest(out)
+    assert all(r["state"] == "done" for r in doc["regions"].values())
