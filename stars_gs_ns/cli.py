@@ -17,6 +17,7 @@ from stars_gs_ns.export.gaussians import ExportGaussians
 from stars_gs_ns.export.mesh import ExportMesh, ExportViews
 from stars_gs_ns.export.regions import ExportRegions
 from stars_gs_ns.export.tsdf import TSDFParams
+from stars_gs_ns.benchmark.run import Benchmark
 from stars_gs_ns.orchestrate.pipeline import Train
 from stars_gs_ns.partition.pipeline import PartitionConfig
 from stars_gs_ns.synthetic.synth_cli import Synth
@@ -268,6 +269,7 @@ Commands = Union[
     Annotated[Synth, tyro.conf.subcommand("synth")],
     Annotated[Partition, tyro.conf.subcommand("partition")],
     Annotated[Train, tyro.conf.subcommand("train")],
+    Annotated[Benchmark, tyro.conf.subcommand("benchmark")],
     Annotated[Eval, tyro.conf.subcommand("eval")],
     Annotated[Export, tyro.conf.subcommand("export")],
     Annotated[TinyScene, tyro.conf.subcommand("tiny-scene")],

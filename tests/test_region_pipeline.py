@@ -155,7 +155,6 @@ def test_merge_keeps_owned_gaussians_and_renders_regions_as_well(run):
 
 
 def test_ray_executor_trains_regions_on_a_local_ray_instance(aerial, tmp_path):
-    pytest.importorskip("ray")
     out = tmp_path / "ray"
     merged = _train(aerial, out, executor="ray", max_parallel=2).main()
     doc = _manifest(out)

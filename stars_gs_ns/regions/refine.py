@@ -180,7 +180,7 @@ def refine_pair(model_a, model_b, band_xyz: np.ndarray, cameras: Sequence, image
         if loss.requires_grad:
             loss.backward()
             opt.step()
-        history.append(float(l_ov))
+        history.append(float(l_ov.detach()))
         if progress is not None and (step % every == 0 or step == config.refine_iterations - 1):
             progress(step + 1, history[-1])
     return {"a": pa.update(), "b": pb.update(), "l_ov": history, "band": (len(pa.band), len(pb.band))}

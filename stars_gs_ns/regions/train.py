@@ -112,6 +112,7 @@ def train_region(job: RegionJob) -> Dict[str, Any]:
         "gaussians": int(trainer.pipeline.model.num_points),
         "psnr": float(metrics["psnr"]),
         "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",
+        "peak_gpu_gib": round(torch.cuda.max_memory_allocated() / 2**30, 2) if torch.cuda.is_available() else None,
     }
     atomic_write_text(job.done_path, json.dumps(done, indent=1))
     return done

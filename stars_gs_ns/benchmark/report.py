@@ -1,0 +1,95 @@
+"""The benchmark report: results.json, results.md (the paper's layout), f1.png and maps/."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Dict, List, Optional
+
+from stars_gs_ns.benchmark.methods import METHODS, TABLE_ORDER
+from stars_gs_ns.utils.atomic import atomic_write_text
+
+
+def _f(v, fmt="{:.3f}") -> str:
+    return "-" if v is None else fmt.format(v)
+
+
+def _mean(values) -> Optional[float]:
+    vals = [v for v in values if v is not None]
+    return sum(vals) / len(vals) if vals else None
+
+
+def markdown(rows: List[Dict], scenes: List[str], methods: List[str]) -> str:
+    """Per-scene P / R / F1 / PSNR per method, then the mean, the planarity split and the costs."""
+    cell = {(r["scene"], r["method"]): r for r in rows}
+    order = [m for m in TABLE_ORDER if m in methods] + [m for m in methods if m not in TABLE_ORDER]
+    lines = ["## Accuracy (P / R / F1 vs LiDAR) and PSNR per scene", ""]
+    head = "| method | " + " | ".join(f"{s} P | {s} R | {s} F1 | {s} PSNR" for s in scenes) + " | mean F1 | mean PSNR |"
+    lines += [head, "|" + "---|" * (2 + 4 * len(scenes) + 1)]
+    for m in order:
+        cols, f1s, psnrs = [], [], []
+        for s in scenes:
+            r = cell.get((s, m), {})
+            cols += [_f(r.get("precision")), _f(r.get("recall")), _f(r.get("f1")), _f(r.get("psnr"), "{:.2f}")]
+            f1s.append(r.get("f1"))
+            psnrs.append(r.get("psnr"))
+        lines.append(f"| {m} | " + " | ".join(cols) + f" | {_f(_mean(f1s))} | {_f(_mean(psnrs), '{:.2f}')} |")
+    lines += ["", "## Planarity split (median split of the LiDAR's planarity): F1 low / high, mean over scenes", "",
+              "| method | F1 low | F1 high |", "|---|---|---|"]
+    for m in order:
+        bp = [cell[(s, m)].get("by_planarity") for s in scenes if (s, m) in cell and cell[(s, m)].get("by_planarity")]
+        lines.append(f"| {m} | {_f(_mean(b['low']['f1'] for b in bp))} | {_f(_mean(b['high']['f1'] for b in bp))} |")
+    lines += ["", "## Cost (mean over scenes)", "", "| method | train s | Gaussians | peak GPU GiB | SSIM | device |",
+              "|---|---|---|---|---|---|"]
+    for m in order:
+        rs = [cell[(s, m)] for s in scenes if (s, m) in cell]
+        dev = ", ".join(sorted({r.get("device", "?") for r in rs})) or "-"
+        lines.append(f"| {m} | {_f(_mean(r.get('train_s') for r in rs), '{:.0f}')} | "
+                     f"{_f(_mean(r.get('gaussians') for r in rs), '{:,.0f}')} | "
+                     f"{_f(_mean(r.get('peak_gpu_gib') for r in rs), '{:.2f}')} | "
+                     f"{_f(_mean(r.get('ssim') for r in rs))} | {dev} |")
+    lines += ["", "Methods: " + "; ".join(f"`{m}`: {METHODS[m].description}" for m in order if m in METHODS)]
+    return "\n".join(lines) + "\n"
+
+
+def f1_plot(rows: List[Dict], scenes: List[str], methods: List[str], path: Path) -> Optional[Path]:
+    """Bar chart of the mean F1 per method with each scene's F1 as a dot."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    order = [m for m in TABLE_ORDER if m in methods] + [m for m in methods if m not in TABLE_ORDER]
+    per = {m: [r["f1"] for r in rows if r["method"] == m and r.get("f1") is not None] for m in order}
+    order = [m for m in order if per[m]]
+    if not order:
+        return None
+    fig, ax = plt.subplots(figsize=(1.0 + 0.8 * len(order), 3.6))
+    means = [sum(per[m]) / len(per[m]) for m in order]
+    ax.bar(range(len(order)), means, color=["#c44e52" if m == "full" else "#4c72b0" for m in order])
+    for i, m in enumerate(order):
+        ax.scatter([i] * len(per[m]), per[m], color="k", s=10, zorder=3)
+    ax.set_xticks(range(len(order)))
+    ax.set_xticklabels(order, rotation=35, ha="right")
+    ax.set_ylabel("F1 vs LiDAR")
+    ax.set_title(f"F1 per method (bars: mean over {len(scenes)} scene(s); dots: scenes)")
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def write_report(out: Path, scenes: List[str], methods: List[str]) -> Path:
+    from stars_gs_ns.benchmark.run import collect, copy_maps
+
+    rows = collect(out, scenes, methods)
+    atomic_write_text(out / "results.json", json.dumps(rows, indent=1))
+    md = markdown(rows, scenes, methods)
+    atomic_write_text(out / "results.md", md)
+    f1_plot(rows, scenes, methods, out / "f1.png")
+    copy_maps(out, rows)
+    print("\n" + md)
+    print(f"report: {out / 'results.md'}  plots: {out / 'f1.png'}, {out / 'maps'}/")
+    return out / "results.md"

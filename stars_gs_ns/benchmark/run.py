@@ -1,0 +1,235 @@
+"""`stars-gs benchmark --scenes ... --methods ... --out DIR`.
+
+Every (scene, method) cell is trained with the same seed and schedule, rendered into a median-depth
+view archive, meshed with the scene's TSDF parameters (identical for all methods) and scored:
+P/R/F1 against the scene's LiDAR (also split by planarity) where the scene has ground truth,
+PSNR/SSIM(/LPIPS) on the eval split, training time, Gaussian count and peak GPU memory. Each
+cell writes `cells/SCENE/METHOD/{train,geometry}.json` atomically; a cell whose files exist for
+the same settings is not redone, so an interrupted benchmark resumes. `--stage gpu` trains and
+renders only (a GPU machine without open3d), `--stage mesh` fuses and scores what it rendered,
+`--stage report` only rewrites the report (results.json, results.md, f1.png, maps/).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Literal, Optional, Tuple
+
+from stars_gs_ns.benchmark.methods import Method, parse_methods
+from stars_gs_ns.utils.atomic import atomic_write_text
+
+
+def _key(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+@dataclass
+class Scene:
+    name: str
+    path: Path
+    preset: Optional[str]
+    """Synthetic preset (tiny/small/city) or None for a real COLMAP folder."""
+
+    @property
+    def has_gt(self) -> bool:
+        return (self.path / "gt" / "meta.json").exists()
+
+
+def parse_scene(spec: str, out: Path) -> Scene:
+    """`PRESET:SEED` (generated under OUT/scenes) or `NAME=PATH` / `PATH` (a COLMAP folder)."""
+    from stars_gs_ns.cli import DEMO_PRESETS
+
+    if ":" in spec and spec.split(":")[0] in DEMO_PRESETS:
+        preset, seed = spec.split(":", 1)
+        if not seed.isdigit():
+            raise ValueError(f"scene {spec!r}: the seed after ':' must be an integer, e.g. city:1")
+        return Scene(f"{preset}_{seed}", out / "scenes" / f"{preset}_{seed}", preset)
+    name, _, path = spec.rpartition("=") if "=" in spec else ("", "", spec)
+    path = Path(path)
+    if not path.is_dir():
+        raise ValueError(f"scene {spec!r}: {path} is not a folder; give PRESET:SEED (tiny, small, city) or a COLMAP folder")
+    return Scene(name or path.name, path, None)
+
+
+def ensure_scene(scene: Scene) -> None:
+    if scene.preset is None or (scene.path / "gt" / "meta.json").exists():
+        return
+    from stars_gs_ns.synthetic.aerial import make_aerial_scene
+
+    make_aerial_scene(scene.path, preset=scene.preset, seed=int(scene.name.rsplit("_", 1)[1]))
+
+
+@dataclass
+class Benchmark:
+    """Train, mesh and score every (scene, method) cell; write results.json, results.md and plots."""
+
+    scenes: Tuple[str, ...] = ("city:0", "city:1", "city:2")
+    """PRESET:SEED (synthetic with ground truth: tiny, small, city) or [NAME=]PATH (COLMAP folder, images only)."""
+    methods: Optional[str] = None
+    """Comma-separated (default all): splatfacto, stars-gs, grid, density, no-refine, no-neighbourhood,
+    depth-normal, no-surface, uniform-surface, full."""
+    out: Path = Path("runs/benchmark")
+    iterations: Optional[int] = None
+    """Steps per model (per region for region methods); default: the preset's demo schedule."""
+    refine_iterations: Optional[int] = None
+    """Boundary-refinement steps per pair; default iterations / 10 (the paper's 3k of 30k)."""
+    grid: Tuple[int, int] = (2, 2)
+    """Cells of the grid partition; the structure and density partitions use as many regions."""
+    downscale: int = 2
+    """Median depth rendered at 1/downscale resolution for the meshes."""
+    voxel_size: float = 0.0
+    """TSDF voxel (COLMAP units); 0: the preset's, or 1/400 of the SfM extent for real scenes."""
+    stage: Literal["all", "gpu", "mesh", "report"] = "all"
+    seed: int = 0
+
+    def main(self) -> Path:
+        out = Path(self.out)
+        out.mkdir(parents=True, exist_ok=True)
+        scenes = [parse_scene(s, out) for s in self.scenes]
+        methods = parse_methods(self.methods)
+        for scene in scenes:
+            if self.stage in ("all", "gpu"):
+                ensure_scene(scene)
+            for method in methods:
+                cell = out / "cells" / scene.name / method.name
+                if self.stage in ("all", "gpu"):
+                    self.train_cell(scene, method, cell)
+                if self.stage in ("all", "mesh") and (cell / "train.json").exists():
+                    self.mesh_cell(scene, method, cell)
+        from stars_gs_ns.benchmark.report import write_report
+
+        return write_report(out, [s.name for s in scenes], [m.name for m in methods])
+
+    # ------------------------------------------------------------------ cells
+    def _iterations(self, scene: Scene) -> int:
+        import torch
+
+        from stars_gs_ns.cli import DEMO_PRESETS
+
+        if self.iterations:
+            return self.iterations
+        cpu, gpu, _ = DEMO_PRESETS[scene.preset or "city"]
+        return gpu if torch.cuda.is_available() else cpu
+
+    def _train_key(self, scene: Scene, method: Method) -> str:
+        return _key([vars(method), str(scene.path), self._iterations(scene), self.refine_iterations, self.grid,
+                     self.downscale, self.seed])
+
+    def train_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
+        import torch
+
+        from stars_gs_ns.evaluation.images import evaluate_images
+        from stars_gs_ns.export.mesh import export_views
+
+        key = self._train_key(scene, method)
+        done = _read(cell / "train.json")
+        if done and done.get("key") == key:
+            return done
+        iters = self._iterations(scene)
+        print(f"\n== {scene.name} / {method.name}: training ({iters} iterations) ==", flush=True)
+        if torch.cuda.is_available():
+            torch.cuda.reset_peak_memory_stats()
+        t0 = time.time()
+        config, peak = self._train(scene, method, cell, iters)
+        train_s = time.time() - t0
+        if torch.cuda.is_available():
+            peak = max(peak or 0.0, torch.cuda.max_memory_allocated() / 2**30)
+        images = evaluate_images(config)
+        views = export_views(config, cell / "views", downscale=self.downscale, with_rgb=False)
+        from nerfstudio.utils.eval_utils import eval_setup
+
+        _, pipeline, _, _ = eval_setup(config, test_mode="inference")
+        row = {"key": key, "scene": scene.name, "method": method.name, "iterations": iters, "train_s": round(train_s, 1),
+               "gaussians": int(pipeline.model.num_points), "peak_gpu_gib": None if peak is None else round(peak, 2),
+               "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",
+               "config": str(config), "views": views["archive"], **images}
+        del pipeline
+        atomic_write_text(cell / "train.json", json.dumps(row, indent=1))
+        return row
+
+    def _train(self, scene: Scene, method: Method, cell: Path, iters: int) -> Tuple[Path, Optional[float]]:
+        if method.kind == "single":
+            from stars_gs_ns.cli import train_for_demo
+
+            return train_for_demo(scene.path, cell / "train", iters, method.model), None
+        from stars_gs_ns.orchestrate.pipeline import Train
+        from stars_gs_ns.partition.pipeline import PartitionConfig
+        from stars_gs_ns.regions.refine import RefineConfig
+
+        n = self.grid[0] * self.grid[1]
+        refine = self.refine_iterations or max(1, iters // 10)
+        run = Train(data=scene.path, output_dir=cell / "run", iterations=iters, model=method.model,
+                    partition=PartitionConfig(method=method.partition, grid=self.grid, k_total=n, seed=self.seed),
+                    refine=method.refine, refine_config=RefineConfig(refine_iterations=refine), mesh=False, quiet=True)
+        merged = run.main()
+        peaks = [json.loads(p.read_text()).get("peak_gpu_gib") for p in (cell / "run" / "regions").glob("*/done.json")]
+        peaks = [p for p in peaks if p is not None]
+        return merged, (max(peaks) if peaks else None)
+
+    def _voxel(self, scene: Scene, views: Path) -> float:
+        from stars_gs_ns.cli import DEMO_PRESETS
+
+        if self.voxel_size > 0:
+            return self.voxel_size
+        if scene.preset is not None:
+            return DEMO_PRESETS[scene.preset][2]
+        import numpy as np
+
+        from stars_gs_ns.export.mesh import _archive_samples
+
+        pts = _archive_samples([views])
+        return float(np.linalg.norm(np.percentile(pts, 95, 0) - np.percentile(pts, 5, 0))) / 400
+
+    def mesh_cell(self, scene: Scene, method: Method, cell: Path) -> Optional[dict]:
+        from stars_gs_ns.cli import score_mesh
+        from stars_gs_ns.export.mesh import extract_mesh
+        from stars_gs_ns.export.tsdf import TSDFParams
+
+        train = _read(cell / "train.json")
+        voxel = self._voxel(scene, Path(train["views"]))
+        key = _key([train["key"], voxel])
+        done = _read(cell / "geometry.json")
+        if done and done.get("key") == key:
+            return done
+        print(f"\n== {scene.name} / {method.name}: mesh (voxel {voxel}) ==", flush=True)
+        info = extract_mesh(None, cell / "mesh.ply", TSDFParams(voxel_size=voxel), views=[Path(train["views"])])
+        row = {"key": key, "voxel": voxel, "triangles": info["triangles"], "fuse_s": info["seconds"]}
+        if scene.has_gt:
+            geo = score_mesh(scene.path, cell / "mesh.ply", cell / "eval", self.seed, split_by_planarity=True)
+            row.update(precision=geo.precision, recall=geo.recall, f1=geo.f1, tau=geo.tau, by_planarity=geo.by_planarity,
+                       error_map=str(cell / "eval" / "geometry.png"))
+        atomic_write_text(cell / "geometry.json", json.dumps(row, indent=1))
+        return row
+
+
+def _read(path: Path) -> Optional[dict]:
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def collect(out: Path, scenes: List[str], methods: List[str]) -> List[Dict]:
+    """One row per existing cell: train.json merged with geometry.json."""
+    rows = []
+    for s in scenes:
+        for m in methods:
+            cell = out / "cells" / s / m
+            train = _read(cell / "train.json")
+            if not train:
+                continue
+            geo = _read(cell / "geometry.json") or {}
+            rows.append({**train, **{k: v for k, v in geo.items() if k != "key"}})
+    return rows
+
+
+def copy_maps(out: Path, rows: List[Dict]) -> None:
+    (out / "maps").mkdir(exist_ok=True)
+    for r in rows:
+        if r.get("error_map") and Path(r["error_map"]).exists():
+            shutil.copy(r["error_map"], out / "maps" / f"{r['scene']}__{r['method']}.png")

@@ -1,0 +1,75 @@
+"""Issue H on CPU: `stars-gs benchmark` cells (one single-model and one region method on the tiny
+preset), split into the GPU and mesh stages, report files, resume without retraining."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from stars_gs_ns.benchmark.methods import METHODS, TABLE_ORDER, parse_methods
+from stars_gs_ns.benchmark.report import markdown
+from stars_gs_ns.benchmark.run import Benchmark, parse_scene
+
+
+def _bench(out, stage):
+    return Benchmark(scenes=("tiny:0",), methods="stars-gs,grid", out=out, iterations=30, refine_iterations=5,
+                     grid=(2, 1), stage=stage)
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    _bench(out, "gpu").main()  # train + render view archives only, as on the GPU machine
+    stamps = {m: (out / "cells" / "tiny_0" / m / "train.json").stat().st_mtime_ns for m in ("stars-gs", "grid")}
+    assert not (out / "cells" / "tiny_0" / "grid" / "geometry.json").exists()
+    _bench(out, "mesh").main()  # fuse + score, as on a machine with open3d
+    return out, stamps
+
+
+def test_cells_are_trained_meshed_and_scored(bench):
+    out, _ = bench
+    rows = json.loads((out / "results.json").read_text())
+    assert {r["method"] for r in rows} == {"stars-gs", "grid"}
+    for r in rows:
+        assert 0.0 < r["f1"] <= 1.0 and r["psnr"] > 10 and r["gaussians"] > 0 and r["train_s"] > 0
+        assert {"low", "high"} <= set(r["by_planarity"])
+        assert (out / "maps" / f"tiny_0__{r['method']}.png").exists()
+    grid = next(r for r in rows if r["method"] == "grid")
+    run = json.loads((out / "cells" / "tiny_0" / "grid" / "run" / "run.json").read_text())
+    assert run["stages"]["refine"]["state"] == "done" and len(run["regions"]) == 2
+    assert grid["gaussians"] == run["stages"]["merge"]["result"]["gaussians"]
+    md = (out / "results.md").read_text()
+    assert "| grid |" in md and "| stars-gs |" in md and "F1 low" in md
+    assert (out / "f1.png").stat().st_size > 1000
+
+
+def test_rerun_resumes_without_retraining(bench):
+    out, stamps = bench
+    _bench(out, "all").main()
+    for m, stamp in stamps.items():
+        assert (out / "cells" / "tiny_0" / m / "train.json").stat().st_mtime_ns == stamp
+
+
+def test_method_and_scene_parsing_errors(tmp_path):
+    assert [m.name for m in parse_methods(None)] == list(TABLE_ORDER)
+    assert set(TABLE_ORDER) == set(METHODS)
+    with pytest.raises(ValueError, match="unknown benchmark method"):
+        parse_methods("full,nope")
+    with pytest.raises(ValueError, match="seed"):
+        parse_scene("city:x", tmp_path)
+    with pytest.raises(ValueError, match="not a folder"):
+        parse_scene(str(tmp_path / "missing"), tmp_path)
+    assert parse_scene("city:2", tmp_path).path == tmp_path / "scenes" / "city_2"
+
+
+def test_markdown_layout_has_a_row_per_method_and_the_mean():
+    rows = [{"scene": s, "method": m, "precision": 0.5, "recall": 0.5, "f1": f1, "psnr": 25.0,
+             "by_planarity": {"low": {"f1": f1 - 0.1}, "high": {"f1": f1 + 0.1}}, "train_s": 10, "gaussians": 100}
+            for s, m, f1 in (("a", "full", 0.6), ("b", "full", 0.4), ("a", "splatfacto", 0.3))]
+    md = markdown(rows, ["a", "b"], ["splatfacto", "full"])
+    full = next(line for line in md.splitlines() if line.startswith("| full |"))
+    assert full.split("|")[-3].strip() == "0.500"  # mean F1 over the two scenes
+    splat = next(line for line in md.splitlines() if line.startswith("| splatfacto |"))
+    assert " - " in splat  # the missing cell is shown as missing, not as a number
+    assert md.index("| splatfacto |") < md.index("| full |")  # the paper's order: baselines first
