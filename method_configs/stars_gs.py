@@ -2,8 +2,7 @@
 
 The schedule and learning rates follow splatfacto so that the STARS-GS additions are measured
 against the same baseline. Structure attributes (planarity, curvature) ride along in
-`gauss_params` with zero learning rate: gsplat's strategy resizes every entry that has an
-optimizer, which keeps them aligned with the Gaussians through densification.
+`gauss_params` without an optimizer; the model carries them through densification itself.
 """
 
 from __future__ import annotations
@@ -18,7 +17,7 @@ from nerfstudio.plugins.types import MethodSpecification
 
 from stars_gs_ns.data.datamanager import StarsGSDataManagerConfig
 from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
-from stars_gs_ns.model.stars_gs import STRUCTURE_ATTRIBUTES, StarsGSModelConfig
+from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
 
 # ns-viewer / ns-eval / ns-export import this module before they load a checkpoint.
@@ -54,8 +53,6 @@ def stars_gs_optimizers(max_steps: int = 30000) -> dict:
             ),
         },
     }
-    for name in STRUCTURE_ATTRIBUTES:
-        groups[name] = {"optimizer": _adam(0.0), "scheduler": None}
     return groups
 
 

@@ -150,3 +150,28 @@ def test_structure_attributes_follow_densification_and_reload():
     fresh.load_state_dict(state)
     assert torch.equal(fresh.gauss_params["planarity"].data, pl)
     assert fresh.num_points == n
+
+
+def test_refines_at_matches_gsplat_default_strategy():
+    """Structure attributes follow their parents only at the steps where gsplat may grow or
+    prune: the predicate must flag every step at which DefaultStrategy really refines."""
+    from types import SimpleNamespace
+
+    from gsplat.strategy import DefaultStrategy
+
+    from stars_gs_ns.model.stars_gs import StarsGSModel
+
+    strategy = DefaultStrategy(refine_start_iter=5, refine_stop_iter=60, refine_every=4, reset_every=20,
+                               pause_refine_after_reset=6, verbose=False)
+    calls = []
+    strategy._grow_gs = lambda params, optimizers, state, step: calls.append(step) or (0, 0)
+    strategy._prune_gs = lambda params, optimizers, state, step: 0
+    strategy._update_state = lambda *a, **k: None
+    state = {"grad2d": torch.zeros(1), "count": torch.zeros(1), "radii": torch.zeros(1)}
+    params = {"opacities": torch.nn.Parameter(torch.zeros(3, 1))}
+    optimizers = {"opacities": torch.optim.Adam([params["opacities"]], lr=0.0)}
+    for step in range(80):
+        strategy.step_post_backward(params, optimizers, state, step, info={})
+    fake = SimpleNamespace(strategy=strategy)
+    predicted = [s for s in range(80) if StarsGSModel._refines_at(fake, s)]
+    assert predicted == calls and len(calls) > 5

@@ -152,14 +152,13 @@ class StarsGSDataManager(FullImageDatamanager):
         already there (undistortion's valid area, dataset masks) is intersected with it."""
         if self.region is None:
             return cache
-        names = self.region["masks"]
+        masks = self.region["masks"]
         for data, path in zip(cache, dataset.image_filenames):
-            hit = match_views([path], list(names))
-            if not hit:
+            name = next((n for n in masks if match_views([path], [n])), None)
+            if name is None:
                 continue
-            name = next(n for n in names if match_views([path], [n]))
             H, W = data["image"].shape[:2]
-            mask = region_mask(self.partition_dir / names[name], W, H).to(data["image"].device)
+            mask = region_mask(self.partition_dir / masks[name], W, H).to(data["image"].device)
             data["mask"] = mask if "mask" not in data else data["mask"].to(mask.device).bool() & mask
         return cache
 

@@ -145,8 +145,9 @@ class StarsGSModel(SplatfactoModel):
                 "features_dc": Parameter(features_dc),
                 "features_rest": Parameter(features_rest),
                 "opacities": Parameter(torch.logit(0.1 * torch.ones(n, 1))),
-                "planarity": Parameter(torch.from_numpy(shape["planarity"]).float()[:, None]),
-                "curvature": Parameter(torch.from_numpy(shape["curvature"]).float()[:, None]),
+                # not optimized, so no optimizer (an Adam step costs launches every step even at lr 0)
+                "planarity": Parameter(torch.from_numpy(shape["planarity"]).float()[:, None], requires_grad=False),
+                "curvature": Parameter(torch.from_numpy(shape["curvature"]).float()[:, None], requires_grad=False),
             }
         )
         self.camera_optimizer = cfg.camera_optimizer.setup(num_cameras=self.num_train_data, device="cpu")
@@ -216,11 +217,10 @@ class StarsGSModel(SplatfactoModel):
         shape["curvature"][hit] = part["curvature"][rows[hit]]
         CONSOLE.log(f"Partition features for {int(hit.sum())} of {len(seed_ids)} seed Gaussians from {partition}")
 
-    def get_gaussian_param_groups(self) -> Dict[str, List[Parameter]]:
-        groups = super().get_gaussian_param_groups()
+    def load_state_dict(self, state_dict, **kwargs):
+        super().load_state_dict(state_dict, **kwargs)  # splatfacto re-creates every Gaussian tensor
         for name in STRUCTURE_ATTRIBUTES:
-            groups[name] = [self.gauss_params[name]]
-        return groups
+            self.gauss_params[name].requires_grad_(False)
 
     @property
     def planarity(self) -> torch.Tensor:
@@ -397,27 +397,44 @@ class StarsGSModel(SplatfactoModel):
             self._modulated_optimizers = optimizers.optimizers
         self._modulator.enabled = active
 
+    def _refines_at(self, step: int) -> bool:
+        """Whether gsplat's DefaultStrategy.step_post_backward may add, remove or reorder Gaussians
+        at `step` (its own condition in gsplat 1.4.0); at other steps it only accumulates statistics."""
+        s = self.strategy
+        return (s.refine_start_iter < step < s.refine_stop_iter and step % s.refine_every == 0
+                and step % s.reset_every >= s.pause_refine_after_reset)
+
     def step_post_backward(self, step):
-        if self.nbr_edges is None or self.config.neighbourhood != "graph":
-            return super().step_post_backward(step)
-        # Track each Gaussian's parent through gsplat's duplicate/split/prune: a temporary column
-        # of row indices is carried along like any other attribute (float64: exact to 2^53).
-        ids = Parameter(torch.arange(self.num_points, device=self.device, dtype=torch.float64)[:, None],
-                        requires_grad=False)
-        self.gauss_params["parent_id"] = ids
-        optimizers = dict(self.optimizers, parent_id=torch.optim.Adam([ids], lr=0.0))
+        # gsplat resizes every entry of params through its optimizer; the structure attributes have
+        # none, so they sit out the strategy call and follow their parent rows afterwards
+        structure = {k: self.gauss_params.pop(k) for k in STRUCTURE_ATTRIBUTES}
+        parent, n_old = None, self.num_points
         try:
-            self.strategy.step_post_backward(params=self.gauss_params, optimizers=optimizers,
-                                             state=self.strategy_state, step=self.step, info=self.info, packed=False)
+            if not self._refines_at(self.step):
+                self.strategy.step_post_backward(params=self.gauss_params, optimizers=self.optimizers,
+                                                 state=self.strategy_state, step=self.step, info=self.info, packed=False)
+                return
+            # Track each Gaussian's parent through duplicate/split/prune: a temporary column of row
+            # indices is carried along like any other attribute (float64: exact to 2^53).
+            ids = Parameter(torch.arange(n_old, device=self.device, dtype=torch.float64)[:, None], requires_grad=False)
+            self.gauss_params["parent_id"] = ids
+            optimizers = dict(self.optimizers, parent_id=torch.optim.Adam([ids], lr=0.0))
+            try:
+                self.strategy.step_post_backward(params=self.gauss_params, optimizers=optimizers,
+                                                 state=self.strategy_state, step=self.step, info=self.info, packed=False)
+            finally:
+                parent = self.gauss_params.pop("parent_id").detach()[:, 0].round().long()
         finally:
-            parent = self.gauss_params.pop("parent_id").detach()[:, 0].round().long()
-        if len(parent) != len(ids) or not torch.equal(parent, torch.arange(len(ids), device=parent.device)):
-            self._after_densify(parent, n_old=len(ids))
+            for name, value in structure.items():
+                kept = value if parent is None else value.detach()[parent]
+                self.gauss_params[name] = Parameter(kept, requires_grad=False)
+        if parent is not None and self.nbr_edges is not None and self.config.neighbourhood == "graph":
+            self._after_densify(parent, n_old=n_old)
 
     @torch.no_grad()
     def _after_densify(self, parent: torch.Tensor, n_old: int) -> None:
-        """Dynamic graph: children inherit (attributes copied by the strategy), candidates come from
-        the parent's neighbourhood, then fresh Gaussians re-estimate planarity/curvature from it."""
+        """Dynamic graph: children inherit (attributes copied from the parent row), candidates come
+        from the parent's neighbourhood, then fresh Gaussians re-estimate planarity/curvature from it."""
         cfg = self.config
         self._nbr_nodes = self.num_points
         self.nbr_edges = update_graph_after_densify(

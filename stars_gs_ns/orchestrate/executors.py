@@ -74,6 +74,8 @@ class LocalExecutor:
                     env = dict(os.environ)
                     if gpu is not None:
                         env["CUDA_VISIBLE_DEVICES"] = gpu
+                    else:  # CPU jobs side by side: share the cores instead of oversubscribing them
+                        env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // self.slots)))
                     running[job.region_id] = (job, _launch(job, env), gpu)
                 for rid, (job, proc, gpu) in list(running.items()):
                     rc = proc.poll()
@@ -90,7 +92,7 @@ class LocalExecutor:
         return errors
 
 
-def _ray_job(job_json: str, log_path: str) -> int:
+def _ray_job(job_json: str) -> int:
     """Ray task body: the same subprocess as the local executor, log on the shared storage."""
     import json
 
@@ -136,7 +138,7 @@ class RayExecutor:
             for job in jobs:
                 job.folder.mkdir(parents=True, exist_ok=True)
                 job.write()
-            refs = {task.remote(json.dumps(asdict(job)), str(job.log_path)): job for job in jobs}
+            refs = {task.remote(json.dumps(asdict(job))): job for job in jobs}
             while refs:
                 ready, _ = ray.wait(list(refs), num_returns=1, timeout=self.poll_s)
                 for ref in ready:
@@ -144,7 +146,8 @@ class RayExecutor:
                     try:
                         rc = ray.get(ref)
                     except Exception as err:  # the task itself died (node lost, worker crash)
-                        errors[job.region_id] = f"region {job.region_id} failed (Ray: {type(err).__name__}); " \
+                        last = (str(err).strip().splitlines() or [""])[-1][:200]
+                        errors[job.region_id] = f"region {job.region_id} failed (Ray: {type(err).__name__}: {last}); " \
                                                 f"log: {job.log_path}"
                         continue
                     errors[job.region_id] = job_error(job, rc)
