@@ -34,6 +34,7 @@ from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quats_f
 from stars_gs_ns.neighbourhood.graph import build_graph, interpolate_attributes, update_graph_after_densify
 from stars_gs_ns.neighbourhood.losses import (
     depth_normal_consistency_loss,
+    median_edge_length,
     normal_consistency_loss,
     tangent_plane_loss,
 )
@@ -365,6 +366,15 @@ class StarsGSModel(SplatfactoModel):
             return float(self.config.nbr_r_max)
         return 3.0 * float(torch.exp(self.scales.detach()).amax(-1).median())
 
+    def _nbr_length_scale(self) -> torch.Tensor:
+        """L_tan's length scale: the median edge length, re-read whenever the graph changes (a
+        median over millions of edges is a sort; per step it would cost more than the losses)."""
+        if getattr(self, "_nbr_length", None) is None or self._nbr_length[0] is not self.nbr_edges:
+            edges = self.nbr_edges
+            scale = median_edge_length(self.means.detach(), edges) if edges.numel() else torch.ones(())
+            self._nbr_length = (edges, scale)
+        return self._nbr_length[1]
+
     @torch.no_grad()
     def rebuild_graph(self) -> torch.Tensor:
         cfg = self.config
@@ -426,8 +436,8 @@ class StarsGSModel(SplatfactoModel):
                 parent = self.gauss_params.pop("parent_id").detach()[:, 0].round().long()
         finally:
             for name, value in structure.items():
-                kept = value if parent is None else value.detach()[parent]
-                self.gauss_params[name] = Parameter(kept, requires_grad=False)
+                self.gauss_params[name] = value if parent is None else Parameter(value.detach()[parent],
+                                                                                 requires_grad=False)
         if parent is not None and self.nbr_edges is not None and self.config.neighbourhood == "graph":
             self._after_densify(parent, n_old=n_old)
 
@@ -470,7 +480,7 @@ class StarsGSModel(SplatfactoModel):
             edges = self.current_edges()
             normals = self.gaussian_normals()
             loss["nbr_normal"] = lam * normal_consistency_loss(normals, edges)
-            loss["nbr_tangent"] = lam * tangent_plane_loss(self.means, normals, edges)
+            loss["nbr_tangent"] = lam * tangent_plane_loss(self.means, normals, edges, self._nbr_length_scale())
         elif self.config.neighbourhood == "depth-normal" and "normal_cam" in outputs:
             loss["depth_normal"] = lam * depth_normal_consistency_loss(
                 outputs["depth"], outputs["normal_cam"], self.last_K, outputs["accumulation"])
