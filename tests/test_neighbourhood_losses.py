@@ -343,3 +343,24 @@ def test_hooks_match_explicit_step():
         assert torch.equal(hooked_t[k], explicit_t[k])
     for h in handles:
         h.remove()
+
+
+def test_fused_graph_losses_equal_the_separate_losses_and_their_gradients():
+    from stars_gs_ns.neighbourhood.losses import graph_losses, median_edge_length
+
+    g = torch.Generator().manual_seed(3)
+    means = torch.randn(60, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    normals = torch.randn(60, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    edges = torch.randint(0, 60, (200, 2), generator=g)
+    edges = edges[edges[:, 0] != edges[:, 1]]
+    scale = median_edge_length(means, edges)
+    fused = graph_losses(means, normals, edges, scale)
+    separate = (normal_consistency_loss(normals, edges), tangent_plane_loss(means, normals, edges, scale))
+    for a, b in zip(fused, separate):
+        assert torch.allclose(a, b, rtol=1e-12, atol=0)
+    ga = torch.autograd.grad(fused[0] + 3 * fused[1], (means, normals))
+    gb = torch.autograd.grad(separate[0] + 3 * separate[1], (means, normals))
+    for a, b in zip(ga, gb):
+        assert torch.allclose(a, b, rtol=1e-10, atol=1e-12)
+    empty = graph_losses(means, normals, edges[:0], scale)
+    assert float(empty[0]) == 0.0 and float(empty[1]) == 0.0 and empty[0].requires_grad

@@ -24,8 +24,9 @@ ITERS, REFINE_ITERS = 30, 10
 
 
 def _train(scene: Path, out: Path, **kw) -> Train:
-    return Train(data=scene, output_dir=out, partition=PartitionConfig(method="grid", grid=(2, 1)), iterations=ITERS,
-                 refine_config=RefineConfig(refine_iterations=REFINE_ITERS), mesh=False, quiet=True, **kw)
+    options = dict(partition=PartitionConfig(method="grid", grid=(2, 1)), iterations=ITERS,
+                   refine_config=RefineConfig(refine_iterations=REFINE_ITERS), mesh=False, quiet=True)
+    return Train(data=scene, output_dir=out, **{**options, **kw})
 
 
 def _cli_args(scene: Path, out: Path):
@@ -72,6 +73,19 @@ def test_local_run_finishes_every_stage_and_opens_like_a_trained_model(run, tmp_
     ExportGaussianSplat(load_config=merged, output_dir=tmp_path).main()
     header = (tmp_path / "splat.ply").read_bytes()[:2000].decode("latin-1")
     assert f"element vertex {pipeline.model.num_points}" in header
+
+
+def test_rerun_with_mesh_keeps_every_stage_and_adds_the_mesh(run, aerial):
+    before = _manifest(run)
+    done = {p: p.stat().st_mtime_ns for p in (run / "regions").glob("*/done.json")}
+    pair = run / "refine" / "pair_000_001.pt"
+    pair_stamp = pair.stat().st_mtime_ns
+    _train(aerial, run, mesh=True).main()
+    after = _manifest(run)
+    assert {p: p.stat().st_mtime_ns for p in done} == done and pair.stat().st_mtime_ns == pair_stamp
+    assert after["stages"]["merge"]["started"] == before["stages"]["merge"]["started"]  # not redone
+    mesh = after["stages"]["mesh"]
+    assert mesh["state"] == "done" and mesh["result"]["triangles"] > 0 and (run / "mesh.ply").exists()
 
 
 def _load(config: Path):

@@ -34,9 +34,8 @@ from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quats_f
 from stars_gs_ns.neighbourhood.graph import build_graph, interpolate_attributes, update_graph_after_densify
 from stars_gs_ns.neighbourhood.losses import (
     depth_normal_consistency_loss,
+    graph_losses,
     median_edge_length,
-    normal_consistency_loss,
-    tangent_plane_loss,
 )
 from stars_gs_ns.neighbourhood.modulation import ModulatedStep
 from stars_gs_ns.utils.schedule import ramp_weight
@@ -479,8 +478,9 @@ class StarsGSModel(SplatfactoModel):
         if self.config.neighbourhood == "graph":
             edges = self.current_edges()
             normals = self.gaussian_normals()
-            loss["nbr_normal"] = lam * normal_consistency_loss(normals, edges)
-            loss["nbr_tangent"] = lam * tangent_plane_loss(self.means, normals, edges, self._nbr_length_scale())
+            l_nor, l_tan = graph_losses(self.means, normals, edges, self._nbr_length_scale())
+            loss["nbr_normal"] = lam * l_nor
+            loss["nbr_tangent"] = lam * l_tan
         elif self.config.neighbourhood == "depth-normal" and "normal_cam" in outputs:
             loss["depth_normal"] = lam * depth_normal_consistency_loss(
                 outputs["depth"], outputs["normal_cam"], self.last_K, outputs["accumulation"])

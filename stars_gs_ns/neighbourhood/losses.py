@@ -128,6 +128,33 @@ def tangent_plane_loss(
     return (offset**2).mean() / (scale**2)
 
 
+def graph_losses(means: Tensor, normals: Tensor, edges: Tensor, length_scale: Union[float, Tensor]
+                 ) -> tuple[Tensor, Tensor]:
+    """(L_nor, L_tan) in one pass over the edges: the two losses share the normalized, gathered and
+    sign-aligned edge normals, so training gathers them once (the step is launch-bound).
+
+    Same values as `normal_consistency_loss(normals, edges)` and
+    `tangent_plane_loss(means, normals, edges, length_scale)`.
+
+    Args:
+        means: [N, 3]; normals: [N, 3] (any sign or length); edges: [E, 2] int64.
+        length_scale: L_tan's length (e.g. the cached median edge length).
+    Returns:
+        two scalar tensors (0 when E == 0).
+    """
+    if edges.numel() == 0:
+        zero = _empty_edge_loss(means, normals)
+        return zero, zero
+    n = F.normalize(normals, dim=-1)
+    i, j = edges[:, 0], edges[:, 1]
+    n_i, n_j = n[i], n[j]
+    dot = (n_i * n_j).sum(-1, keepdim=True)
+    l_nor = (1.0 - dot.abs()).mean()
+    n_avg = 0.5 * (n_i + torch.where(dot < 0, -n_j, n_j))
+    offset = ((means[j] - means[i]) * n_avg).sum(-1)
+    return l_nor, (offset**2).mean() / (length_scale**2)
+
+
 def backproject_depth(depth: Tensor, K: Tensor) -> Tensor:
     """Camera-frame points of a z-depth map (OpenCV camera: x right, y down, z forward).
 
