@@ -251,6 +251,8 @@ def configs(data: Path, iterations: int):
     from nerfstudio.data.dataparsers.colmap_dataparser import ColmapDataParserConfig
 
     from method_configs.stars_gs import stars_gs_trainer_config
+    from stars_gs_ns.training.ablations import ABLATIONS
+    from stars_gs_ns.training.run import set_dotted
 
     def common(cfg):
         cfg.max_num_iterations = iterations
@@ -262,33 +264,22 @@ def configs(data: Path, iterations: int):
     splat.pipeline.datamanager.dataparser = ColmapDataParserConfig(
         colmap_path=Path("sparse/0"), downscale_factor=2, load_3D_points=True)
     yield "splatfacto", splat
-    stars = common(stars_gs_trainer_config())
-    stars.pipeline.datamanager.dataparser.downscale_factor = 2
-    yield "stars-gs", stars
-    # issue A's skeleton: issue D's initialisation and neighbourhood constraints off
-    skeleton = common(stars_gs_trainer_config())
-    skeleton.pipeline.datamanager.dataparser.downscale_factor = 2
-    skeleton.pipeline.model.neighbourhood = "off"
-    skeleton.pipeline.model.align_init_to_normals = False
-    skeleton.pipeline.model.surface_reg = "none"
-    yield "stars-gs skeleton", skeleton
-    skeleton_all = common(stars_gs_trainer_config())
-    skeleton_all.pipeline.datamanager.dataparser.downscale_factor = 2
-    skeleton_all.pipeline.datamanager.dataparser.tau_track = 0
-    skeleton_all.pipeline.model.neighbourhood = "off"
-    skeleton_all.pipeline.model.align_init_to_normals = False
-    skeleton_all.pipeline.model.surface_reg = "none"
-    yield "stars-gs skeleton tau_track=0", skeleton_all
+
+    def stars(**overrides):
+        cfg = common(stars_gs_trainer_config())
+        for key, value in {"pipeline.datamanager.dataparser.downscale_factor": 2, **overrides}.items():
+            set_dotted(cfg, key, value)
+        return cfg
+
+    skeleton = ABLATIONS["skeleton"]  # issue A's skeleton: issues D and E off
+    all_points = {"pipeline.datamanager.dataparser.tau_track": 0}
+    yield "stars-gs", stars()
+    yield "stars-gs skeleton", stars(**skeleton)
+    yield "stars-gs skeleton tau_track=0", stars(**skeleton, **all_points)
     # same seed points as splatfacto (no track-length filter): separates the skeleton's per-step
     # cost from the effect of the filtered initialisation on the number of Gaussians
-    stars_all = common(stars_gs_trainer_config())
-    stars_all.pipeline.datamanager.dataparser.downscale_factor = 2
-    stars_all.pipeline.datamanager.dataparser.tau_track = 0
-    yield "stars-gs tau_track=0", stars_all
-    stars_geo = common(stars_gs_trainer_config())
-    stars_geo.pipeline.datamanager.dataparser.downscale_factor = 2
-    stars_geo.pipeline.model.geometry_channels_in_training = True
-    yield "stars-gs +geometry channels", stars_geo
+    yield "stars-gs tau_track=0", stars(**all_points)
+    yield "stars-gs +geometry channels", stars(**{"pipeline.model.geometry_channels_in_training": True})
 
 
 def main() -> None:

@@ -141,14 +141,10 @@ class Benchmark:
             peak = max(peak or 0.0, torch.cuda.max_memory_allocated() / 2**30)
         images = evaluate_images(config)
         views = export_views(config, cell / "views", downscale=self.downscale, with_rgb=False)
-        from nerfstudio.utils.eval_utils import eval_setup
-
-        _, pipeline, _, _ = eval_setup(config, test_mode="inference")
         row = {"key": key, "scene": scene.name, "method": method.name, "iterations": iters, "train_s": round(train_s, 1),
-               "gaussians": int(pipeline.model.num_points), "peak_gpu_gib": None if peak is None else round(peak, 2),
+               "gaussians": _gaussian_count(config), "peak_gpu_gib": None if peak is None else round(peak, 2),
                "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",
                "config": str(config), "views": views["archive"], **images}
-        del pipeline
         atomic_write_text(cell / "train.json", json.dumps(row, indent=1))
         return row
 
@@ -205,6 +201,16 @@ class Benchmark:
                        error_map=str(cell / "eval" / "geometry.png"))
         atomic_write_text(cell / "geometry.json", json.dumps(row, indent=1))
         return row
+
+
+def _gaussian_count(config: Path) -> int:
+    """Gaussians in a run's latest checkpoint (read from the file; no pipeline is built)."""
+    import torch
+
+    from stars_gs_ns.regions.merge import PREFIX
+
+    ckpt = sorted((Path(config).parent / "nerfstudio_models").glob("step-*.ckpt"))[-1]
+    return int(torch.load(ckpt, map_location="cpu", weights_only=False)["pipeline"][PREFIX + "means"].shape[0])
 
 
 def _read(path: Path) -> Optional[dict]:

@@ -180,7 +180,7 @@ class Train:
             same = job.job_path.exists() and json.loads(job.job_path.read_text()) == asdict(job)
             done = job.result() if same else None
             if done is not None:
-                rec.update(state="done", **{k: done[k] for k in ("seconds", "psnr", "gaussians", "config")})
+                _record_done(rec, done)
             else:
                 rec.update(state="pending", log=str(job.log_path))
                 todo.append(job)
@@ -205,8 +205,7 @@ class Train:
             rec = manifest.doc["regions"][str(job.region_id)]
             err = errors.get(job.region_id, f"region {job.region_id} was not run; log: {job.log_path}")
             if err is None:
-                done = job.result()
-                rec.update(state="done", **{k: done[k] for k in ("seconds", "psnr", "gaussians", "config")})
+                _record_done(rec, job.result())
             else:
                 rec.update(state="failed", error=err)
                 failed.append(err)
@@ -253,6 +252,11 @@ class Train:
 
         key = _hash([str(merged), os.path.getmtime(merged), asdict(self.tsdf)])
         self._run_stage(manifest, "mesh", key, run)
+
+
+def _record_done(rec: dict, done: dict) -> None:
+    """A finished region's manifest entry, from its done.json."""
+    rec.update(state="done", **{k: done[k] for k in ("seconds", "psnr", "gaussians", "config")})
 
 
 def _parse_value(text: str):

@@ -22,8 +22,8 @@ def _fmt_eta(seconds) -> str:
 
 def job_state(job: RegionJob) -> dict:
     """{"state", "step", "total", "psnr", "eta_s", "gaussians"} of a job from its files."""
-    if job.result() is not None:
-        done = job.result()
+    done = job.result()
+    if done is not None:
         return {"state": "done", "step": job.iterations, "total": job.iterations, "psnr": round(done["psnr"], 2),
                 "eta_s": 0, "gaussians": done["gaussians"]}
     try:

@@ -105,7 +105,7 @@ def refine_all(out: Path, part_dir: Path, jobs: List[RegionJob], config: RefineC
         scene = scene or SceneData(Path(results[a]["config"]), device)
         ma, mb = load_region_model(Path(results[a]["config"])), load_region_model(Path(results[b]["config"]))
         for f in earlier:
-            _apply_file(f, {a: ma, b: mb})
+            _apply_file(f, {a: ma.gauss_params, b: mb.gauss_params})
         cams, imgs = scene.views(band["views"])
         band_xyz = scene.points(band["point_ids"])
         spacing = (median_spacing(scene.points(regions[a]["point_ids"])),
@@ -143,19 +143,13 @@ def _touches(path: Path, a: int, b: int) -> bool:
     return bool({ra, rb} & {a, b})
 
 
-def _apply_file(path: Path, models: Dict[int, object]) -> None:
+def _apply_file(path: Path, targets: Dict[int, Dict[str, torch.Tensor]]) -> None:
+    """Apply a pair's update file to the regions of `targets` (region id -> name -> [N, ...])."""
     doc = torch.load(path, map_location="cpu", weights_only=False)
     ra, rb = doc["regions"]
     for rid, upd in ((ra, doc["a"]), (rb, doc["b"])):
-        if rid in models:
-            apply_update(models[rid].gauss_params, upd)
-
-
-def _apply_to_state(state: Dict[str, torch.Tensor], update: Dict[str, torch.Tensor]) -> None:
-    idx = update["index"]
-    for k in GEOMETRIC:
-        state[PREFIX + k] = state[PREFIX + k].clone()
-        state[PREFIX + k][idx] = update[k].to(state[PREFIX + k].dtype)
+        if rid in targets:
+            apply_update(targets[rid], upd)
 
 
 def merge_all(out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Path]) -> dict:
@@ -169,11 +163,10 @@ def merge_all(out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Pa
         ckpt = torch.load(res["checkpoint"], map_location="cpu", weights_only=False)
         states[rid] = dict(ckpt["pipeline"])
         steps.append(int(ckpt["step"]))
+    # the checkpoints were just loaded for this merge: their tensors can be updated in place
+    gaussians = {rid: {k: st[PREFIX + k] for k in GEOMETRIC} for rid, st in states.items()}
     for path in updates:
-        doc = torch.load(path, map_location="cpu", weights_only=False)
-        ra, rb = doc["regions"]
-        _apply_to_state(states[ra], doc["a"])
-        _apply_to_state(states[rb], doc["b"])
+        _apply_file(path, gaussians)
     scene = SceneData(Path(results[min(results)]["config"]), torch.device("cpu"))
     rows, labels = partition_labels(load_partition(part_dir), scene.ids)
     merged, owned = merge_regions(states, scene.xyz[rows], labels)

@@ -96,12 +96,13 @@ class BandParams(torch.nn.Module):
         return out
 
 
-def apply_update(gauss_params, update: Dict[str, torch.Tensor]) -> None:
-    """Write a refinement update (from :meth:`BandParams.update`) into a model's parameters."""
-    idx = update["index"].to(gauss_params["means"].device)
+def apply_update(tensors, update: Dict[str, torch.Tensor]) -> None:
+    """Write a refinement update (from :meth:`BandParams.update`) in place into `tensors`
+    (name -> [N, ...]: a model's gauss_params, or the Gaussian tensors of a checkpoint)."""
+    idx = update["index"].to(tensors["means"].device)
     with torch.no_grad():
         for k in GEOMETRIC:
-            gauss_params[k].data[idx] = update[k].to(gauss_params[k].device)
+            tensors[k].data[idx] = update[k].to(tensors[k].device, tensors[k].dtype)
 
 
 def render_band(model, params: BandParams, camera, backend: render.Backend) -> Dict[str, torch.Tensor]:
@@ -138,6 +139,23 @@ def overlap_loss(a: Dict[str, torch.Tensor], b: Dict[str, torch.Tensor], pixels:
     return (a["rgb"] - b["rgb"]).abs().sum(-1)[pixels].mean() + (a["depth"] - b["depth"]).abs()[..., 0][pixels].mean()
 
 
+def _backend(model) -> render.Backend:
+    return model.backend if hasattr(model, "backend") else render.resolve_backend("auto", model.device)
+
+
+def _pair_params(model_a, model_b, band_xyz, spacing, config: RefineConfig) -> Tuple[BandParams, BandParams]:
+    """The two models' Gaussians with their band rows (within band_radius_factor x spacing) trainable."""
+    return tuple(BandParams(m.gauss_params, band_gaussians(m.means, band_xyz, config.band_radius_factor * sp))
+                 for m, sp in ((model_a, spacing[0]), (model_b, spacing[1])))
+
+
+def band_pixels(a: Dict[str, torch.Tensor], b: Dict[str, torch.Tensor]) -> torch.Tensor:
+    """[H, W] bool: pixels where band Gaussians make up more than half of an opaque-enough pixel
+    in either model's render (outputs of :func:`render_band`)."""
+    with torch.no_grad():
+        return ((a["band"] > 0.5) & (a["alpha"] > 0.1) | (b["band"] > 0.5) & (b["alpha"] > 0.1))[..., 0]
+
+
 def refine_pair(model_a, model_b, band_xyz: np.ndarray, cameras: Sequence, images: Sequence[torch.Tensor],
                 spacing: Tuple[float, float], config: RefineConfig, progress=None) -> Dict[str, object]:
     """Refine the band of two region models on co-visible views (see the module docstring).
@@ -154,9 +172,8 @@ def refine_pair(model_a, model_b, band_xyz: np.ndarray, cameras: Sequence, image
     """
     if len(cameras) == 0:
         raise ValueError("the band has no co-visible view; re-run `stars-gs partition` with a larger --band-grow")
-    backend = model_a.backend if hasattr(model_a, "backend") else render.resolve_backend("auto", model_a.device)
-    pa = BandParams(model_a.gauss_params, band_gaussians(model_a.means, band_xyz, config.band_radius_factor * spacing[0]))
-    pb = BandParams(model_b.gauss_params, band_gaussians(model_b.means, band_xyz, config.band_radius_factor * spacing[1]))
+    backend = _backend(model_a)
+    pa, pb = _pair_params(model_a, model_b, band_xyz, spacing, config)
     groups = [{"params": [p[k] for p in (pa.train_params, pb.train_params)], "lr": LEARNING_RATES[k]}
               for k in GEOMETRIC]
     opt = torch.optim.Adam(groups, eps=1e-15)
@@ -167,8 +184,7 @@ def refine_pair(model_a, model_b, band_xyz: np.ndarray, cameras: Sequence, image
         v = int(torch.randint(len(cameras), (1,), generator=gen))
         cam, gt = cameras[v], images[v]
         ra, rb = render_band(model_a, pa, cam, backend), render_band(model_b, pb, cam, backend)
-        with torch.no_grad():
-            pixels = ((ra["band"] > 0.5) & (ra["alpha"] > 0.1) | (rb["band"] > 0.5) & (rb["alpha"] > 0.1))[..., 0]
+        pixels = band_pixels(ra, rb)
         l_ov = overlap_loss(ra, rb, pixels)
         if pixels.any():
             l_img = (ra["rgb"] - gt).abs().sum(-1)[pixels].mean() + (rb["rgb"] - gt).abs().sum(-1)[pixels].mean()
@@ -188,14 +204,13 @@ def refine_pair(model_a, model_b, band_xyz: np.ndarray, cameras: Sequence, image
 
 def mean_l_ov(model_a, model_b, band_xyz, cameras, spacing, config: RefineConfig) -> float:
     """L_ov averaged over all co-visible views (no gradient): the before/after figure."""
-    backend = model_a.backend if hasattr(model_a, "backend") else render.resolve_backend("auto", model_a.device)
-    pa = BandParams(model_a.gauss_params, band_gaussians(model_a.means, band_xyz, config.band_radius_factor * spacing[0]))
-    pb = BandParams(model_b.gauss_params, band_gaussians(model_b.means, band_xyz, config.band_radius_factor * spacing[1]))
+    backend = _backend(model_a)
+    pa, pb = _pair_params(model_a, model_b, band_xyz, spacing, config)
     vals = []
     with torch.no_grad():
         for cam in cameras:
             ra, rb = render_band(model_a, pa, cam, backend), render_band(model_b, pb, cam, backend)
-            pixels = ((ra["band"] > 0.5) & (ra["alpha"] > 0.1) | (rb["band"] > 0.5) & (rb["alpha"] > 0.1))[..., 0]
+            pixels = band_pixels(ra, rb)
             if pixels.any():
                 vals.append(float(overlap_loss(ra, rb, pixels)))
     return float(np.mean(vals)) if vals else math.nan
