@@ -3,6 +3,7 @@ regularizer on vs off, equal Gaussian count.
 
     python benchmarks/bench_neighbourhood.py --gaussians 1000000 --steps 50      # GPU
     python benchmarks/bench_neighbourhood.py --gaussians 20000 --steps 5 --width 160 --height 120   # CPU smoke
+    python benchmarks/bench_neighbourhood.py --modes off,graph --profile 5      # + operator tables
 
 A synthetic 2.5D surface (ground + boxes) of N seed points, one nadir camera; densification is off
 so both variants keep exactly N Gaussians. Each step: render, loss (+ L_nor/L_tan), backward,
@@ -62,7 +63,7 @@ def camera(W: int, H: int, device: str):
     return Cameras(camera_to_worlds=c2w, fx=f, fy=f, cx=W / 2, cy=H / 2, width=W, height=H).to(device)
 
 
-def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str) -> dict:
+def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str, profile: int = 0) -> dict:
     model, opts = make_model(n, mode, device)
     cam = camera(W, H, device)
     image = torch.full((H, W, 3), 0.5, device=device)
@@ -87,8 +88,30 @@ def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str) -> dic
         sync()
         if step >= 4:  # warm-up: allocator, kernels
             times.append(time.perf_counter() - t0)
+    if profile:
+        _profile(model, opts, cam, image, mode, profile, steps + 4)
     edges = 0 if model.nbr_edges is None else len(model.nbr_edges)
     return dict(mode=mode, ms=1000 * sum(times) / len(times), build_s=build if "graph" in mode else 0.0, edges=edges)
+
+
+def _profile(model, opts, cam, image, mode: str, steps: int, first_step: int) -> None:
+    """Top operators by device time over `steps` more steps (where the extra milliseconds go)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if torch.cuda.is_available() else [])
+    with profile(activities=acts) as prof:
+        for step in range(first_step, first_step + steps):
+            model.step_cb(opts, step)
+            out = model.get_outputs(cam)
+            sum(model.get_loss_dict(out, {"image": image}).values()).backward()
+            opts.optimizer_step_all()
+            opts.zero_grad_all()
+            model.step_post_backward(step)
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+    key = "self_cuda_time_total" if torch.cuda.is_available() else "self_cpu_time_total"
+    print(f"\n-- profile {mode}, {steps} steps --")
+    print(prof.key_averages().table(sort_by=key, row_limit=14, max_name_column_width=48))
 
 
 def main() -> None:
@@ -97,10 +120,16 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--width", type=int, default=800)
     ap.add_argument("--height", type=int, default=600)
+    ap.add_argument("--profile", type=int, default=0, help="also profile this many steps per mode")
+    ap.add_argument("--modes", default=",".join(VARIANTS), help=f"comma-separated subset of {', '.join(VARIANTS)} ('off' first)")
     args = ap.parse_args()
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    bad = sorted(set(modes) - set(VARIANTS))
+    if bad or modes[:1] != ["off"]:
+        raise SystemExit(f"--modes: unknown {bad} or 'off' not first; choose from {', '.join(VARIANTS)}")
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    rows = [time_mode(args.gaussians, m, args.steps, args.width, args.height, device)
-            for m in VARIANTS]
+    rows = [time_mode(args.gaussians, m, args.steps, args.width, args.height, device, args.profile)
+            for m in modes]
     name = torch.cuda.get_device_name(0) if device == "cuda" else "cpu"
     print(f"\n== neighbourhood overhead, {args.gaussians:,} Gaussians, {args.width}x{args.height}, {name} ==")
     print(f"  {'mode':<14} {'ms/step':>8} {'ratio':>6} {'edges':>10} {'graph build s':>14}")

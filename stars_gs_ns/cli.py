@@ -28,6 +28,7 @@ DEMO_PRESETS: Dict[str, tuple] = {
     "tiny": (150, 3000, 0.25),
     "small": (1000, 7000, 0.3),
     "city": (1000, 30000, 1.0),
+    "city-bench": (500, 6000, 0.6),
 }
 
 
@@ -69,7 +70,7 @@ class TinyScene:
 class Demo:
     """The embedded default: synthetic aerial scene -> stars-gs -> median-depth TSDF mesh -> P/R/F1."""
 
-    preset: Literal["tiny", "small", "city"] = "small"
+    preset: Literal["tiny", "small", "city", "city-bench"] = "small"
     """tiny: seconds (CI); small: the CPU demo (minutes); city: GPU benchmark scale."""
     output_dir: Path = Path("runs/demo")
     """Everything goes here: scene/, train/, mesh.ply, geometry.png, summary.json."""

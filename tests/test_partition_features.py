@@ -376,6 +376,23 @@ def test_load_colmap_matches_pycolmap(tiny_scene, tiny_scene_text, tmp_path):
         load_colmap(tiny_scene, "nowhere")
 
 
+@pytest.mark.parametrize("which", ["tiny_scene", "tiny_scene_text"])
+def test_load_colmap_without_pycolmap(which, request, monkeypatch):
+    """A machine without pycolmap (the GPU machine) reads the same model through nerfstudio's parser."""
+    import sys
+
+    scene = request.getfixturevalue(which)
+    points, views = load_colmap(scene)
+    monkeypatch.setitem(sys.modules, "pycolmap", None)  # import pycolmap -> ImportError
+    p2, v2 = load_colmap(scene)
+    assert v2.names == views.names and np.array_equal(v2.image_ids, views.image_ids)
+    assert np.allclose(v2.K, views.K) and np.allclose(v2.w2c, views.w2c, atol=1e-9)
+    assert np.array_equal(v2.width, views.width) and np.array_equal(v2.height, views.height)
+    assert np.array_equal(p2.ids, points.ids) and np.allclose(p2.xyz, points.xyz) and np.array_equal(p2.rgb, points.rgb)
+    assert np.array_equal(p2.track_offsets, points.track_offsets)
+    assert np.array_equal(p2.track_views, points.track_views) and np.allclose(p2.track_xy, points.track_xy)
+
+
 def test_filter_by_track(tiny_scene):
     points, _ = load_colmap(tiny_scene)
     lengths = points.track_length

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Dict, List, Optional
 
@@ -74,7 +75,7 @@ def f1_plot(rows: List[Dict], scenes: List[str], methods: List[str], path: Path)
     ax.set_ylabel("F1 vs LiDAR")
     ax.set_title(f"F1 per method (bars: mean over {len(scenes)} scene(s); dots: scenes)")
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.png")
     fig.savefig(tmp, dpi=120)
     plt.close(fig)
     tmp.replace(path)

@@ -145,13 +145,16 @@ def graph_losses(means: Tensor, normals: Tensor, edges: Tensor, length_scale: Un
     if edges.numel() == 0:
         zero = _empty_edge_loss(means, normals)
         return zero, zero
-    n = F.normalize(normals, dim=-1)
-    i, j = edges[:, 0], edges[:, 1]
-    n_i, n_j = n[i], n[j]
+    # One [N, 6] table gathered per edge end with index_select: its backward is an index_add,
+    # whereas `table[idx]` backpropagates through a sorting index_put (several ms at millions of edges).
+    table = torch.cat([means, F.normalize(normals, dim=-1)], dim=-1)
+    end_i = table.index_select(0, edges[:, 0].contiguous())
+    end_j = table.index_select(0, edges[:, 1].contiguous())
+    n_i, n_j = end_i[:, 3:], end_j[:, 3:]
     dot = (n_i * n_j).sum(-1, keepdim=True)
     l_nor = (1.0 - dot.abs()).mean()
     n_avg = 0.5 * (n_i + torch.where(dot < 0, -n_j, n_j))
-    offset = ((means[j] - means[i]) * n_avg).sum(-1)
+    offset = ((end_j[:, :3] - end_i[:, :3]) * n_avg).sum(-1)
     return l_nor, (offset**2).mean() / (length_scale**2)
 
 

@@ -1,6 +1,7 @@
-"""COLMAP sparse model -> :class:`PointSet` / :class:`Views` (pycolmap; numpy only, no nerfstudio).
+"""COLMAP sparse model -> :class:`PointSet` / :class:`Views`.
 
-* :func:`load_colmap` reads a binary or text model with pycolmap. The model folder is ``model_dir``
+* :func:`load_colmap` reads a binary or text model with pycolmap, or with nerfstudio's COLMAP parser
+  where pycolmap is not installed (both give the same result). The model folder is ``model_dir``
   (absolute, or relative to ``data_dir``) or the first of ``sparse/0``, ``colmap/sparse/0``, ``sparse``
   under ``data_dir`` that holds ``cameras``, ``images`` and ``points3D`` (``.bin`` or ``.txt``).
 * Views are the registered images sorted by name; ``Views.K`` is the pinhole part
@@ -26,8 +27,12 @@ MODEL_CANDIDATES: Tuple[str, ...] = ("sparse/0", "colmap/sparse/0", "sparse")
 _MODEL_FILES = ("cameras", "images", "points3D")
 
 
+def _has_model_ext(folder: Path, ext: str) -> bool:
+    return all((folder / f"{name}.{ext}").is_file() for name in _MODEL_FILES)
+
+
 def _has_model(folder: Path) -> bool:
-    return any(all((folder / f"{name}.{ext}").is_file() for name in _MODEL_FILES) for ext in ("bin", "txt"))
+    return _has_model_ext(folder, "bin") or _has_model_ext(folder, "txt")
 
 
 def find_model_dir(data_dir: Path, model_dir: Optional[Path] = None) -> Path:
@@ -63,18 +68,16 @@ def load_colmap(data_dir: Path, model_dir: Optional[Path] = None) -> Tuple[Point
     Raises:
         ValueError: no model, an unreadable model, no registered image or no 3D point.
     """
-    import pycolmap
-
     folder = find_model_dir(data_dir, model_dir)
     try:
-        rec = pycolmap.Reconstruction(str(folder))
-    except Exception as exc:  # pycolmap raises its own error types
-        raise ValueError(f"could not read the COLMAP model in {folder}: {exc}") from exc
-
-    images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+        import pycolmap  # noqa: F401
+    except ImportError:  # e.g. a GPU machine without it: nerfstudio's reader gives the same model
+        cams, images, pts = _read_nerfstudio(folder)
+    else:
+        cams, images, pts = _read_pycolmap(folder)
     if not images:
         raise ValueError(f"the COLMAP model in {folder} has no registered image")
-    if rec.num_points3D() == 0:
+    if len(pts[0]) == 0:
         raise ValueError(f"the COLMAP model in {folder} has no 3D points")
 
     V = len(images)
@@ -83,33 +86,27 @@ def load_colmap(data_dir: Path, model_dir: Optional[Path] = None) -> Tuple[Point
     width = np.zeros(V, np.int64)
     height = np.zeros(V, np.int64)
     for v, im in enumerate(images):
-        cam = rec.cameras[im.camera_id]
-        K[v] = [[cam.focal_length_x, 0.0, cam.principal_point_x], [0.0, cam.focal_length_y, cam.principal_point_y], [0, 0, 1]]
-        w2c[v, :3, :4] = im.cam_from_world().matrix()
-        width[v], height[v] = cam.width, cam.height
+        fx, fy, cx, cy, width[v], height[v] = cams[im["camera_id"]]
+        K[v] = [[fx, 0.0, cx], [0.0, fy, cy], [0, 0, 1]]
+        w2c[v, :3, :4] = im["w2c"]
     views = Views(
-        names=[im.name for im in images],
-        image_ids=np.array([im.image_id for im in images], np.int64),
+        names=[im["name"] for im in images],
+        image_ids=np.array([im["image_id"] for im in images], np.int64),
         K=K,
         w2c=w2c,
         width=width,
         height=height,
     )
-
-    pts = sorted(rec.points3D.items())
-    ids = np.fromiter((pid for pid, _ in pts), np.int64, len(pts))
-    xyz = np.array([p.xyz for _, p in pts], np.float64).reshape(-1, 3)
-    rgb = np.array([p.color for _, p in pts], np.uint8).reshape(-1, 3)
+    ids, xyz, rgb = pts
 
     # Observations, gathered image by image (in view order), then grouped by point (stable sort).
     obs_pid, obs_view, obs_xy = [], [], []
     for v, im in enumerate(images):
-        p2d = im.get_observation_points2D()
-        n = len(p2d)
+        n = len(im["obs_pid"])
         if n == 0:
             continue
-        obs_pid.append(np.fromiter((q.point3D_id for q in p2d), np.int64, n))
-        obs_xy.append(np.array([q.xy for q in p2d], np.float64).reshape(n, 2))
+        obs_pid.append(im["obs_pid"])
+        obs_xy.append(im["obs_xy"])
         obs_view.append(np.full(n, v, np.int64))
     if obs_pid:
         pid, view, xy = np.concatenate(obs_pid), np.concatenate(obs_view), np.concatenate(obs_xy)
@@ -123,6 +120,63 @@ def load_colmap(data_dir: Path, model_dir: Optional[Path] = None) -> Tuple[Point
     offsets[1:] = np.cumsum(np.bincount(pidx, minlength=len(ids)))
     points = PointSet(xyz=xyz, rgb=rgb, ids=ids, track_offsets=offsets, track_views=view[order], track_xy=xy[order])
     return points, views
+
+
+def _read_pycolmap(folder: Path):
+    """(cameras: id -> (fx, fy, cx, cy, width, height), registered images sorted by name as dicts
+    with name, image_id, camera_id, w2c [3, 4], obs_pid [n], obs_xy [n, 2], points (ids ascending, xyz, rgb))."""
+    import pycolmap
+
+    try:
+        rec = pycolmap.Reconstruction(str(folder))
+    except Exception as exc:  # pycolmap raises its own error types
+        raise ValueError(f"could not read the COLMAP model in {folder}: {exc}") from exc
+    cams = {cid: (c.focal_length_x, c.focal_length_y, c.principal_point_x, c.principal_point_y, c.width, c.height)
+            for cid, c in rec.cameras.items()}
+    images = []
+    for im in sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name):
+        p2d = im.get_observation_points2D()
+        n = len(p2d)
+        images.append(dict(name=im.name, image_id=im.image_id, camera_id=im.camera_id, w2c=im.cam_from_world().matrix(),
+                           obs_pid=np.fromiter((q.point3D_id for q in p2d), np.int64, n),
+                           obs_xy=np.array([q.xy for q in p2d], np.float64).reshape(n, 2)))
+    pts = sorted(rec.points3D.items())
+    ids = np.fromiter((pid for pid, _ in pts), np.int64, len(pts))
+    xyz = np.array([p.xyz for _, p in pts], np.float64).reshape(-1, 3)
+    rgb = np.array([p.color for _, p in pts], np.uint8).reshape(-1, 3)
+    return cams, images, (ids, xyz, rgb)
+
+
+# COLMAP camera models whose first parameter is one focal length for both axes.
+_ONE_FOCAL = {"SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE"}
+
+
+def _read_nerfstudio(folder: Path):
+    """Same as `_read_pycolmap` through nerfstudio's COLMAP parser (every image in a model file
+    is registered)."""
+    from nerfstudio.data.utils import colmap_parsing_utils as colmap
+
+    try:
+        ext = ".bin" if _has_model_ext(folder, "bin") else ".txt"  # explicit: read_model would print its guess
+        cameras, images_by_id, points = colmap.read_model(str(folder), ext)
+    except Exception as exc:  # malformed files raise struct / value errors
+        raise ValueError(f"could not read the COLMAP model in {folder}: {exc}") from exc
+    cams = {}
+    for cid, c in cameras.items():
+        p = c.params
+        fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if c.model in _ONE_FOCAL else (p[0], p[1], p[2], p[3])
+        cams[cid] = (float(fx), float(fy), float(cx), float(cy), c.width, c.height)
+    images = []
+    for im in sorted(images_by_id.values(), key=lambda im: im.name):
+        seen = np.asarray(im.point3D_ids, np.int64) >= 0
+        w2c = np.concatenate([colmap.qvec2rotmat(im.qvec), np.asarray(im.tvec, np.float64)[:, None]], 1)
+        images.append(dict(name=im.name, image_id=im.id, camera_id=im.camera_id, w2c=w2c,
+                           obs_pid=np.asarray(im.point3D_ids, np.int64)[seen],
+                           obs_xy=np.asarray(im.xys, np.float64).reshape(-1, 2)[seen]))
+    ids = np.array(sorted(points), np.int64)
+    xyz = np.array([points[i].xyz for i in ids], np.float64).reshape(-1, 3)
+    rgb = np.array([points[i].rgb for i in ids], np.uint8).reshape(-1, 3)
+    return cams, images, (ids, xyz, rgb)
 
 
 def filter_by_track(points: PointSet, tau_track: int = 5, min_points: int = 3) -> PointSet:

@@ -21,7 +21,7 @@ class Synth:
 
     output_dir: Path = Path("runs/scene")
     """Scene folder (replaced if it holds an earlier generated scene)."""
-    preset: Literal["tiny", "small", "city"] = "small"
+    preset: Literal["tiny", "small", "city", "city-bench"] = "small"
     """tiny: CI (seconds); small: CPU demo (~10 s); city: GPU benchmark (a few minutes to render)."""
     seed: int = 0
     """Same preset + seed (+ overrides) -> byte-identical files."""

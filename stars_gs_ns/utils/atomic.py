@@ -14,7 +14,7 @@ def atomic_write_text(path: Union[str, Path], text: str) -> None:
     """Write `text` to `path` through a hidden temporary file in the same folder, then rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # per process: concurrent writers never share it
     tmp.write_text(text)
     os.replace(tmp, path)
 

@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# One GPU-machine call of `stars-gs benchmark --stage gpu` for one carried scene: every method trains
+# at the same time on the one GPU (the steps are launch-bound, so sharing the card raises
+# throughput), then the cells (train.json, logs, depth view archives) are packed into $OUT for
+# `--stage mesh` at home.
+#
+#   bash benchmarks/device_benchmark.sh CARRIED_DIR PRESET:SEED ITERATIONS REFINE_ITERATIONS [METHODS]
+#
+# CARRIED_DIR holds PRESET_SEED/{images,gt/meta.json} and sparse.tar.xz (the COLMAP model, packed
+# to fit the carry limit). The scene lands in /tmp/hbench/scenes/PRESET_SEED, the same path as at home,
+# so the cells' recorded paths stay valid there. BUDGET_S (default 420) caps each training so the
+# packing at the end always runs inside the call's limit; a cell cut off is reported as failed.
+set -u
+carried=$1 spec=$2 iters=$3 refine=$4
+methods=${5:-splatfacto,stars-gs,grid,density,no-refine,no-neighbourhood,depth-normal,no-surface,uniform-surface,full}
+root=/tmp/hbench
+name=${spec/:/_}
+mkdir -p "$root/scenes" "$root/logs"
+if [ ! -d "$root/scenes/$name/sparse" ]; then
+  cp -r "$carried/$name" "$root/scenes/" && tar -xJf "$carried/sparse.tar.xz" -C "$root/scenes/$name" || exit 1
+fi
+export OMP_NUM_THREADS=1  # ten trainings share 16 cores
+nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv,noheader -l 5 > "$root/logs/gpu_$name.csv" &
+smi=$!
+t0=$(date +%s)
+for m in ${methods//,/ }; do
+  timeout "${BUDGET_S:-420}" stars-gs benchmark --stage gpu --scenes "$spec" --methods "$m" --out "$root" --iterations "$iters" \
+    --refine-iterations "$refine" > "$root/logs/${name}__$m.txt" 2>&1 &
+done
+wait $(jobs -p | grep -v "^$smi$")
+kill $smi
+echo "$name: all methods in $(( $(date +%s) - t0 )) s"
+for m in ${methods//,/ }; do
+  if [ -f "$root/cells/$name/$m/train.json" ]; then
+    python3 -c "import json,sys; r=json.load(open(sys.argv[1])); print(f\"  {r['method']:<17} train {r['train_s']:7.1f} s  PSNR {r['psnr']:.2f}  #G {r['gaussians']:>8}  peak {r['peak_gpu_gib']} GiB\")" \
+      "$root/cells/$name/$m/train.json"
+  else
+    echo "  $m FAILED: tail of its log"; tail -5 "$root/logs/${name}__$m.txt"
+  fi
+done
+cd "$root" && tar -c logs cells/$name/*/train.json cells/$name/*/views cells/$name/*/run/run.json \
+  cells/$name/*/run/regions/*/done.json 2>/dev/null | xz -T0 -3 | split -b 15M - "$OUT/$name.tar.xz."
+ls -la "$OUT"
