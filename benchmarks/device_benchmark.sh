@@ -4,30 +4,30 @@
 # throughput), then the cells (train.json, logs, depth view archives) are packed into $OUT for
 # `--stage mesh` at home.
 #
-#   bash benchmarks/device_benchmark.sh CARRIED_DIR PRESET:SEED ITERATIONS REFINE_ITERATIONS [METHODS]
+#   bash benchmarks/device_benchmark.sh CARRIED_DIR PRESET:SEED ITERATIONS REGION_ITERATIONS REFINE_ITERATIONS [METHODS]
+#
+# At most JOBS (default 4) trainings share the card at once: more only add context switching.
 #
 # CARRIED_DIR holds PRESET_SEED/{images,gt/meta.json} and sparse.tar.xz (the COLMAP model, packed
 # to fit the carry limit). The scene lands in /tmp/hbench/scenes/PRESET_SEED, the same path as at home,
-# so the cells' recorded paths stay valid there. BUDGET_S (default 420) caps each training so the
-# packing at the end always runs inside the call's limit; a cell cut off is reported as failed.
+# so the cells' recorded paths stay valid there. BUDGET_S (default 420) is the deadline of all trainings, so
+# the packing at the end always runs inside the call's limit; a cell cut off is reported as failed.
 set -u
-carried=$1 spec=$2 iters=$3 refine=$4
-methods=${5:-splatfacto,stars-gs,grid,density,no-refine,no-neighbourhood,depth-normal,no-surface,uniform-surface,full}
+carried=$1 spec=$2 iters=$3 region_iters=$4 refine=$5
+# region methods first: they take longest
+methods=${6:-full,grid,density,no-refine,splatfacto,stars-gs,no-neighbourhood,depth-normal,no-surface,uniform-surface}
 root=/tmp/hbench
 name=${spec/:/_}
 mkdir -p "$root/scenes" "$root/logs"
 if [ ! -d "$root/scenes/$name/sparse" ]; then
   cp -r "$carried/$name" "$root/scenes/" && tar -xJf "$carried/sparse.tar.xz" -C "$root/scenes/$name" || exit 1
 fi
-export OMP_NUM_THREADS=1  # ten trainings share 16 cores
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv,noheader -l 5 > "$root/logs/gpu_$name.csv" &
 smi=$!
 t0=$(date +%s)
-for m in ${methods//,/ }; do
-  timeout "${BUDGET_S:-420}" stars-gs benchmark --stage gpu --scenes "$spec" --methods "$m" --out "$root" --iterations "$iters" \
-    --refine-iterations "$refine" > "$root/logs/${name}__$m.txt" 2>&1 &
-done
-wait $(jobs -p | grep -v "^$smi$")
+echo "${methods//,/ }" | tr ' ' '\n' | OMP_NUM_THREADS=2 xargs -P "${JOBS:-4}" -I{} sh -c \
+  "left=\$(( $t0 + ${BUDGET_S:-420} - \$(date +%s) )); [ \$left -gt 30 ] || exit 0; timeout \$left python3 -m stars_gs_ns.cli benchmark --stage gpu --scenes $spec --methods {} --out $root \
+   --iterations $iters --region-iterations $region_iters --refine-iterations $refine > $root/logs/${name}__{}.txt 2>&1"
 kill $smi
 echo "$name: all methods in $(( $(date +%s) - t0 )) s"
 for m in ${methods//,/ }; do

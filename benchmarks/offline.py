@@ -1,18 +1,8 @@
 """Helpers for benchmark runs on the GPU machine, which has no network."""
 
-import torch
+from stars_gs_ns.evaluation.lpips import offline_lpips_for_splatfacto
 
 
 def splatfacto_offline() -> None:
-    """splatfacto builds torchmetrics' LPIPS in populate_modules, which downloads AlexNet; the
-    device has no network, so stand in a module that reports LPIPS as NaN (= not measured)."""
-    import torchmetrics.image.lpip as lpip_module
-
-    class LPIPSUnavailable(torch.nn.Module):
-        def __init__(self, *args, **kwargs):
-            super().__init__()
-
-        def forward(self, a, b):
-            return torch.tensor(float("nan"))
-
-    lpip_module.LearnedPerceptualImagePatchSimilarity = LPIPSUnavailable
+    """splatfacto downloads AlexNet for LPIPS when it is built; stand it in offline."""
+    offline_lpips_for_splatfacto()

@@ -27,16 +27,18 @@ METHODS: Dict[str, Method] = {m.name: m for m in (
     Method("grid", "regions", partition="grid", description="camera-grid partition (VastGaussian-like)"),
     Method("density", "regions", partition="density", description="kd density partition (BlockGaussian-like)"),
     Method("no-refine", "regions", refine=False, description="no boundary refinement"),
-    Method("no-neighbourhood", "regions", model="stars-gs-no-neighbourhood", description="no neighbourhood constraints"),
-    Method("depth-normal", "regions", model="stars-gs-depth-normal", description="depth & normal instead of the graph"),
-    Method("no-surface", "regions", model="stars-gs-no-surface", description="no surface regularization"),
-    Method("uniform-surface", "regions", model="stars-gs-uniform-surface", description="uniform regularization"),
+    # Model-component ablations train one model over the whole scene: compared with `stars-gs`, they
+    # isolate the component from the partition, at a quarter of a region method's cost.
+    Method("no-neighbourhood", "single", model="stars-gs-no-neighbourhood", description="stars-gs without neighbourhood constraints"),
+    Method("depth-normal", "single", model="stars-gs-depth-normal", description="stars-gs, depth & normal instead of the graph"),
+    Method("no-surface", "single", model="stars-gs-no-surface", description="stars-gs without surface regularization"),
+    Method("uniform-surface", "single", model="stars-gs-uniform-surface", description="stars-gs, uniform regularization"),
     Method("stars-gs", "single", description="one stars-gs model over the whole scene"),
     Method("splatfacto", "single", model="splatfacto", description="nerfstudio splatfacto, same mesh extraction"),
 )}
 
-TABLE_ORDER = ("splatfacto", "stars-gs", "grid", "density", "no-refine", "no-neighbourhood", "depth-normal",
-               "no-surface", "uniform-surface", "full")
+TABLE_ORDER = ("splatfacto", "no-neighbourhood", "depth-normal", "no-surface", "uniform-surface", "stars-gs",
+               "grid", "density", "no-refine", "full")
 
 
 def get_method(name: str) -> Method:

@@ -76,6 +76,8 @@ class Benchmark:
     out: Path = Path("runs/benchmark")
     iterations: Optional[int] = None
     """Steps per model (per region for region methods); default: the preset's demo schedule."""
+    region_iterations: Optional[int] = None
+    """Steps per region for region methods; default: --iterations."""
     refine_iterations: Optional[int] = None
     """Boundary-refinement steps per pair; default iterations / 10 (the paper's 3k of 30k)."""
     grid: Tuple[int, int] = (2, 2)
@@ -106,18 +108,20 @@ class Benchmark:
         return write_report(out, [s.name for s in scenes], [m.name for m in methods])
 
     # ------------------------------------------------------------------ cells
-    def _iterations(self, scene: Scene) -> int:
+    def _iterations(self, scene: Scene, method: Optional[Method] = None) -> int:
         import torch
 
         from stars_gs_ns.cli import DEMO_PRESETS
 
+        if method is not None and method.kind == "regions" and self.region_iterations:
+            return self.region_iterations
         if self.iterations:
             return self.iterations
         cpu, gpu, _ = DEMO_PRESETS[scene.preset or "city"]
         return gpu if torch.cuda.is_available() else cpu
 
     def _train_key(self, scene: Scene, method: Method) -> str:
-        return _key([vars(method), str(scene.path), self._iterations(scene), self.refine_iterations, self.grid,
+        return _key([vars(method), str(scene.path), self._iterations(scene, method), self.refine_iterations, self.grid,
                      self.downscale, self.seed])
 
     def train_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
@@ -130,7 +134,7 @@ class Benchmark:
         done = _read(cell / "train.json")
         if done and done.get("key") == key:
             return done
-        iters = self._iterations(scene)
+        iters = self._iterations(scene, method)
         print(f"\n== {scene.name} / {method.name}: training ({iters} iterations) ==", flush=True)
         if torch.cuda.is_available():
             torch.cuda.reset_peak_memory_stats()
@@ -151,6 +155,9 @@ class Benchmark:
     def _train(self, scene: Scene, method: Method, cell: Path, iters: int) -> Tuple[Path, Optional[float]]:
         if method.kind == "single":
             from stars_gs_ns.cli import train_for_demo
+            from stars_gs_ns.evaluation.lpips import offline_lpips_for_splatfacto
+
+            offline_lpips_for_splatfacto()
 
             return train_for_demo(scene.path, cell / "train", iters, method.model), None
         from stars_gs_ns.orchestrate.pipeline import Train

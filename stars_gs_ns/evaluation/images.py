@@ -8,9 +8,15 @@ from typing import Dict
 
 def evaluate_images(config_path: Path) -> Dict[str, float]:
     """Mean PSNR / SSIM (and LPIPS when its weights are on disk) over the eval images."""
+    import math
+
     from nerfstudio.utils.eval_utils import eval_setup
 
+    from stars_gs_ns.evaluation.lpips import offline_lpips_for_splatfacto
+
+    offline_lpips_for_splatfacto()  # a splatfacto run must load without network
     _, pipeline, _, _ = eval_setup(Path(config_path), test_mode="test")
     metrics = pipeline.get_average_eval_image_metrics(output_path=None, get_std=False)
     keep = ("psnr", "ssim", "lpips", "num_rays_per_sec", "fps")
-    return {k: round(float(v), 4) for k, v in metrics.items() if k in keep}
+    # NaN = not measured (LPIPS offline): left out rather than reported
+    return {k: round(float(v), 4) for k, v in metrics.items() if k in keep and not math.isnan(float(v))}

@@ -53,3 +53,29 @@ class LazyLPIPS:
             self._metric = LearnedPerceptualImagePatchSimilarity(normalize=True)
         self._metric = self._metric.to(pred.device)
         return self._metric(gt.clamp(0, 1), pred.clamp(0, 1))
+
+
+class _LPIPSUnavailable(torch.nn.Module):
+    """Stands in for torchmetrics' LPIPS when its backbone is not on disk: NaN = not measured."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__()
+
+    def forward(self, a, b):
+        return torch.tensor(float("nan"))
+
+
+def offline_lpips_for_splatfacto() -> bool:
+    """Make nerfstudio's splatfacto buildable without network.
+
+    splatfacto constructs torchmetrics' LPIPS in `populate_modules`, which downloads AlexNet when
+    the weights are not cached and fails offline (e.g. on a GPU machine without network). When the
+    weights are missing, torchmetrics' class is replaced by a module that reports NaN (dropped from
+    our metric tables as "not measured"). Returns True when the stand-in was installed.
+    """
+    if alexnet_weights_path().exists():
+        return False
+    import torchmetrics.image.lpip as lpip_module
+
+    lpip_module.LearnedPerceptualImagePatchSimilarity = _LPIPSUnavailable
+    return True
