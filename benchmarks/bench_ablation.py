@@ -25,6 +25,7 @@ VARIANTS = {
     "full": "stars-gs",
     "uniform": "stars-gs-uniform-surface",
     "depth_normal": "stars-gs-depth-normal",
+    "random_init": "stars-gs-random-init",
 }
 
 

@@ -13,7 +13,8 @@ from stars_gs_ns.benchmark.run import Benchmark, parse_scene
 
 
 def _bench(out, stage):
-    return Benchmark(scenes=("tiny:0",), methods="stars-gs,grid", out=out, iterations=30, refine_iterations=5,
+    return Benchmark(scenes=("tiny:0",), methods="stars-gs,grid", out=out, iterations=30, region_iterations=20,
+                     refine_iterations=5,
                      grid=(2, 1), stage=stage)
 
 
@@ -33,9 +34,10 @@ def test_cells_are_trained_meshed_and_scored(bench):
     assert {r["method"] for r in rows} == {"stars-gs", "grid"}
     for r in rows:
         assert 0.0 < r["f1"] <= 1.0 and r["psnr"] > 10 and r["gaussians"] > 0 and r["train_s"] > 0
-        assert {"low", "high"} <= set(r["by_planarity"])
+        assert {"low", "high"} <= set(r["by_planarity"]) and 0.0 < r["coverage"] <= 1.0
         assert (out / "maps" / f"tiny_0__{r['method']}.png").exists()
     grid = next(r for r in rows if r["method"] == "grid")
+    assert grid["iterations"] == 20 and next(r for r in rows if r["method"] == "stars-gs")["iterations"] == 30
     run = json.loads((out / "cells" / "tiny_0" / "grid" / "run" / "run.json").read_text())
     assert run["stages"]["refine"]["state"] == "done" and len(run["regions"]) == 2
     assert grid["gaussians"] == run["stages"]["merge"]["result"]["gaussians"]
@@ -61,6 +63,7 @@ def test_method_and_scene_parsing_errors(tmp_path):
     with pytest.raises(ValueError, match="not a folder"):
         parse_scene(str(tmp_path / "missing"), tmp_path)
     assert parse_scene("city:2", tmp_path).path == tmp_path / "scenes" / "city_2"
+    assert parse_scene("city-bench:1", tmp_path).name == "city-bench_1"
 
 
 def test_markdown_layout_has_a_row_per_method_and_the_mean():

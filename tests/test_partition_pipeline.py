@@ -59,6 +59,31 @@ def test_partition_outputs(aerial, tmp_path, method):
     assert (out / "regions.ply").stat().st_size > 0 and (out / "preview.png").stat().st_size > 10_000
 
 
+def test_offsite_pixels_join_every_region_mask(aerial, tmp_path):
+    """Pixels outside the hull of all SfM points are in every region's mask (nobody else fits
+    them); inside it, the mask is the region's own hull, as it is everywhere with the option off."""
+    from stars_gs_ns.partition.views import hull_mask, project_region
+
+    result = compute_partition(aerial, PartitionConfig(grid=(2, 1), method="grid"), progress=False)
+    on = load_partition(write_partition(result, aerial, PartitionConfig(grid=(2, 1), method="grid"),
+                                        tmp_path / "on", progress=False))
+    off_cfg = PartitionConfig(grid=(2, 1), method="grid", offsite_in_every_region=False)
+    off = load_partition(write_partition(result, aerial, off_cfg, tmp_path / "off", progress=False))
+    views = result.views
+    checked = 0
+    for r_on, r_off in zip(on["regions"], off["regions"]):
+        for name in r_on["views"]:
+            v = views.names.index(name)
+            site = hull_mask(project_region(views, v, result.points.xyz)[0], int(views.width[v]),
+                             int(views.height[v])) > 0
+            m_on = cv2.imread(str(tmp_path / "on" / r_on["masks"][name]), cv2.IMREAD_GRAYSCALE) > 0
+            m_off = cv2.imread(str(tmp_path / "off" / r_off["masks"][name]), cv2.IMREAD_GRAYSCALE) > 0
+            assert m_on[~site].all()
+            assert np.array_equal(m_on[site], m_off[site])
+            checked += int((~site).any())
+    assert checked > 0  # the tiny scene's views do see beyond its SfM points
+
+
 def test_partition_is_deterministic_and_atomic(aerial, tmp_path):
     cfg = PartitionConfig()
     first = write_partition(compute_partition(aerial, cfg, progress=False), aerial, cfg, tmp_path / "a",

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from stars_gs_ns.export.views import decode_depth, encode_depth, read_view_archive, write_view_archive
+from stars_gs_ns.export.views import decode_depth, encode_depth, read_view_archive, view_coverage, write_view_archive
 
 
 def test_depth_quantization_error_is_within_half_a_step():
@@ -113,3 +113,13 @@ def test_mesh_from_archive_matches_direct_fusion(tmp_path):
     assert res.f1 >= 0.95, (res.precision, res.recall)
     direct = fuse_views(views(cams, K, W, H), params)
     assert abs(len(direct.triangles) - len(mesh.triangles)) <= 0.01 * len(direct.triangles)
+
+
+def test_view_coverage_is_the_mean_surface_fraction(tmp_path):
+    K, w2c = np.eye(3), np.eye(4)
+    full = np.full((4, 5), 3.0, np.float32)
+    quarter = np.zeros((4, 5), np.float32)
+    quarter[:2, :] = 2.0  # 10 of 20 pixels
+    quarter[0, :] = 0.0  # leaves 5 of 20
+    write_view_archive([(full, None, K, w2c), (quarter, None, K, w2c)], tmp_path / "a", with_rgb=False)
+    assert view_coverage(tmp_path / "a") == pytest.approx((1.0 + 0.25) / 2)

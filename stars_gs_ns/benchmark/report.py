@@ -40,16 +40,17 @@ def markdown(rows: List[Dict], scenes: List[str], methods: List[str]) -> str:
     for m in order:
         bp = [cell[(s, m)].get("by_planarity") for s in scenes if (s, m) in cell and cell[(s, m)].get("by_planarity")]
         lines.append(f"| {m} | {_f(_mean(b['low']['f1'] for b in bp))} | {_f(_mean(b['high']['f1'] for b in bp))} |")
-    lines += ["", "## Cost (mean over scenes)", "", "| method | train s | Gaussians | peak GPU GiB | SSIM | device |",
-              "|---|---|---|---|---|---|"]
+    lines += ["", "## Cost (mean over scenes)", "", "| method | train s | Gaussians | peak GPU GiB | SSIM | surface px | device |",
+              "|---|---|---|---|---|---|---|"]
     for m in order:
         rs = [cell[(s, m)] for s in scenes if (s, m) in cell]
         dev = ", ".join(sorted({r.get("device", "?") for r in rs})) or "-"
         lines.append(f"| {m} | {_f(_mean(r.get('train_s') for r in rs), '{:.0f}')} | "
                      f"{_f(_mean(r.get('gaussians') for r in rs), '{:,.0f}')} | "
                      f"{_f(_mean(r.get('peak_gpu_gib') for r in rs), '{:.2f}')} | "
-                     f"{_f(_mean(r.get('ssim') for r in rs))} | {dev} |")
-    lines += ["", "Methods: " + "; ".join(f"`{m}`: {METHODS[m].description}" for m in order if m in METHODS)]
+                     f"{_f(_mean(r.get('ssim') for r in rs))} | {_f(_mean(r.get('coverage') for r in rs))} | {dev} |")
+    lines += ["", "surface px: mean fraction of rendered pixels with a surface (median depth found) over the views.",
+              "", "Methods: " + "; ".join(f"`{m}`: {METHODS[m].description}" for m in order if m in METHODS)]
     return "\n".join(lines) + "\n"
 
 

@@ -237,7 +237,12 @@ def collect(out: Path, scenes: List[str], methods: List[str]) -> List[Dict]:
             if not train:
                 continue
             geo = _read(cell / "geometry.json") or {}
-            rows.append({**train, **{k: v for k, v in geo.items() if k != "key"}})
+            row = {**train, **{k: v for k, v in geo.items() if k != "key"}}
+            if "coverage" not in row and Path(train.get("views", "")).joinpath("views.json").exists():
+                from stars_gs_ns.export.views import view_coverage
+
+                row["coverage"] = round(view_coverage(train["views"]), 4)
+            rows.append(row)
     return rows
 
 

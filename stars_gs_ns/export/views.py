@@ -90,3 +90,14 @@ def read_view_archive(dirs: Union[str, Path, Sequence[Union[str, Path]]]) -> Ite
                 depth = decode_depth(z["depth_q"], float(z["depth_offset"]), float(z["depth_step"]))
                 rgb = z["rgb"].astype(np.float32) / 255.0 if "rgb" in z else np.full(depth.shape + (3,), 0.5, np.float32)
             yield depth, rgb, np.array(entry["K"]), np.array(entry["w2c"])
+
+
+def view_coverage(dirs: Union[str, Path, Sequence[Union[str, Path]]]) -> float:
+    """Mean over the archived views of the fraction of pixels that have a surface (depth > 0).
+
+    A merged region model that leaves parts of the images empty (e.g. ground outside every
+    region's hull in oblique views) shows it here, and its whole-image PSNR drops with it.
+    """
+    fractions = [float((depth > 0).mean()) for depth, _, _, _ in read_view_archive(dirs)]
+    return sum(fractions) / len(fractions)
+

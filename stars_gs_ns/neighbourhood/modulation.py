@@ -65,10 +65,13 @@ def neighbour_mean_normals(normals: Tensor, edges: Tensor) -> Tensor:
     n = F.normalize(normals, dim=-1)
     if edges.numel() == 0:
         return n.clone()
-    i, j = edges[:, 0], edges[:, 1]
+    i, j = edges[:, 0].contiguous(), edges[:, 1].contiguous()
+    n_i, n_j = n.index_select(0, i), n.index_select(0, j)
+    # one sign per edge serves both directions: sign(n_i . n_j) = sign(n_j . n_i)
+    sign = torch.where((n_i * n_j).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(n.dtype)
     acc = torch.zeros_like(n)
-    acc = acc.index_add(0, i, align_signs(n[i], n[j]))
-    acc = acc.index_add(0, j, align_signs(n[j], n[i]))
+    acc = acc.index_add(0, i, n_j * sign)
+    acc = acc.index_add(0, j, n_i * sign)
     length = acc.norm(dim=-1, keepdim=True)
     return torch.where(length > _EPS, acc / length.clamp_min(_EPS), n)
 

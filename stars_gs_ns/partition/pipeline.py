@@ -49,6 +49,11 @@ class PartitionConfig:
     """A view is assigned to a region when this share of the region's points projects into it."""
     band_grow: float = 0.2
     seed: int = 0
+    offsite_in_every_region: bool = True
+    """Our addition: pixels outside the convex hull of *all* SfM points (e.g. ground beyond the site
+    in oblique views) join every region's mask. With hull masks alone no region ever fits them and the
+    merged model leaves them empty (several dB of whole-image PSNR on oblique views); the Gaussians
+    the regions grow there are split by the merge's ownership rule like any others."""
 
 
 @dataclass
@@ -171,6 +176,14 @@ def write_partition(result: PartitionResult, data_dir: Path, config: PartitionCo
         regions = []
         rids = sorted(result.region_views)
         neighbours = {r: band_neighbours(result.bands, r) for r in rids}
+        site_masks: Dict[int, np.ndarray] = {}
+
+        def site_mask(v: int) -> np.ndarray:
+            if v not in site_masks:
+                uv, _ = project_region(views, v, pts.xyz)
+                site_masks[v] = hull_mask(uv, int(views.width[v]), int(views.height[v]))
+            return site_masks[v]
+
         for rid in tqdm(rids, desc="masks", unit="region", disable=not progress):
             idx = np.flatnonzero(labels == rid)
             xyz = pts.xyz[idx]
@@ -180,7 +193,10 @@ def write_partition(result: PartitionResult, data_dir: Path, config: PartitionCo
             for v in result.region_views[rid]:
                 uv, _ = project_region(views, v, xyz)
                 name = f"r{rid:03d}_{Path(views.names[v]).stem}.png"
-                cv2.imwrite(str(tmp / "masks" / name), hull_mask(uv, int(views.width[v]), int(views.height[v])))
+                mask = hull_mask(uv, int(views.width[v]), int(views.height[v]))
+                if config.offsite_in_every_region:
+                    mask = np.maximum(mask, 255 - site_mask(v))
+                cv2.imwrite(str(tmp / "masks" / name), mask)
                 masks[views.names[v]] = f"masks/{name}"
             np.savez_compressed(
                 tmp / "regions" / f"region_{rid:03d}.npz",
