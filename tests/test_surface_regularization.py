@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from stars_gs_ns.regularization.surface import (
@@ -151,3 +152,30 @@ def test_short_training_lowers_opacity_entropy_and_depth_variance():
             stats[mode] = (float(opacity_entropy(alpha).mean()), float(out["depth_variance"][..., 0][surface].mean()))
     assert stats["adaptive"][0] < stats["none"][0], stats
     assert stats["adaptive"][1] < stats["none"][1], stats
+
+
+@pytest.mark.parametrize("mode", ["uniform", "adaptive"])
+def test_set_means_match_indexing_the_sets(mode):
+    """The sync-free masked sums give the formulas' values and gradients (reference: boolean indexing)."""
+    g = torch.Generator().manual_seed(3)
+    alpha = torch.rand(50, generator=g).requires_grad_()
+    curv = torch.rand(50, generator=g)
+    visible = torch.rand(50, generator=g) > 0.4
+    got = binarization_loss(alpha, visible, curv, mode)
+    w = torch.ones(int(visible.sum())) if mode == "uniform" else (1 + curv[visible]) / (1 + curv[visible]).mean()
+    a = alpha[visible]
+    ref = (w * -(a * torch.log(a + 1e-6) + (1 - a) * torch.log(1 - a + 1e-6))).mean()
+    assert torch.allclose(got, ref, rtol=1e-6)
+    (g1,) = torch.autograd.grad(got, alpha)
+    (g2,) = torch.autograd.grad(ref, alpha)
+    assert torch.allclose(g1, g2, rtol=1e-5, atol=1e-8) and (g1[~visible] == 0).all()
+
+    d = torch.rand(6, 7, 1, generator=g).requires_grad_()
+    d2 = (d.detach() ** 2 + torch.rand(6, 7, 1, generator=g)).requires_grad_()
+    plan, acc = torch.rand(6, 7, 1, generator=g), torch.rand(6, 7, 1, generator=g)
+    got = depth_variance_loss(d, d2, plan, acc, mode, 0.5)
+    u = acc[..., 0] > 0.5
+    var = (d2 - d * d).clamp_min(0)[..., 0][u]
+    w = torch.ones_like(var) if mode == "uniform" else (1 + plan[..., 0][u]) / (1 + plan[..., 0][u]).mean()
+    assert torch.allclose(got, (w * var).mean(), rtol=1e-6)
+    assert float(depth_variance_loss(d, d2, plan, torch.zeros_like(acc), mode)) == 0.0  # empty U

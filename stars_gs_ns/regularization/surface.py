@@ -34,6 +34,26 @@ def adaptive_weights(values: Tensor, mode: Mode) -> Tensor:
     return w / w.mean()
 
 
+def _weighted_set_mean(values: Tensor, weight_source: Tensor, member: Tensor, mode: Mode) -> Tensor:
+    """mean over the set {member} of adaptive_weights(weight_source) * values, without indexing.
+
+    Boolean indexing (`x[mask]`) waits for the GPU to count the mask and scatters in backward; the
+    masked sums below give the same number with neither (the training step is launch-bound).
+
+    Args:
+        values, weight_source: [M]; member: [M] bool.
+    Returns:
+        scalar, 0 (attached) when the set is empty.
+    """
+    m = member.to(values.dtype)
+    count = m.sum().clamp_min(1.0)
+    if mode == "uniform":
+        return (m * values).sum() / count
+    w = 1.0 + weight_source.detach().clamp_min(0.0)
+    w = w / ((m * w).sum() / count).clamp_min(1e-12)
+    return (m * w * values).sum() / count
+
+
 def binarization_loss(opacities: Tensor, visible: Tensor, curvature: Tensor, mode: Mode = "adaptive",
                       eps: float = 1e-6) -> Tensor:
     """L_bin = mean over S of M_adapt(g) Phi(alpha_g).
@@ -45,10 +65,9 @@ def binarization_loss(opacities: Tensor, visible: Tensor, curvature: Tensor, mod
     Returns:
         scalar (0 for mode 'none' or an empty S, still attached to the graph).
     """
-    if mode == "none" or not bool(visible.any()):
+    if mode == "none":
         return opacities.sum() * 0.0
-    a = opacities[visible]
-    return (adaptive_weights(curvature[visible], mode) * opacity_entropy(a, eps)).mean()
+    return _weighted_set_mean(opacity_entropy(opacities, eps), curvature, visible, mode)
 
 
 def depth_variance(depth: Tensor, depth_sq: Tensor) -> Tensor:
@@ -69,8 +88,5 @@ def depth_variance_loss(depth: Tensor, depth_sq: Tensor, planarity: Tensor, accu
     """
     if mode == "none":
         return depth.sum() * 0.0
-    surface = (accumulation.detach() > alpha_threshold)[..., 0]
-    if not bool(surface.any()):
-        return depth.sum() * 0.0
-    var = depth_variance(depth, depth_sq)[..., 0][surface]
-    return (adaptive_weights(planarity[..., 0][surface], mode) * var).mean()
+    surface = accumulation.detach().reshape(-1) > alpha_threshold
+    return _weighted_set_mean(depth_variance(depth, depth_sq).reshape(-1), planarity.reshape(-1), surface, mode)

@@ -218,17 +218,12 @@ PRESETS: Dict[str, Dict[str, Any]] = {
         side_overlap=0.6, supersample=1, image_format="jpg", num_points=120000, lidar_density=6.0,
         lidar_altitude=450.0,
     ),
-    # `stars-gs benchmark` scenes: the city's rules on a 240 m site (~9 blocks, towers), 100 views at
-    # 480x360, so three seeds train and travel to a GPU machine within a few device calls.
-    "city-bench": dict(
-        site_size=240.0, block_size=75.0, road_width=10.0, sidewalk_width=3.0, lot_max=34.0, setback=2.0,
-        building_height=(7.0, 24.0), tower_fraction=0.15, tower_height=(30.0, 55.0), tree_spacing=8.0,
-        street_tree_spacing=16.0, pole_spacing=28.0, canopy_radius=(2.0, 3.6), terrain_amplitude=4.0,
-        terrain_cell=2.0, num_views=100, width=480, height=360, altitude=150.0, forward_overlap=0.75,
-        side_overlap=0.6, supersample=1, image_format="jpg", num_points=50000, lidar_density=6.0,
-        lidar_altitude=450.0,
-    ),
 }
+
+
+# `stars-gs benchmark` scenes: the city's rules on a 240 m site (~9 blocks, towers), 100 views at
+# 480x360, so three seeds train and travel to a GPU machine within a few device calls.
+PRESETS["city-bench"] = dict(PRESETS["city"], site_size=240.0, num_views=100, width=480, height=360, num_points=50000)
 
 
 def preset_params(preset: str = "small", **overrides: Any) -> AerialParams:
