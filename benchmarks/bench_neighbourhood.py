@@ -8,7 +8,7 @@ regularizer on vs off, equal Gaussian count.
 A synthetic 2.5D surface (ground + boxes) of N seed points, one nadir camera; densification is off
 so both variants keep exactly N Gaussians. Each step: render, loss (+ L_nor/L_tan), backward,
 Adam (+ provisional-update modulation). Prints ms/step for off / graph / depth-normal / surface / graph+surface and the ratio,
-plus the one-off graph build time.
+the operators launched per step (device-independent; the GPU step is launch-bound) and the one-off graph build time.
 """
 
 from __future__ import annotations
@@ -88,10 +88,28 @@ def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str, profil
         sync()
         if step >= 4:  # warm-up: allocator, kernels
             times.append(time.perf_counter() - t0)
+    ops = count_ops(model, opts, cam, image, steps + 4)
     if profile:
-        _profile(model, opts, cam, image, mode, profile, steps + 4)
+        _profile(model, opts, cam, image, mode, profile, steps + 5)
     edges = 0 if model.nbr_edges is None else len(model.nbr_edges)
-    return dict(mode=mode, ms=1000 * sum(times) / len(times), build_s=build if "graph" in mode else 0.0, edges=edges)
+    return dict(mode=mode, ms=1000 * sum(times) / len(times), build_s=build if "graph" in mode else 0.0, edges=edges,
+                ops=ops)
+
+
+def count_ops(model, opts, cam, image, step: int) -> int:
+    """Operators launched from Python in one training step (device-independent: on a GPU each is
+    at least one kernel launch, and the step is launch-bound)."""
+    from torch.profiler import profile
+
+    with profile() as prof:
+        model.step_cb(opts, step)
+        out = model.get_outputs(cam)
+        sum(model.get_loss_dict(out, {"image": image}).values()).backward()
+        opts.optimizer_step_all()
+        opts.zero_grad_all()
+        model.step_post_backward(step)
+    return sum(1 for e in prof.events() if e.name.startswith("aten::")
+               and (e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::")))
 
 
 def _profile(model, opts, cam, image, mode: str, steps: int, first_step: int) -> None:
@@ -132,9 +150,10 @@ def main() -> None:
             for m in modes]
     name = torch.cuda.get_device_name(0) if device == "cuda" else "cpu"
     print(f"\n== neighbourhood overhead, {args.gaussians:,} Gaussians, {args.width}x{args.height}, {name} ==")
-    print(f"  {'mode':<14} {'ms/step':>8} {'ratio':>6} {'edges':>10} {'graph build s':>14}")
+    print(f"  {'mode':<14} {'ms/step':>8} {'ratio':>6} {'ops/step':>9} {'edges':>10} {'graph build s':>14}")
     for r in rows:
-        print(f"  {r['mode']:<14} {r['ms']:8.2f} {r['ms'] / rows[0]['ms']:6.3f} {r['edges']:>10,} {r['build_s']:14.3f}")
+        print(f"  {r['mode']:<14} {r['ms']:8.2f} {r['ms'] / rows[0]['ms']:6.3f} {r['ops']:9d} {r['edges']:>10,} "
+              f"{r['build_s']:14.3f}")
 
 
 if __name__ == "__main__":

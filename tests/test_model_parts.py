@@ -38,6 +38,20 @@ def test_gaussian_normal_is_shortest_axis_and_differentiable():
     assert quats.grad is not None and torch.isfinite(quats.grad).all() and quats.grad.abs().sum() > 0
 
 
+def test_gaussian_normal_is_the_rotation_column_of_the_shortest_axis():
+    """Same values and gradients as building R(q) and taking the argmin-scale column."""
+    g = torch.Generator().manual_seed(0)
+    quats = torch.randn(200, 4, generator=g, dtype=torch.float64, requires_grad=True)
+    scales = torch.randn(200, 3, generator=g, dtype=torch.float64)
+    n = gaussian_normals(quats, scales)
+    ref = quat_to_rotmat(quats).gather(2, scales.argmin(-1)[:, None, None].expand(-1, 3, 1)).squeeze(-1)
+    assert torch.allclose(n, ref, atol=1e-12)
+    probe = torch.randn(200, 3, generator=g, dtype=torch.float64)
+    (g1,) = torch.autograd.grad((n * probe).sum(), quats)
+    (g2,) = torch.autograd.grad((ref * probe).sum(), quats)
+    assert torch.allclose(g1, g2, atol=1e-12)
+
+
 def test_orient_towards_camera():
     n = torch.tensor([[0.0, 0, 1], [0.0, 0, -1]])
     means = torch.zeros(2, 3)

@@ -36,9 +36,13 @@ def gaussian_normals(quats: Tensor, scales: Tensor) -> Tensor:
     Returns:
         [N, 3] unit vectors.
     """
-    rot = quat_to_rotmat(quats)
-    axis = scales.argmin(dim=-1)
-    return rot.gather(2, axis[:, None, None].expand(-1, 3, 1)).squeeze(-1)
+    # Column k of R(q) is q e_k q*: rotating the one-hot axis (v + 2w u x v + 2u x (u x v)) takes a
+    # third of the kernels of building R and gathering a column (the loss and modulation run it every step).
+    q = torch.nn.functional.normalize(quats, dim=-1)
+    w, u = q[:, :1], q[:, 1:]
+    v = torch.nn.functional.one_hot(scales.argmin(dim=-1), 3).to(q.dtype)
+    c = torch.cross(u, v, dim=-1)
+    return v + 2.0 * (w * c + torch.cross(u, c, dim=-1))
 
 
 def orient_towards(normals: Tensor, means: Tensor, cam_center: Tensor) -> Tensor:
