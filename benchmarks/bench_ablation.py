@@ -49,7 +49,7 @@ def main() -> None:
     from stars_gs_ns.cli import DEMO_PRESETS
 
     ap = argparse.ArgumentParser()
-    ap.add_argument("--preset", default="small", choices=["tiny", "small", "city"])
+    ap.add_argument("--preset", default="small", choices=["tiny", "small", "city", "city-bench"])
     ap.add_argument("--scene", type=Path, default=None, help="generated scene (default: generate --preset)")
     ap.add_argument("--iterations", type=int, default=1000)
     ap.add_argument("--variants", default="skeleton,d_only,e_only,full")

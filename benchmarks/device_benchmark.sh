@@ -9,7 +9,7 @@
 # At most JOBS (default 4) trainings share the card at once: more only add context switching.
 #
 # CARRIED_DIR holds PRESET_SEED/{images,gt/meta.json} and sparse.tar.xz (the COLMAP model, packed
-# to fit the carry limit). The scene lands in /tmp/hbench/scenes/PRESET_SEED, the same path as at home,
+# to fit the carry limit); for a real scene give NAME=PATH as the spec (CARRIED_DIR is then unused). The scene lands in /tmp/hbench/scenes/PRESET_SEED, the same path as at home,
 # so the cells' recorded paths stay valid there. BUDGET_S (default 420) is the deadline of all trainings, so
 # the packing at the end always runs inside the call's limit; a cell cut off is reported as failed.
 set -u
@@ -17,10 +17,14 @@ carried=$1 spec=$2 iters=$3 region_iters=$4 refine=$5
 # region methods first: they take longest
 methods=${6:-full,grid,density,no-refine,splatfacto,stars-gs,no-neighbourhood,depth-normal,no-surface,uniform-surface}
 root=/tmp/hbench
-name=${spec/:/_}
 mkdir -p "$root/scenes" "$root/logs"
-if [ ! -d "$root/scenes/$name/sparse" ]; then
-  cp -r "$carried/$name" "$root/scenes/" && tar -xJf "$carried/sparse.tar.xz" -C "$root/scenes/$name" || exit 1
+if [[ $spec == *=* ]]; then  # a real scene, NAME=PATH (e.g. caliterra=.bench/device_data/caliterra): used in place
+  name=${spec%%=*}
+else
+  name=${spec/:/_}
+  if [ ! -d "$root/scenes/$name/sparse" ]; then
+    cp -r "$carried/$name" "$root/scenes/" && tar -xJf "$carried/sparse.tar.xz" -C "$root/scenes/$name" || exit 1
+  fi
 fi
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv,noheader -l 5 > "$root/logs/gpu_$name.csv" &
 smi=$!

@@ -75,7 +75,7 @@ class Benchmark:
     depth-normal, no-surface, uniform-surface, full."""
     out: Path = Path("runs/benchmark")
     iterations: Optional[int] = None
-    """Steps per model (per region for region methods); default: the preset's demo schedule."""
+    """Steps per model (and per region unless --region-iterations); default: the preset's demo schedule."""
     region_iterations: Optional[int] = None
     """Steps per region for region methods; default: --iterations."""
     refine_iterations: Optional[int] = None
@@ -238,7 +238,7 @@ def collect(out: Path, scenes: List[str], methods: List[str]) -> List[Dict]:
                 continue
             geo = _read(cell / "geometry.json") or {}
             row = {**train, **{k: v for k, v in geo.items() if k != "key"}}
-            if "coverage" not in row and Path(train.get("views", "")).joinpath("views.json").exists():
+            if "coverage" not in row and train.get("views") and (Path(train["views"]) / "views.json").exists():
                 from stars_gs_ns.export.views import view_coverage
 
                 row["coverage"] = round(view_coverage(train["views"]), 4)
