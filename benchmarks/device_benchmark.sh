@@ -7,6 +7,8 @@
 #   bash benchmarks/device_benchmark.sh CARRIED_DIR PRESET:SEED ITERATIONS REGION_ITERATIONS REFINE_ITERATIONS [METHODS]
 #
 # At most JOBS (default 4) trainings share the card at once: more only add context switching.
+# DOWNSCALE (default 1) is the benchmark's --downscale: 2 packs 4x smaller view archives, but meshes
+# from half-resolution depth rank methods differently (benchmarks/RESULTS.md); give the mesh stage the same value.
 #
 # CARRIED_DIR holds PRESET_SEED/{images,gt/meta.json} and sparse.tar.xz (the COLMAP model, packed
 # to fit the carry limit); for a real scene give NAME=PATH as the spec (CARRIED_DIR is then unused). The scene lands in /tmp/hbench/scenes/PRESET_SEED, the same path as at home,
@@ -31,7 +33,7 @@ smi=$!
 t0=$(date +%s)
 echo "${methods//,/ }" | tr ' ' '\n' | OMP_NUM_THREADS=2 xargs -P "${JOBS:-4}" -I{} sh -c \
   "left=\$(( $t0 + ${BUDGET_S:-420} - \$(date +%s) )); [ \$left -gt 30 ] || exit 0; timeout \$left python3 -m stars_gs_ns.cli benchmark --stage gpu --scenes $spec --methods {} --out $root \
-   --iterations $iters --region-iterations $region_iters --refine-iterations $refine > $root/logs/${name}__{}.txt 2>&1"
+   --iterations $iters --region-iterations $region_iters --refine-iterations $refine --downscale ${DOWNSCALE:-1} > $root/logs/${name}__{}.txt 2>&1"
 kill $smi
 echo "$name: all methods in $(( $(date +%s) - t0 )) s"
 for m in ${methods//,/ }; do

@@ -82,8 +82,10 @@ class Benchmark:
     """Boundary-refinement steps per pair; default iterations / 10 (the paper's 3k of 30k)."""
     grid: Tuple[int, int] = (2, 2)
     """Cells of the grid partition; the structure and density partitions use as many regions."""
-    downscale: int = 2
-    """Median depth rendered at 1/downscale resolution for the meshes."""
+    downscale: int = 1
+    """Median depth rendered at 1/downscale resolution for the meshes. 2 makes the view archives
+    4x smaller for transport but changes the ranking: flattened (stars-gs) Gaussians lose F1 at half
+    resolution and gain it at full (benchmarks/RESULTS.md)."""
     voxel_size: float = 0.0
     """TSDF voxel (COLMAP units); 0: the preset's, or 1/400 of the SfM extent for real scenes."""
     stage: Literal["all", "gpu", "mesh", "report"] = "all"
