@@ -79,12 +79,7 @@ def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str, profil
             sync()
             build = time.perf_counter() - t0
             t0 = time.perf_counter()
-        out = model.get_outputs(cam)
-        loss = sum(model.get_loss_dict(out, {"image": image}).values())
-        loss.backward()
-        opts.optimizer_step_all()
-        opts.zero_grad_all()
-        model.step_post_backward(step)
+        _render_and_step(model, opts, cam, image, step)
         sync()
         if step >= 4:  # warm-up: allocator, kernels
             times.append(time.perf_counter() - t0)
@@ -96,6 +91,15 @@ def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str, profil
                 ops=ops)
 
 
+def _render_and_step(model, opts, cam, image, step: int) -> None:
+    """The training step after `model.step_cb`: render, loss, backward, optimizers, strategy."""
+    out = model.get_outputs(cam)
+    sum(model.get_loss_dict(out, {"image": image}).values()).backward()
+    opts.optimizer_step_all()
+    opts.zero_grad_all()
+    model.step_post_backward(step)
+
+
 def count_ops(model, opts, cam, image, step: int) -> int:
     """Operators launched from Python in one training step (device-independent: on a GPU each is
     at least one kernel launch, and the step is launch-bound)."""
@@ -103,11 +107,7 @@ def count_ops(model, opts, cam, image, step: int) -> int:
 
     with profile() as prof:
         model.step_cb(opts, step)
-        out = model.get_outputs(cam)
-        sum(model.get_loss_dict(out, {"image": image}).values()).backward()
-        opts.optimizer_step_all()
-        opts.zero_grad_all()
-        model.step_post_backward(step)
+        _render_and_step(model, opts, cam, image, step)
     return sum(1 for e in prof.events() if e.name.startswith("aten::")
                and (e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::")))
 
@@ -120,11 +120,7 @@ def _profile(model, opts, cam, image, mode: str, steps: int, first_step: int) ->
     with profile(activities=acts) as prof:
         for step in range(first_step, first_step + steps):
             model.step_cb(opts, step)
-            out = model.get_outputs(cam)
-            sum(model.get_loss_dict(out, {"image": image}).values()).backward()
-            opts.optimizer_step_all()
-            opts.zero_grad_all()
-            model.step_post_backward(step)
+            _render_and_step(model, opts, cam, image, step)
         if torch.cuda.is_available():
             torch.cuda.synchronize()
     key = "self_cuda_time_total" if torch.cuda.is_available() else "self_cpu_time_total"
