@@ -11,7 +11,8 @@
 # from half-resolution depth rank methods differently (benchmarks/RESULTS.md); give the mesh stage the same value.
 #
 # CARRIED_DIR holds PRESET_SEED/{images,gt/meta.json} and sparse.tar.xz (the COLMAP model, packed
-# to fit the carry limit); for a real scene give NAME=PATH as the spec (CARRIED_DIR is then unused). The scene lands in /tmp/hbench/scenes/PRESET_SEED, the same path as at home,
+# to fit the carry limit); for a real scene give NAME=PATH as the spec (CARRIED_DIR is then unused; a PATH with images*/ and
+# sparse.tar.xz instead of sparse/ is unpacked to /tmp/hbench/scenes/NAME). The scene lands in /tmp/hbench/scenes/PRESET_SEED, the same path as at home,
 # so the cells' recorded paths stay valid there. BUDGET_S (default 420) is the deadline of all trainings, so
 # the packing at the end always runs inside the call's limit; a cell cut off is reported as failed.
 set -u
@@ -21,7 +22,12 @@ methods=${6:-full,grid,density,no-refine,splatfacto,stars-gs,no-neighbourhood,de
 root=/tmp/hbench
 mkdir -p "$root/scenes" "$root/logs"
 if [[ $spec == *=* ]]; then  # a real scene, NAME=PATH (e.g. caliterra=.bench/device_data/caliterra): used in place
-  name=${spec%%=*}
+  name=${spec%%=*} path=${spec#*=}
+  if [ -f "$path/sparse.tar.xz" ] && [ ! -d "$path/sparse" ]; then  # model packed to fit the carry limit
+    [ -d "$root/scenes/$name/sparse" ] || { mkdir -p "$root/scenes/$name" && cp -r "$path"/images* "$root/scenes/$name/" \
+      && tar -xJf "$path/sparse.tar.xz" -C "$root/scenes/$name"; } || exit 1
+    spec=$name=$root/scenes/$name
+  fi
 else
   name=${spec/:/_}
   if [ ! -d "$root/scenes/$name/sparse" ]; then
