@@ -7,7 +7,8 @@ regularizer on vs off, equal Gaussian count.
 
 A synthetic 2.5D surface (ground + boxes) of N seed points, one nadir camera; densification is off
 so both variants keep exactly N Gaussians. Each step: render, loss (+ L_nor/L_tan), backward,
-Adam (+ provisional-update modulation). Prints ms/step for off / graph / depth-normal / surface / graph+surface and the ratio,
+Adam (+ provisional-update modulation). Prints ms/step for each mode (off, graph with CUDA graphs / eager / torch.compile, depth-normal, surface,
+graph+surface) and the ratio,
 the operators launched per step (device-independent; the GPU step is launch-bound) and the one-off graph build time.
 """
 
@@ -33,6 +34,7 @@ VARIANTS = {
     "off": dict(neighbourhood="off", surface_reg="none"),
     "graph": dict(neighbourhood="graph", surface_reg="none", nbr_cuda_graphs=True),
     "graph-eager": dict(neighbourhood="graph", surface_reg="none", nbr_cuda_graphs=False),
+    "graph-compile": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True),
     "depth-normal": dict(neighbourhood="depth-normal", surface_reg="none"),
     "surface": dict(neighbourhood="off", surface_reg="adaptive"),
     "graph+surface": dict(neighbourhood="graph", surface_reg="adaptive", nbr_cuda_graphs=True),
@@ -71,7 +73,7 @@ def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str, profil
     image = torch.full((H, W, 3), 0.5, device=device)
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
     model.train()
-    build = 0.0
+    build = first = 0.0
     times = []
     for step in range(1, steps + 4):  # gsplat resets opacities at step 0
         sync()
@@ -83,6 +85,8 @@ def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str, profil
             t0 = time.perf_counter()
         _render_and_step(model, opts, cam, image, step)
         sync()
+        if step == 1:  # includes a torch.compile or a CUDA-graph capture
+            first = time.perf_counter() - t0
         if step >= 4:  # warm-up: allocator, kernels
             times.append(time.perf_counter() - t0)
     ops = count_ops(model, opts, cam, image, steps + 4)
@@ -90,7 +94,7 @@ def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str, profil
         _profile(model, opts, cam, image, mode, profile, steps + 5)
     edges = 0 if model.nbr_edges is None else len(model.nbr_edges)
     return dict(mode=mode, ms=1000 * sum(times) / len(times), build_s=build if "graph" in mode else 0.0, edges=edges,
-                ops=ops)
+                ops=ops, first_s=first)
 
 
 def _render_and_step(model, opts, cam, image, step: int) -> dict:
@@ -134,18 +138,19 @@ def _profile(model, opts, cam, image, mode: str, steps: int, first_step: int) ->
 
 
 def check_graphs(n: int, steps: int, W: int, H: int, device: str) -> None:
-    """CUDA-graph replay against eager: same start, same steps. Without densification the two runs
-    must agree to float rounding (index_add's atomics sum in any order); with densification every 10
-    steps the graphs are captured again after each graph change and training must go on."""
+    """CUDA-graph replay and torch.compile against eager: same start, same steps. Without
+    densification the runs must agree to float rounding (index_add's atomics sum in any order, and
+    fused kernels round differently); with densification every 10 steps the graphs are captured
+    again (the compiled code reused) after each graph change and training must go on."""
     cam, image = camera(W, H, device), torch.full((H, W, 3), 0.5, device=device)
-    print(f"\n== CUDA graphs vs eager, {n:,} Gaussians ==")
-    print(f"  {'run':<22} {'steps':>5} {'Gaussians':>10} {'L_nor':>9} {'L_tan':>9} {'max |d means|':>14} "
+    print(f"\n== CUDA graphs / torch.compile vs eager, {n:,} Gaussians ==")
+    print(f"  {'run':<30} {'steps':>5} {'Gaussians':>10} {'L_nor':>9} {'L_tan':>9} {'max |d means|':>14} "
           f"{'max |d quats|':>14} {'captures':>9}")
     for label, extra in (("fixed count", {}),
                          ("densify every 10", dict(warmup_length=5, refine_every=10, stop_split_at=10**9,
                                                    densify_grad_thresh=1e-7))):
         runs = {}
-        for mode in ("graph-eager", "graph"):
+        for mode in ("graph-eager", "graph", "graph-compile"):
             model, opts = make_model(n, mode, device, **extra)
             model.train()
             torch.manual_seed(1)
@@ -154,14 +159,13 @@ def check_graphs(n: int, steps: int, W: int, H: int, device: str) -> None:
                 losses = _render_and_step(model, opts, cam, image, step)
             caps = (getattr(model._edge_losses, "captures", 0), model._modulator._captured.captures)
             runs[mode] = (model, losses, caps)
-        (ref, ref_l, _), (got, got_l, caps) = runs["graph-eager"], runs["graph"]
-        same = ref.num_points == got.num_points
-        dm = (ref.means - got.means).abs().max().item() if same else float("nan")
-        dq = (ref.quats - got.quats).abs().max().item() if same else float("nan")
+        ref = runs["graph-eager"][0]
         for mode, (m, l, c) in runs.items():
-            print(f"  {label + ' ' + mode:<22} {steps:5d} {m.num_points:10,} {l['nbr_normal'].item():9.3e} "
-                  f"{l['nbr_tangent'].item():9.3e} {dm if mode == 'graph' else 0.0:14.3e} "
-                  f"{dq if mode == 'graph' else 0.0:14.3e} {str(c) if mode == 'graph' else '-':>9}")
+            same = ref.num_points == m.num_points
+            dm = (ref.means - m.means).abs().max().item() if same else float("nan")
+            dq = (ref.quats - m.quats).abs().max().item() if same else float("nan")
+            print(f"  {label + ' ' + mode:<30} {steps:5d} {m.num_points:10,} {l['nbr_normal'].item():9.3e} "
+                  f"{l['nbr_tangent'].item():9.3e} {dm:14.3e} {dq:14.3e} {str(c) if mode == 'graph' else '-':>9}")
 
 
 def main() -> None:
@@ -171,7 +175,7 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=800)
     ap.add_argument("--height", type=int, default=600)
     ap.add_argument("--profile", type=int, default=0, help="also profile this many steps per mode")
-    ap.add_argument("--check", action="store_true", help="also compare CUDA-graph replay with eager (GPU)")
+    ap.add_argument("--check", action="store_true", help="also compare CUDA-graph replay and torch.compile with eager (GPU)")
     ap.add_argument("--modes", default=",".join(VARIANTS), help=f"comma-separated subset of {', '.join(VARIANTS)} ('off' first)")
     args = ap.parse_args()
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
@@ -183,10 +187,11 @@ def main() -> None:
             for m in modes]
     name = torch.cuda.get_device_name(0) if device == "cuda" else "cpu"
     print(f"\n== neighbourhood overhead, {args.gaussians:,} Gaussians, {args.width}x{args.height}, {name} ==")
-    print(f"  {'mode':<14} {'ms/step':>8} {'ratio':>6} {'ops/step':>9} {'edges':>10} {'graph build s':>14}")
+    print(f"  {'mode':<14} {'ms/step':>8} {'ratio':>6} {'ops/step':>9} {'edges':>10} {'graph build s':>14} "
+          f"{'first step s':>13}")
     for r in rows:
         print(f"  {r['mode']:<14} {r['ms']:8.2f} {r['ms'] / rows[0]['ms']:6.3f} {r['ops']:9d} {r['edges']:>10,} "
-              f"{r['build_s']:14.3f}")
+              f"{r['build_s']:14.3f} {r['first_s']:13.3f}")
     if args.check:
         check_graphs(min(args.gaussians, 200_000), 30, args.width, args.height, device)
 

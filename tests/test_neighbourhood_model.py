@@ -185,3 +185,30 @@ def test_cuda_graph_option_trains_identically_off_cuda():
     assert a.num_points == b.num_points > 80 and la == lb
     for name in ("means", "scales", "quats", "opacities"):
         assert torch.equal(a.gauss_params[name], b.gauss_params[name]), name
+
+
+def test_compile_option_matches_eager_through_densification():
+    """nbr_compile runs the losses and the modulation's commit through torch.compile (CUDA only in
+    training; enabled on CPU here): the fused kernels must train like eager, to rounding, across
+    densification (new shapes, no recompile failure)."""
+    cam = _nadir_camera()
+    runs = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        model, opts = _model(nbr_compile=compiled)
+        if compiled:
+            model._edge_losses.devices = ("cpu",)
+            model._modulator._compiled.devices = ("cpu",)
+        model.gauss_params["quats"].data = torch.randn(80, 4, generator=torch.Generator().manual_seed(3))
+        torch.manual_seed(1)
+        runs.append((model, _train(model, opts, 8, cam)))
+    (a, la), (b, lb) = runs
+    assert not b._edge_losses.failed and not b._modulator._compiled.failed
+    assert b._edge_losses._compiled is not None and b._modulator._compiled._compiled is not None
+    assert a.num_points == b.num_points > 80 and sum("nbr_normal" in x for x in lb) >= 6
+    for x, y in zip(la, lb):
+        for k in ("nbr_normal", "nbr_tangent"):
+            if k in x:
+                assert abs(x[k] - y[k]) <= 1e-4 * max(1.0, abs(x[k])), k
+    for name in ("means", "scales", "quats", "opacities"):
+        assert torch.allclose(a.gauss_params[name], b.gauss_params[name], atol=1e-4, rtol=1e-4), name

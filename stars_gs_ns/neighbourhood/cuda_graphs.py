@@ -11,7 +11,11 @@ can be captured once as CUDA graphs and replayed with a single launch.
 - `CapturedCall`: a no-grad function on fixed tensors (the modulation's commit) run eagerly the
   first time its tensors are seen and replayed from a captured graph after that.
 
-Off CUDA (and without grad) both simply call the eager functions, so CPU results are unchanged.
+- `CompiledOnCuda`: the same functions through `torch.compile` (dynamic shapes, so densification
+  does not recompile): Inductor fuses the ~30 edge-sized passes of the losses and their backward
+  into a few kernels, which cuts the device time as well as the launches.
+
+Off CUDA (and without grad) the graphed objects simply call the eager functions, so CPU results are unchanged.
 If a capture fails (an unusual CUDA setup, another thread launching work during capture), the
 object warns once and stays eager from then on: slower, never wrong.
 """
@@ -73,7 +77,7 @@ class GraphedEdgeLosses:
                 self._fn = torch.cuda.make_graphed_callables(
                     lambda m, q, s: edge_losses(m, q, s, edges, length_scale), samples)
             except RuntimeError as err:
-                self.failed = _give_up("graph losses", err)
+                self.failed = _give_up("CUDA-graph capture of the graph losses", err)
                 return edge_losses(means, quats, scales, edges, length_scale)
             self._edges, self._scale, self._n = edges, length_scale, len(means)
             self.captures += 1
@@ -121,7 +125,7 @@ class CapturedCall:
             with torch.cuda.graph(graph, capture_error_mode="thread_local"):
                 out = self.fn(*tensors)
         except RuntimeError as err:
-            self.failed = _give_up(getattr(self.fn, "__name__", "call"), err)
+            self.failed = _give_up(f"CUDA-graph capture of {getattr(self.fn, '__name__', 'call')}", err)
             return self.fn(*tensors)
         self._graph, self._out, self._key = graph, out, key
         self.captures += 1
@@ -129,7 +133,34 @@ class CapturedCall:
         return out
 
 
-def _give_up(what: str, err: Exception) -> bool:
-    warnings.warn(f"CUDA-graph capture of {what} failed ({err}); running it eagerly from now on. "
-                  "Set nbr_cuda_graphs=False to skip the attempt.", RuntimeWarning, stacklevel=3)
+def _give_up(what: str, err: Exception, option: str = "nbr_cuda_graphs=False") -> bool:
+    warnings.warn(f"{what} failed ({err}); running it eagerly from now on. Set {option} to skip the attempt.",
+                  RuntimeWarning, stacklevel=3)
     return True
+
+
+class CompiledOnCuda:
+    """`fn` through `torch.compile(dynamic=True)` for CUDA inputs, eager for the rest.
+
+    Compilation happens at the first CUDA call (tens of seconds, once: shapes are symbolic). If it
+    fails (no Triton, an unsupported op) the object warns once and stays eager. `devices` exists for
+    tests, which check the compiled function against the eager one on CPU.
+    """
+
+    def __init__(self, fn: Callable, devices: Tuple[str, ...] = ("cuda",)) -> None:
+        self.fn = fn
+        self.devices = devices
+        self._compiled: Optional[Callable] = None
+        self.failed = False
+
+    def __call__(self, *args):
+        if self.failed or args[0].device.type not in self.devices:
+            return self.fn(*args)
+        if self._compiled is None:
+            self._compiled = torch.compile(self.fn, dynamic=True)
+        try:
+            return self._compiled(*args)
+        except Exception as err:  # dynamo/inductor raise many types; eager is always a valid answer
+            self.failed = _give_up(f"torch.compile of {getattr(self.fn, '__name__', 'call')}", err,
+                                   "nbr_compile=False")
+            return self.fn(*args)

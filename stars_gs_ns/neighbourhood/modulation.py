@@ -30,7 +30,7 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from stars_gs_ns.model.geometry import gaussian_normals
-from stars_gs_ns.neighbourhood.cuda_graphs import CapturedCall
+from stars_gs_ns.neighbourhood.cuda_graphs import CapturedCall, CompiledOnCuda
 from stars_gs_ns.neighbourhood.losses import align_signs
 
 # Below this length a neighbour sum is treated as "no consensus" (cancelling or absent neighbours).
@@ -126,11 +126,15 @@ class ModulatedStep:
     cuda_graphs: bool = False
     """On CUDA, replay the commit (weights + lerp, ~40 kernels) from a captured CUDA graph while the
     tensors stay the same; the attach() hooks then also snapshot into fixed buffers."""
+    compile: bool = False
+    """On CUDA, run the commit through torch.compile (a few fused kernels); takes precedence over
+    cuda_graphs."""
     last_weights: Optional[Tensor] = field(default=None, repr=False)
     """[N] weights of the last commit, for logging (with cuda_graphs, overwritten by the next commit)."""
 
     def __post_init__(self) -> None:
         self._captured = CapturedCall(self._commit_rows)
+        self._compiled = CompiledOnCuda(self._commit_rows)
 
     @property
     def names(self) -> Tuple[str, str, str]:
@@ -164,7 +168,8 @@ class ModulatedStep:
         if any(_param(optimizers[n]).shape != snapshot[n].shape for n in self.names):
             return None  # Gaussians were added or removed in between: the snapshot is stale.
         tensors = [snapshot[n] for n in self.names] + [_param(optimizers[n]) for n in self.names] + [edges]
-        w = (self._captured if self.cuda_graphs else self._commit_rows)(*tensors)
+        run = self._compiled if self.compile else self._captured if self.cuda_graphs else self._commit_rows
+        w = run(*tensors)
         self.last_weights = w
         return w
 
