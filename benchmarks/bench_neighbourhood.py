@@ -7,9 +7,11 @@ regularizer on vs off, equal Gaussian count.
 
 A synthetic 2.5D surface (ground + boxes) of N seed points, one nadir camera; densification is off
 so both variants keep exactly N Gaussians. Each step: render, loss (+ L_nor/L_tan), backward,
-Adam (+ provisional-update modulation). Prints ms/step for each mode (off, graph with CUDA graphs / eager / torch.compile, depth-normal, surface,
-graph+surface) and the ratio,
-the operators launched per step (device-independent; the GPU step is launch-bound) and the one-off graph build time.
+Adam (+ provisional-update modulation). Prints ms/step for each mode and its ratio to `off`, the
+operators launched per step (device-independent), the one-off graph build time and the first
+step's time (which includes torch.compile on CUDA). Modes: off; graph (the default: L_nor/L_tan and
+the modulation through torch.compile on CUDA); graph-eager (nbr_compile=False); depth-normal;
+surface; graph+surface. --check trains graph against graph-eager and compares the results.
 """
 
 from __future__ import annotations
@@ -32,12 +34,11 @@ def surface(n: int, seed: int = 0) -> torch.Tensor:
 
 VARIANTS = {
     "off": dict(neighbourhood="off", surface_reg="none"),
-    "graph": dict(neighbourhood="graph", surface_reg="none", nbr_cuda_graphs=True),
-    "graph-eager": dict(neighbourhood="graph", surface_reg="none", nbr_cuda_graphs=False),
-    "graph-compile": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True),
+    "graph": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True),
+    "graph-eager": dict(neighbourhood="graph", surface_reg="none", nbr_compile=False),
     "depth-normal": dict(neighbourhood="depth-normal", surface_reg="none"),
     "surface": dict(neighbourhood="off", surface_reg="adaptive"),
-    "graph+surface": dict(neighbourhood="graph", surface_reg="adaptive", nbr_cuda_graphs=True),
+    "graph+surface": dict(neighbourhood="graph", surface_reg="adaptive", nbr_compile=True),
 }
 
 
@@ -85,7 +86,7 @@ def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str, profil
             t0 = time.perf_counter()
         _render_and_step(model, opts, cam, image, step)
         sync()
-        if step == 1:  # includes a torch.compile or a CUDA-graph capture
+        if step == 1:  # includes torch.compile on CUDA
             first = time.perf_counter() - t0
         if step >= 4:  # warm-up: allocator, kernels
             times.append(time.perf_counter() - t0)
@@ -111,7 +112,7 @@ def _render_and_step(model, opts, cam, image, step: int) -> dict:
 
 def count_ops(model, opts, cam, image, step: int) -> int:
     """Operators launched from Python in one training step (device-independent: on a GPU each is
-    at least one kernel launch, and the step is launch-bound)."""
+    at least one kernel launch; compiled regions count only their few eager operators)."""
     from torch.profiler import profile
 
     with profile() as prof:
@@ -137,35 +138,34 @@ def _profile(model, opts, cam, image, mode: str, steps: int, first_step: int) ->
     print(prof.key_averages().table(sort_by=key, row_limit=14, max_name_column_width=48))
 
 
-def check_graphs(n: int, steps: int, W: int, H: int, device: str) -> None:
-    """CUDA-graph replay and torch.compile against eager: same start, same steps. Without
+def check_compile(n: int, steps: int, W: int, H: int, device: str) -> None:
+    """torch.compile (graph) against eager (graph-eager): same start, same steps. Without
     densification the runs must agree to float rounding (index_add's atomics sum in any order, and
-    fused kernels round differently); with densification every 10 steps the graphs are captured
-    again (the compiled code reused) after each graph change and training must go on."""
+    fused kernels round differently); with densification every 10 steps the compiled code is reused
+    for the new shapes and training must go on."""
     cam, image = camera(W, H, device), torch.full((H, W, 3), 0.5, device=device)
-    print(f"\n== CUDA graphs / torch.compile vs eager, {n:,} Gaussians ==")
+    print(f"\n== torch.compile vs eager, {n:,} Gaussians ==")
     print(f"  {'run':<30} {'steps':>5} {'Gaussians':>10} {'L_nor':>9} {'L_tan':>9} {'max |d means|':>14} "
-          f"{'max |d quats|':>14} {'captures':>9}")
+          f"{'max |d quats|':>14}")
     for label, extra in (("fixed count", {}),
                          ("densify every 10", dict(warmup_length=5, refine_every=10, stop_split_at=10**9,
                                                    densify_grad_thresh=1e-7))):
         runs = {}
-        for mode in ("graph-eager", "graph", "graph-compile"):
+        for mode in ("graph-eager", "graph"):
             model, opts = make_model(n, mode, device, **extra)
             model.train()
             torch.manual_seed(1)
             for step in range(1, steps + 1):
                 model.step_cb(opts, step)
                 losses = _render_and_step(model, opts, cam, image, step)
-            caps = (getattr(model._edge_losses, "captures", 0), model._modulator._captured.captures)
-            runs[mode] = (model, losses, caps)
+            runs[mode] = (model, losses)
         ref = runs["graph-eager"][0]
-        for mode, (m, l, c) in runs.items():
+        for mode, (m, l) in runs.items():
             same = ref.num_points == m.num_points
             dm = (ref.means - m.means).abs().max().item() if same else float("nan")
             dq = (ref.quats - m.quats).abs().max().item() if same else float("nan")
             print(f"  {label + ' ' + mode:<30} {steps:5d} {m.num_points:10,} {l['nbr_normal'].item():9.3e} "
-                  f"{l['nbr_tangent'].item():9.3e} {dm:14.3e} {dq:14.3e} {str(c) if mode == 'graph' else '-':>9}")
+                  f"{l['nbr_tangent'].item():9.3e} {dm:14.3e} {dq:14.3e}")
 
 
 def main() -> None:
@@ -175,7 +175,7 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=800)
     ap.add_argument("--height", type=int, default=600)
     ap.add_argument("--profile", type=int, default=0, help="also profile this many steps per mode")
-    ap.add_argument("--check", action="store_true", help="also compare CUDA-graph replay and torch.compile with eager (GPU)")
+    ap.add_argument("--check", action="store_true", help="also compare torch.compile (graph) with eager (graph-eager); compiles only on a GPU")
     ap.add_argument("--modes", default=",".join(VARIANTS), help=f"comma-separated subset of {', '.join(VARIANTS)} ('off' first)")
     args = ap.parse_args()
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
@@ -193,7 +193,7 @@ def main() -> None:
         print(f"  {r['mode']:<14} {r['ms']:8.2f} {r['ms'] / rows[0]['ms']:6.3f} {r['ops']:9d} {r['edges']:>10,} "
               f"{r['build_s']:14.3f} {r['first_s']:13.3f}")
     if args.check:
-        check_graphs(min(args.gaussians, 200_000), 30, args.width, args.height, device)
+        check_compile(min(args.gaussians, 200_000), 30, args.width, args.height, device)
 
 
 if __name__ == "__main__":

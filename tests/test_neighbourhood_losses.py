@@ -327,15 +327,12 @@ def test_disabled_or_unit_weights_are_bit_identical(dtype):
         assert torch.equal(mod_t[k], plain_t[k])
 
 
-@pytest.mark.parametrize("cuda_graphs", [False, True])
-def test_hooks_match_explicit_step(cuda_graphs):
-    # cuda_graphs=True snapshots into reused buffers (capture needs fixed addresses); off CUDA the
-    # commit then runs eagerly, and the reuse must not leak one step's snapshot into the next
+def test_hooks_match_explicit_step():
     params, edges = _scene()
     grads = _grads(params)
     explicit_t, explicit_o = _optimizers(params)
     hooked_t, hooked_o = _optimizers(params)
-    handles = ModulatedStep(cuda_graphs=cuda_graphs).attach(hooked_o, lambda: edges)
+    handles = ModulatedStep().attach(hooked_o, lambda: edges)
     for _ in range(3):
         _set_grads(explicit_t, grads)
         ModulatedStep().step(explicit_o, edges)
@@ -369,25 +366,45 @@ def test_fused_graph_losses_equal_the_separate_losses_and_their_gradients():
     assert float(empty[0]) == 0.0 and float(empty[1]) == 0.0 and empty[0].requires_grad
 
 
-def test_graphed_edge_losses_off_cuda_are_the_eager_losses_of_the_gaussians_normals():
-    from stars_gs_ns.neighbourhood.cuda_graphs import GraphedEdgeLosses, edge_losses
-    from stars_gs_ns.neighbourhood.losses import graph_losses, median_edge_length
+def _edge_loss_inputs():
+    """means [80, 3], quats [80, 4] (both requiring grad), log scales [80, 3], kNN edges, length scale."""
+    from stars_gs_ns.neighbourhood.losses import median_edge_length
 
     g = torch.Generator().manual_seed(5)
     means = torch.randn(80, 3, generator=g, requires_grad=True)
     quats = torch.randn(80, 4, generator=g, requires_grad=True)
     log_scales = torch.randn(80, 3, generator=g)
     edges = knn_edges(means, 6)
-    scale = median_edge_length(means.detach(), edges)
+    return means, quats, log_scales, edges, median_edge_length(means.detach(), edges)
+
+
+def _losses_and_grads(fn, means, quats, log_scales, edges, scale):
+    """((L_nor, L_tan), (d/d means, d/d quats) of L_nor + L_tan) of `fn` on the inputs."""
+    got = fn(means, quats, log_scales, edges, scale)
+    return got, torch.autograd.grad(got[0] + got[1], (means, quats))
+
+
+def test_compiled_edge_losses_are_the_losses_of_the_gaussians_normals():
+    from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses
+    from stars_gs_ns.neighbourhood.losses import graph_losses
+
+    inputs = _edge_loss_inputs()
     # log scales in, as the model stores them: only their order picks the normal axis
-    ref = graph_losses(means, gaussian_normals(quats, log_scales.exp()), edges, scale)
-    graphed = GraphedEdgeLosses()
-    for fn in (edge_losses, graphed):
-        got = fn(means, quats, log_scales, edges, scale)
-        for a, b in zip(got, ref):
-            assert torch.equal(a, b)
-        ga = torch.autograd.grad(got[0] + got[1], (means, quats))
-        gb = torch.autograd.grad(ref[0] + ref[1], (means, quats), retain_graph=True)
-        for a, b in zip(ga, gb):
-            assert torch.equal(a, b) and a.abs().sum() > 0
-    assert graphed.captures == 0  # nothing is captured off CUDA
+    ref = _losses_and_grads(lambda m, q, s, e, l: graph_losses(m, gaussian_normals(q, s.exp()), e, l), *inputs)
+    compiled = CompiledOnCuda(edge_losses, devices=("cpu",))  # compile on CPU, as on CUDA in training
+    got = _losses_and_grads(compiled, *inputs)
+    assert compiled._compiled is not None and not compiled.failed
+    for a, b in zip(got[0] + got[1], ref[0] + ref[1]):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6) and b.abs().sum() > 0
+
+
+def test_compiled_on_cuda_calls_the_eager_function_off_cuda():
+    from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses
+
+    inputs = _edge_loss_inputs()
+    wrapped = CompiledOnCuda(edge_losses)
+    got = _losses_and_grads(wrapped, *inputs)
+    ref = _losses_and_grads(edge_losses, *inputs)
+    for a, b in zip(got[0] + got[1], ref[0] + ref[1]):
+        assert torch.equal(a, b)
+    assert wrapped._compiled is None  # nothing is compiled off CUDA

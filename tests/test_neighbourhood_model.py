@@ -169,24 +169,6 @@ def test_partition_normals_initialise_the_seed_gaussians(tiny_scene, tmp_path):
     assert np.allclose(model.curvature.detach().numpy()[s_idx, 0], part["curvature"][p_idx], atol=1e-6)
 
 
-def test_cuda_graph_option_trains_identically_off_cuda():
-    """nbr_cuda_graphs routes the losses through GraphedEdgeLosses (log scales in) and the
-    modulation through fixed snapshot buffers; off CUDA both must reproduce the eager run exactly,
-    through densification."""
-    cam = _nadir_camera()
-    runs = []
-    for graphs in (False, True):
-        torch.manual_seed(0)
-        model, opts = _model(nbr_cuda_graphs=graphs)
-        model.gauss_params["quats"].data = torch.randn(80, 4, generator=torch.Generator().manual_seed(3))
-        torch.manual_seed(1)
-        runs.append((model, _train(model, opts, 8, cam)))
-    (a, la), (b, lb) = runs
-    assert a.num_points == b.num_points > 80 and la == lb
-    for name in ("means", "scales", "quats", "opacities"):
-        assert torch.equal(a.gauss_params[name], b.gauss_params[name]), name
-
-
 def test_compile_option_matches_eager_through_densification():
     """nbr_compile runs the losses and the modulation's commit through torch.compile (CUDA only in
     training; enabled on CPU here): the fused kernels must train like eager, to rounding, across

@@ -31,7 +31,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
 from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quats_from_normals
-from stars_gs_ns.neighbourhood.cuda_graphs import CompiledOnCuda, GraphedEdgeLosses, edge_losses
+from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses
 from stars_gs_ns.neighbourhood.graph import build_graph, interpolate_attributes, update_graph_after_densify
 from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, median_edge_length
 from stars_gs_ns.neighbourhood.modulation import ModulatedStep
@@ -86,16 +86,12 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     nbr_rebuild_every: int = 3000
     """Full graph rebuild every this many steps (safety net for the incremental updates); 0: never."""
     nbr_backend: Literal["auto", "open3d", "grid", "brute"] = "auto"
-    nbr_cuda_graphs: bool = False
-    """On CUDA, replay L_nor/L_tan (forward and backward) and the modulation from CUDA graphs,
-    captured again after each graph change: the per-step neighbourhood work becomes a few launches
-    instead of ~200. No effect on CPU. Opt-in until `benchmarks/bench_neighbourhood.py --check`
-    has compared it with eager training on a GPU (not yet run: no device time was left)."""
-    nbr_compile: bool = False
-    """On CUDA, run L_nor/L_tan (forward and backward) and the modulation through torch.compile:
-    Inductor fuses their edge-sized passes into a few kernels (less device time, not only fewer
-    launches). Compiles once, at the first step with the graph on; takes precedence over
-    nbr_cuda_graphs. Falls back to eager with a warning if compilation fails."""
+    nbr_compile: bool = True
+    """On CUDA only, run L_nor/L_tan (forward and backward) and the modulation through torch.compile:
+    Inductor fuses their edge-sized passes into a few kernels. Compiles once, at the first step with
+    the graph on (~8 s on an H100); falls back to eager with a warning if compilation fails.
+    Measured at 1M Gaussians on an H100: step cost 1.64x (eager) -> 1.27x (compiled) of the plain
+    step. No effect on CPU; set False to debug."""
     surface_reg: Literal["adaptive", "uniform", "none"] = "adaptive"
     """Surface regularization L_bin + L_var: curvature/planarity-adaptive weights, uniform weights
     (ablation) or off (ablation)."""
@@ -200,9 +196,8 @@ class StarsGSModel(SplatfactoModel):
         self._nbr_nodes = -1  # number of Gaussians nbr_edges indexes
         self._nbr_built_at = -1
         cfg = self.config
-        self._modulator = ModulatedStep(enabled=False, cuda_graphs=cfg.nbr_cuda_graphs, compile=cfg.nbr_compile)
-        self._edge_losses = (CompiledOnCuda(edge_losses) if cfg.nbr_compile
-                             else GraphedEdgeLosses() if cfg.nbr_cuda_graphs else edge_losses)
+        self._modulator = ModulatedStep(enabled=False, compile=cfg.nbr_compile)
+        self._edge_losses = CompiledOnCuda(edge_losses) if cfg.nbr_compile else edge_losses
         self._modulated_optimizers = None
 
     def _apply_partition_features(self, shape: Dict[str, "np.ndarray"], partition: Path) -> None:

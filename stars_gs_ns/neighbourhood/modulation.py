@@ -30,7 +30,7 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from stars_gs_ns.model.geometry import gaussian_normals
-from stars_gs_ns.neighbourhood.cuda_graphs import CapturedCall, CompiledOnCuda
+from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda
 from stars_gs_ns.neighbourhood.losses import align_signs
 
 # Below this length a neighbour sum is treated as "no consensus" (cancelling or absent neighbours).
@@ -123,17 +123,13 @@ class ModulatedStep:
     neighbours_from: Literal["provisional", "current"] = "provisional"
     """Which normals form nbar: the neighbours' provisional normals (a neighbourhood turning
     together is not damped) or their pre-step normals."""
-    cuda_graphs: bool = False
-    """On CUDA, replay the commit (weights + lerp, ~40 kernels) from a captured CUDA graph while the
-    tensors stay the same; the attach() hooks then also snapshot into fixed buffers."""
     compile: bool = False
-    """On CUDA, run the commit through torch.compile (a few fused kernels); takes precedence over
-    cuda_graphs."""
+    """On CUDA, run the commit (weights + lerp, ~40 kernels) through torch.compile (a few fused
+    kernels); the model passes its nbr_compile."""
     last_weights: Optional[Tensor] = field(default=None, repr=False)
-    """[N] weights of the last commit, for logging (with cuda_graphs, overwritten by the next commit)."""
+    """[N] weights of the last commit, for logging."""
 
     def __post_init__(self) -> None:
-        self._captured = CapturedCall(self._commit_rows)
         self._compiled = CompiledOnCuda(self._commit_rows)
 
     @property
@@ -168,8 +164,7 @@ class ModulatedStep:
         if any(_param(optimizers[n]).shape != snapshot[n].shape for n in self.names):
             return None  # Gaussians were added or removed in between: the snapshot is stale.
         tensors = [snapshot[n] for n in self.names] + [_param(optimizers[n]) for n in self.names] + [edges]
-        run = self._compiled if self.compile else self._captured if self.cuda_graphs else self._commit_rows
-        w = run(*tensors)
+        w = (self._compiled if self.compile else self._commit_rows)(*tensors)
         self.last_weights = w
         return w
 
@@ -177,7 +172,7 @@ class ModulatedStep:
     def _commit_rows(self, old_m: Tensor, old_s: Tensor, old_q: Tensor, new_m: Tensor, new_s: Tensor, new_q: Tensor,
                      edges: Tensor) -> Tensor:
         """Weights [N] from the pre-step (old_*) and stepped (new_*) tensors; each new_* becomes
-        old + w (new - old) in place. Tensors only, fixed shapes, no host sync: capturable."""
+        old + w (new - old) in place. Tensors only, no host sync: compilable."""
         w = self._weights(old_s, old_q, new_s, new_q, edges)
         for old, new in ((old_m, new_m), (old_s, new_s), (old_q, new_q)):
             new.copy_(_lerp_rows(old, new, w))
@@ -222,7 +217,6 @@ class ModulatedStep:
         """
         snap: Dict[str, Tensor] = {}
         stepped: set = set()
-        buffers: Dict[str, Tensor] = {}  # fixed snapshot storage, so a captured commit stays valid
 
         def pre_hook(name: str):
             def hook(opt, args, kwargs):
@@ -231,13 +225,7 @@ class ModulatedStep:
                 if name in snap:  # a new round began before the previous one finished
                     snap.clear()
                     stepped.clear()
-                param = _param(opt).detach()
-                buf = buffers.get(name)
-                if not self.cuda_graphs or buf is None or buf.shape != param.shape or buf.device != param.device:
-                    buf = buffers[name] = param.clone()
-                else:
-                    buf.copy_(param)
-                snap[name] = buf
+                snap[name] = _param(opt).detach().clone()
 
             return hook
 
