@@ -39,6 +39,10 @@ VARIANTS = {
     "depth-normal": dict(neighbourhood="depth-normal", surface_reg="none"),
     "surface": dict(neighbourhood="off", surface_reg="adaptive"),
     "graph+surface": dict(neighbourhood="graph", surface_reg="adaptive", nbr_compile=True),
+    # the same, with the Gaussians stored in Z-order (neighbours near in memory): compare with off-morton
+    "off-morton": dict(neighbourhood="off", surface_reg="none", order="morton"),
+    "graph-morton": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, order="morton"),
+    "graph-eager-morton": dict(neighbourhood="graph", surface_reg="none", nbr_compile=False, order="morton"),
 }
 
 
@@ -52,8 +56,14 @@ def make_model(n: int, mode: str, device: str, **overrides):
     torch.manual_seed(0)
     xyz = surface(n)
     rgb = (torch.rand(n, 3) * 255).to(torch.uint8)
+    variant = dict(VARIANTS[mode])
+    if variant.pop("order", "random") == "morton":
+        from stars_gs_ns.neighbourhood.graph import morton_order
+
+        perm = morton_order(xyz)
+        xyz, rgb = xyz[perm], rgb[perm]
     settings = dict(nbr_start_step=0, nbr_ramp_steps=1, surf_start_step=0, surf_ramp_steps=1, warmup_length=10**9,
-                    refine_every=10**9, num_downscales=0, sh_degree=3, nbr_rebuild_every=0, **VARIANTS[mode])
+                    refine_every=10**9, num_downscales=0, sh_degree=3, nbr_rebuild_every=0, **variant)
     cfg = StarsGSModelConfig(**{**settings, **overrides})
     model = cfg.setup(scene_box=SceneBox(torch.tensor([[-2.0, -2, -2], [2, 2, 2]])), num_train_data=1,
                       seed_points=(xyz, rgb)).to(device)
