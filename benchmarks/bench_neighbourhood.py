@@ -39,10 +39,10 @@ VARIANTS = {
     "depth-normal": dict(neighbourhood="depth-normal", surface_reg="none"),
     "surface": dict(neighbourhood="off", surface_reg="adaptive"),
     "graph+surface": dict(neighbourhood="graph", surface_reg="adaptive", nbr_compile=True),
-    # the same, with the Gaussians stored in Z-order (neighbours near in memory): compare with off-morton
+    # the graph modes store the Gaussians in Z-order (nbr_spatial_order): these two separate that
+    # from the graph's own cost (off with the seeds in Z-order; the graph in the seeds' order)
     "off-morton": dict(neighbourhood="off", surface_reg="none", order="morton"),
-    "graph-morton": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, order="morton"),
-    "graph-eager-morton": dict(neighbourhood="graph", surface_reg="none", nbr_compile=False, order="morton"),
+    "graph-unordered": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, nbr_spatial_order=False),
 }
 
 

@@ -194,3 +194,63 @@ def test_compile_option_matches_eager_through_densification():
                 assert abs(x[k] - y[k]) <= 1e-4 * max(1.0, abs(x[k])), k
     for name in ("means", "scales", "quats", "opacities"):
         assert torch.allclose(a.gauss_params[name], b.gauss_params[name], atol=1e-4, rtol=1e-4), name
+
+
+def test_permute_gaussians_moves_parameters_moments_and_statistics_together():
+    from stars_gs_ns.model.order import permute_gaussians
+
+    g = torch.Generator().manual_seed(0)
+    make = lambda: {"means": torch.nn.Parameter(torch.randn(6, 3, generator=g)),  # noqa: E731
+                    "planarity": torch.nn.Parameter(torch.rand(6, 1, generator=g), requires_grad=False)}
+    a = make()
+    b = {k: torch.nn.Parameter(v.detach().clone(), requires_grad=v.requires_grad) for k, v in a.items()}
+    opt_a = {"means": torch.optim.Adam([a["means"]], lr=0.1)}
+    opt_b = {"means": torch.optim.Adam([b["means"]], lr=0.1)}
+    grads = [torch.randn(6, 3, generator=g) for _ in range(3)]
+    for opt, p in ((opt_a, a), (opt_b, b)):
+        p["means"].grad = grads[0].clone()
+        opt["means"].step()
+    perm = torch.tensor([3, 0, 5, 1, 4, 2])
+    state = {"grad2d": torch.arange(6.0), "scene_scale": 1.0, "step": torch.tensor(7)}
+    means_param = b["means"]
+    permute_gaussians(perm, b, opt_b, state)
+    assert b["means"] is means_param  # identity kept: optimizers and hooks stay valid
+    assert torch.equal(state["grad2d"], torch.arange(6.0)[perm]) and state["scene_scale"] == 1.0
+    assert torch.equal(b["planarity"], a["planarity"][perm])
+    for grad in grads[1:]:  # further steps on permuted gradients = permuted steps
+        a["means"].grad = grad.clone()
+        opt_a["means"].step()
+        b["means"].grad = grad[perm].clone()
+        opt_b["means"].step()
+    assert torch.allclose(b["means"], a["means"][perm], atol=1e-7)
+
+
+def test_spatial_order_is_a_pure_permutation_of_training():
+    """nbr_spatial_order keeps the Gaussians in Z-order through graph builds and densification;
+    the run must match the unordered one (losses and the rendered image) to rounding. Splits draw
+    their children's offsets in storage order, so this run densifies by duplication only; and
+    duplicates sit at exactly their parent's position, so from the second densification on the
+    graph breaks those distance ties in storage order. Seven steps: one densification, reordered."""
+    from stars_gs_ns.neighbourhood.graph import morton_codes
+
+    cam = _nadir_camera()
+    runs = []
+    for ordered in (False, True):
+        torch.manual_seed(0)
+        model, opts = _model(nbr_spatial_order=ordered, densify_size_thresh=1e9)
+        model.gauss_params["quats"].data = torch.randn(80, 4, generator=torch.Generator().manual_seed(3))
+        torch.manual_seed(1)
+        runs.append((model, _train(model, opts, 7, cam)))
+    (a, la), (b, lb) = runs
+    assert a.num_points == b.num_points > 80
+    codes = morton_codes(b.means.detach())
+    assert bool((codes[1:] >= codes[:-1]).all())  # stored in Z-order after the last densification
+    assert not bool((morton_codes(a.means.detach()).diff() >= 0).all())
+    for x, y in zip(la, lb):
+        assert x.keys() == y.keys()
+        for k in x:
+            assert abs(x[k] - y[k]) <= 1e-4 * max(1.0, abs(x[k])), k
+    a.eval(), b.eval()
+    with torch.no_grad():
+        ia, ib = a.get_outputs(cam)["rgb"], b.get_outputs(cam)["rgb"]
+    assert torch.allclose(ia, ib, atol=1e-4)

@@ -32,7 +32,9 @@ from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
 from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quats_from_normals
 from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses
-from stars_gs_ns.neighbourhood.graph import build_graph, interpolate_attributes, update_graph_after_densify
+from stars_gs_ns.model.order import permute_gaussians
+from stars_gs_ns.neighbourhood.graph import (build_graph, interpolate_attributes, morton_order, relabel_edges,
+                                            update_graph_after_densify)
 from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, median_edge_length
 from stars_gs_ns.neighbourhood.modulation import ModulatedStep
 from stars_gs_ns.utils.schedule import ramp_weight
@@ -92,6 +94,12 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     the graph on (~8 s on an H100); falls back to eager with a warning if compilation fails.
     Measured at 1M Gaussians on an H100: step cost 1.64x (eager) -> 1.27x (compiled) of the plain
     step. No effect on CPU; set False to debug."""
+    nbr_spatial_order: bool = True
+    """While the graph is on, store the Gaussians in Z-order of their centres (re-sorted at each full
+    graph build and after each densification), so that the graph's gathers hit the cache. A pure
+    permutation of every per-Gaussian tensor: results are unchanged up to float rounding, the
+    random offsets of split children (drawn in storage order) and how the graph breaks exact
+    distance ties between duplicated Gaussians."""
     surface_reg: Literal["adaptive", "uniform", "none"] = "adaptive"
     """Surface regularization L_bin + L_var: curvature/planarity-adaptive weights, uniform weights
     (ablation) or off (ablation)."""
@@ -380,8 +388,22 @@ class StarsGSModel(SplatfactoModel):
         return self._nbr_length[1]
 
     @torch.no_grad()
+    def store_in_spatial_order(self) -> bool:
+        """Permute every per-Gaussian tensor (and the graph's node labels) into Z-order of the means.
+        Only while training with optimizers attached (their moments move too). Returns whether it ran."""
+        optimizers = getattr(self, "optimizers", None)
+        if not (self.config.nbr_spatial_order and self.training and optimizers):
+            return False
+        perm = morton_order(self.means.detach())
+        permute_gaussians(perm, self.gauss_params, optimizers, self.strategy_state)
+        if self.nbr_edges is not None and self._nbr_nodes == len(perm):
+            self.nbr_edges = relabel_edges(self.nbr_edges, perm)
+        return True
+
+    @torch.no_grad()
     def rebuild_graph(self) -> torch.Tensor:
         cfg = self.config
+        self.store_in_spatial_order()
         self._nbr_r = self.nbr_radius()
         self.nbr_edges = build_graph(self.means.detach(), self.gaussian_normals().detach(), self.planarity[:, 0],
                                      k=cfg.nbr_k, r_max=self._nbr_r, keep_fraction=cfg.nbr_keep_fraction,
@@ -461,6 +483,7 @@ class StarsGSModel(SplatfactoModel):
             for name in STRUCTURE_ATTRIBUTES:
                 values = self.gauss_params[name].data
                 values[fresh] = interpolate_attributes(self.nbr_edges, values, fresh)
+        self.store_in_spatial_order()  # children were appended at the end
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
         if "mask" in batch:

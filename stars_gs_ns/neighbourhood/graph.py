@@ -147,6 +147,20 @@ def remap_after_prune(edges: Tensor, keep_mask: Tensor) -> Tensor:
     return new_index[edges[ok]]
 
 
+def relabel_edges(edges: Tensor, perm: Tensor) -> Tensor:
+    """Edges after the nodes are stored in the order `perm` (new row r holds old node perm[r]).
+
+    Args:
+        edges: [E, 2] int64 over the old order; perm: [N] permutation of range(N).
+    Returns:
+        [E, 2] int64 over the new order, i < j, unique, sorted lexicographically.
+    """
+    new_index = torch.empty_like(perm)
+    new_index[perm] = torch.arange(len(perm), device=perm.device)
+    relabelled = new_index[edges]
+    return canonical_edges(relabelled[:, 0], relabelled[:, 1], len(perm))
+
+
 def _expand(counts: Tensor) -> Tuple[Tensor, Tensor]:
     """For a ragged layout with ``counts`` [L] items per entry: entry id and offset of each item.
 
