@@ -39,10 +39,9 @@ VARIANTS = {
     "depth-normal": dict(neighbourhood="depth-normal", surface_reg="none"),
     "surface": dict(neighbourhood="off", surface_reg="adaptive"),
     "graph+surface": dict(neighbourhood="graph", surface_reg="adaptive", nbr_compile=True),
-    # the graph modes store the Gaussians in Z-order (nbr_spatial_order): these two separate that
-    # from the graph's own cost (off with the seeds in Z-order; the graph in the seeds' order)
+    # the Gaussians stored in Z-order: off with the seeds sorted; the graph kept sorted by the model
     "off-morton": dict(neighbourhood="off", surface_reg="none", order="morton"),
-    "graph-unordered": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, nbr_spatial_order=False),
+    "graph-ordered": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, nbr_spatial_order=True),
 }
 
 

@@ -94,9 +94,12 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     the graph on (~8 s on an H100); falls back to eager with a warning if compilation fails.
     Measured at 1M Gaussians on an H100: step cost 1.64x (eager) -> 1.27x (compiled) of the plain
     step. No effect on CPU; set False to debug."""
-    nbr_spatial_order: bool = True
+    nbr_spatial_order: bool = False
     """While the graph is on, store the Gaussians in Z-order of their centres (re-sorted at each full
-    graph build and after each densification), so that the graph's gathers hit the cache. A pure
+    graph build and after each densification), so that the graph's gathers hit the cache. Opt-in:
+    on an H100 at 1M Gaussians it cut the step's device time from 10.0 to 9.3 ms (profile of one
+    step), but the measured step time on that CPU-bound host was 23.2 ms against 19.9 ms without
+    it; one noisy measurement, so it stays off until a repeat settles it. A pure
     permutation of every per-Gaussian tensor: results are unchanged up to float rounding, the
     random offsets of split children (drawn in storage order) and how the graph breaks exact
     distance ties between duplicated Gaussians."""
