@@ -11,7 +11,8 @@ Adam (+ provisional-update modulation). Prints ms/step for each mode and its rat
 operators launched per step (device-independent), the one-off graph build time and the first
 step's time (which includes torch.compile on CUDA). Modes: off; graph (the default: L_nor/L_tan and
 the modulation through torch.compile on CUDA); graph-eager (nbr_compile=False); depth-normal;
-surface; graph+surface. --check trains graph against graph-eager and compares the results.
+surface; graph+surface; off-morton (seeds stored in Z-order) and graph-ordered (nbr_spatial_order).
+--check trains graph against graph-eager and compares the results.
 """
 
 from __future__ import annotations
