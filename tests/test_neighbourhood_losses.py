@@ -408,3 +408,34 @@ def test_compiled_on_cuda_calls_the_eager_function_off_cuda():
     for a, b in zip(got[0] + got[1], ref[0] + ref[1]):
         assert torch.equal(a, b)
     assert wrapped._compiled is None  # nothing is compiled off CUDA
+
+
+def test_compiled_on_cuda_falls_back_when_the_compiled_backward_fails(monkeypatch):
+    """A compiled forward whose backward cannot be built must be caught at the first call (the
+    probe runs the backward on copies), not later in the trainer's loss.backward()."""
+    import warnings
+
+    from stars_gs_ns.neighbourhood import compiled as compiled_mod
+
+    class _BrokenBackward(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, x):
+            return x.clone()
+
+        @staticmethod
+        def backward(ctx, grad):
+            raise RuntimeError("inductor: backward compilation failed")
+
+    def fake_compile(fn, dynamic=True):
+        return lambda *a: tuple(_BrokenBackward.apply(o) for o in fn(*a))
+
+    monkeypatch.setattr(compiled_mod.torch, "compile", fake_compile)
+    inputs = _edge_loss_inputs()
+    wrapped = compiled_mod.CompiledOnCuda(compiled_mod.edge_losses, devices=("cpu",))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        got = _losses_and_grads(wrapped, *inputs)
+    ref = _losses_and_grads(compiled_mod.edge_losses, *inputs)
+    assert wrapped.failed and any("backward compilation failed" in str(w.message) for w in caught)
+    for a, b in zip(got[0] + got[1], ref[0] + ref[1]):
+        assert torch.equal(a, b)

@@ -15,8 +15,9 @@ not recompile).
 
 - `edge_losses`: (L_nor, L_tan) of the Gaussians' own normals, the function that gets compiled.
 - `CompiledOnCuda`: a function through `torch.compile` for CUDA inputs; off CUDA it simply calls
-  the eager function, so CPU results are unchanged. If compilation fails (no Triton, an
-  unsupported op) it warns once and stays eager from then on: slower, never wrong.
+  the eager function, so CPU results are unchanged. The first call also runs the compiled
+  backward once on copies of the inputs, so that a failure to compile either pass (no Triton, an
+  unsupported op) is caught there: it warns once and stays eager from then on: slower, never wrong.
 """
 
 from __future__ import annotations
@@ -67,10 +68,22 @@ class CompiledOnCuda:
     def __call__(self, *args):
         if self.failed or args[0].device.type not in self.devices:
             return self.fn(*args)
-        if self._compiled is None:
-            self._compiled = torch.compile(self.fn, dynamic=True)
         try:
+            if self._compiled is None:
+                self._compiled = torch.compile(self.fn, dynamic=True)
+                self._probe(args)
             return self._compiled(*args)
         except Exception as err:  # dynamo/inductor raise many types; eager is always a valid answer
             self.failed = _give_up(f"torch.compile of {getattr(self.fn, '__name__', 'call')}", err)
             return self.fn(*args)
+
+    def _probe(self, args) -> None:
+        """Run the compiled function once on copies of the inputs, backward included where grad is
+        on: the backward is compiled lazily, at the first backward, and a failure there would
+        surface in the trainer's `loss.backward()`, outside this object's fallback."""
+        copies = [a.detach().clone().requires_grad_(a.requires_grad) if torch.is_tensor(a) else a for a in args]
+        out = self._compiled(*copies)
+        outs = [o for o in (out if isinstance(out, (tuple, list)) else (out,)) if torch.is_tensor(o) and o.requires_grad]
+        leaves = [c for c in copies if torch.is_tensor(c) and c.requires_grad]
+        if outs and leaves:
+            torch.autograd.grad(sum(o.sum() for o in outs), leaves, allow_unused=True)
