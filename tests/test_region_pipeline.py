@@ -226,3 +226,46 @@ def test_kill_after_first_region_then_resume(aerial, tmp_path):
     assert merged.exists()
     doc = _manifest(out)
     assert all(r["state"] == "done" for r in doc["regions"].values())
+
+
+def test_local_executor_shares_gpus_round_robin_when_asked_for_more_slots(tmp_path, monkeypatch):
+    """max_parallel above the GPU count runs that many regions at once, pinned to the GPUs in
+    turn (the GPU's memory is ample for small regions; their steps are launch-bound)."""
+    from stars_gs_ns.orchestrate import executors
+    from stars_gs_ns.regions.train import RegionJob
+
+    launched, live = [], set()
+
+    class FakeProc:
+        def __init__(self, rid):
+            self.rid, self.polls = rid, 0
+
+        def poll(self):
+            self.polls += 1
+            if self.polls < 3:
+                return None
+            live.discard(self.rid)
+            return 0
+
+        def kill(self):
+            pass
+
+    def fake_launch(job, env):
+        live.add(job.region_id)
+        launched.append((job.region_id, env.get("CUDA_VISIBLE_DEVICES"), len(live)))
+        return FakeProc(job.region_id)
+
+    monkeypatch.setattr(executors, "visible_gpus", lambda: ["0", "1"])
+    monkeypatch.setattr(executors, "_launch", fake_launch)
+    monkeypatch.setattr(executors, "job_error", lambda job, rc: None if rc == 0 else "failed")
+    jobs = [RegionJob(data="d", partition_dir="p", region_id=i, out_dir=str(tmp_path / str(i)), iterations=1)
+            for i in range(5)]
+    errors = executors.LocalExecutor(max_parallel=4, poll_s=0.0).run(jobs)
+    assert errors == {i: None for i in range(5)}
+    first = launched[:4]
+    assert [g for _, g, _ in first] == ["0", "1", "0", "1"] and max(n for *_, n in first) == 4
+    assert launched[4][1] in ("0", "1")  # the fifth waits for a free slot and takes its GPU
+    # default: one job per GPU
+    launched.clear()
+    executors.LocalExecutor(poll_s=0.0).run(jobs[:3])
+    assert max(n for *_, n in launched) == 2

@@ -80,6 +80,10 @@ class Benchmark:
     """Steps per region for region methods; default: --iterations."""
     refine_iterations: Optional[int] = None
     """Boundary-refinement steps per pair; default iterations / 10 (the paper's 3k of 30k)."""
+    region_parallel: Optional[int] = None
+    """Regions trained at once by region methods (local executor; default one per GPU). More than
+    the GPUs share them: e.g. 4 on one GPU trains a 2x2 partition side by side. Timing only: the
+    cells' results and keys do not depend on it."""
     grid: Tuple[int, int] = (2, 2)
     """Cells of the grid partition; the structure and density partitions use as many regions."""
     downscale: int = 1
@@ -170,7 +174,8 @@ class Benchmark:
         refine = self.refine_iterations or max(1, iters // 10)
         run = Train(data=scene.path, output_dir=cell / "run", iterations=iters, model=method.model,
                     partition=PartitionConfig(method=method.partition, grid=self.grid, k_total=n, seed=self.seed),
-                    refine=method.refine, refine_config=RefineConfig(refine_iterations=refine), mesh=False, quiet=True)
+                    refine=method.refine, refine_config=RefineConfig(refine_iterations=refine), mesh=False, quiet=True,
+                    max_parallel=self.region_parallel)
         merged = run.main()
         peaks = [json.loads(p.read_text()).get("peak_gpu_gib") for p in (cell / "run" / "regions").glob("*/done.json")]
         peaks = [p for p in peaks if p is not None]

@@ -56,7 +56,9 @@ def visible_gpus() -> List[str]:
 
 
 class LocalExecutor:
-    """Regions as subprocesses on this machine: one per GPU, or `max_parallel` (default 1) on CPU."""
+    """Regions as subprocesses on this machine: `max_parallel` at once (default one per GPU, 1 on
+    CPU). More than the GPUs share them round-robin: small regions are launch-bound, so two or
+    more per GPU raise throughput."""
 
     def __init__(self, max_parallel: Optional[int] = None, poll_s: float = 1.0):
         self.gpus = visible_gpus()
@@ -65,8 +67,7 @@ class LocalExecutor:
 
     def run(self, jobs: List[RegionJob], on_poll: Poll = lambda: None) -> Dict[int, Optional[str]]:
         pending, running, errors = list(jobs), {}, {}
-        free = list(self.gpus) if self.gpus else [None] * self.slots
-        free = free[: self.slots] if len(free) >= self.slots else free + [None] * (self.slots - len(free))
+        free = [self.gpus[i % len(self.gpus)] for i in range(self.slots)] if self.gpus else [None] * self.slots
         try:
             while pending or running:
                 while pending and free:

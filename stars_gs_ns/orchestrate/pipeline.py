@@ -89,7 +89,8 @@ class Train:
     ray_address: Optional[str] = None
     """Ray cluster to join ("auto": the running one); default starts a local Ray instance."""
     max_parallel: Optional[int] = None
-    """Regions at once (local: default one per visible GPU, 1 on CPU; ray: CPUs of a local instance)."""
+    """Regions at once (local: default one per visible GPU, more share the GPUs round-robin, 1 on CPU;
+    ray: CPUs of a local instance)."""
     rasterizer: Literal["auto", "gsplat", "torch"] = "auto"
     extra: Dict[str, str] = field(default_factory=dict)
     """Further dotted overrides of the region TrainerConfig, e.g. pipeline.model.sh_degree=1."""
