@@ -31,8 +31,8 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
 from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quats_from_normals
-from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses
 from stars_gs_ns.model.order import permute_gaussians
+from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses
 from stars_gs_ns.neighbourhood.graph import (build_graph, interpolate_attributes, morton_order, relabel_edges,
                                             update_graph_after_densify)
 from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, median_edge_length
@@ -406,6 +406,7 @@ class StarsGSModel(SplatfactoModel):
     @torch.no_grad()
     def rebuild_graph(self) -> torch.Tensor:
         cfg = self.config
+        self.nbr_edges = None  # replaced below: not worth relabelling in the reorder
         self.store_in_spatial_order()
         self._nbr_r = self.nbr_radius()
         self.nbr_edges = build_graph(self.means.detach(), self.gaussian_normals().detach(), self.planarity[:, 0],
