@@ -439,3 +439,87 @@ def test_compiled_on_cuda_falls_back_when_the_compiled_backward_fails(monkeypatc
     assert wrapped.failed and any("backward compilation failed" in str(w.message) for w in caught)
     for a, b in zip(got[0] + got[1], ref[0] + ref[1]):
         assert torch.equal(a, b)
+
+
+# ----------------------------------------------------------------------------- neighbour table
+
+
+def _random_graph(n: int, m: int, seed: int) -> torch.Tensor:
+    """[E, 2] unique i < j pairs over n nodes (some nodes isolated), a test helper."""
+    g = torch.Generator().manual_seed(seed)
+    pairs = torch.randint(0, n, (m, 2), generator=g)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]].sort(dim=1).values
+    return torch.unique(pairs, dim=0)
+
+
+def test_neighbour_table_lists_each_nodes_neighbours_padded_with_itself():
+    from stars_gs_ns.neighbourhood.graph import neighbour_table
+    from stars_gs_ns.neighbourhood.losses import neighbour_mask
+
+    n = 50
+    edges = _random_graph(n, 120, 0)
+    table = neighbour_table(edges, n)
+    want = [set() for _ in range(n)]
+    for i, j in edges.tolist():
+        want[i].add(j)
+        want[j].add(i)
+    assert table.shape == (n, max(len(w) for w in want)) and table.dtype == torch.int64
+    mask = neighbour_mask(table)
+    for i in range(n):
+        real = table[i][mask[i]].tolist()
+        assert sorted(real) == sorted(want[i])  # each neighbour once
+        assert (table[i][~mask[i]] == i).all()
+    assert any(len(w) == 0 for w in want)  # an isolated node is covered
+    assert neighbour_table(edges[:0], n).shape == (n, 0)
+
+
+def test_table_losses_equal_the_edge_losses_in_value_and_gradient():
+    """The table form computes the gradient through the losses' symmetry (neighbour rows detached,
+    doubled): it must still be the exact gradient of the edge-list losses."""
+    from stars_gs_ns.neighbourhood.graph import neighbour_table
+    from stars_gs_ns.neighbourhood.losses import graph_losses, median_edge_length, table_graph_losses
+
+    means, normals = noisy_plane(70, 1.0, 0.05, 0.4, seed=2)  # random signs exercise the flip
+    means = (means + 0.1 * torch.randn_like(means)).requires_grad_(True)
+    normals = (normals + 0.3 * torch.randn_like(normals)).requires_grad_(True)
+    edges = _random_graph(70, 250, 1)
+    table = neighbour_table(edges, 70)
+    scale = median_edge_length(means, edges)
+    ref = graph_losses(means, normals, edges, scale)
+    got = table_graph_losses(means, normals, table, scale)
+    for a, b in zip(got, ref):
+        assert torch.allclose(a, b, rtol=1e-12, atol=0) and b > 0
+    for k in (0, 1):  # each loss's gradient on its own
+        ga = torch.autograd.grad(got[k], (means, normals), retain_graph=True)
+        gb = torch.autograd.grad(ref[k], (means, normals), retain_graph=True)
+        for a, b in zip(ga, gb):
+            assert torch.allclose(a, b, rtol=1e-10, atol=1e-13)
+        assert gb[1].abs().sum() > 0 and (k == 0 or gb[0].abs().sum() > 0)  # L_nor does not move means
+    assert torch.autograd.gradcheck(lambda m, q: sum(table_graph_losses(m, q, table, 0.7)), (means, normals))
+    empty = table_graph_losses(means, normals, neighbour_table(edges[:0], 70), scale)
+    assert float(empty[0]) == 0.0 and float(empty[1]) == 0.0 and empty[0].requires_grad
+
+
+def test_table_mean_normals_equal_the_edge_version():
+    from stars_gs_ns.neighbourhood.graph import neighbour_table
+    from stars_gs_ns.neighbourhood.modulation import table_mean_normals
+
+    _, normals = noisy_plane(60, 1.0, 0.05, 0.5, seed=4, dtype=torch.float32)
+    edges = _random_graph(60, 150, 3)
+    table = neighbour_table(edges, 60)
+    assert torch.allclose(table_mean_normals(normals, table), neighbour_mean_normals(normals, edges), atol=1e-6)
+    alone = table_mean_normals(normals, neighbour_table(edges[:0], 60))
+    assert torch.allclose(alone, torch.nn.functional.normalize(normals, dim=-1))
+
+
+def test_compiled_table_losses_are_the_edge_losses():
+    from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses, table_losses
+    from stars_gs_ns.neighbourhood.graph import neighbour_table
+
+    means, quats, log_scales, edges, scale = _edge_loss_inputs()
+    ref = _losses_and_grads(edge_losses, means, quats, log_scales, edges, scale)
+    compiled = CompiledOnCuda(table_losses, devices=("cpu",))
+    got = _losses_and_grads(compiled, means, quats, log_scales, neighbour_table(edges, 80), scale)
+    assert compiled._compiled is not None and not compiled.failed
+    for a, b in zip(got[0] + got[1], ref[0] + ref[1]):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6) and b.abs().sum() > 0
