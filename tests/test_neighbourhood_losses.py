@@ -463,7 +463,7 @@ def test_neighbour_table_lists_each_nodes_neighbours_padded_with_itself():
     for i, j in edges.tolist():
         want[i].add(j)
         want[j].add(i)
-    assert table.shape == (n, max(len(w) for w in want)) and table.dtype == torch.int32
+    assert table.shape == (n, max(len(w) for w in want)) and table.dtype == torch.int64
     mask = neighbour_mask(table)
     for i in range(n):
         real = table[i][mask[i]].tolist()

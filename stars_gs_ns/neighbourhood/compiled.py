@@ -51,7 +51,7 @@ def table_losses(means: Tensor, quats: Tensor, scales: Tensor, table: Tensor, le
     `table_graph_losses` of `gaussian_normals`; same values and gradients, no scatter-adds.
 
     Args:
-        means: [N, 3]; quats: [N, 4]; scales: [N, 3]; table: [N, D] int32; length_scale: scalar tensor.
+        means: [N, 3]; quats: [N, 4]; scales: [N, 3]; table: [N, D] int64; length_scale: scalar tensor.
     Returns:
         two scalar tensors.
     """

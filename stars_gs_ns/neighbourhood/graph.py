@@ -173,8 +173,7 @@ def neighbour_table(edges: Tensor, num_nodes: int) -> Tensor:
     Args:
         edges: [E, 2] int64, i < j, unique; num_nodes: N.
     Returns:
-        [N, D] int32 (half the bytes to read every step; int64 past 2^31 nodes) with D the largest
-        degree (0 when there are no edges).
+        [N, D] int64 with D the largest degree (0 when there are no edges).
     """
     src = torch.cat([edges[:, 0], edges[:, 1]])
     dst = torch.cat([edges[:, 1], edges[:, 0]])
@@ -185,7 +184,7 @@ def neighbour_table(edges: Tensor, num_nodes: int) -> Tensor:
     slot = torch.arange(len(src), device=src.device) - (torch.cumsum(degree, 0) - degree)[src]
     table = torch.arange(num_nodes, device=edges.device)[:, None].repeat(1, width)
     table[src, slot] = dst
-    return table.to(torch.int32) if num_nodes < 2**31 else table
+    return table
 
 
 def _expand(counts: Tensor) -> Tuple[Tensor, Tensor]:

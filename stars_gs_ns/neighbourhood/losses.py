@@ -177,7 +177,7 @@ def table_graph_losses(means: Tensor, normals: Tensor, table: Tensor, length_sca
     neighbours. The returned losses are 2 L_s - stop_grad(L_s): value L_s, gradient 2 grad L_s.
 
     Args:
-        means: [N, 3]; normals: [N, 3] (any sign or length); table: [N, D] int32 from
+        means: [N, 3]; normals: [N, 3] (any sign or length); table: [N, D] int64 from
             `graph.neighbour_table`; length_scale: L_tan's length.
     Returns:
         two scalar tensors (0 when the graph has no edges).

@@ -82,7 +82,7 @@ def table_mean_normals(normals: Tensor, table: Tensor) -> Tensor:
     (`graph.neighbour_table`): a dense sum along each row instead of scatter-adds.
 
     Args:
-        normals: [N, 3] normals (any length, any sign); table: [N, D] int32.
+        normals: [N, 3] normals (any length, any sign); table: [N, D] int64.
     Returns:
         [N, 3] unit vectors.
     """
