@@ -10,8 +10,7 @@ so both variants keep exactly N Gaussians. Each step: render, loss (+ L_nor/L_ta
 Adam (+ provisional-update modulation). Prints ms/step for each mode and its ratio to `off`, the
 operators launched per step (device-independent), the one-off graph build time and the first
 step's time (which includes torch.compile on CUDA). Modes: off; graph (the default: L_nor/L_tan and
-the modulation over the neighbour table, through torch.compile on CUDA); graph-eager (nbr_compile=False);
-graph-edges / graph-edges-eager (nbr_layout="edges": the edge list with scatter-adds); depth-normal;
+the modulation through torch.compile on CUDA); graph-eager (nbr_compile=False); depth-normal;
 surface; graph+surface; off-morton (seeds stored in Z-order) and graph-ordered (nbr_spatial_order).
 --check trains graph against graph-eager and compares the results.
 """
@@ -38,8 +37,6 @@ VARIANTS = {
     "off": dict(neighbourhood="off", surface_reg="none"),
     "graph": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True),
     "graph-eager": dict(neighbourhood="graph", surface_reg="none", nbr_compile=False),
-    "graph-edges": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, nbr_layout="edges"),
-    "graph-edges-eager": dict(neighbourhood="graph", surface_reg="none", nbr_compile=False, nbr_layout="edges"),
     "depth-normal": dict(neighbourhood="depth-normal", surface_reg="none"),
     "surface": dict(neighbourhood="off", surface_reg="adaptive"),
     "graph+surface": dict(neighbourhood="graph", surface_reg="adaptive", nbr_compile=True),

@@ -196,29 +196,6 @@ def test_compile_option_matches_eager_through_densification():
         assert torch.allclose(a.gauss_params[name], b.gauss_params[name], atol=1e-4, rtol=1e-4), name
 
 
-def test_table_layout_trains_like_the_edge_list_through_densification():
-    """nbr_layout="table" (the default) reads the graph as a padded neighbour table with a
-    symmetric-gradient backward; it must train like the edge list, to float rounding."""
-    cam = _nadir_camera()
-    runs = []
-    for layout in ("edges", "table"):
-        torch.manual_seed(0)
-        model, opts = _model(nbr_layout=layout)
-        model.gauss_params["quats"].data = torch.randn(80, 4, generator=torch.Generator().manual_seed(3))
-        torch.manual_seed(1)
-        runs.append((model, _train(model, opts, 8, cam)))
-    (a, la), (b, lb) = runs
-    assert b._nbr_graph().shape[0] == b.num_points and a._nbr_graph() is a.nbr_edges
-    assert a.num_points == b.num_points > 80 and sum("nbr_normal" in x for x in lb) >= 6
-    assert b._modulator.last_weights is not None and (b._modulator.last_weights < 1).any()
-    for x, y in zip(la, lb):
-        for k in ("nbr_normal", "nbr_tangent"):
-            if k in x:
-                assert abs(x[k] - y[k]) <= 1e-5 * max(1.0, abs(x[k])), k
-    for name in ("means", "scales", "quats", "opacities"):
-        assert torch.allclose(a.gauss_params[name], b.gauss_params[name], atol=1e-5, rtol=1e-5), name
-
-
 def test_permute_gaussians_moves_parameters_moments_and_statistics_together():
     from stars_gs_ns.model.order import permute_gaussians
 

@@ -32,9 +32,9 @@ from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
 from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quats_from_normals
 from stars_gs_ns.model.order import permute_gaussians
-from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses, table_losses
-from stars_gs_ns.neighbourhood.graph import (build_graph, interpolate_attributes, morton_order, neighbour_table,
-                                            relabel_edges, update_graph_after_densify)
+from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses
+from stars_gs_ns.neighbourhood.graph import (build_graph, interpolate_attributes, morton_order, relabel_edges,
+                                            update_graph_after_densify)
 from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, median_edge_length
 from stars_gs_ns.neighbourhood.modulation import ModulatedStep
 from stars_gs_ns.utils.schedule import ramp_weight
@@ -94,12 +94,6 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     the graph on (~8 s on an H100); falls back to eager with a warning if compilation fails.
     Measured at 1M Gaussians on an H100: step cost 1.64x (eager) -> 1.27x (compiled) of the plain
     step. No effect on CPU; set False to debug."""
-    nbr_layout: Literal["table", "edges"] = "table"
-    """How the per-step losses and the modulation read the graph. "table": a padded [N, max degree]
-    neighbour table, rebuilt whenever the graph changes; a node's sums over its neighbours are dense
-    row reductions and the losses' backward needs no scatter (it uses their symmetry, see
-    `losses.table_graph_losses`). "edges": the [E, 2] edge list with index_add scatters. Same
-    values and gradients up to float rounding."""
     nbr_spatial_order: bool = False
     """While the graph is on, store the Gaussians in Z-order of their centres (re-sorted at each full
     graph build and after each densification), so that the graph's gathers hit the cache. Opt-in:
@@ -213,9 +207,8 @@ class StarsGSModel(SplatfactoModel):
         self._nbr_nodes = -1  # number of Gaussians nbr_edges indexes
         self._nbr_built_at = -1
         cfg = self.config
-        self._modulator = ModulatedStep(enabled=False, compile=cfg.nbr_compile, layout=cfg.nbr_layout)
-        losses = table_losses if cfg.nbr_layout == "table" else edge_losses
-        self._edge_losses = CompiledOnCuda(losses) if cfg.nbr_compile else losses
+        self._modulator = ModulatedStep(enabled=False, compile=cfg.nbr_compile)
+        self._edge_losses = CompiledOnCuda(edge_losses) if cfg.nbr_compile else edge_losses
         self._modulated_optimizers = None
 
     def _apply_partition_features(self, shape: Dict[str, "np.ndarray"], partition: Path) -> None:
@@ -397,16 +390,6 @@ class StarsGSModel(SplatfactoModel):
             self._nbr_length = (edges, scale)
         return self._nbr_length[1]
 
-    def _nbr_graph(self) -> Optional[torch.Tensor]:
-        """The current graph as the per-step code reads it (`nbr_layout`): the edge list itself, or
-        its neighbour table, re-derived whenever the edge list changes."""
-        edges = self.nbr_edges
-        if edges is None or self.config.nbr_layout == "edges":
-            return edges
-        if getattr(self, "_nbr_table", None) is None or self._nbr_table[0] is not edges:
-            self._nbr_table = (edges, neighbour_table(edges, self.num_points))
-        return self._nbr_table[1]
-
     @torch.no_grad()
     def store_in_spatial_order(self) -> bool:
         """Permute every per-Gaussian tensor (and the graph's node labels) into Z-order of the means.
@@ -450,7 +433,7 @@ class StarsGSModel(SplatfactoModel):
         active = self.config.nbr_modulation and self.current_edges() is not None
         if active and self._modulated_optimizers is not optimizers.optimizers:
             # hooks on the optimizers themselves: nerfstudio's trainer calls optimizer.step()
-            self._modulator.attach(optimizers.optimizers, self._nbr_graph)
+            self._modulator.attach(optimizers.optimizers, lambda: self.nbr_edges)
             self._modulated_optimizers = optimizers.optimizers
         self._modulator.enabled = active
 
@@ -525,9 +508,8 @@ class StarsGSModel(SplatfactoModel):
         if lam <= 0:
             return loss
         if self.config.neighbourhood == "graph":
-            self.current_edges()
-            l_nor, l_tan = self._edge_losses(self.means, self.quats, self.scales, self._nbr_graph(),
-                                             self._nbr_length_scale())
+            edges = self.current_edges()
+            l_nor, l_tan = self._edge_losses(self.means, self.quats, self.scales, edges, self._nbr_length_scale())
             loss["nbr_normal"] = lam * l_nor
             loss["nbr_tangent"] = lam * l_tan
         elif self.config.neighbourhood == "depth-normal" and "normal_cam" in outputs:

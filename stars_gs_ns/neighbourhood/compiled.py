@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from stars_gs_ns.model.geometry import gaussian_normals
-from stars_gs_ns.neighbourhood.losses import graph_losses, table_graph_losses
+from stars_gs_ns.neighbourhood.losses import graph_losses
 
 
 def edge_losses(means: Tensor, quats: Tensor, scales: Tensor, edges: Tensor, length_scale: Tensor
@@ -43,19 +43,6 @@ def edge_losses(means: Tensor, quats: Tensor, scales: Tensor, edges: Tensor, len
         two scalar tensors.
     """
     return graph_losses(means, gaussian_normals(quats, scales), edges, length_scale)
-
-
-def table_losses(means: Tensor, quats: Tensor, scales: Tensor, table: Tensor, length_scale: Tensor
-                 ) -> Tuple[Tensor, Tensor]:
-    """`edge_losses` over the padded neighbour table of the same graph (`graph.neighbour_table`):
-    `table_graph_losses` of `gaussian_normals`; same values and gradients, no scatter-adds.
-
-    Args:
-        means: [N, 3]; quats: [N, 4]; scales: [N, 3]; table: [N, D] int64; length_scale: scalar tensor.
-    Returns:
-        two scalar tensors.
-    """
-    return table_graph_losses(means, gaussian_normals(quats, scales), table, length_scale)
 
 
 def _give_up(what: str, err: Exception, option: str = "nbr_compile=False") -> bool:

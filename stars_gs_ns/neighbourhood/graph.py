@@ -161,32 +161,6 @@ def relabel_edges(edges: Tensor, perm: Tensor) -> Tensor:
     return canonical_edges(relabelled[:, 0], relabelled[:, 1], len(perm))
 
 
-def neighbour_table(edges: Tensor, num_nodes: int) -> Tensor:
-    """The graph as a padded neighbour table: row i lists every neighbour of node i (each edge
-    appears in both rows), padded with i itself. Node i's real neighbours are the entries != i
-    (edges have i < j, so no edge is a self-loop).
-
-    The per-step losses and the modulation read this instead of the edge list: a node's sum over
-    its neighbours becomes a dense reduction along the row instead of atomic scatter-adds into it
-    (`losses.table_graph_losses`, `modulation.neighbour_mean_normals`).
-
-    Args:
-        edges: [E, 2] int64, i < j, unique; num_nodes: N.
-    Returns:
-        [N, D] int64 with D the largest degree (0 when there are no edges).
-    """
-    src = torch.cat([edges[:, 0], edges[:, 1]])
-    dst = torch.cat([edges[:, 1], edges[:, 0]])
-    order = torch.argsort(src, stable=True)
-    src, dst = src[order], dst[order]
-    degree = torch.bincount(src, minlength=num_nodes)
-    width = int(degree.max()) if len(src) else 0
-    slot = torch.arange(len(src), device=src.device) - (torch.cumsum(degree, 0) - degree)[src]
-    table = torch.arange(num_nodes, device=edges.device)[:, None].repeat(1, width)
-    table[src, slot] = dst
-    return table
-
-
 def _expand(counts: Tensor) -> Tuple[Tensor, Tensor]:
     """For a ragged layout with ``counts`` [L] items per entry: entry id and offset of each item.
 

@@ -158,48 +158,6 @@ def graph_losses(means: Tensor, normals: Tensor, edges: Tensor, length_scale: Un
     return l_nor, (offset**2).mean() / (length_scale**2)
 
 
-def neighbour_mask(table: Tensor) -> Tensor:
-    """[N, D] bool: which entries of a neighbour table (`graph.neighbour_table`) are real
-    neighbours (padding repeats the row's own index)."""
-    return table != torch.arange(len(table), device=table.device)[:, None]
-
-
-def table_graph_losses(means: Tensor, normals: Tensor, table: Tensor, length_scale: Union[float, Tensor]
-                       ) -> tuple[Tensor, Tensor]:
-    """`graph_losses` over the padded neighbour table of the same graph: equal values and gradients,
-    without scatter-adds.
-
-    Each edge is visited from both ends, so the mean over the table's 2E entries is the mean over
-    the E edges. The gradient uses the losses' symmetry: the per-edge term f(x_i, x_j) is symmetric
-    and so is the graph, hence dL/dx_i = (1/E) sum_{j in N(i)} d f(x_i, x_j) / d x_i. That is
-    twice the gradient of the same mean with every neighbour row detached, whose backward is a
-    reduction along node i's own row, a dense sum instead of 2E atomic adds into the gathered
-    neighbours. The returned losses are 2 L_s - stop_grad(L_s): value L_s, gradient 2 grad L_s.
-
-    Args:
-        means: [N, 3]; normals: [N, 3] (any sign or length); table: [N, D] int64 from
-            `graph.neighbour_table`; length_scale: L_tan's length.
-    Returns:
-        two scalar tensors (0 when the graph has no edges).
-    """
-    n_nodes, width = table.shape
-    if width == 0:
-        zero = _empty_edge_loss(means, normals)
-        return zero, zero
-    x = torch.cat([means, F.normalize(normals, dim=-1)], dim=-1)  # [N, 6]
-    valid = neighbour_mask(table).to(x.dtype)
-    pairs = valid.sum()
-    nbr = x.detach().index_select(0, table.reshape(-1)).view(n_nodes, width, 6)
-    own = x[:, None, :]
-    dot = (own[..., 3:] * nbr[..., 3:]).sum(-1)  # [N, D]
-    n_avg = 0.5 * (own[..., 3:] + torch.where(dot[..., None] < 0, -nbr[..., 3:], nbr[..., 3:]))
-    offset = ((nbr[..., :3] - own[..., :3]) * n_avg).sum(-1)
-    l_nor = ((1.0 - dot.abs()) * valid).sum() / pairs
-    l_tan = (offset**2 * valid).sum() / pairs / (length_scale**2)
-    # 2 L - L (both exact in floating point): the value of L, twice its gradient
-    return 2 * l_nor - l_nor.detach(), 2 * l_tan - l_tan.detach()
-
-
 def backproject_depth(depth: Tensor, K: Tensor) -> Tensor:
     """Camera-frame points of a z-depth map (OpenCV camera: x right, y down, z forward).
 

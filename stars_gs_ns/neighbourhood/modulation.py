@@ -31,7 +31,7 @@ from torch.optim import Optimizer
 
 from stars_gs_ns.model.geometry import gaussian_normals
 from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda
-from stars_gs_ns.neighbourhood.losses import neighbour_mask, align_signs
+from stars_gs_ns.neighbourhood.losses import align_signs
 
 # Below this length a neighbour sum is treated as "no consensus" (cancelling or absent neighbours).
 _EPS = 1e-12
@@ -73,27 +73,6 @@ def neighbour_mean_normals(normals: Tensor, edges: Tensor) -> Tensor:
     acc = torch.zeros_like(n)
     acc = acc.index_add(0, i, n_j * sign)
     acc = acc.index_add(0, j, n_i * sign)
-    length = acc.norm(dim=-1, keepdim=True)
-    return torch.where(length > _EPS, acc / length.clamp_min(_EPS), n)
-
-
-def table_mean_normals(normals: Tensor, table: Tensor) -> Tensor:
-    """`neighbour_mean_normals` over the padded neighbour table of the same graph
-    (`graph.neighbour_table`): a dense sum along each row instead of scatter-adds.
-
-    Args:
-        normals: [N, 3] normals (any length, any sign); table: [N, D] int64.
-    Returns:
-        [N, 3] unit vectors.
-    """
-    n = F.normalize(normals, dim=-1)
-    n_nodes, width = table.shape
-    if width == 0:
-        return n.clone()
-    nbr = n.index_select(0, table.reshape(-1)).view(n_nodes, width, 3)
-    dot = (n[:, None, :] * nbr).sum(-1, keepdim=True)
-    sign = torch.where(dot < 0, -1.0, 1.0).to(n.dtype) * neighbour_mask(table)[..., None].to(n.dtype)
-    acc = (nbr * sign).sum(1)
     length = acc.norm(dim=-1, keepdim=True)
     return torch.where(length > _EPS, acc / length.clamp_min(_EPS), n)
 
@@ -144,9 +123,6 @@ class ModulatedStep:
     neighbours_from: Literal["provisional", "current"] = "provisional"
     """Which normals form nbar: the neighbours' provisional normals (a neighbourhood turning
     together is not damped) or their pre-step normals."""
-    layout: Literal["edges", "table"] = "edges"
-    """How the graph is passed to `commit`: an [E, 2] edge list or the padded [N, D] neighbour
-    table of `graph.neighbour_table` (no scatter-adds; the model's default)."""
     compile: bool = False
     """On CUDA, run the commit (weights + lerp, ~40 kernels) through torch.compile (a few fused
     kernels); the model passes its nbr_compile."""
@@ -168,8 +144,7 @@ class ModulatedStep:
         """w [N] from the pre-step (old_*) and stepped (provisional, new_*) scales and quats."""
         n_hat = provisional_normals(old_q, old_s, new_q - old_q, new_s - old_s)
         source = n_hat if self.neighbours_from == "provisional" else gaussian_normals(old_q, old_s)
-        mean = table_mean_normals if self.layout == "table" else neighbour_mean_normals
-        return modulation_weights(n_hat, mean(source, edges))
+        return modulation_weights(n_hat, neighbour_mean_normals(source, edges))
 
     @torch.no_grad()
     def commit(
@@ -180,8 +155,7 @@ class ModulatedStep:
         Args:
             optimizers: name -> optimizer, already stepped.
             snapshot: from `snapshot()` before the step.
-            edges: the graph over the current N Gaussians, [E, 2] edges or an [N, D] neighbour table
-                (see `layout`); None or empty -> nothing changes.
+            edges: [E, 2] graph over the current N Gaussians; None or empty -> nothing changes.
         Returns:
             [N] weights, or None when nothing was modulated.
         """
@@ -189,8 +163,6 @@ class ModulatedStep:
             return None
         if any(_param(optimizers[n]).shape != snapshot[n].shape for n in self.names):
             return None  # Gaussians were added or removed in between: the snapshot is stale.
-        if self.layout == "table" and len(edges) != len(snapshot[self.means]):
-            return None  # a table of another graph size
         tensors = [snapshot[n] for n in self.names] + [_param(optimizers[n]) for n in self.names] + [edges]
         w = (self._compiled if self.compile else self._commit_rows)(*tensors)
         self.last_weights = w
