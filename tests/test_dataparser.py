@@ -363,3 +363,17 @@ def test_caliterra_real_scene():
     ids = md["points3D_ids"].numpy()[:50]
     np.testing.assert_array_equal(track[:50], [rec.points3D[int(i)].track.length() for i in ids])
     assert not [p for p in CALITERRA.iterdir() if ".tmp" in p.name]
+
+
+def test_only_a_downscaled_copy_is_used_without_a_factor(tiny_scene, tmp_path):
+    """A scene shipped with images_2/ (and images_4/) but no images/: with no --downscale-factor the
+    finest copy is used, with the intrinsics scaled to it, instead of an error."""
+    scene = copy_scene(tiny_scene, tmp_path / "scene")
+    parse(scene, downscale_factor=2)
+    parse(scene, downscale_factor=4)
+    shutil.rmtree(scene / "images")
+    parser, out = parse(scene, eval_mode="all")
+    assert parser.config.downscale_factor == 2
+    assert all(Path(f).parent.name == "images_2" for f in out.image_filenames) and len(out.image_filenames) == 10
+    assert int(out.cameras.width[0]) == 32 and int(out.cameras.height[0]) == 24
+    assert Image.open(out.image_filenames[0]).size == (32, 24)
