@@ -171,11 +171,13 @@ def check_compile(n: int, steps: int, W: int, H: int, device: str) -> None:
             runs[mode] = (model, losses)
         ref = runs["graph-eager"][0]
         for mode, (m, l) in runs.items():
+            # after densification the counts may differ by a few (rounding decides borderline
+            # Gaussians), and rows no longer correspond: no per-row difference then
             same = ref.num_points == m.num_points
-            dm = (ref.means - m.means).abs().max().item() if same else float("nan")
-            dq = (ref.quats - m.quats).abs().max().item() if same else float("nan")
+            dm = f"{(ref.means - m.means).abs().max().item():14.3e}" if same else f"{'(counts differ)':>14}"
+            dq = f"{(ref.quats - m.quats).abs().max().item():14.3e}" if same else f"{'-':>14}"
             print(f"  {label + ' ' + mode:<30} {steps:5d} {m.num_points:10,} {l['nbr_normal'].item():9.3e} "
-                  f"{l['nbr_tangent'].item():9.3e} {dm:14.3e} {dq:14.3e}")
+                  f"{l['nbr_tangent'].item():9.3e} {dm} {dq}")
 
 
 def main() -> None:
