@@ -92,8 +92,8 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """On CUDA only, run L_nor/L_tan (forward and backward) and the modulation through torch.compile:
     Inductor fuses their edge-sized passes into a few kernels. Compiles once, at the first step with
     the graph on (~8 s on an H100); falls back to eager with a warning if compilation fails.
-    Measured at 1M Gaussians on an H100: step cost 1.64x (eager) -> 1.27x (compiled) of the plain
-    step. No effect on CPU; set False to debug."""
+    Measured at 1M Gaussians on an H100: step cost 1.64x (eager) -> 1.25-1.33x (compiled) of the
+    plain step. No effect on CPU; set False to debug."""
     nbr_spatial_order: bool = False
     """While the graph is on, store the Gaussians in Z-order of their centres (re-sorted at each full
     graph build and after each densification), so that the graph's gathers hit the cache. Opt-in:
