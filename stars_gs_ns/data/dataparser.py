@@ -129,12 +129,13 @@ class StarsColmapDataParser(ColmapDataParser):
         df = self.config.downscale_factor
         if df is not None and df > 1 and (img_dir.parent / f"{img_dir.name}_{df}").is_dir():
             return  # only the downscaled copy is needed
-        copies = sorted(int(p.name.rsplit("_", 1)[1]) for p in img_dir.parent.glob(f"{img_dir.name}_*")
-                        if p.is_dir() and p.name.rsplit("_", 1)[1].isdigit() and int(p.name.rsplit("_", 1)[1]) > 1)
-        if df is None and copies:  # e.g. a scene shipped with images_2/ only: use the finest copy
-            self.config = dataclasses.replace(self.config, downscale_factor=copies[0])
-            CONSOLE.log(f"{img_dir} does not exist; using {img_dir.name}_{copies[0]} (downscale factor {copies[0]})")
-            return
+        if df is None:  # e.g. a scene shipped with images_2/ only: use the finest copy
+            suffixes = (p.name[len(img_dir.name) + 1:] for p in img_dir.parent.glob(f"{img_dir.name}_*") if p.is_dir())
+            factors = sorted(int(s) for s in suffixes if s.isdigit() and int(s) > 1)
+            if factors:
+                self.config = dataclasses.replace(self.config, downscale_factor=factors[0])
+                CONSOLE.log(f"{img_dir} does not exist; using {img_dir.name}_{factors[0]} (downscale factor {factors[0]})")
+                return
         raise StarsDataError(
             f"Images folder {img_dir} does not exist; put the images the COLMAP model was built from there "
             f"or pass --images-path (relative to --data {self.config.data})."
