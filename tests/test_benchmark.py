@@ -82,3 +82,25 @@ def test_markdown_layout_has_a_row_per_method_and_the_mean():
     assert "a ?; b ?" in md  # no depth size recorded
     rows[0]["depth_size"], rows[2]["depth_size"] = [480, 360], [240, 180]
     assert "a 240x180 (splatfacto), 480x360 (full); b ?." in markdown(rows, ["a", "b"], ["splatfacto", "full"])
+
+
+def test_a_scene_without_ground_truth_gets_a_mesh_preview_instead_of_scores(bench, tmp_path):
+    out, _ = bench
+    site = tmp_path / "site"  # a "real" scene: no gt/ folder, so nothing to score against
+    site.mkdir()
+    cell = tmp_path / "out" / "cells" / "site" / "stars-gs"
+    cell.mkdir(parents=True)
+    train = json.loads((out / "cells" / "tiny_0" / "stars-gs" / "train.json").read_text())
+    (cell / "train.json").write_text(json.dumps({**train, "scene": "site"}))  # its views stay where they are
+    run = Benchmark(scenes=(f"site={site}",), methods="stars-gs", out=tmp_path / "out", stage="mesh")
+    run.main()
+    geo = json.loads((cell / "geometry.json").read_text())
+    assert "f1" not in geo and geo["triangles"] > 0
+    assert (cell / "preview.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "out" / "maps" / "site__stars-gs.png").exists()
+    row = json.loads((tmp_path / "out" / "results.json").read_text())[0]
+    assert row["preview"] == str(cell / "preview.png") and row["psnr"] == train["psnr"]
+    mesh_stamp = (cell / "mesh.ply").stat().st_mtime_ns
+    (cell / "preview.png").unlink()  # e.g. meshed before previews existed: redrawn, not re-fused
+    run.main()
+    assert (cell / "preview.png").exists() and (cell / "mesh.ply").stat().st_mtime_ns == mesh_stamp

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Dict, List, Optional
 
 from stars_gs_ns.benchmark.methods import METHODS, TABLE_ORDER
-from stars_gs_ns.utils.atomic import atomic_write_text
+from stars_gs_ns.utils.atomic import atomic_file, atomic_write_text
 
 
 def _f(v, fmt="{:.3f}") -> str:
@@ -89,10 +88,9 @@ def f1_plot(rows: List[Dict], scenes: List[str], methods: List[str], path: Path)
     ax.set_ylabel("F1 vs LiDAR")
     ax.set_title(f"F1 per method (bars: mean over {len(scenes)} scene(s); dots: scenes)")
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.png")
-    fig.savefig(tmp, dpi=120)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
-    tmp.replace(path)
     return path
 
 

@@ -204,15 +204,24 @@ class Benchmark:
         voxel = self._voxel(scene, Path(train["views"]))
         key = _key([train["key"], voxel])
         done = _read(cell / "geometry.json")
-        if done and done.get("key") == key:
-            return done
-        print(f"\n== {scene.name} / {method.name}: mesh (voxel {voxel}) ==", flush=True)
-        info = extract_mesh(None, cell / "mesh.ply", TSDFParams(voxel_size=voxel), views=[Path(train["views"])])
-        row = {"key": key, "voxel": voxel, "triangles": info["triangles"], "fuse_s": info["seconds"]}
-        if scene.has_gt:
-            geo = score_mesh(scene.path, cell / "mesh.ply", cell / "eval", self.seed, split_by_planarity=True)
-            row.update(precision=geo.precision, recall=geo.recall, f1=geo.f1, tau=geo.tau, by_planarity=geo.by_planarity,
-                       error_map=str(cell / "eval" / "geometry.png"))
+        row = done if done and done.get("key") == key else None
+        if row and (scene.has_gt or Path(row.get("preview", "")).exists()):
+            return row
+        if row is None:
+            print(f"\n== {scene.name} / {method.name}: mesh (voxel {voxel}) ==", flush=True)
+            info = extract_mesh(None, cell / "mesh.ply", TSDFParams(voxel_size=voxel), views=[Path(train["views"])])
+            row = {"key": key, "voxel": voxel, "triangles": info["triangles"], "fuse_s": info["seconds"]}
+            if scene.has_gt:
+                geo = score_mesh(scene.path, cell / "mesh.ply", cell / "eval", self.seed, split_by_planarity=True)
+                row.update(precision=geo.precision, recall=geo.recall, f1=geo.f1, tau=geo.tau,
+                           by_planarity=geo.by_planarity, error_map=str(cell / "eval" / "geometry.png"))
+        if not scene.has_gt:  # nothing to score against: a picture of the mesh instead of an error map
+            from stars_gs_ns.export.mesh_preview import write_mesh_preview
+            from stars_gs_ns.export.views import camera_centres
+
+            row["preview"] = str(write_mesh_preview(cell / "mesh.ply", cell / "preview.png",
+                                                    camera_centres(Path(train["views"])),
+                                                    title=f"{scene.name} / {method.name}"))
         atomic_write_text(cell / "geometry.json", json.dumps(row, indent=1))
         return row
 
@@ -260,5 +269,6 @@ def collect(out: Path, scenes: List[str], methods: List[str]) -> List[Dict]:
 def copy_maps(out: Path, rows: List[Dict]) -> None:
     (out / "maps").mkdir(exist_ok=True)
     for r in rows:
-        if r.get("error_map") and Path(r["error_map"]).exists():
-            shutil.copy(r["error_map"], out / "maps" / f"{r['scene']}__{r['method']}.png")
+        picture = r.get("error_map") or r.get("preview")
+        if picture and Path(picture).exists():
+            shutil.copy(picture, out / "maps" / f"{r['scene']}__{r['method']}.png")

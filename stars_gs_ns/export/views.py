@@ -101,3 +101,14 @@ def view_coverage(dirs: Union[str, Path, Sequence[Union[str, Path]]]) -> float:
     fractions = [float((depth > 0).mean()) for depth, _, _, _ in read_view_archive(dirs)]
     return sum(fractions) / len(fractions)
 
+
+
+def camera_centres(dirs: Union[str, Path, Sequence[Union[str, Path]]]) -> np.ndarray:
+    """[C, 3] camera centres (COLMAP frame) of the archived views, read from the index alone.
+
+    c = -R^T t for w2c = [R | t].
+    """
+    dirs = [dirs] if isinstance(dirs, (str, Path)) else dirs
+    w2c = [np.asarray(v["w2c"], float) for d in map(Path, dirs)
+           for v in json.loads((d / "views.json").read_text())["views"]]
+    return np.array([-m[:3, :3].T @ m[:3, 3] for m in w2c]).reshape(-1, 3)

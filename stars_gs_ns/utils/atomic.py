@@ -20,6 +20,20 @@ def atomic_write_text(path: Union[str, Path], text: str) -> None:
 
 
 @contextlib.contextmanager
+def atomic_file(path: Union[str, Path]) -> Iterator[Path]:
+    """Yield a hidden temporary path next to `path` (same suffix, so writers that infer the format
+    from it still work); when the block succeeds it replaces `path`, otherwise it is removed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
 def atomic_output_dir(out_dir: Union[str, Path], replace_if: Callable[[Path], bool]) -> Iterator[Path]:
     """Yield a fresh temporary folder next to ``out_dir``; on success it replaces ``out_dir``.
 

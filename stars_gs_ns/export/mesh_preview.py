@@ -1,0 +1,132 @@
+"""A top-down picture of a site mesh: height colours with hill shading, for scenes without ground truth.
+
+With LiDAR, the evaluation's `geometry.png` shows where the mesh is wrong. A real scene has no
+reference, and a user still wants to see what came out without opening a 3D viewer. COLMAP's frame
+has no "up", so the site frame comes from the mesh itself: an aerial site is much wider than it is
+tall, so its smallest principal axis is the vertical. The cameras, which fly above it, pick the sign.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional, Tuple, Union
+
+import numpy as np
+
+# A preview wider than this adds file size, not information.
+_MAX_PIXELS = 1000
+
+
+def site_frame(points: np.ndarray, cameras: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
+    """Orthonormal site axes from the points' principal axes: two horizontal axes and "up".
+
+    Args:
+        points: [M, 3] surface points (M >= 3).
+        cameras: [C, 3] camera centres, or None. Up points towards their mean; without them its
+            sign is arbitrary.
+    Returns:
+        axes [3, 3] (rows: first horizontal axis, second horizontal axis, up; right-handed),
+        origin [3] (the points' centroid).
+    """
+    origin = points.mean(0)
+    # eigh sorts eigenvalues ascending: the last two eigenvectors span the ground, the first is up
+    _, vecs = np.linalg.eigh(np.cov((points - origin).T))
+    up, e1 = vecs[:, 0], vecs[:, 2]
+    if cameras is not None and len(cameras) and float((np.asarray(cameras).mean(0) - origin) @ up) < 0:
+        up = -up
+    return np.stack([e1, np.cross(up, e1), up]), origin
+
+
+def height_grid(points: np.ndarray, axes: np.ndarray, origin: np.ndarray, cell: float
+                ) -> Tuple[np.ndarray, Tuple[float, float, float, float]]:
+    """Highest point per square cell seen from above (a digital surface model).
+
+    Args:
+        points: [M, 3]; axes, origin: from `site_frame`; cell: cell size in the points' units.
+    Returns:
+        heights [H, W] (NaN where no point falls; row 0 is the smallest second coordinate),
+        extent (u0, u1, v0, v1) of the grid in the horizontal site coordinates.
+    """
+    local = (points - origin) @ axes.T
+    u0, v0 = local[:, 0].min(), local[:, 1].min()
+    iu = np.floor((local[:, 0] - u0) / cell).astype(np.int64)
+    iv = np.floor((local[:, 1] - v0) / cell).astype(np.int64)
+    w, h = int(iu.max()) + 1, int(iv.max()) + 1
+    grid = np.full(h * w, -np.inf)
+    np.maximum.at(grid, iv * w + iu, local[:, 2])
+    grid[np.isinf(grid)] = np.nan
+    return grid.reshape(h, w), (float(u0), float(u0 + w * cell), float(v0), float(v0 + h * cell))
+
+
+def hillshade(heights: np.ndarray, cell: float, azimuth_deg: float = 315.0, altitude_deg: float = 45.0) -> np.ndarray:
+    """Lambertian shading of a height grid lit from `azimuth_deg` (clockwise from +v), `altitude_deg` up.
+
+    Args:
+        heights: [H, W] (NaN allowed: treated as the lowest height for the gradients).
+    Returns:
+        [H, W] in [0, 1]; 1 faces the light.
+    """
+    filled = np.where(np.isfinite(heights), heights, np.nanmin(heights) if np.isfinite(heights).any() else 0.0)
+    dv, du = np.gradient(filled, cell)
+    az, alt = np.radians(azimuth_deg), np.radians(altitude_deg)
+    light = np.array([np.sin(az) * np.cos(alt), np.cos(az) * np.cos(alt), np.sin(alt)])
+    normal = np.stack([-du, -dv, np.ones_like(du)], -1)
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    return np.clip(normal @ light, 0.0, 1.0)
+
+
+def _surface_samples(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Vertices and triangle centroids: a TSDF mesh is dense enough that this leaves no holes at
+    the preview's resolution."""
+    if len(faces) == 0:
+        return vertices
+    return np.concatenate([vertices, vertices[faces].mean(1)])
+
+
+def write_mesh_preview(mesh_path: Union[str, Path], png: Union[str, Path], cameras: Optional[np.ndarray] = None,
+                       title: Optional[str] = None) -> Path:
+    """Draw `mesh_path` (any format trimesh reads) from above into `png`, written atomically.
+
+    The cell size is the mesh's median edge length (about the TSDF voxel), coarsened so that the
+    picture stays under 1000 pixels a side. Heights are coloured between their 2nd and 98th
+    percentiles, so a few floaters do not flatten the site's colours.
+    """
+    import trimesh
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+
+    from stars_gs_ns.utils.atomic import atomic_file
+
+    mesh = trimesh.load(str(mesh_path), process=False, force="mesh")
+    vertices, faces = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    if len(vertices) < 3:
+        raise ValueError(f"{mesh_path} has {len(vertices)} vertices: nothing to draw (was the mesh fused from empty depth?)")
+    pts = _surface_samples(vertices, faces)
+    axes, origin = site_frame(pts, cameras)
+    local = (pts - origin) @ axes.T
+    span = float(max(np.ptp(local[:, 0]), np.ptp(local[:, 1]), 1e-9))
+    edge = float(np.median(mesh.edges_unique_length)) if len(faces) else span / _MAX_PIXELS
+    cell = max(edge, span / _MAX_PIXELS)
+    heights, extent = height_grid(pts, axes, origin, cell)
+    lo, hi = np.nanpercentile(heights, [2, 98])
+    import matplotlib
+
+    rgb = matplotlib.colormaps["terrain"](Normalize(lo, max(hi, lo + 1e-9))(heights))[..., :3]
+    rgb *= (0.35 + 0.65 * hillshade(heights, cell))[..., None]
+    rgba = np.concatenate([rgb, np.isfinite(heights)[..., None].astype(float)], -1)
+
+    aspect = (extent[3] - extent[2]) / max(extent[1] - extent[0], 1e-9)
+    fig = Figure(figsize=(9, 1.2 + 8.2 * min(max(aspect, 0.3), 2.0)), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ax.imshow(rgba, origin="lower", extent=extent, interpolation="nearest")
+    sm = matplotlib.cm.ScalarMappable(Normalize(lo, hi), "terrain")
+    fig.colorbar(sm, ax=ax, shrink=0.8, label="height above the site centroid (mesh units)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("site axis 1")
+    ax.set_ylabel("site axis 2")
+    ax.set_title((f"{title}\n" if title else "") + f"{len(faces):,} triangles, top-down, cell {cell:.3g}")
+    with atomic_file(png) as tmp:
+        fig.savefig(tmp, format="png")
+    return Path(png)
