@@ -129,6 +129,7 @@ class Demo:
             "seconds": {k: round(v, 1) for k, v in times.items()},
             "mesh": str(out / "mesh.ply"),
             "report_png": str(out / "geometry.png"),
+            "mesh_png": mesh_info["preview"],
             "config": str(config),
         }
         atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
@@ -204,7 +205,8 @@ def print_summary(summary: Dict[str, object]) -> None:
     for k, v in rows:
         print(f"  {k:<{width}}  {v}")
     print(f"  {'seconds':<{width}}  {summary['seconds']}")
-    print(f"\n  look at: {summary['report_png']}")
+    print(f"\n  look at: {summary['report_png']}   (errors against the LiDAR)")
+    print(f"           {summary['mesh_png']}   (the mesh from above)")
     print(f"  viewer:  ns-viewer --load-config {summary['config']}")
 
 

@@ -4,6 +4,7 @@ preset), split into the GPU and mesh stages, report files, resume without retrai
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 
@@ -86,21 +87,29 @@ def test_markdown_layout_has_a_row_per_method_and_the_mean():
 
 def test_a_scene_without_ground_truth_gets_a_mesh_preview_instead_of_scores(bench, tmp_path):
     out, _ = bench
-    site = tmp_path / "site"  # a "real" scene: no gt/ folder, so nothing to score against
-    site.mkdir()
-    cell = tmp_path / "out" / "cells" / "site" / "stars-gs"
-    cell.mkdir(parents=True)
-    train = json.loads((out / "cells" / "tiny_0" / "stars-gs" / "train.json").read_text())
-    (cell / "train.json").write_text(json.dumps({**train, "scene": "site"}))  # its views stay where they are
-    run = Benchmark(scenes=(f"site={site}",), methods="stars-gs", out=tmp_path / "out", stage="mesh")
+    site = tmp_path / "site"  # a "real" scene: the COLMAP model without the gt/ folder
+    shutil.copytree(out / "scenes" / "tiny_0" / "sparse", site / "sparse")
+    for m in ("stars-gs", "grid"):
+        cell = tmp_path / "out" / "cells" / "site" / m
+        cell.mkdir(parents=True)
+        train = json.loads((out / "cells" / "tiny_0" / m / "train.json").read_text())
+        (cell / "train.json").write_text(json.dumps({**train, "scene": "site"}))  # its views stay where they are
+    run = Benchmark(scenes=(f"site={site}",), methods="stars-gs,grid", out=tmp_path / "out", stage="mesh")
     run.main()
+    cell = tmp_path / "out" / "cells" / "site" / "stars-gs"
     geo = json.loads((cell / "geometry.json").read_text())
     assert "f1" not in geo and geo["triangles"] > 0
-    assert (cell / "preview.png").read_bytes()[:4] == b"\x89PNG"
+    # one voxel per scene (from its SfM points), not per method's depth
+    assert geo["voxel"] == json.loads((cell.parent / "grid" / "geometry.json").read_text())["voxel"] > 0
+    assert (cell / "mesh.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "out" / "maps" / "site__stars-gs.png").exists()
-    row = json.loads((tmp_path / "out" / "results.json").read_text())[0]
-    assert row["preview"] == str(cell / "preview.png") and row["psnr"] == train["psnr"]
+    row = next(r for r in json.loads((tmp_path / "out" / "results.json").read_text()) if r["method"] == "stars-gs")
+    assert row["preview"] == str(cell / "mesh.png") and row["psnr"] == train_psnr(out, "stars-gs")
     mesh_stamp = (cell / "mesh.ply").stat().st_mtime_ns
-    (cell / "preview.png").unlink()  # e.g. meshed before previews existed: redrawn, not re-fused
+    (cell / "mesh.png").unlink()  # e.g. meshed before meshes came with a picture: redrawn, not re-fused
     run.main()
-    assert (cell / "preview.png").exists() and (cell / "mesh.ply").stat().st_mtime_ns == mesh_stamp
+    assert (cell / "mesh.png").exists() and (cell / "mesh.ply").stat().st_mtime_ns == mesh_stamp
+
+
+def train_psnr(out, method):
+    return json.loads((out / "cells" / "tiny_0" / method / "train.json").read_text())["psnr"]

@@ -86,6 +86,7 @@ def test_demo_tiny_end_to_end(tmp_path):
     geo = json.loads((out / "geometry.json").read_text())
     assert abs(geo["f1"] - summary["f1"]) < 1e-3
     assert (out / "geometry.png").stat().st_size > 10_000
+    assert summary["mesh_png"] == str(out / "mesh.png") and (out / "mesh.png").stat().st_size > 10_000
     # the mesh lies in the COLMAP frame of the scene: most of it inside the site's crop box
     import open3d as o3d
 

@@ -181,7 +181,9 @@ class Benchmark:
         peaks = [p for p in peaks if p is not None]
         return merged, (max(peaks) if peaks else None)
 
-    def _voxel(self, scene: Scene, views: Path) -> float:
+    def _voxel(self, scene: Scene) -> float:
+        """The TSDF voxel of every cell of `scene`: from the scene (preset or SfM points), never
+        from one method's output, so that all methods are meshed with identical parameters."""
         from stars_gs_ns.cli import DEMO_PRESETS
 
         if self.voxel_size > 0:
@@ -190,9 +192,9 @@ class Benchmark:
             return DEMO_PRESETS[scene.preset][2]
         import numpy as np
 
-        from stars_gs_ns.export.mesh import _archive_samples
+        from stars_gs_ns.partition.io import load_colmap
 
-        pts = _archive_samples([views])
+        pts = load_colmap(scene.path)[0].xyz
         return float(np.linalg.norm(np.percentile(pts, 95, 0) - np.percentile(pts, 5, 0))) / 400
 
     def mesh_cell(self, scene: Scene, method: Method, cell: Path) -> Optional[dict]:
@@ -201,27 +203,27 @@ class Benchmark:
         from stars_gs_ns.export.tsdf import TSDFParams
 
         train = _read(cell / "train.json")
-        voxel = self._voxel(scene, Path(train["views"]))
+        voxel = self._voxel(scene)
         key = _key([train["key"], voxel])
         done = _read(cell / "geometry.json")
         row = done if done and done.get("key") == key else None
-        if row and (scene.has_gt or Path(row.get("preview", "")).exists()):
+        if row and (scene.has_gt or Path(row.get("preview") or "").exists()):
             return row
         if row is None:
             print(f"\n== {scene.name} / {method.name}: mesh (voxel {voxel}) ==", flush=True)
             info = extract_mesh(None, cell / "mesh.ply", TSDFParams(voxel_size=voxel), views=[Path(train["views"])])
-            row = {"key": key, "voxel": voxel, "triangles": info["triangles"], "fuse_s": info["seconds"]}
+            row = {"key": key, "voxel": voxel, "triangles": info["triangles"], "fuse_s": info["seconds"],
+                   "preview": info["preview"]}
             if scene.has_gt:
                 geo = score_mesh(scene.path, cell / "mesh.ply", cell / "eval", self.seed, split_by_planarity=True)
                 row.update(precision=geo.precision, recall=geo.recall, f1=geo.f1, tau=geo.tau,
                            by_planarity=geo.by_planarity, error_map=str(cell / "eval" / "geometry.png"))
-        if not scene.has_gt:  # nothing to score against: a picture of the mesh instead of an error map
+        elif not scene.has_gt:  # meshed before meshes came with a picture: draw it, keep the mesh
             from stars_gs_ns.export.mesh_preview import write_mesh_preview
             from stars_gs_ns.export.views import camera_centres
 
-            row["preview"] = str(write_mesh_preview(cell / "mesh.ply", cell / "preview.png",
-                                                    camera_centres(Path(train["views"])),
-                                                    title=f"{scene.name} / {method.name}"))
+            row["preview"] = str(write_mesh_preview(cell / "mesh.ply", cell / "mesh.png",
+                                                    camera_centres(Path(train["views"])), title="mesh.ply"))
         atomic_write_text(cell / "geometry.json", json.dumps(row, indent=1))
         return row
 

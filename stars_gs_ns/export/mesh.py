@@ -7,13 +7,14 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Sequence, Tuple, Union
+from typing import List, Sequence, Tuple, Union
 
 import numpy as np
 
 from stars_gs_ns.data.transforms import to_colmap_frame
 from stars_gs_ns.export.tsdf import TSDFParams, backproject, fuse_views, model_views, plan_grid
-from stars_gs_ns.export.views import read_view_archive, write_view_archive
+from stars_gs_ns.export.mesh_preview import draw_mesh_preview
+from stars_gs_ns.export.views import camera_centre, read_view_archive, write_view_archive
 from stars_gs_ns.utils.atomic import atomic_write_text
 
 
@@ -53,10 +54,12 @@ def _archive_samples(views: Sequence[Path], stride: int = 4) -> np.ndarray:
 
 
 def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Path, params: TSDFParams,
-                 split: str = "train", downscale: int = 1, views: Sequence[Path] = (), stride: int = 1) -> dict:
+                 split: str = "train", downscale: int = 1, views: Sequence[Path] = (), stride: int = 1,
+                 preview: bool = True) -> dict:
     """Fuse the median depths of one or more runs' views (or of view archives) into one TSDF and write
-    `output_path` (+ `.json` sidecar). Several runs (e.g. one model per region) are stitched by the
-    shared TSDF. With `views`, the archives written by :func:`export_views` are fused, no model loaded.
+    `output_path` (+ `.json` sidecar, + with `preview` a top-down `.png` picture of the mesh). Several
+    runs (e.g. one model per region) are stitched by the shared TSDF. With `views`, the archives
+    written by :func:`export_views` are fused, no model loaded.
     """
     t0 = time.time()
     configs = [] if config_path is None else [Path(config_path)] if isinstance(config_path, (str, Path)) \
@@ -77,15 +80,28 @@ def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Pa
     else:
         raise ValueError("nothing to mesh: pass --load-config (a trained run) or --views (view archives)")
     print(plan.describe())
-    mesh = fuse_views(source, params, plan=plan)
+    centres: List[np.ndarray] = []  # the cameras pick the preview's "up"
+
+    def tapped(views_in):
+        for view in views_in:
+            centres.append(camera_centre(view[3]))
+            yield view
+
+    mesh = fuse_views(tapped(source), params, plan=plan)
     if len(mesh.triangles) == 0:
         raise ValueError(
             "the TSDF produced an empty mesh; lower --weight-threshold or --alpha-min, use a larger --voxel-size, "
             "or check --crop"
         )
     write_mesh_atomic(mesh, Path(output_path))
+    png = None
+    if preview:
+        png = str(draw_mesh_preview(np.asarray(mesh.vertices), np.asarray(mesh.triangles),
+                                    Path(output_path).with_suffix(".png"), np.array(centres).reshape(-1, 3),
+                                    title=Path(output_path).name))
     info = {
         "mesh": str(output_path),
+        "preview": png,
         "frame": "colmap",
         "configs": [str(c) for c in configs],
         "views": [str(v) for v in views],
@@ -135,7 +151,7 @@ class ExportMesh:
         info = extract_mesh(self.load_config or None, self.output_dir / "mesh.ply", self.params,
                             downscale=self.downscale, views=self.views, stride=self.view_stride)
         print(f"mesh: {info['mesh']}  ({info['vertices']} vertices, {info['triangles']} triangles, "
-              f"{info['seconds']} s)")
+              f"{info['seconds']} s)  picture: {info['preview']}")
 
 
 @dataclass

@@ -83,36 +83,51 @@ def _surface_samples(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.concatenate([vertices, vertices[faces].mean(1)])
 
 
+def _median_edge(vertices: np.ndarray, faces: np.ndarray, max_faces: int = 200_000) -> float:
+    f = faces[:: max(1, len(faces) // max_faces)]
+    return float(np.median(np.linalg.norm(vertices[f] - vertices[np.roll(f, 1, axis=1)], axis=-1)))
+
+
 def write_mesh_preview(mesh_path: Union[str, Path], png: Union[str, Path], cameras: Optional[np.ndarray] = None,
                        title: Optional[str] = None) -> Path:
-    """Draw `mesh_path` (any format trimesh reads) from above into `png`, written atomically.
+    """`draw_mesh_preview` of a mesh file (any format trimesh reads)."""
+    import trimesh
 
+    mesh = trimesh.load(str(mesh_path), process=False, force="mesh")
+    return draw_mesh_preview(np.asarray(mesh.vertices), np.asarray(mesh.faces), png, cameras,
+                             title, source=str(mesh_path))
+
+
+def draw_mesh_preview(vertices: np.ndarray, faces: np.ndarray, png: Union[str, Path],
+                      cameras: Optional[np.ndarray] = None, title: Optional[str] = None, source: str = "the mesh"
+                      ) -> Path:
+    """Draw a mesh from above into `png`, written atomically.
+
+    Args:
+        vertices: [V, 3]; faces: [F, 3] int; cameras: [C, 3] centres (they pick "up"), or None.
     The cell size is the mesh's median edge length (about the TSDF voxel), coarsened so that the
     picture stays under 1000 pixels a side. Heights are coloured between their 2nd and 98th
     percentiles, so a few floaters do not flatten the site's colours.
     """
-    import trimesh
+    import matplotlib
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
 
     from stars_gs_ns.utils.atomic import atomic_file
 
-    mesh = trimesh.load(str(mesh_path), process=False, force="mesh")
-    vertices, faces = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces, np.int64).reshape(-1, 3)
     if len(vertices) < 3:
-        raise ValueError(f"{mesh_path} has {len(vertices)} vertices: nothing to draw (was the mesh fused from empty depth?)")
+        raise ValueError(f"{source} has {len(vertices)} vertices: nothing to draw (was it fused from empty depth?)")
     pts = _surface_samples(vertices, faces)
     axes, origin = site_frame(pts, cameras)
     local = (pts - origin) @ axes.T
     span = float(max(np.ptp(local[:, 0]), np.ptp(local[:, 1]), 1e-9))
-    edge = float(np.median(mesh.edges_unique_length)) if len(faces) else span / _MAX_PIXELS
-    cell = max(edge, span / _MAX_PIXELS)
+    cell = max(_median_edge(vertices, faces) if len(faces) else 0.0, span / _MAX_PIXELS)
     heights, extent = height_grid(pts, axes, origin, cell)
     lo, hi = np.nanpercentile(heights, [2, 98])
-    import matplotlib
-
-    rgb = matplotlib.colormaps["terrain"](Normalize(lo, max(hi, lo + 1e-9))(heights))[..., :3]
+    hi = max(hi, lo + 1e-9)
+    rgb = matplotlib.colormaps["terrain"](Normalize(lo, hi)(heights))[..., :3]
     rgb *= (0.35 + 0.65 * hillshade(heights, cell))[..., None]
     rgba = np.concatenate([rgb, np.isfinite(heights)[..., None].astype(float)], -1)
 
@@ -121,8 +136,8 @@ def write_mesh_preview(mesh_path: Union[str, Path], png: Union[str, Path], camer
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     ax.imshow(rgba, origin="lower", extent=extent, interpolation="nearest")
-    sm = matplotlib.cm.ScalarMappable(Normalize(lo, hi), "terrain")
-    fig.colorbar(sm, ax=ax, shrink=0.8, label="height above the site centroid (mesh units)")
+    fig.colorbar(matplotlib.cm.ScalarMappable(Normalize(lo, hi), "terrain"), ax=ax, shrink=0.8,
+                 label="height above the site centroid (mesh units)")
     ax.set_aspect("equal")
     ax.set_xlabel("site axis 1")
     ax.set_ylabel("site axis 2")

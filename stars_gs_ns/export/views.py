@@ -103,12 +103,14 @@ def view_coverage(dirs: Union[str, Path, Sequence[Union[str, Path]]]) -> float:
 
 
 
-def camera_centres(dirs: Union[str, Path, Sequence[Union[str, Path]]]) -> np.ndarray:
-    """[C, 3] camera centres (COLMAP frame) of the archived views, read from the index alone.
+def camera_centre(w2c: np.ndarray) -> np.ndarray:
+    """[3] centre -R^T t of a world-to-camera matrix w2c = [R | t] ([3, 4] or [4, 4])."""
+    w2c = np.asarray(w2c, float)
+    return -w2c[:3, :3].T @ w2c[:3, 3]
 
-    c = -R^T t for w2c = [R | t].
-    """
+
+def camera_centres(dirs: Union[str, Path, Sequence[Union[str, Path]]]) -> np.ndarray:
+    """[C, 3] camera centres (COLMAP frame) of the archived views, read from the index alone."""
     dirs = [dirs] if isinstance(dirs, (str, Path)) else dirs
-    w2c = [np.asarray(v["w2c"], float) for d in map(Path, dirs)
-           for v in json.loads((d / "views.json").read_text())["views"]]
-    return np.array([-m[:3, :3].T @ m[:3, 3] for m in w2c]).reshape(-1, 3)
+    return np.array([camera_centre(v["w2c"]) for d in map(Path, dirs)
+                     for v in json.loads((d / "views.json").read_text())["views"]]).reshape(-1, 3)
