@@ -102,6 +102,7 @@ def test_a_scene_without_ground_truth_gets_a_mesh_preview_instead_of_scores(benc
     # one voxel per scene (from its SfM points), not per method's depth
     assert geo["voxel"] == json.loads((cell.parent / "grid" / "geometry.json").read_text())["voxel"] > 0
     assert (cell / "mesh.png").read_bytes()[:4] == b"\x89PNG"
+    assert (out / "cells" / "tiny_0" / "stars-gs" / "mesh.png").exists()  # scenes with ground truth get one too
     assert (tmp_path / "out" / "maps" / "site__stars-gs.png").exists()
     row = next(r for r in json.loads((tmp_path / "out" / "results.json").read_text()) if r["method"] == "stars-gs")
     assert row["preview"] == str(cell / "mesh.png") and row["psnr"] == train_psnr(out, "stars-gs")

@@ -24,9 +24,13 @@ def test_site_frame_finds_the_vertical_and_its_sign_from_the_cameras():
     assert np.allclose(axes @ axes.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(axes), 1.0)
     assert axes[2] @ R[:, 2] > 0.999  # up, with the cameras' sign
     assert abs(axes[0] @ R[:, 0]) > 0.999  # the longest horizontal extent comes first
-    assert np.allclose(origin, points.mean(0))
+    assert np.linalg.norm(origin - [5.0, -2.0, 3.0]) < 1.0
     cameras_below = points.mean(0) - 60 * R[:, 2]
     assert site_frame(points, cameras_below[None])[0][2] @ R[:, 2] < -0.999
+    # a few far SfM outliers (0.5 %, off the ground plane) must not tilt the frame
+    outliers = (rng.normal(0, 1, (20, 3)) * 400) @ R.T
+    axes_o, origin_o = site_frame(np.r_[points, outliers], cameras_above)
+    assert axes_o[2] @ R[:, 2] > 0.999 and np.linalg.norm(origin_o - origin) < 0.5
 
 
 def test_height_grid_is_the_highest_point_per_cell():

@@ -197,9 +197,21 @@ class Benchmark:
         pts = load_colmap(scene.path)[0].xyz
         return float(np.linalg.norm(np.percentile(pts, 95, 0) - np.percentile(pts, 5, 0))) / 400
 
+    def _preview_frame(self, scene: Scene, views: Path):
+        """Top-down frame of `scene`'s mesh pictures, from its SfM points and cameras."""
+        from stars_gs_ns.export.mesh_preview import PreviewFrame
+        from stars_gs_ns.export.views import camera_centres
+        from stars_gs_ns.partition.io import load_colmap
+
+        frames = self.__dict__.setdefault("_frames", {})  # not a field: tyro would make it an option
+        if scene.name not in frames:
+            frames[scene.name] = PreviewFrame.of_points(load_colmap(scene.path)[0].xyz, camera_centres(views))
+        return frames[scene.name]
+
     def mesh_cell(self, scene: Scene, method: Method, cell: Path) -> Optional[dict]:
         from stars_gs_ns.cli import score_mesh
         from stars_gs_ns.export.mesh import extract_mesh
+        from stars_gs_ns.export.mesh_preview import write_mesh_preview
         from stars_gs_ns.export.tsdf import TSDFParams
 
         train = _read(cell / "train.json")
@@ -207,23 +219,20 @@ class Benchmark:
         key = _key([train["key"], voxel])
         done = _read(cell / "geometry.json")
         row = done if done and done.get("key") == key else None
-        if row and (scene.has_gt or Path(row.get("preview") or "").exists()):
+        if row and Path(row.get("preview") or "").exists():
             return row
         if row is None:
             print(f"\n== {scene.name} / {method.name}: mesh (voxel {voxel}) ==", flush=True)
-            info = extract_mesh(None, cell / "mesh.ply", TSDFParams(voxel_size=voxel), views=[Path(train["views"])])
-            row = {"key": key, "voxel": voxel, "triangles": info["triangles"], "fuse_s": info["seconds"],
-                   "preview": info["preview"]}
+            info = extract_mesh(None, cell / "mesh.ply", TSDFParams(voxel_size=voxel), views=[Path(train["views"])],
+                                preview=False)
+            row = {"key": key, "voxel": voxel, "triangles": info["triangles"], "fuse_s": info["seconds"]}
             if scene.has_gt:
                 geo = score_mesh(scene.path, cell / "mesh.ply", cell / "eval", self.seed, split_by_planarity=True)
                 row.update(precision=geo.precision, recall=geo.recall, f1=geo.f1, tau=geo.tau,
                            by_planarity=geo.by_planarity, error_map=str(cell / "eval" / "geometry.png"))
-        elif not scene.has_gt:  # meshed before meshes came with a picture: draw it, keep the mesh
-            from stars_gs_ns.export.mesh_preview import write_mesh_preview
-            from stars_gs_ns.export.views import camera_centres
-
-            row["preview"] = str(write_mesh_preview(cell / "mesh.ply", cell / "mesh.png",
-                                                    camera_centres(Path(train["views"])), title="mesh.ply"))
+        # every method of a scene drawn in one frame and colour range, so the pictures compare
+        row["preview"] = str(write_mesh_preview(cell / "mesh.ply", cell / "mesh.png", title=f"{scene.name} / {method.name}",
+                                                frame=self._preview_frame(scene, Path(train["views"]))))
         atomic_write_text(cell / "geometry.json", json.dumps(row, indent=1))
         return row
 

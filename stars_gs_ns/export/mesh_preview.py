@@ -8,6 +8,7 @@ tall, so its smallest principal axis is the vertical. The cameras, which fly abo
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Tuple, Union
 
@@ -26,11 +27,16 @@ def site_frame(points: np.ndarray, cameras: Optional[np.ndarray] = None) -> Tupl
             sign is arbitrary.
     Returns:
         axes [3, 3] (rows: first horizontal axis, second horizontal axis, up; right-handed),
-        origin [3] (the points' centroid).
+        origin [3] (the centroid of the points inside their 1st-99th percentile box).
     """
-    origin = points.mean(0)
+    # SfM outliers and mesh floaters would tilt the axes: fit them to the points within the
+    # 1st-99th percentile box
+    lo, hi = np.percentile(points, [1, 99], axis=0)
+    core = points[np.all((points >= lo) & (points <= hi), axis=1)]
+    core = core if len(core) >= 3 else points
+    origin = core.mean(0)
     # eigh sorts eigenvalues ascending: the last two eigenvectors span the ground, the first is up
-    _, vecs = np.linalg.eigh(np.cov((points - origin).T))
+    _, vecs = np.linalg.eigh(np.cov((core - origin).T))
     up, e1 = vecs[:, 0], vecs[:, 2]
     if cameras is not None and len(cameras) and float((np.asarray(cameras).mean(0) - origin) @ up) < 0:
         up = -up
@@ -88,26 +94,47 @@ def _median_edge(vertices: np.ndarray, faces: np.ndarray, max_faces: int = 200_0
     return float(np.median(np.linalg.norm(vertices[f] - vertices[np.roll(f, 1, axis=1)], axis=-1)))
 
 
+@dataclass(frozen=True)
+class PreviewFrame:
+    """Where "above" is and which heights get the colour scale's ends. Pass one frame to the
+    previews of several meshes of one site (e.g. from its SfM points) to make them comparable."""
+
+    axes: np.ndarray
+    """[3, 3] rows: two horizontal axes, up (from `site_frame`)."""
+    origin: np.ndarray
+    """[3]"""
+    heights: Tuple[float, float]
+    """(low, high) heights above `origin` at the colour scale's ends."""
+
+    @classmethod
+    def of_points(cls, points: np.ndarray, cameras: Optional[np.ndarray] = None) -> "PreviewFrame":
+        """Frame from `points` [M, 3]; heights between their 2nd and 98th percentiles, so a few
+        floaters do not flatten the site's colours."""
+        axes, origin = site_frame(points, cameras)
+        lo, hi = np.percentile((points - origin) @ axes[2], [2, 98])
+        return cls(axes, origin, (float(lo), float(max(hi, lo + 1e-9))))
+
+
 def write_mesh_preview(mesh_path: Union[str, Path], png: Union[str, Path], cameras: Optional[np.ndarray] = None,
-                       title: Optional[str] = None) -> Path:
+                       title: Optional[str] = None, frame: Optional[PreviewFrame] = None) -> Path:
     """`draw_mesh_preview` of a mesh file (any format trimesh reads)."""
     import trimesh
 
     mesh = trimesh.load(str(mesh_path), process=False, force="mesh")
     return draw_mesh_preview(np.asarray(mesh.vertices), np.asarray(mesh.faces), png, cameras,
-                             title, source=str(mesh_path))
+                             title, frame=frame, source=str(mesh_path))
 
 
 def draw_mesh_preview(vertices: np.ndarray, faces: np.ndarray, png: Union[str, Path],
-                      cameras: Optional[np.ndarray] = None, title: Optional[str] = None, source: str = "the mesh"
-                      ) -> Path:
+                      cameras: Optional[np.ndarray] = None, title: Optional[str] = None,
+                      frame: Optional[PreviewFrame] = None, source: str = "the mesh") -> Path:
     """Draw a mesh from above into `png`, written atomically.
 
     Args:
         vertices: [V, 3]; faces: [F, 3] int; cameras: [C, 3] centres (they pick "up"), or None.
+        frame: site axes and colour range; None: `PreviewFrame.of_points` of this mesh.
     The cell size is the mesh's median edge length (about the TSDF voxel), coarsened so that the
-    picture stays under 1000 pixels a side. Heights are coloured between their 2nd and 98th
-    percentiles, so a few floaters do not flatten the site's colours.
+    picture stays under 1000 pixels a side.
     """
     import matplotlib
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -120,13 +147,12 @@ def draw_mesh_preview(vertices: np.ndarray, faces: np.ndarray, png: Union[str, P
     if len(vertices) < 3:
         raise ValueError(f"{source} has {len(vertices)} vertices: nothing to draw (was it fused from empty depth?)")
     pts = _surface_samples(vertices, faces)
-    axes, origin = site_frame(pts, cameras)
-    local = (pts - origin) @ axes.T
+    frame = frame or PreviewFrame.of_points(pts, cameras)
+    local = (pts - frame.origin) @ frame.axes.T
     span = float(max(np.ptp(local[:, 0]), np.ptp(local[:, 1]), 1e-9))
     cell = max(_median_edge(vertices, faces) if len(faces) else 0.0, span / _MAX_PIXELS)
-    heights, extent = height_grid(pts, axes, origin, cell)
-    lo, hi = np.nanpercentile(heights, [2, 98])
-    hi = max(hi, lo + 1e-9)
+    heights, extent = height_grid(pts, frame.axes, frame.origin, cell)
+    lo, hi = frame.heights
     rgb = matplotlib.colormaps["terrain"](Normalize(lo, hi)(heights))[..., :3]
     rgb *= (0.35 + 0.65 * hillshade(heights, cell))[..., None]
     rgba = np.concatenate([rgb, np.isfinite(heights)[..., None].astype(float)], -1)
@@ -137,7 +163,7 @@ def draw_mesh_preview(vertices: np.ndarray, faces: np.ndarray, png: Union[str, P
     ax = fig.add_subplot()
     ax.imshow(rgba, origin="lower", extent=extent, interpolation="nearest")
     fig.colorbar(matplotlib.cm.ScalarMappable(Normalize(lo, hi), "terrain"), ax=ax, shrink=0.8,
-                 label="height above the site centroid (mesh units)")
+                 label="height (mesh units)")
     ax.set_aspect("equal")
     ax.set_xlabel("site axis 1")
     ax.set_ylabel("site axis 2")
