@@ -114,3 +114,17 @@ def test_a_scene_without_ground_truth_gets_a_mesh_preview_instead_of_scores(benc
 
 def train_psnr(out, method):
     return json.loads((out / "cells" / "tiny_0" / method / "train.json").read_text())["psnr"]
+
+
+def test_markdown_shows_image_metrics_for_scenes_without_ground_truth():
+    gt = {"scene": "a", "method": "full", "precision": 0.5, "recall": 0.5, "f1": 0.5, "psnr": 25.0,
+          "by_planarity": {"low": {"f1": 0.4}, "high": {"f1": 0.6}}}
+    site = {"scene": "site", "method": "full", "psnr": 29.5, "ssim": 0.9}
+    mixed = markdown([gt, site], ["a", "site"], ["full"])
+    head = next(line for line in mixed.splitlines() if line.startswith("| method | a P"))
+    assert "site PSNR | site SSIM" in head and "site F1" not in head and "mean F1" in head
+    row = next(line for line in mixed.splitlines() if line.startswith("| full |"))
+    assert len(row.split("|")) == len(head.split("|")) and "| 29.50 | 0.900 |" in row
+    only = markdown([site], ["site"], ["full"])
+    assert "## Image metrics per scene" in only and "Planarity" not in only and "mean F1" not in only
+    assert "| full | 29.50 | 0.900 | 29.50 |" in only

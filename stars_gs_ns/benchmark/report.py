@@ -31,27 +31,34 @@ def _sizes(rows: List[Dict]) -> str:
 
 
 def markdown(rows: List[Dict], scenes: List[str], methods: List[str]) -> str:
-    """Per-scene P / R / F1 / PSNR per method, then the mean, the planarity split and the costs."""
+    """Per-scene P / R / F1 / PSNR per method (PSNR / SSIM for scenes without ground truth), then
+    the mean, the planarity split (when any scene has one) and the costs."""
     cell = {(r["scene"], r["method"]): r for r in rows}
     order = [m for m in TABLE_ORDER if m in methods] + [m for m in methods if m not in TABLE_ORDER]
-    lines = ["## Accuracy (P / R / F1 vs LiDAR) and PSNR per scene", ""]
-    head = "| method | " + " | ".join(f"{s} P | {s} R | {s} F1 | {s} PSNR" for s in scenes) + " | mean F1 | mean PSNR |"
-    lines += [head, "|" + "---|" * (2 + 4 * len(scenes) + 1)]
+    scored = {s for (s, _), r in cell.items() if r.get("f1") is not None}
+    cols_of = {s: (("precision", "P"), ("recall", "R"), ("f1", "F1"), ("psnr", "PSNR")) if s in scored or not cell
+               else (("psnr", "PSNR"), ("ssim", "SSIM")) for s in scenes}
+    lines = ["## Accuracy (P / R / F1 vs LiDAR) and PSNR per scene" if scored else "## Image metrics per scene", ""]
+    head = "| method | " + " | ".join(f"{s} {name}" for s in scenes for _, name in cols_of[s])
+    head += " | mean F1 | mean PSNR |" if scored else " | mean PSNR |"
+    lines += [head, "|" + "---|" * (1 + sum(len(c) for c in cols_of.values()) + (2 if scored else 1))]
     for m in order:
         cols, f1s, psnrs = [], [], []
         for s in scenes:
             r = cell.get((s, m), {})
-            cols += [_f(r.get("precision")), _f(r.get("recall")), _f(r.get("f1")), _f(r.get("psnr"), "{:.2f}")]
+            cols += [_f(r.get(k), "{:.2f}" if k == "psnr" else "{:.3f}") for k, _ in cols_of[s]]
             f1s.append(r.get("f1"))
             psnrs.append(r.get("psnr"))
-        lines.append(f"| {m} | " + " | ".join(cols) + f" | {_f(_mean(f1s))} | {_f(_mean(psnrs), '{:.2f}')} |")
+        mean = (f" | {_f(_mean(f1s))}" if scored else "") + f" | {_f(_mean(psnrs), '{:.2f}')} |"
+        lines.append(f"| {m} | " + " | ".join(cols) + mean)
     lines += ["", "Meshed from median depth at: " + "; ".join(
         f"{s} {_sizes([cell[(s, m)] for m in order if (s, m) in cell])}" for s in scenes) + "."]
-    lines += ["", "## Planarity split (median split of the LiDAR's planarity): F1 low / high, mean over scenes", "",
-              "| method | F1 low | F1 high |", "|---|---|---|"]
-    for m in order:
-        bp = [cell[(s, m)].get("by_planarity") for s in scenes if (s, m) in cell and cell[(s, m)].get("by_planarity")]
-        lines.append(f"| {m} | {_f(_mean(b['low']['f1'] for b in bp))} | {_f(_mean(b['high']['f1'] for b in bp))} |")
+    if any(r.get("by_planarity") for r in rows):
+        lines += ["", "## Planarity split (median split of the LiDAR's planarity): F1 low / high, mean over scenes", "",
+                  "| method | F1 low | F1 high |", "|---|---|---|"]
+        for m in order:
+            bp = [cell[(s, m)].get("by_planarity") for s in scenes if (s, m) in cell and cell[(s, m)].get("by_planarity")]
+            lines.append(f"| {m} | {_f(_mean(b['low']['f1'] for b in bp))} | {_f(_mean(b['high']['f1'] for b in bp))} |")
     lines += ["", "## Cost (mean over scenes)", "", "| method | train s | Gaussians | peak GPU GiB | SSIM | surface px | device |",
               "|---|---|---|---|---|---|---|"]
     for m in order:
