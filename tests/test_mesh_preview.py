@@ -71,3 +71,25 @@ def test_preview_png_is_written_and_bad_meshes_fail_without_touching_the_old_one
         write_mesh_preview(empty, png)
     assert png.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no temp file left
+
+
+def test_a_far_floater_does_not_shrink_the_site(tmp_path, monkeypatch):
+    import stars_gs_ns.export.mesh_preview as mp
+
+    seen = {}
+    real = mp.height_grid
+
+    def spy(points, axes, origin, cell):
+        grid, extent = real(points, axes, origin, cell)
+        seen["extent"] = extent
+        return grid, extent
+
+    monkeypatch.setattr(mp, "height_grid", spy)
+    ground = trimesh.creation.box(extents=(40, 30, 0.5))
+    for _ in range(5):
+        ground = ground.subdivide()  # 12,288 triangles
+    floater = trimesh.creation.box(extents=(1, 1, 1)).apply_translation((2000, 0, 30))  # 12 triangles
+    mesh = trimesh.util.concatenate([ground, floater])
+    png = mp.draw_mesh_preview(mesh.vertices, mesh.faces, tmp_path / "p.png", cameras=np.array([[0.0, 0.0, 100.0]]))
+    u0, u1, v0, v1 = seen["extent"]
+    assert png.exists() and max(u1 - u0, v1 - v0) < 60  # the 40 m site, not 2 km

@@ -149,6 +149,11 @@ def draw_mesh_preview(vertices: np.ndarray, faces: np.ndarray, png: Union[str, P
     pts = _surface_samples(vertices, faces)
     frame = frame or PreviewFrame.of_points(pts, cameras)
     local = (pts - frame.origin) @ frame.axes.T
+    # a far floater would otherwise shrink the site to a corner of the picture
+    lo_uv, hi_uv = np.percentile(local[:, :2], [0.5, 99.5], axis=0)
+    margin = 0.05 * (hi_uv - lo_uv)
+    inside = np.all((local[:, :2] >= lo_uv - margin) & (local[:, :2] <= hi_uv + margin), axis=1)
+    pts, local = pts[inside], local[inside]
     span = float(max(np.ptp(local[:, 0]), np.ptp(local[:, 1]), 1e-9))
     cell = max(_median_edge(vertices, faces) if len(faces) else 0.0, span / _MAX_PIXELS)
     heights, extent = height_grid(pts, frame.axes, frame.origin, cell)
