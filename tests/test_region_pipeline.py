@@ -86,6 +86,7 @@ def test_rerun_with_mesh_keeps_every_stage_and_adds_the_mesh(run, aerial):
     assert after["stages"]["merge"]["started"] == before["stages"]["merge"]["started"]  # not redone
     mesh = after["stages"]["mesh"]
     assert mesh["state"] == "done" and mesh["result"]["triangles"] > 0 and (run / "mesh.ply").exists()
+    assert mesh["result"]["picture"] == str(run / "mesh.png") and (run / "mesh.png").stat().st_size > 10_000
 
 
 def _load(config: Path):

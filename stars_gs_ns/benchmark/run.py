@@ -190,12 +190,10 @@ class Benchmark:
             return self.voxel_size
         if scene.preset is not None:
             return DEMO_PRESETS[scene.preset][2]
-        import numpy as np
-
+        from stars_gs_ns.export.mesh import default_voxel
         from stars_gs_ns.partition.io import load_colmap
 
-        pts = load_colmap(scene.path)[0].xyz
-        return float(np.linalg.norm(np.percentile(pts, 95, 0) - np.percentile(pts, 5, 0))) / 400
+        return default_voxel(load_colmap(scene.path)[0].xyz)
 
     def _preview_frame(self, scene: Scene, views: Path):
         """Top-down frame of `scene`'s mesh pictures, from its SfM points and cameras."""

@@ -53,6 +53,12 @@ def _archive_samples(views: Sequence[Path], stride: int = 4) -> np.ndarray:
                           [np.zeros((0, 3))])
 
 
+def default_voxel(points: np.ndarray) -> float:
+    """TSDF voxel for a site without a given one: 1/400 of the 5th-95th percentile diagonal of its
+    SfM points [M, 3] (robust to outliers; about 0.25 m on a 100 m site)."""
+    return float(np.linalg.norm(np.percentile(points, 95, 0) - np.percentile(points, 5, 0))) / 400
+
+
 def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Path, params: TSDFParams,
                  split: str = "train", downscale: int = 1, views: Sequence[Path] = (), stride: int = 1,
                  preview: bool = True) -> dict:

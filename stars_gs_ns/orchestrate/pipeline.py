@@ -238,18 +238,16 @@ class Train:
             manifest.save()
             print("mesh skipped: open3d is not installed (pip install open3d, then rerun to add mesh.ply)")
             return
-        from stars_gs_ns.export.mesh import extract_mesh, load_run, sfm_points_colmap
+        from stars_gs_ns.export.mesh import default_voxel, extract_mesh, load_run, sfm_points_colmap
 
         def run():
             params = TSDFParams(**vars(self.tsdf))
             if params.voxel_size <= 0:
-                import numpy as np
-
-                pts = sfm_points_colmap(*load_run(merged))
-                extent = float(np.linalg.norm(np.percentile(pts, 95, 0) - np.percentile(pts, 5, 0)))
-                params.voxel_size = extent / 400
+                params.voxel_size = default_voxel(sfm_points_colmap(*load_run(merged)))
             info = extract_mesh(merged, out / "mesh.ply", params)
-            return {"path": str(out / "mesh.ply"), "triangles": info["triangles"], "voxel": params.voxel_size}
+            print(f"mesh: {out / 'mesh.ply'}  ({info['triangles']:,} triangles)  picture: {info['preview']}")
+            return {"path": str(out / "mesh.ply"), "triangles": info["triangles"], "voxel": params.voxel_size,
+                    "picture": info["preview"]}
 
         key = _hash([str(merged), os.path.getmtime(merged), asdict(self.tsdf)])
         self._run_stage(manifest, "mesh", key, run)
