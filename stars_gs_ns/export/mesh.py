@@ -55,7 +55,7 @@ def _archive_samples(views: Sequence[Path], stride: int = 4) -> np.ndarray:
 
 def default_voxel(points: np.ndarray) -> float:
     """TSDF voxel for a site without a given one: 1/400 of the 5th-95th percentile diagonal of its
-    SfM points [M, 3] (robust to outliers; about 0.25 m on a 100 m site)."""
+    SfM points [M, 3] (robust to outliers; about 0.3 m on a 100 m square site)."""
     return float(np.linalg.norm(np.percentile(points, 95, 0) - np.percentile(points, 5, 0))) / 400
 
 
