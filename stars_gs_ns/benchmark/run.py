@@ -191,19 +191,26 @@ class Benchmark:
         if scene.preset is not None:
             return DEMO_PRESETS[scene.preset][2]
         from stars_gs_ns.export.mesh import default_voxel
+
+        return default_voxel(self._sfm_points(scene))
+
+    def _sfm_points(self, scene: Scene):
+        """[M, 3] SfM points of `scene`, read once per run (every cell's voxel and picture use them)."""
         from stars_gs_ns.partition.io import load_colmap
 
-        return default_voxel(load_colmap(scene.path)[0].xyz)
+        cache = self.__dict__.setdefault("_sfm", {})  # not a field: tyro would make it an option
+        if scene.name not in cache:
+            cache[scene.name] = load_colmap(scene.path)[0].xyz
+        return cache[scene.name]
 
     def _preview_frame(self, scene: Scene, views: Path):
         """Top-down frame of `scene`'s mesh pictures, from its SfM points and cameras."""
         from stars_gs_ns.export.mesh_preview import PreviewFrame
         from stars_gs_ns.export.views import camera_centres
-        from stars_gs_ns.partition.io import load_colmap
 
-        frames = self.__dict__.setdefault("_frames", {})  # not a field: tyro would make it an option
+        frames = self.__dict__.setdefault("_frames", {})
         if scene.name not in frames:
-            frames[scene.name] = PreviewFrame.of_points(load_colmap(scene.path)[0].xyz, camera_centres(views))
+            frames[scene.name] = PreviewFrame.of_points(self._sfm_points(scene), camera_centres(views))
         return frames[scene.name]
 
     def mesh_cell(self, scene: Scene, method: Method, cell: Path) -> Optional[dict]:

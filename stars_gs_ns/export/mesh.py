@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -15,18 +14,16 @@ from stars_gs_ns.data.transforms import to_colmap_frame
 from stars_gs_ns.export.tsdf import TSDFParams, backproject, fuse_views, model_views, plan_grid
 from stars_gs_ns.export.mesh_preview import draw_mesh_preview
 from stars_gs_ns.export.views import camera_centre, read_view_archive, write_view_archive
-from stars_gs_ns.utils.atomic import atomic_write_text
+from stars_gs_ns.utils.atomic import atomic_file, atomic_write_text
 
 
 def write_mesh_atomic(mesh, path: Path) -> None:
     """Write an open3d legacy mesh to `path` via a temporary file, so a crash never leaves half a PLY."""
     import open3d as o3d
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    if not o3d.io.write_triangle_mesh(str(tmp), mesh):
-        raise OSError(f"open3d could not write {tmp}")
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh):
+            raise OSError(f"open3d could not write {tmp}")
 
 
 def load_run(config_path: Path):
