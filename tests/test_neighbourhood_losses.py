@@ -439,3 +439,99 @@ def test_compiled_on_cuda_falls_back_when_the_compiled_backward_fails(monkeypatc
     assert wrapped.failed and any("backward compilation failed" in str(w.message) for w in caught)
     for a, b in zip(got[0] + got[1], ref[0] + ref[1]):
         assert torch.equal(a, b)
+
+
+# ----------------------------------------------------------------------------- one pass over the edges
+
+
+def test_analytic_gradients_equal_autograd_and_the_neighbour_sum_a_loop():
+    """graph_losses_and_gradients: the losses of graph_losses, autograd's gradients of each, and the
+    aligned neighbour sum of a plain loop over the edges."""
+    from stars_gs_ns.neighbourhood.losses import graph_losses, graph_losses_and_gradients
+
+    g = torch.Generator().manual_seed(7)
+    means = torch.randn(40, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    normals = torch.nn.functional.normalize(torch.randn(40, 3, generator=g, dtype=torch.float64), dim=-1)
+    normals.requires_grad_(True)
+    edges = knn_edges(means.detach(), 5)
+    scale = torch.tensor(0.37, dtype=torch.float64)
+    l_nor, l_tan = graph_losses(means, normals, edges, scale)
+    got = graph_losses_and_gradients(means.detach(), normals.detach(), edges, scale)
+    assert torch.allclose(got[0], l_nor, rtol=1e-12) and torch.allclose(got[1], l_tan, rtol=1e-12)
+    # graph_losses renormalizes: compare on the tangent plane of the unit normals, where both apply
+    tangent = lambda v: v - (v * normals.detach()).sum(-1, keepdim=True) * normals.detach()  # noqa: E731
+    d_means, d_normals_tan = torch.autograd.grad(l_tan, (means, normals), retain_graph=True)
+    (d_normals_nor,) = torch.autograd.grad(l_nor, normals)
+    assert torch.allclose(got[2], d_means, rtol=1e-10, atol=1e-14)
+    assert torch.allclose(tangent(got[3]), tangent(d_normals_tan), rtol=1e-10, atol=1e-14)
+    assert torch.allclose(tangent(-got[4] / len(edges)), tangent(d_normals_nor), rtol=1e-10, atol=1e-14)
+    loop = torch.zeros(40, 3, dtype=torch.float64)
+    n = normals.detach()
+    for i, j in edges.tolist():
+        s = 1.0 if float(n[i] @ n[j]) >= 0 else -1.0
+        loop[i] += s * n[j]
+        loop[j] += s * n[i]
+    assert torch.allclose(got[4], loop, atol=1e-12)
+    assert torch.allclose(torch.nn.functional.normalize(got[4], dim=-1), neighbour_mean_normals(n, edges), atol=1e-12)
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_fused_edge_losses_train_like_autograd_edge_losses(compiled):
+    """FusedEdgeLosses (one edge pass, analytic backward) against edge_losses (autograd): the same
+    losses and the same gradients to means and quats, eager and through torch.compile (Inductor's
+    CPU backend standing in for CUDA)."""
+    from stars_gs_ns.neighbourhood.compiled import FusedEdgeLosses, edge_losses
+
+    inputs = _edge_loss_inputs()
+    fused = FusedEdgeLosses(compile=compiled, devices=("cpu",))
+    ref = _losses_and_grads(edge_losses, *inputs)
+    got = _losses_and_grads(lambda *a: fused(*a)[:2], *inputs)
+    if compiled:
+        assert fused.kernel._compiled is not None and not fused.kernel.failed
+    for a, b in zip(got[0] + got[1], ref[0] + ref[1]):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-7) and b.abs().sum() > 0
+    # each loss alone: the other output's missing gradient counts as zero
+    means, quats = inputs[0], inputs[1]
+    for k in (0, 1):
+        a = torch.autograd.grad(fused(*inputs)[k], (means, quats), allow_unused=True)
+        b = torch.autograd.grad(edge_losses(*inputs)[k], (means, quats), allow_unused=True)
+        for x, y in zip(a, b):
+            y = torch.zeros_like(x) if y is None else y
+            assert torch.allclose(x, y, rtol=1e-5, atol=1e-7)
+    empty = fused(inputs[0], inputs[1], inputs[2], inputs[3][:0], inputs[4])
+    assert float(empty[0]) == 0.0 and empty[0].requires_grad and empty[2].abs().sum() == 0
+
+
+def test_commit_from_a_given_neighbour_sum_equals_the_edge_pass():
+    """neighbours_from="current": weights from the neighbour sum the fused losses return are those
+    the modulation computes over the edges itself; a sum of the wrong size is ignored."""
+    from stars_gs_ns.neighbourhood.compiled import FusedEdgeLosses
+
+    params, edges = _scene()
+    grads = _grads(params)
+    results = []
+    for source in ("edges", "sum", "stale sum"):
+        tensors, opts = _optimizers(params)
+        step = ModulatedStep(neighbours_from="current")
+        _, _, total = FusedEdgeLosses(compile=False)(tensors["means"], tensors["quats"], tensors["scales"], edges,
+                                                      torch.tensor(1.0, dtype=torch.float64))
+        given = {"edges": None, "sum": total, "stale sum": total[:-1]}[source]
+        snap = step.snapshot(opts)
+        _set_grads(tensors, grads)
+        for o in opts.values():
+            o.step()
+        w = step.commit(opts, snap, edges, given)
+        results.append((w, {k: t.detach().clone() for k, t in tensors.items()}))
+    (w0, t0), (w1, t1), (w2, t2) = results
+    assert w0[5] < 0.99 and torch.allclose(w0, w1, atol=1e-12) and torch.equal(w0, w2)
+    for k in t0:
+        assert torch.allclose(t0[k], t1[k], atol=1e-12) and torch.equal(t0[k], t2[k])
+    # "provisional" reads its neighbours' stepped normals: not the same weights here, and a given sum
+    # does not change them
+    tensors, opts = _optimizers(params)
+    step = ModulatedStep(neighbours_from="provisional")
+    snap = step.snapshot(opts)
+    _set_grads(tensors, grads)
+    for o in opts.values():
+        o.step()
+    assert step.commit(opts, snap, edges, torch.zeros(6, 3, dtype=torch.float64)).shape == (6,)
