@@ -11,9 +11,7 @@ Adam (+ provisional-update modulation). Prints ms/step for each mode and its rat
 operators launched per step (device-independent), the one-off graph build time and the first
 step's time (which includes torch.compile on CUDA). Modes: off; graph (the default: L_nor/L_tan and
 the modulation through torch.compile on CUDA); graph-eager (nbr_compile=False); depth-normal;
-surface; graph+surface; off-morton (seeds stored in Z-order) and graph-ordered (nbr_spatial_order);
-graph-provisional and graph-ordered-provisional (nbr_modulation_neighbours="provisional": the
-modulation makes its own pass over the edges).
+surface; graph+surface; off-morton (seeds stored in Z-order) and graph-ordered (nbr_spatial_order).
 --check trains graph against graph-eager and compares the results.
 """
 
@@ -45,11 +43,6 @@ VARIANTS = {
     # the Gaussians stored in Z-order: off with the seeds sorted; the graph kept sorted by the model
     "off-morton": dict(neighbourhood="off", surface_reg="none", order="morton"),
     "graph-ordered": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, nbr_spatial_order=True),
-    # the modulation's own pass over the edges (n_bar from the neighbours' stepped normals)
-    "graph-provisional": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True,
-                              nbr_modulation_neighbours="provisional"),
-    "graph-ordered-provisional": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True,
-                                      nbr_spatial_order=True, nbr_modulation_neighbours="provisional"),
 }
 
 

@@ -179,14 +179,14 @@ def test_compile_option_matches_eager_through_densification():
         torch.manual_seed(0)
         model, opts = _model(nbr_compile=compiled)
         if compiled:
-            model._edge_losses.kernel.devices = ("cpu",)
+            model._edge_losses.devices = ("cpu",)
             model._modulator._compiled.devices = ("cpu",)
         model.gauss_params["quats"].data = torch.randn(80, 4, generator=torch.Generator().manual_seed(3))
         torch.manual_seed(1)
         runs.append((model, _train(model, opts, 8, cam)))
     (a, la), (b, lb) = runs
-    assert not b._edge_losses.kernel.failed and not b._modulator._compiled.failed
-    assert b._edge_losses.kernel._compiled is not None and b._modulator._compiled._compiled is not None
+    assert not b._edge_losses.failed and not b._modulator._compiled.failed
+    assert b._edge_losses._compiled is not None and b._modulator._compiled._compiled is not None
     assert a.num_points == b.num_points > 80 and sum("nbr_normal" in x for x in lb) >= 6
     for x, y in zip(la, lb):
         for k in ("nbr_normal", "nbr_tangent"):
@@ -254,37 +254,3 @@ def test_spatial_order_is_a_pure_permutation_of_training():
     with torch.no_grad():
         ia, ib = a.get_outputs(cam)["rgb"], b.get_outputs(cam)["rgb"]
     assert torch.allclose(ia, ib, atol=1e-4)
-
-
-def test_modulation_reads_the_losses_neighbour_sum_instead_of_the_edges():
-    """With nbr_modulation_neighbours="current" the commit takes this step's neighbour sum from the
-    graph losses; training equals a run whose modulation makes its own pass over the edges."""
-    cam = _nadir_camera()
-    runs = []
-    for own_pass in (False, True):
-        torch.manual_seed(0)
-        model, opts = _model()
-        model.gauss_params["quats"].data = torch.randn(80, 4, generator=torch.Generator().manual_seed(3))
-        given = []
-        commit = model._modulator.commit
-
-        def spy(optimizers, snapshot, edges, neighbour_sum=None, _commit=commit, _given=given, _own=own_pass):
-            _given.append(neighbour_sum is not None and not _own)
-            return _commit(optimizers, snapshot, edges, None if _own else neighbour_sum)
-
-        model._modulator.commit = spy
-        torch.manual_seed(1)
-        _train(model, opts, 8, cam)
-        runs.append((model, given))
-    (a, given_a), (b, _) = runs
-    assert len(given_a) >= 6 and all(given_a)
-    assert a.num_points == b.num_points > 80
-    for name in ("means", "scales", "quats"):
-        assert torch.allclose(a.gauss_params[name], b.gauss_params[name], atol=1e-5, rtol=1e-5), name
-
-
-def test_provisional_neighbours_still_train():
-    model, opts = _model(nbr_modulation_neighbours="provisional", nbr_lambda_max=1e-9)
-    _train_plain(model, opts, 3, _nadir_camera())
-    w = model._modulator.last_weights
-    assert model._modulator.neighbours_from == "provisional" and w is not None and (w < 0.999).any()

@@ -32,7 +32,7 @@ from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
 from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quats_from_normals
 from stars_gs_ns.model.order import permute_gaussians
-from stars_gs_ns.neighbourhood.compiled import FusedEdgeLosses
+from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses
 from stars_gs_ns.neighbourhood.graph import (build_graph, interpolate_attributes, morton_order, relabel_edges,
                                             update_graph_after_densify)
 from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, median_edge_length
@@ -85,11 +85,6 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """lambda_nbr ramps linearly from 0.5 to 1 x nbr_lambda_max over this many steps after the start."""
     nbr_modulation: bool = True
     """Scale each Gaussian's committed geometric update by w = exp(-|n_hat - n_bar|)."""
-    nbr_modulation_neighbours: Literal["current", "provisional"] = "current"
-    """n_bar from the neighbours' normals before the step ("current": the consensus a Gaussian's
-    provisional normal is measured against; L_nor's pass over the edges already sums it, so the
-    modulation reads no edges) or after it ("provisional", one more pass over the edges per step;
-    the default up to v0.8). The two differ by the neighbours' one-step turn."""
     nbr_rebuild_every: int = 3000
     """Full graph rebuild every this many steps (safety net for the incremental updates); 0: never."""
     nbr_backend: Literal["auto", "open3d", "grid", "brute"] = "auto"
@@ -212,10 +207,8 @@ class StarsGSModel(SplatfactoModel):
         self._nbr_nodes = -1  # number of Gaussians nbr_edges indexes
         self._nbr_built_at = -1
         cfg = self.config
-        self._modulator = ModulatedStep(enabled=False, compile=cfg.nbr_compile,
-                                        neighbours_from=cfg.nbr_modulation_neighbours)
-        self._edge_losses = FusedEdgeLosses(compile=cfg.nbr_compile)
-        self._nbr_sum = None  # (step, edges, [N, 3] neighbour sum) of this step's L_nor, for the modulation
+        self._modulator = ModulatedStep(enabled=False, compile=cfg.nbr_compile)
+        self._edge_losses = CompiledOnCuda(edge_losses) if cfg.nbr_compile else edge_losses
         self._modulated_optimizers = None
 
     def _apply_partition_features(self, shape: Dict[str, "np.ndarray"], partition: Path) -> None:
@@ -440,17 +433,9 @@ class StarsGSModel(SplatfactoModel):
         active = self.config.nbr_modulation and self.current_edges() is not None
         if active and self._modulated_optimizers is not optimizers.optimizers:
             # hooks on the optimizers themselves: nerfstudio's trainer calls optimizer.step()
-            self._modulator.attach(optimizers.optimizers, lambda: self.nbr_edges, self._step_neighbour_sum)
+            self._modulator.attach(optimizers.optimizers, lambda: self.nbr_edges)
             self._modulated_optimizers = optimizers.optimizers
         self._modulator.enabled = active
-
-    def _step_neighbour_sum(self) -> Optional[torch.Tensor]:
-        """This step's neighbour sum from the graph losses, if they ran on the current graph."""
-        if self._nbr_sum is None:
-            return None
-        step, edges, total = self._nbr_sum
-        self._nbr_sum = None  # used once: the next step's Gaussians have moved
-        return total if step == self.step and edges is self.nbr_edges else None
 
     def _refines_at(self, step: int) -> bool:
         """Whether gsplat's DefaultStrategy.step_post_backward may add, remove or reorder Gaussians
@@ -524,8 +509,7 @@ class StarsGSModel(SplatfactoModel):
             return loss
         if self.config.neighbourhood == "graph":
             edges = self.current_edges()
-            l_nor, l_tan, total = self._edge_losses(self.means, self.quats, self.scales, edges, self._nbr_length_scale())
-            self._nbr_sum = (self.step, edges, total)
+            l_nor, l_tan = self._edge_losses(self.means, self.quats, self.scales, edges, self._nbr_length_scale())
             loss["nbr_normal"] = lam * l_nor
             loss["nbr_tangent"] = lam * l_tan
         elif self.config.neighbourhood == "depth-normal" and "normal_cam" in outputs:

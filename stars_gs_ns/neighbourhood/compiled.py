@@ -26,11 +26,10 @@ import warnings
 from typing import Callable, Optional, Tuple
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from stars_gs_ns.model.geometry import gaussian_normals
-from stars_gs_ns.neighbourhood.losses import graph_losses, graph_losses_and_gradients
+from stars_gs_ns.neighbourhood.losses import graph_losses
 
 
 def edge_losses(means: Tensor, quats: Tensor, scales: Tensor, edges: Tensor, length_scale: Tensor
@@ -88,43 +87,3 @@ class CompiledOnCuda:
         leaves = [c for c in copies if torch.is_tensor(c) and c.requires_grad]
         if outs and leaves:
             torch.autograd.grad(sum(o.sum() for o in outs), leaves, allow_unused=True)
-
-
-class _GraphLossesFromGradients(torch.autograd.Function):
-    """(L_nor, L_tan, neighbour_sum) whose backward scales the gradients the forward already has."""
-
-    @staticmethod
-    def forward(ctx, means, normals, edges, length_scale, kernel):
-        l_nor, l_tan, g_means, g_normals, nbr = kernel(means.detach(), normals.detach(), edges, length_scale.detach())
-        ctx.save_for_backward(g_means, g_normals, nbr)
-        ctx.num_edges = edges.shape[0]
-        ctx.mark_non_differentiable(nbr)
-        return l_nor, l_tan, nbr
-
-    @staticmethod
-    def backward(ctx, g_nor, g_tan, _):
-        g_means, g_normals, nbr = ctx.saved_tensors
-        return g_tan * g_means, g_tan * g_normals - (g_nor / ctx.num_edges) * nbr, None, None, None
-
-
-class FusedEdgeLosses:
-    """`edge_losses` that also returns the aligned neighbour sum, with one pass over the edges.
-
-    The edge work (`graph_losses_and_gradients`) runs once, in the forward, through torch.compile
-    on CUDA when `compile`; the backward only scales its gradients (per Gaussian, no edge pass),
-    and the returned neighbour sum spares the modulation its own pass (`ModulatedStep`,
-    neighbours_from="current"). The per-Gaussian normal stays in autograd.
-    """
-
-    def __init__(self, compile: bool = True, devices: Tuple[str, ...] = ("cuda",)) -> None:
-        self.kernel = CompiledOnCuda(graph_losses_and_gradients, devices) if compile else graph_losses_and_gradients
-
-    def __call__(self, means: Tensor, quats: Tensor, scales: Tensor, edges: Tensor, length_scale: Tensor
-                 ) -> Tuple[Tensor, Tensor, Tensor]:
-        """Args: as `edge_losses`. Returns: L_nor, L_tan (scalars) and the detached neighbour sum
-        [N, 3] (sum over each Gaussian's neighbours of their sign-aligned unit normals)."""
-        normals = F.normalize(gaussian_normals(quats, scales), dim=-1)
-        if edges.numel() == 0:
-            l_nor, l_tan = graph_losses(means, normals, edges, length_scale)
-            return l_nor, l_tan, torch.zeros_like(normals).detach()
-        return _GraphLossesFromGradients.apply(means, normals, edges, torch.as_tensor(length_scale), self.kernel)

@@ -158,50 +158,6 @@ def graph_losses(means: Tensor, normals: Tensor, edges: Tensor, length_scale: Un
     return l_nor, (offset**2).mean() / (length_scale**2)
 
 
-def graph_losses_and_gradients(means: Tensor, normals: Tensor, edges: Tensor, length_scale: Tensor
-                               ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """`graph_losses` and its gradients in one pass over the edges, without autograd.
-
-    Autograd reads every edge twice (forward, then backward gathers again) and the modulation reads
-    them a third time for its neighbour mean; here one gather of both ends feeds the losses, their
-    analytic gradients and the aligned neighbour sum, scattered back with one index_add per end.
-    With a = (n_i + s n_j) / 2, s = sign(n_i . n_j) (+1 at 0), d = mu_j - mu_i, o = d . a, E edges:
-
-        dL_nor/dn_i = -(1/E) sum_j s n_j = -neighbour_sum_i / E
-        dL_tan/dmu_j = c a = -dL_tan/dmu_i,  dL_tan/dn_i += c d / 2,  dL_tan/dn_j += c s d / 2,  c = 2 o / (E L^2)
-
-    At exactly perpendicular normals (n_i . n_j == 0) L_nor's subgradient is -s n_j / E with s = +1
-    where autograd's |.| gives 0; elsewhere the two agree to rounding.
-
-    Args:
-        means: [N, 3]; normals: [N, 3] unit normals (not renormalized: gradients are with respect to
-            these vectors); edges: [E, 2] int64, E > 0; length_scale: scalar tensor (no gradient).
-    Returns:
-        l_nor, l_tan: scalars; grad_means [N, 3] = dL_tan/dmeans; grad_normals [N, 3] = dL_tan/dnormals;
-        neighbour_sum [N, 3] = sum over i's neighbours j of s_ij n_j (L_nor's gradient and the
-        modulation's current neighbour mean, up to scale).
-    """
-    i, j = edges[:, 0].contiguous(), edges[:, 1].contiguous()
-    table = torch.cat([means, normals], dim=-1)
-    end_i, end_j = table.index_select(0, i), table.index_select(0, j)
-    n_i, n_j = end_i[:, 3:], end_j[:, 3:]
-    dot = (n_i * n_j).sum(-1, keepdim=True)
-    s = torch.where(dot < 0, -1.0, 1.0).to(dot.dtype)
-    num_edges = edges.shape[0]
-    l_nor = (1.0 - dot.abs()).mean()
-    a = 0.5 * (n_i + s * n_j)
-    d = end_j[:, :3] - end_i[:, :3]
-    o = (d * a).sum(-1, keepdim=True)
-    inv_l2 = 1.0 / (length_scale * length_scale)
-    l_tan = (o * o).mean() * inv_l2
-    c = (2.0 / num_edges) * inv_l2 * o
-    ca, cd = c * a, (0.5 * c) * d
-    acc = torch.zeros(means.shape[0], 9, dtype=means.dtype, device=means.device)
-    acc = acc.index_add(0, i, torch.cat([-ca, cd, s * n_j], dim=-1))
-    acc = acc.index_add(0, j, torch.cat([ca, s * cd, s * n_i], dim=-1))
-    return l_nor, l_tan, acc[:, :3], acc[:, 3:6], acc[:, 6:]
-
-
 def backproject_depth(depth: Tensor, K: Tensor) -> Tensor:
     """Camera-frame points of a z-depth map (OpenCV camera: x right, y down, z forward).
 

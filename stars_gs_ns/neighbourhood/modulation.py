@@ -73,14 +73,8 @@ def neighbour_mean_normals(normals: Tensor, edges: Tensor) -> Tensor:
     acc = torch.zeros_like(n)
     acc = acc.index_add(0, i, n_j * sign)
     acc = acc.index_add(0, j, n_i * sign)
-    return mean_direction(acc, n)
-
-
-def mean_direction(neighbour_sum: Tensor, own: Tensor) -> Tensor:
-    """Unit direction of each neighbour sum [N, 3]; rows whose sum (nearly) vanishes, for lack of
-    neighbours or because they cancel, take `own` [N, 3] (unit) instead."""
-    length = neighbour_sum.norm(dim=-1, keepdim=True)
-    return torch.where(length > _EPS, neighbour_sum / length.clamp_min(_EPS), own)
+    length = acc.norm(dim=-1, keepdim=True)
+    return torch.where(length > _EPS, acc / length.clamp_min(_EPS), n)
 
 
 def modulation_weights(n_hat: Tensor, n_bar: Tensor) -> Tensor:
@@ -128,8 +122,7 @@ class ModulatedStep:
     """False: optimizers step as usual, nothing is touched (bit-identical to no modulation)."""
     neighbours_from: Literal["provisional", "current"] = "provisional"
     """Which normals form nbar: the neighbours' provisional normals (a neighbourhood turning
-    together is not damped) or their pre-step normals, the consensus the step moves against
-    ("current": the fused losses already hold its neighbour sum, so `commit` needs no edge pass)."""
+    together is not damped) or their pre-step normals."""
     compile: bool = False
     """On CUDA, run the commit (weights + lerp, ~40 kernels) through torch.compile (a few fused
     kernels); the model passes its nbr_compile."""
@@ -147,23 +140,15 @@ class ModulatedStep:
         """Copies of the geometric tensors before the step: name -> [N, ...]."""
         return {name: _param(optimizers[name]).detach().clone() for name in self.names}
 
-    def _weights(self, old_s: Tensor, old_q: Tensor, new_s: Tensor, new_q: Tensor, edges: Tensor,
-                 neighbour_sum: Optional[Tensor] = None) -> Tensor:
-        """w [N] from the pre-step (old_*) and stepped (provisional, new_*) scales and quats; with
-        neighbours_from="current" a given neighbour_sum [N, 3] of the pre-step normals (as the
-        fused losses return it) replaces the pass over the edges."""
+    def _weights(self, old_s: Tensor, old_q: Tensor, new_s: Tensor, new_q: Tensor, edges: Tensor) -> Tensor:
+        """w [N] from the pre-step (old_*) and stepped (provisional, new_*) scales and quats."""
         n_hat = provisional_normals(old_q, old_s, new_q - old_q, new_s - old_s)
-        if self.neighbours_from == "provisional":
-            return modulation_weights(n_hat, neighbour_mean_normals(n_hat, edges))
-        current = gaussian_normals(old_q, old_s)
-        if neighbour_sum is None:
-            return modulation_weights(n_hat, neighbour_mean_normals(current, edges))
-        return modulation_weights(n_hat, mean_direction(neighbour_sum, F.normalize(current, dim=-1)))
+        source = n_hat if self.neighbours_from == "provisional" else gaussian_normals(old_q, old_s)
+        return modulation_weights(n_hat, neighbour_mean_normals(source, edges))
 
     @torch.no_grad()
     def commit(
-        self, optimizers: Mapping[str, Optimizer], snapshot: Mapping[str, Tensor], edges: Optional[Tensor],
-        neighbour_sum: Optional[Tensor] = None,
+        self, optimizers: Mapping[str, Optimizer], snapshot: Mapping[str, Tensor], edges: Optional[Tensor]
     ) -> Optional[Tensor]:
         """Replace each stepped geometric tensor by old + w (stepped - old), in place.
 
@@ -171,8 +156,6 @@ class ModulatedStep:
             optimizers: name -> optimizer, already stepped.
             snapshot: from `snapshot()` before the step.
             edges: [E, 2] graph over the current N Gaussians; None or empty -> nothing changes.
-            neighbour_sum: optional [N, 3] sum of each Gaussian's sign-aligned neighbour normals
-                before the step (neighbours_from="current" only; ignored if its row count is not N).
         Returns:
             [N] weights, or None when nothing was modulated.
         """
@@ -180,19 +163,17 @@ class ModulatedStep:
             return None
         if any(_param(optimizers[n]).shape != snapshot[n].shape for n in self.names):
             return None  # Gaussians were added or removed in between: the snapshot is stale.
-        if neighbour_sum is not None and neighbour_sum.shape != snapshot[self.means].shape:
-            neighbour_sum = None
-        tensors = [snapshot[n] for n in self.names] + [_param(optimizers[n]) for n in self.names] + [edges, neighbour_sum]
+        tensors = [snapshot[n] for n in self.names] + [_param(optimizers[n]) for n in self.names] + [edges]
         w = (self._compiled if self.compile else self._commit_rows)(*tensors)
         self.last_weights = w
         return w
 
     @torch.no_grad()
     def _commit_rows(self, old_m: Tensor, old_s: Tensor, old_q: Tensor, new_m: Tensor, new_s: Tensor, new_q: Tensor,
-                     edges: Tensor, neighbour_sum: Optional[Tensor] = None) -> Tensor:
+                     edges: Tensor) -> Tensor:
         """Weights [N] from the pre-step (old_*) and stepped (new_*) tensors; each new_* becomes
         old + w (new - old) in place. Tensors only, no host sync: compilable."""
-        w = self._weights(old_s, old_q, new_s, new_q, edges, neighbour_sum)
+        w = self._weights(old_s, old_q, new_s, new_q, edges)
         for old, new in ((old_m, new_m), (old_s, new_s), (old_q, new_q)):
             new.copy_(_lerp_rows(old, new, w))
         return w
@@ -222,14 +203,12 @@ class ModulatedStep:
         return None if snap is None else self.commit(optimizers, snap, edges)
 
     def attach(
-        self, optimizers: Mapping[str, Optimizer], edges_fn: Callable[[], Optional[Tensor]],
-        neighbour_sum_fn: Optional[Callable[[], Optional[Tensor]]] = None,
+        self, optimizers: Mapping[str, Optimizer], edges_fn: Callable[[], Optional[Tensor]]
     ) -> List[torch.utils.hooks.RemovableHandle]:
         """Run the modulation from step hooks of the geometric optimizers.
 
         A pre-hook snapshots each geometric tensor just before its optimizer steps; once all three
-        have stepped, the last post-hook commits with `edges_fn()` (and `neighbour_sum_fn()`, see
-        `commit`). If a round is left incomplete
+        have stepped, the last post-hook commits with `edges_fn()`. If a round is left incomplete
         (e.g. a grad scaler skipped one optimizer) it is dropped at the next round's first pre-hook,
         so that iteration is simply unmodulated. `enabled` is read at every step.
 
@@ -256,7 +235,7 @@ class ModulatedStep:
                     return
                 stepped.add(name)
                 if stepped == set(self.names):
-                    self.commit(optimizers, dict(snap), edges_fn(), neighbour_sum_fn and neighbour_sum_fn())
+                    self.commit(optimizers, dict(snap), edges_fn())
                     snap.clear()
                     stepped.clear()
 
