@@ -10,7 +10,6 @@ The PLY has exactly the fields and order of `ns-export gaussian-splat`.
 from __future__ import annotations
 
 import math
-import os
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ from torch import Tensor
 
 from stars_gs_ns.data.transforms import to_colmap_frame
 from stars_gs_ns.render.sh import num_sh_bases, sh_bases
+from stars_gs_ns.utils.atomic import atomic_file
 
 
 def rotmat_to_quat(R: Tensor) -> Tensor:
@@ -156,10 +156,8 @@ def export_gaussians(config_path: Path, output_path: Path) -> dict:
     keep = keep_renderable(cols)
     cols = OrderedDict((k, v[keep]) for k, v in cols.items())
     output_path = Path(output_path)
-    output_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = output_path.with_name(f".{output_path.stem}.tmp{output_path.suffix}")
-    ExportGaussianSplat.write_ply(str(tmp), int(keep.sum()), cols)
-    os.replace(tmp, output_path)
+    with atomic_file(output_path) as tmp:
+        ExportGaussianSplat.write_ply(str(tmp), int(keep.sum()), cols)
     return {"ply": str(output_path), "gaussians": int(keep.sum()), "dropped": int((~keep).sum()), "frame": "colmap"}
 
 

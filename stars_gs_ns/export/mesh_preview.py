@@ -14,6 +14,8 @@ from typing import Optional, Tuple, Union
 
 import numpy as np
 
+from stars_gs_ns.utils.atomic import atomic_file
+
 # A preview wider than this adds file size, not information.
 _MAX_PIXELS = 1000
 
@@ -140,8 +142,6 @@ def draw_mesh_preview(vertices: np.ndarray, faces: np.ndarray, png: Union[str, P
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
-
-    from stars_gs_ns.utils.atomic import atomic_file
 
     vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces, np.int64).reshape(-1, 3)
     if len(vertices) < 3:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 from pathlib import Path
 from typing import Dict, List, Tuple
@@ -21,6 +20,7 @@ import torch
 from stars_gs_ns.regions.merge import PREFIX, merge_regions, partition_labels, write_merged_run
 from stars_gs_ns.regions.refine import GEOMETRIC, RefineConfig, apply_update, mean_l_ov, median_spacing, refine_pair
 from stars_gs_ns.regions.train import RegionJob
+from stars_gs_ns.utils.atomic import atomic_file
 
 
 def _key(obj) -> str:
@@ -125,9 +125,8 @@ def refine_all(out: Path, part_dir: Path, jobs: List[RegionJob], config: RefineC
         after = mean_l_ov(ma, mb, band_xyz, cams, spacing, config)
         doc = {"key": key, "regions": (a, b), "a": res["a"], "b": res["b"], "l_ov_before": before,
                "l_ov_after": after, "band_gaussians": res["band"], "views": len(cams)}
-        tmp = path.with_name(f".{path.name}.tmp")
-        torch.save(doc, tmp)
-        os.replace(tmp, path)
+        with atomic_file(path) as tmp:
+            torch.save(doc, tmp)
         files.append(path)
         rec.update(state="done", l_ov_before=round(before, 5), l_ov_after=round(after, 5),
                    band_gaussians=list(res["band"]), views=len(cams), seconds=round(time.time() - t0, 2))

@@ -43,6 +43,7 @@ from typing import Callable, Optional, Tuple, Union
 import numpy as np
 
 from stars_gs_ns.partition.types import PointSet, Views
+from stars_gs_ns.utils.atomic import atomic_file
 
 SOURCES = ("view-direction", "normal-maps:DIR", "depth-anything-v2:CHECKPOINT")
 PRIORS_HINT = "pip install stars-gs-ns[priors]"
@@ -439,10 +440,8 @@ def depth_anything_normals(
                 model = DepthAnythingV2(ckpt, device=device)
             pred, kind = model.predict(bgr[:, :, ::-1].copy())
             out = cache / f"{stem}.{kind}.npy"
-            out.parent.mkdir(parents=True, exist_ok=True)
-            tmp = out.with_name(out.name + ".tmp.npy")
-            np.save(tmp, np.asarray(pred, np.float32))
-            tmp.replace(out)
+            with atomic_file(out) as tmp:
+                np.save(tmp, np.asarray(pred, np.float32))
         rows = order[bounds[v] : bounds[v + 1]]
         depth = prediction_to_depth(pred, kind, points.track_xy[rows], obs_z[rows], int(views.width[v]), int(views.height[v]))
         h, w = depth.shape

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import List, Optional
 
 import numpy as np
+
+from stars_gs_ns.utils.atomic import atomic_file
 
 
 def region_colors(labels: np.ndarray) -> np.ndarray:
@@ -31,9 +32,8 @@ def write_regions_ply(path: Path, xyz: np.ndarray, labels: np.ndarray) -> None:
     data["x"], data["y"], data["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     data["red"], data["green"], data["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
     data["region"] = labels
-    tmp = Path(path).with_name(f".{Path(path).name}.tmp")
-    PlyData([PlyElement.describe(data, "vertex")], text=False).write(str(tmp))
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        PlyData([PlyElement.describe(data, "vertex")], text=False).write(str(tmp))
 
 
 def write_preview(path: Path, xyz: np.ndarray, labels: np.ndarray, seeds: Optional[np.ndarray],
@@ -68,7 +68,6 @@ def write_preview(path: Path, xyz: np.ndarray, labels: np.ndarray, seeds: Option
     if (seeds is not None and len(seeds)) or (cameras is not None and len(cameras)):
         ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
-    tmp = Path(path).with_name(f".{Path(path).stem}.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, path)

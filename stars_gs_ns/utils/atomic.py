@@ -10,27 +10,25 @@ from pathlib import Path
 from typing import Callable, Iterator, Union
 
 
-def atomic_write_text(path: Union[str, Path], text: str) -> None:
-    """Write `text` to `path` through a hidden temporary file in the same folder, then rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # per process: concurrent writers never share it
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 @contextlib.contextmanager
 def atomic_file(path: Union[str, Path]) -> Iterator[Path]:
     """Yield a hidden temporary path next to `path` (same suffix, so writers that infer the format
     from it still work); when the block succeeds it replaces `path`, otherwise it is removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    # per process: concurrent writers never share it
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
     try:
         yield tmp
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def atomic_write_text(path: Union[str, Path], text: str) -> None:
+    """Write `text` to `path` through a hidden temporary file in the same folder, then rename."""
+    with atomic_file(path) as tmp:
+        tmp.write_text(text)
 
 
 @contextlib.contextmanager
