@@ -9,10 +9,12 @@ A synthetic 2.5D surface (ground + boxes) of N seed points, one nadir camera; de
 so both variants keep exactly N Gaussians. Each step: render, loss (+ L_nor/L_tan), backward,
 Adam (+ provisional-update modulation). Prints ms/step for each mode and its ratio to `off`, the
 operators launched per step (device-independent), the one-off graph build time and the first
-step's time (which includes torch.compile on CUDA). Modes: off; graph (the default: L_nor/L_tan and
-the modulation through torch.compile on CUDA); graph-eager (nbr_compile=False); depth-normal;
-surface; graph+surface; off-morton (seeds stored in Z-order) and graph-ordered (nbr_spatial_order).
---check trains graph against graph-eager and compares the results.
+step's time (which includes torch.compile on CUDA). Modes: off; graph (the default: L_nor/L_tan with
+their gradients and the modulation through torch.compile, on a second CUDA stream); graph-serial
+(nbr_overlap=False: the same kernels on one stream); graph-eager (no compile, one stream);
+depth-normal; surface; graph+surface; off-morton (seeds stored in Z-order) and graph-ordered
+(nbr_spatial_order). --check trains graph and graph-serial against graph-eager and compares the
+results. --phases splits the step into host and device time per phase and lists its syncs.
 """
 
 from __future__ import annotations
@@ -36,7 +38,8 @@ def surface(n: int, seed: int = 0) -> torch.Tensor:
 VARIANTS = {
     "off": dict(neighbourhood="off", surface_reg="none"),
     "graph": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True),
-    "graph-eager": dict(neighbourhood="graph", surface_reg="none", nbr_compile=False),
+    "graph-serial": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, nbr_overlap=False),
+    "graph-eager": dict(neighbourhood="graph", surface_reg="none", nbr_compile=False, nbr_overlap=False),
     "depth-normal": dict(neighbourhood="depth-normal", surface_reg="none"),
     "surface": dict(neighbourhood="off", surface_reg="adaptive"),
     "graph+surface": dict(neighbourhood="graph", surface_reg="adaptive", nbr_compile=True),
@@ -78,7 +81,8 @@ def camera(W: int, H: int, device: str):
     return Cameras(camera_to_worlds=c2w, fx=f, fy=f, cx=W / 2, cy=H / 2, width=W, height=H).to(device)
 
 
-def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str, profile: int = 0) -> dict:
+def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str, profile: int = 0, phases: int = 0,
+              trace: str = "") -> dict:
     model, opts = make_model(n, mode, device)
     cam = camera(W, H, device)
     image = torch.full((H, W, 3), 0.5, device=device)
@@ -102,22 +106,90 @@ def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str, profil
             times.append(time.perf_counter() - t0)
     ops = count_ops(model, opts, cam, image, steps + 4)
     if profile:
-        _profile(model, opts, cam, image, mode, profile, steps + 5)
+        _profile(model, opts, cam, image, mode, profile, steps + 5, trace)
+    split = phase_times(model, opts, cam, image, phases, steps + 6 + profile) if phases else None
+    if phases:
+        syncs = list_syncs(model, opts, cam, image, steps + 7 + profile + phases)
+        print(f"-- {mode}: host-device syncs in one step: " + (", ".join(f"{n}x {w}" for w, n in syncs) or "none"))
     edges = 0 if model.nbr_edges is None else len(model.nbr_edges)
     return dict(mode=mode, ms=1000 * sum(times) / len(times), build_s=build if "graph" in mode else 0.0, edges=edges,
-                ops=ops, first_s=first)
+                ops=ops, first_s=first, phases=split)
 
 
-def _render_and_step(model, opts, cam, image, step: int) -> dict:
+PHASES = ("render", "loss", "backward", "optimizer", "zero_grad", "strategy")
+
+
+def _render_and_step(model, opts, cam, image, step: int, mark=lambda name: None) -> dict:
     """The training step after `model.step_cb`: render, loss, backward, optimizers, strategy.
-    Returns the loss dict."""
+    `mark(phase)` is called after each of PHASES. Returns the loss dict."""
     out = model.get_outputs(cam)
+    mark("render")
     losses = model.get_loss_dict(out, {"image": image})
+    mark("loss")
     sum(losses.values()).backward()
+    mark("backward")
     opts.optimizer_step_all()
+    mark("optimizer")
     opts.zero_grad_all()
+    mark("zero_grad")
     model.step_post_backward(step)
+    mark("strategy")
     return losses
+
+
+def list_syncs(model, opts, cam, image, step: int) -> list:
+    """Host-device synchronizations in one step (CUDA only), as (count, 'file:line') of the Python
+    frame that caused each: torch's sync debug mode warns on every one."""
+    import collections
+    import warnings
+
+    if not torch.cuda.is_available():
+        return []
+    where = collections.Counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            model.step_cb(opts, step)
+            _render_and_step(model, opts, cam, image, step)
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    for w in caught:
+        if "synchroniz" in str(w.message):
+            where[f"{w.filename.split('site-packages/')[-1]}:{w.lineno}"] += 1
+    return sorted(where.items(), key=lambda kv: -kv[1])
+
+
+def phase_times(model, opts, cam, image, steps: int, first_step: int) -> dict:
+    """Per phase of the step, mean host milliseconds (perf_counter, no added sync: a phase that
+    waits for the device inside, e.g. at a `.item()`, shows the wait) and device milliseconds
+    (CUDA events between the phase's launches). Host >> device: launch-bound; the reverse: the
+    phase's kernels queue behind earlier work."""
+    host = {p: 0.0 for p in ("step_cb",) + PHASES}
+    dev = dict(host)
+    cuda = torch.cuda.is_available()
+    for step in range(first_step, first_step + steps):
+        stamps, events = [], []
+
+        def mark(name):
+            stamps.append((name, time.perf_counter()))
+            if cuda:
+                e = torch.cuda.Event(enable_timing=True)
+                e.record()
+                events.append(e)
+
+        mark("start")
+        model.step_cb(opts, step)
+        mark("step_cb")
+        _render_and_step(model, opts, cam, image, step, mark)
+        if cuda:
+            torch.cuda.synchronize()
+        for k in range(1, len(stamps)):
+            name = stamps[k][0]
+            host[name] += 1000 * (stamps[k][1] - stamps[k - 1][1]) / steps
+            if cuda:
+                dev[name] += events[k - 1].elapsed_time(events[k]) / steps
+    return dict(host=host, device=dev)
 
 
 def count_ops(model, opts, cam, image, step: int) -> int:
@@ -132,8 +204,9 @@ def count_ops(model, opts, cam, image, step: int) -> int:
                and (e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::")))
 
 
-def _profile(model, opts, cam, image, mode: str, steps: int, first_step: int) -> None:
-    """Top operators by device time over `steps` more steps (where the extra milliseconds go)."""
+def _profile(model, opts, cam, image, mode: str, steps: int, first_step: int, trace: str = "") -> None:
+    """Top operators by device time over `steps` more steps (where the extra milliseconds go);
+    `trace`: also write a Chrome trace there (a folder; one file per mode)."""
     from torch.profiler import ProfilerActivity, profile
 
     acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if torch.cuda.is_available() else [])
@@ -143,13 +216,19 @@ def _profile(model, opts, cam, image, mode: str, steps: int, first_step: int) ->
             _render_and_step(model, opts, cam, image, step)
         if torch.cuda.is_available():
             torch.cuda.synchronize()
+    if trace:
+        import os
+
+        os.makedirs(trace, exist_ok=True)
+        prof.export_chrome_trace(os.path.join(trace, f"trace_{mode}.json"))
     key = "self_cuda_time_total" if torch.cuda.is_available() else "self_cpu_time_total"
     print(f"\n-- profile {mode}, {steps} steps --")
     print(prof.key_averages().table(sort_by=key, row_limit=14, max_name_column_width=48))
 
 
 def check_compile(n: int, steps: int, W: int, H: int, device: str) -> None:
-    """torch.compile (graph) against eager (graph-eager): same start, same steps. Without
+    """torch.compile on a second stream (graph) and on one (graph-serial) against eager
+    (graph-eager): same start, same steps. Without
     densification the runs must agree to float rounding (index_add's atomics sum in any order, and
     fused kernels round differently); with densification every 10 steps the compiled code is reused
     for the new shapes and training must go on."""
@@ -161,14 +240,14 @@ def check_compile(n: int, steps: int, W: int, H: int, device: str) -> None:
                          ("densify every 10", dict(warmup_length=5, refine_every=10, stop_split_at=10**9,
                                                    densify_grad_thresh=1e-7))):
         runs = {}
-        for mode in ("graph-eager", "graph"):
+        for mode in ("graph-eager", "graph-serial", "graph"):
             model, opts = make_model(n, mode, device, **extra)
             model.train()
             torch.manual_seed(1)
             for step in range(1, steps + 1):
                 model.step_cb(opts, step)
-                losses = _render_and_step(model, opts, cam, image, step)
-            runs[mode] = (model, losses)
+                _render_and_step(model, opts, cam, image, step)
+            runs[mode] = (model, model._nbr_terms[1][:2])  # (L_nor, L_tan) of the last step
         ref = runs["graph-eager"][0]
         for mode, (m, l) in runs.items():
             # after densification the counts may differ by a few (rounding decides borderline
@@ -176,8 +255,8 @@ def check_compile(n: int, steps: int, W: int, H: int, device: str) -> None:
             same = ref.num_points == m.num_points
             dm = f"{(ref.means - m.means).abs().max().item():14.3e}" if same else f"{'(counts differ)':>14}"
             dq = f"{(ref.quats - m.quats).abs().max().item():14.3e}" if same else f"{'-':>14}"
-            print(f"  {label + ' ' + mode:<30} {steps:5d} {m.num_points:10,} {l['nbr_normal'].item():9.3e} "
-                  f"{l['nbr_tangent'].item():9.3e} {dm} {dq}")
+            print(f"  {label + ' ' + mode:<30} {steps:5d} {m.num_points:10,} {l[0].item():9.3e} "
+                  f"{l[1].item():9.3e} {dm} {dq}")
 
 
 def main() -> None:
@@ -187,6 +266,8 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=800)
     ap.add_argument("--height", type=int, default=600)
     ap.add_argument("--profile", type=int, default=0, help="also profile this many steps per mode")
+    ap.add_argument("--phases", type=int, default=0, help="also time the step's phases (host and device) over this many steps")
+    ap.add_argument("--trace", default="", help="with --profile: write Chrome traces into this folder")
     ap.add_argument("--check", action="store_true", help="also compare torch.compile (graph) with eager (graph-eager); compiles only on a GPU")
     ap.add_argument("--modes", default=",".join(VARIANTS), help=f"comma-separated subset of {', '.join(VARIANTS)} ('off' first)")
     args = ap.parse_args()
@@ -195,8 +276,8 @@ def main() -> None:
     if bad or modes[:1] != ["off"]:
         raise SystemExit(f"--modes: unknown {bad} or 'off' not first; choose from {', '.join(VARIANTS)}")
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    rows = [time_mode(args.gaussians, m, args.steps, args.width, args.height, device, args.profile)
-            for m in modes]
+    rows = [time_mode(args.gaussians, m, args.steps, args.width, args.height, device, args.profile, args.phases,
+                      args.trace) for m in modes]
     name = torch.cuda.get_device_name(0) if device == "cuda" else "cpu"
     print(f"\n== neighbourhood overhead, {args.gaussians:,} Gaussians, {args.width}x{args.height}, {name} ==")
     print(f"  {'mode':<14} {'ms/step':>8} {'ratio':>6} {'ops/step':>9} {'edges':>10} {'graph build s':>14} "
@@ -204,6 +285,13 @@ def main() -> None:
     for r in rows:
         print(f"  {r['mode']:<14} {r['ms']:8.2f} {r['ms'] / rows[0]['ms']:6.3f} {r['ops']:9d} {r['edges']:>10,} "
               f"{r['build_s']:14.3f} {r['first_s']:13.3f}")
+    if args.phases:
+        print(f"\n  per phase, ms (host / device), mean of {args.phases} steps")
+        names = ("step_cb",) + PHASES
+        print(f"  {'mode':<14} " + " ".join(f"{p:>15}" for p in names))
+        for r in rows:
+            ph = r["phases"]
+            print(f"  {r['mode']:<14} " + " ".join(f"{ph['host'][p]:7.2f}/{ph['device'][p]:<7.2f}" for p in names))
     if args.check:
         check_compile(min(args.gaussians, 200_000), 30, args.width, args.height, device)
 

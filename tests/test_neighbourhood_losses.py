@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
 from stars_gs_ns.model.geometry import gaussian_normals
@@ -378,64 +379,93 @@ def _edge_loss_inputs():
     return means, quats, log_scales, edges, median_edge_length(means.detach(), edges)
 
 
-def _losses_and_grads(fn, means, quats, log_scales, edges, scale):
-    """((L_nor, L_tan), (d/d means, d/d quats) of L_nor + L_tan) of `fn` on the inputs."""
-    got = fn(means, quats, log_scales, edges, scale)
-    return got, torch.autograd.grad(got[0] + got[1], (means, quats))
+def _autograd_reference(means, quats, log_scales, edges, scale):
+    """(L_nor, L_tan, d/d means, d/d quats of L_nor + L_tan) by autograd through the Gaussians' normals."""
+    from stars_gs_ns.neighbourhood.losses import graph_losses
+
+    l_nor, l_tan = graph_losses(means, gaussian_normals(quats, log_scales), edges, scale)
+    return (l_nor, l_tan) + torch.autograd.grad(l_nor + l_tan, (means, quats))
+
+
+def _detached(means, quats, log_scales, edges, scale):
+    return means.detach(), quats.detach(), log_scales, edges, scale
+
+
+def test_graph_losses_and_grads_match_autograd():
+    """The analytic gradients (with respect to the normals, then through the quaternion) against
+    autograd, in float64 so that only real differences show."""
+    from stars_gs_ns.neighbourhood.losses import graph_losses, graph_losses_and_grads
+
+    g = torch.Generator().manual_seed(11)
+    means = torch.randn(60, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    normals = F.normalize(torch.randn(60, 3, generator=g, dtype=torch.float64), dim=-1).requires_grad_()
+    edges = knn_edges(means.detach(), 5)
+    scale = torch.tensor(0.8, dtype=torch.float64)
+    l_nor, l_tan = graph_losses(means, normals, edges, scale)
+    g_means, g_normals = torch.autograd.grad(l_nor + l_tan, (means, normals))
+    a_nor, a_tan, a_means, a_normals = graph_losses_and_grads(means.detach(), normals.detach(), edges, scale)
+    assert torch.allclose(a_nor, l_nor) and torch.allclose(a_tan, l_tan)
+    assert torch.allclose(a_means, g_means, atol=1e-12) and g_means.abs().sum() > 0
+    # graph_losses renormalizes, so autograd's gradient is the tangential part of the analytic one
+    n = normals.detach()
+    tangential = a_normals - n * (a_normals * n).sum(-1, keepdim=True)
+    assert torch.allclose(tangential, g_normals, atol=1e-12) and g_normals.abs().sum() > 0
+
+
+def test_gaussian_normals_vjp_matches_autograd():
+    from stars_gs_ns.model.geometry import gaussian_normals_vjp
+
+    g = torch.Generator().manual_seed(12)
+    quats = (3 * torch.randn(50, 4, generator=g, dtype=torch.float64)).requires_grad_()  # unnormalized
+    scales = torch.randn(50, 3, generator=g, dtype=torch.float64)
+    upstream = torch.randn(50, 3, generator=g, dtype=torch.float64)
+    (want,) = torch.autograd.grad((gaussian_normals(quats, scales) * upstream).sum(), quats)
+    got = gaussian_normals_vjp(quats.detach(), scales, upstream)
+    assert torch.allclose(got, want, atol=1e-12) and want.abs().sum() > 0
 
 
 def test_compiled_edge_losses_are_the_losses_of_the_gaussians_normals():
-    from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses
-    from stars_gs_ns.neighbourhood.losses import graph_losses
+    from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses_and_grads
 
     inputs = _edge_loss_inputs()
     # log scales in, as the model stores them: only their order picks the normal axis
-    ref = _losses_and_grads(lambda m, q, s, e, l: graph_losses(m, gaussian_normals(q, s.exp()), e, l), *inputs)
-    compiled = CompiledOnCuda(edge_losses, devices=("cpu",))  # compile on CPU, as on CUDA in training
-    got = _losses_and_grads(compiled, *inputs)
+    ref = _autograd_reference(*inputs)
+    compiled = CompiledOnCuda(edge_losses_and_grads, devices=("cpu",))  # compile on CPU, as on CUDA in training
+    got = compiled(*_detached(*inputs))
     assert compiled._compiled is not None and not compiled.failed
-    for a, b in zip(got[0] + got[1], ref[0] + ref[1]):
+    for a, b in zip(got, ref):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-6) and b.abs().sum() > 0
 
 
 def test_compiled_on_cuda_calls_the_eager_function_off_cuda():
-    from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses
+    from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses_and_grads
 
-    inputs = _edge_loss_inputs()
-    wrapped = CompiledOnCuda(edge_losses)
-    got = _losses_and_grads(wrapped, *inputs)
-    ref = _losses_and_grads(edge_losses, *inputs)
-    for a, b in zip(got[0] + got[1], ref[0] + ref[1]):
+    inputs = _detached(*_edge_loss_inputs())
+    wrapped = CompiledOnCuda(edge_losses_and_grads)
+    for a, b in zip(wrapped(*inputs), edge_losses_and_grads(*inputs)):
         assert torch.equal(a, b)
     assert wrapped._compiled is None  # nothing is compiled off CUDA
 
 
-def test_compiled_on_cuda_falls_back_when_the_compiled_backward_fails(monkeypatch):
-    """A compiled forward whose backward cannot be built must be caught at the first call (the
-    probe runs the backward on copies), not later in the trainer's loss.backward()."""
+def test_compiled_on_cuda_falls_back_when_compilation_fails(monkeypatch):
+    """Inductor compiles at the first call: an error there warns once and the eager result is returned."""
     import warnings
 
     from stars_gs_ns.neighbourhood import compiled as compiled_mod
 
-    class _BrokenBackward(torch.autograd.Function):
-        @staticmethod
-        def forward(ctx, x):
-            return x.clone()
-
-        @staticmethod
-        def backward(ctx, grad):
-            raise RuntimeError("inductor: backward compilation failed")
-
     def fake_compile(fn, dynamic=True):
-        return lambda *a: tuple(_BrokenBackward.apply(o) for o in fn(*a))
+        def broken(*args):
+            raise RuntimeError("inductor: no working C++ compiler")
+        return broken
 
     monkeypatch.setattr(compiled_mod.torch, "compile", fake_compile)
-    inputs = _edge_loss_inputs()
-    wrapped = compiled_mod.CompiledOnCuda(compiled_mod.edge_losses, devices=("cpu",))
+    inputs = _detached(*_edge_loss_inputs())
+    wrapped = compiled_mod.CompiledOnCuda(compiled_mod.edge_losses_and_grads, devices=("cpu",))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        got = _losses_and_grads(wrapped, *inputs)
-    ref = _losses_and_grads(compiled_mod.edge_losses, *inputs)
-    assert wrapped.failed and any("backward compilation failed" in str(w.message) for w in caught)
-    for a, b in zip(got[0] + got[1], ref[0] + ref[1]):
-        assert torch.equal(a, b)
+        got = wrapped(*inputs)
+        again = wrapped(*inputs)
+    ref = compiled_mod.edge_losses_and_grads(*inputs)
+    assert wrapped.failed and sum("no working C++ compiler" in str(w.message) for w in caught) == 1
+    for a, b, c in zip(got, again, ref):
+        assert torch.equal(a, c) and torch.equal(b, c)

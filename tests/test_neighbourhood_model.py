@@ -65,12 +65,15 @@ def _train(model, opts, steps, cam):
     for step in range(steps):
         model.step_cb(opts, step)
         out = model.get_outputs(cam)
-        loss_dict = model.get_loss_dict(out, {"image": torch.full((32, 48, 3), 0.5)})
+        batch = {"image": torch.full((32, 48, 3), 0.5)}
+        metrics = model.get_metrics_dict(out, batch)  # as nerfstudio's pipeline: metrics, then losses
+        loss_dict = model.get_loss_dict(out, batch, metrics)
         sum(loss_dict.values()).backward()
         opts.optimizer_step_all()
         opts.zero_grad_all()
         model.step_post_backward(step)
-        losses.append({k: float(v) for k, v in loss_dict.items()})
+        # L_nor and L_tan are logged unweighted as metrics; the loss is lambda (L_nor + L_tan)
+        losses.append({k: float(v) for k, v in {**loss_dict, **metrics}.items() if k != "gaussian_count"})
         e = model.nbr_edges
         assert e is not None and (e.numel() == 0 or (int(e.min()) >= 0 and int(e.max()) < model.num_points))
     return losses
@@ -87,7 +90,9 @@ def test_graph_follows_densification_and_losses_decrease():
     assert model.num_points > n0  # densification happened with the graph alive
     assert "nbr_normal" in losses[0] and "nbr_tangent" in losses[0]
     lam = [ramp_weight(s, 0, 4, 1.0) for s in range(24)]
-    nor = [d["nbr_normal"] / w for d, w in zip(losses, lam)]
+    for d, w in zip(losses, lam):
+        assert abs(d["nbr_graph"] - w * (d["nbr_normal"] + d["nbr_tangent"])) <= 1e-5 * max(1.0, d["nbr_graph"])
+    nor = [d["nbr_normal"] for d in losses]
     assert sum(nor[-4:]) / 4 < 0.8 * sum(nor[:4]) / 4, nor
     # after every Gaussian doubled twice, the incremental graph is still local (edges within the
     # radius) and about as connected as a rebuild; its candidate restriction is tested in
@@ -254,3 +259,59 @@ def test_spatial_order_is_a_pure_permutation_of_training():
     with torch.no_grad():
         ia, ib = a.get_outputs(cam)["rgb"], b.get_outputs(cam)["rgb"]
     assert torch.allclose(ia, ib, atol=1e-4)
+
+
+def test_graph_loss_gradient_is_the_autograd_gradient_of_the_edge_losses():
+    """nbr_graph = lambda (L_nor + L_tan) carries gradients computed ahead (at step_cb, without
+    autograd); they must equal autograd's through the Gaussians' normals."""
+    from stars_gs_ns.neighbourhood.losses import graph_losses
+
+    model, opts = _model(nbr_lambda_max=0.3)
+    model.gauss_params["quats"].data = torch.randn(80, 4, generator=torch.Generator().manual_seed(3))
+    model.train()
+    model.step_cb(opts, 2)
+    out = model.get_outputs(_nadir_camera())
+    loss = model.get_loss_dict(out, {"image": torch.full((32, 48, 3), 0.5)})["nbr_graph"]
+    got = torch.autograd.grad(loss, (model.means, model.quats))
+    lam = model.neighbourhood_weight()
+    l_nor, l_tan = graph_losses(model.means, model.gaussian_normals(), model.nbr_edges, model._nbr_length_scale())
+    want = torch.autograd.grad(lam * (l_nor + l_tan), (model.means, model.quats))
+    assert 0 < lam < 0.3 and torch.allclose(loss, lam * (l_nor + l_tan))
+    for a, b in zip(got, want):
+        assert torch.allclose(a, b, atol=1e-7, rtol=1e-4) and b.abs().sum() > 0
+
+
+def test_graph_terms_computed_ahead_are_dropped_when_the_gaussians_changed():
+    """The terms launched at step_cb are keyed by the tensors and their version counters: an
+    in-place write (or a new tensor) in between makes get_loss_dict recompute them."""
+    from stars_gs_ns.neighbourhood.compiled import edge_losses_and_grads
+
+    model, opts = _model()
+    model.train()
+    model.step_cb(opts, 2)
+    ahead = model._nbr_terms[1]
+    assert model.graph_terms() is ahead  # unchanged inputs: the launched result is used
+    with torch.no_grad():
+        model.means.mul_(1.5)
+    now = model.graph_terms()
+    want = edge_losses_and_grads(model.means.detach(), model.quats.detach(), model.scales.detach(), model.nbr_edges,
+                                 model._nbr_length_scale())
+    assert now is not ahead and not torch.equal(now[1], ahead[1])
+    for a, b in zip(now, want):
+        assert torch.equal(a, b)
+
+
+def test_side_stream_runs_inline_off_cuda_and_precomputed_loss_scales_its_gradients():
+    from stars_gs_ns.neighbourhood.overlap import PrecomputedLoss, SideStream
+
+    side = SideStream()
+    x = torch.arange(3.0)
+    assert torch.equal(side.run(torch.mul, x, 2.0), 2 * x) and not side.pending
+    side.join()  # nothing queued: no-op
+    means = torch.zeros(4, 3, requires_grad=True)
+    quats = torch.zeros(4, 4, requires_grad=True)
+    gm, gq = torch.randn(4, 3), torch.randn(4, 4)
+    value = PrecomputedLoss.apply(torch.tensor(2.5), means, quats, gm, gq)
+    assert float(value) == 2.5
+    (3.0 * value).backward()
+    assert torch.equal(means.grad, 3.0 * gm) and torch.equal(quats.grad, 3.0 * gq)

@@ -45,6 +45,33 @@ def gaussian_normals(quats: Tensor, scales: Tensor) -> Tensor:
     return v + 2.0 * (w * c + torch.cross(u, c, dim=-1))
 
 
+def gaussian_normals_vjp(quats: Tensor, scales: Tensor, grad_normals: Tensor) -> Tensor:
+    """Gradient with respect to the quaternions of <grad_normals, gaussian_normals(quats, scales)>,
+    without autograd (the graph losses compute their gradients in their own pass, `graph_losses_and_grads`).
+
+    With q = (w, u) the normalized quaternion, v the one-hot shortest axis and g the incoming
+    gradient, n = v + 2w (u x v) + 2u (u . v) - 2v |u|^2, so
+    dn/dw . g = 2 g . (u x v) and dn/du . g = 2w (v x g) + 2(u . v) g + 2(g . u) v - 4(g . v) u;
+    normalization then projects out the radial part and divides by |q|.
+
+    Args:
+        quats: [N, 4] (w, x, y, z), unnormalized; scales: [N, 3] (only the order is read);
+        grad_normals: [N, 3].
+    Returns:
+        [N, 4]
+    """
+    length = quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # F.normalize's eps
+    q = quats / length
+    w, u = q[:, :1], q[:, 1:]
+    v = torch.nn.functional.one_hot(scales.argmin(dim=-1), 3).to(q.dtype)
+    g = grad_normals
+    dot = lambda a, b: (a * b).sum(-1, keepdim=True)  # noqa: E731
+    g_w = 2.0 * dot(g, torch.cross(u, v, dim=-1))
+    g_u = 2.0 * (w * torch.cross(v, g, dim=-1) + dot(u, v) * g + dot(g, u) * v) - 4.0 * dot(g, v) * u
+    g_q = torch.cat([g_w, g_u], dim=-1)
+    return (g_q - q * dot(q, g_q)) / length
+
+
 def orient_towards(normals: Tensor, means: Tensor, cam_center: Tensor) -> Tensor:
     """Flip normals [N, 3] so that they face the camera centre [3] from the means [N, 3]."""
     facing = ((cam_center[None, :] - means) * normals).sum(-1, keepdim=True)

@@ -32,11 +32,12 @@ from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
 from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quats_from_normals
 from stars_gs_ns.model.order import permute_gaussians
-from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses
+from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses_and_grads
 from stars_gs_ns.neighbourhood.graph import (build_graph, interpolate_attributes, morton_order, relabel_edges,
                                             update_graph_after_densify)
 from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, median_edge_length
 from stars_gs_ns.neighbourhood.modulation import ModulatedStep
+from stars_gs_ns.neighbourhood.overlap import PrecomputedLoss, SideStream
 from stars_gs_ns.utils.schedule import ramp_weight
 from stars_gs_ns.regularization.surface import binarization_loss, depth_variance, depth_variance_loss
 from stars_gs_ns.partition.features import covariance_features
@@ -94,6 +95,10 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     the graph on (~8 s on an H100); falls back to eager with a warning if compilation fails.
     Measured at 1M Gaussians on an H100: step cost 1.64x (eager) -> 1.25-1.33x (compiled) of the
     plain step. No effect on CPU; set False to debug."""
+    nbr_overlap: bool = True
+    """On CUDA only, queue the graph work on a second CUDA stream: L_nor/L_tan and their gradients at
+    the step's start (overlapping the render) and the modulation's commit after the geometric Adam
+    steps (overlapping the other parameters'). Same arithmetic as serial; False: one stream."""
     nbr_spatial_order: bool = False
     """While the graph is on, store the Gaussians in Z-order of their centres (re-sorted at each full
     graph build and after each densification), so that the graph's gathers hit the cache. Opt-in:
@@ -208,8 +213,10 @@ class StarsGSModel(SplatfactoModel):
         self._nbr_nodes = -1  # number of Gaussians nbr_edges indexes
         self._nbr_built_at = -1
         cfg = self.config
-        self._modulator = ModulatedStep(enabled=False, compile=cfg.nbr_compile)
-        self._edge_losses = CompiledOnCuda(edge_losses) if cfg.nbr_compile else edge_losses
+        self._side = SideStream(enabled=cfg.nbr_overlap)
+        self._modulator = ModulatedStep(enabled=False, compile=cfg.nbr_compile, side=self._side)
+        self._edge_losses = CompiledOnCuda(edge_losses_and_grads) if cfg.nbr_compile else edge_losses_and_grads
+        self._nbr_terms: Optional[Tuple[tuple, tuple]] = None  # (inputs key, losses and gradients)
         self._modulated_optimizers = None
 
     def _apply_partition_features(self, shape: Dict[str, "np.ndarray"], partition: Path) -> None:
@@ -431,12 +438,40 @@ class StarsGSModel(SplatfactoModel):
 
     def step_cb(self, optimizers, step):
         super().step_cb(optimizers, step)
-        active = self.config.nbr_modulation and self.current_edges() is not None
+        self._side.join()
+        edges = self.current_edges()
+        active = self.config.nbr_modulation and edges is not None
         if active and self._modulated_optimizers is not optimizers.optimizers:
             # hooks on the optimizers themselves: nerfstudio's trainer calls optimizer.step()
             self._modulator.attach(optimizers.optimizers, lambda: self.nbr_edges)
             self._modulated_optimizers = optimizers.optimizers
         self._modulator.enabled = active
+        if edges is not None and self.training and edges.numel():
+            self._launch_graph_terms(edges)  # on the side stream: overlaps the render
+
+    def _graph_inputs(self, edges: torch.Tensor) -> Tuple[tuple, tuple]:
+        """The losses' inputs and a key that changes when any of them does (new tensor or an
+        in-place write: `_version`), so a result computed ahead is used only for these values."""
+        tensors = (self.means, self.quats, self.scales)
+        key = tuple((t.data_ptr(), t._version) for t in tensors) + (id(edges),)
+        return key, tuple(t.detach() for t in tensors) + (edges, self._nbr_length_scale())
+
+    def _launch_graph_terms(self, edges: torch.Tensor) -> None:
+        key, inputs = self._graph_inputs(edges)
+        self._nbr_terms = (key, self._side.run(self._edge_losses, *inputs))
+
+    def graph_terms(self) -> Optional[tuple]:
+        """(L_nor, L_tan, dL/dmeans [N, 3], dL/dquats [N, 4]) of L = L_nor + L_tan over the current
+        graph, computed at `step_cb` if the inputs are unchanged since, else now; None: graph inactive."""
+        edges = self.current_edges()
+        if edges is None or not edges.numel():
+            return None
+        key, inputs = self._graph_inputs(edges)
+        if self._nbr_terms is None or self._nbr_terms[0] != key:
+            self._side.join()
+            self._nbr_terms = (key, self._edge_losses(*inputs))
+        self._side.join()
+        return self._nbr_terms[1]
 
     def _refines_at(self, step: int) -> bool:
         """Whether gsplat's DefaultStrategy.step_post_backward may add, remove or reorder Gaussians
@@ -452,9 +487,11 @@ class StarsGSModel(SplatfactoModel):
         parent, n_old = None, self.num_points
         try:
             if not self._refines_at(self.step):
+                # only statistics: the modulation's commit may still run on the side stream
                 self.strategy.step_post_backward(params=self.gauss_params, optimizers=self.optimizers,
                                                  state=self.strategy_state, step=self.step, info=self.info, packed=False)
                 return
+            self._side.join()
             # Track each Gaussian's parent through duplicate/split/prune: a temporary column of row
             # indices is carried along like any other attribute (float64: exact to 2^53).
             ids = Parameter(torch.arange(n_old, device=self.device, dtype=torch.float64)[:, None], requires_grad=False)
@@ -466,6 +503,8 @@ class StarsGSModel(SplatfactoModel):
             finally:
                 parent = self.gauss_params.pop("parent_id").detach()[:, 0].round().long()
         finally:
+            # whatever reads the Gaussians next (checkpoint, eval, the next step) runs after the commit
+            self._side.join()
             for name, value in structure.items():
                 self.gauss_params[name] = value if parent is None else Parameter(value.detach()[parent],
                                                                                  requires_grad=False)
@@ -509,10 +548,12 @@ class StarsGSModel(SplatfactoModel):
         if lam <= 0:
             return loss
         if self.config.neighbourhood == "graph":
-            edges = self.current_edges()
-            l_nor, l_tan = self._edge_losses(self.means, self.quats, self.scales, edges, self._nbr_length_scale())
-            loss["nbr_normal"] = lam * l_nor
-            loss["nbr_tangent"] = lam * l_tan
+            terms = self.graph_terms()
+            if terms is not None:
+                l_nor, l_tan, grad_means, grad_quats = terms
+                # one term, L_nor + L_tan, with the gradients computed alongside (no edge pass in backward)
+                loss["nbr_graph"] = lam * PrecomputedLoss.apply(l_nor + l_tan, self.means, self.quats, grad_means,
+                                                                grad_quats)
         elif self.config.neighbourhood == "depth-normal" and "normal_cam" in outputs:
             loss["depth_normal"] = lam * depth_normal_consistency_loss(
                 outputs["depth"], outputs["normal_cam"], self.last_K, outputs["accumulation"])
@@ -520,6 +561,10 @@ class StarsGSModel(SplatfactoModel):
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:
         metrics = super().get_metrics_dict(outputs, batch)
+        if self.training and self.config.neighbourhood == "graph" and self.neighbourhood_weight() > 0:
+            terms = self.graph_terms()
+            if terms is not None:  # unweighted; the loss dict has lambda (L_nor + L_tan) as nbr_graph
+                metrics["nbr_normal"], metrics["nbr_tangent"] = terms[0].detach(), terms[1].detach()
         if "mask" in batch:  # region runs: training PSNR over the region's pixels
             metrics["psnr"] = masked_psnr(outputs["rgb"], self.composite_with_background(
                 self.get_gt_img(batch["image"]), outputs["background"]),

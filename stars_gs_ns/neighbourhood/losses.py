@@ -158,6 +158,47 @@ def graph_losses(means: Tensor, normals: Tensor, edges: Tensor, length_scale: Un
     return l_nor, (offset**2).mean() / (length_scale**2)
 
 
+def graph_losses_and_grads(means: Tensor, normals: Tensor, edges: Tensor, length_scale: Tensor
+                           ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """`graph_losses` with the gradients of their sum L_nor + L_tan, computed without autograd.
+
+    Training runs this ahead of the render on a second CUDA stream (`overlap.SideStream`), so the
+    gradients must exist before the backward pass does. With s = sign(n_i . n_j) (+1 at 0),
+    a = (n_i + s n_j) / 2, d = mu_j - mu_i, o = d . a, E edges and c = 2 o / (E L^2):
+
+        dL_nor/dn_i = -s n_j / E                   dL_nor/dn_j = -s n_i / E
+        dL_tan/dmu_i = -c a = -dL_tan/dmu_j        dL_tan/dn_i = c d / 2,  dL_tan/dn_j = s c d / 2
+
+    At exactly perpendicular normals L_nor's subgradient uses s = +1 where autograd's |.| gives 0;
+    elsewhere the two agree to rounding.
+
+    Args:
+        means: [N, 3]; normals: [N, 3] unit normals (not renormalized: the gradient is with respect
+            to these vectors); edges: [E, 2] int64, E > 0; length_scale: scalar tensor (no gradient).
+    Returns:
+        l_nor, l_tan: scalars; grad_means [N, 3]; grad_normals [N, 3].
+    """
+    i, j = edges[:, 0].contiguous(), edges[:, 1].contiguous()
+    table = torch.cat([means, normals], dim=-1)
+    end_i, end_j = table.index_select(0, i), table.index_select(0, j)
+    n_i, n_j = end_i[:, 3:], end_j[:, 3:]
+    dot = (n_i * n_j).sum(-1, keepdim=True)
+    s = torch.where(dot < 0, -1.0, 1.0).to(dot.dtype)
+    inv_e = 1.0 / edges.shape[0]
+    a = 0.5 * (n_i + s * n_j)
+    d = end_j[:, :3] - end_i[:, :3]
+    o = (d * a).sum(-1, keepdim=True)
+    inv_l2 = 1.0 / (length_scale * length_scale)
+    l_nor = (1.0 - dot.abs()).mean()
+    l_tan = (o * o).mean() * inv_l2
+    c = (2.0 * inv_e) * inv_l2 * o
+    ca, half_cd = c * a, (0.5 * c) * d
+    acc = torch.zeros(means.shape[0], 6, dtype=means.dtype, device=means.device)
+    acc = acc.index_add(0, i, torch.cat([-ca, half_cd - inv_e * s * n_j], dim=-1))
+    acc = acc.index_add(0, j, torch.cat([ca, s * half_cd - inv_e * s * n_i], dim=-1))
+    return l_nor, l_tan, acc[:, :3], acc[:, 3:]
+
+
 def backproject_depth(depth: Tensor, K: Tensor) -> Tensor:
     """Camera-frame points of a z-depth map (OpenCV camera: x right, y down, z forward).
 

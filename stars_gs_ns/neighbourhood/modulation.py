@@ -32,6 +32,7 @@ from torch.optim import Optimizer
 from stars_gs_ns.model.geometry import gaussian_normals
 from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda
 from stars_gs_ns.neighbourhood.losses import align_signs
+from stars_gs_ns.neighbourhood.overlap import SideStream
 
 # Below this length a neighbour sum is treated as "no consensus" (cancelling or absent neighbours).
 _EPS = 1e-12
@@ -126,8 +127,11 @@ class ModulatedStep:
     compile: bool = False
     """On CUDA, run the commit (weights + lerp, ~40 kernels) through torch.compile (a few fused
     kernels); the model passes its nbr_compile."""
+    side: Optional[SideStream] = field(default=None, repr=False)
+    """Queue the commit on this side stream (overlapping the other parameters' Adam steps); the
+    owner must `side.join()` before the geometric tensors are read again. `step()` joins itself."""
     last_weights: Optional[Tensor] = field(default=None, repr=False)
-    """[N] weights of the last commit, for logging."""
+    """[N] weights of the last commit, for logging (after the side stream's join)."""
 
     def __post_init__(self) -> None:
         self._compiled = CompiledOnCuda(self._commit_rows)
@@ -164,7 +168,8 @@ class ModulatedStep:
         if any(_param(optimizers[n]).shape != snapshot[n].shape for n in self.names):
             return None  # Gaussians were added or removed in between: the snapshot is stale.
         tensors = [snapshot[n] for n in self.names] + [_param(optimizers[n]) for n in self.names] + [edges]
-        w = (self._compiled if self.compile else self._commit_rows)(*tensors)
+        fn = self._compiled if self.compile else self._commit_rows
+        w = fn(*tensors) if self.side is None else self.side.run(fn, *tensors)
         self.last_weights = w
         return w
 
@@ -194,13 +199,18 @@ class ModulatedStep:
         Returns:
             [N] weights, or None when disabled / no graph.
         """
+        if self.side is not None:
+            self.side.join()
         snap = self.snapshot(optimizers) if self.enabled else None
         if step_fn is None:
             for opt in optimizers.values():
                 opt.step()
         else:
             step_fn()
-        return None if snap is None else self.commit(optimizers, snap, edges)
+        w = None if snap is None else self.commit(optimizers, snap, edges)
+        if self.side is not None:
+            self.side.join()
+        return w
 
     def attach(
         self, optimizers: Mapping[str, Optimizer], edges_fn: Callable[[], Optional[Tensor]]
@@ -225,6 +235,8 @@ class ModulatedStep:
                 if name in snap:  # a new round began before the previous one finished
                     snap.clear()
                     stepped.clear()
+                if self.side is not None:  # side-stream work may still read the tensor Adam is about to write
+                    self.side.join()
                 snap[name] = _param(opt).detach().clone()
 
             return hook
