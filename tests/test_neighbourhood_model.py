@@ -184,14 +184,14 @@ def test_compile_option_matches_eager_through_densification():
         torch.manual_seed(0)
         model, opts = _model(nbr_compile=compiled)
         if compiled:
-            model._edge_losses.devices = ("cpu",)
+            model._compiled_losses.devices = ("cpu",)
             model._modulator._compiled.devices = ("cpu",)
         model.gauss_params["quats"].data = torch.randn(80, 4, generator=torch.Generator().manual_seed(3))
         torch.manual_seed(1)
         runs.append((model, _train(model, opts, 8, cam)))
     (a, la), (b, lb) = runs
-    assert not b._edge_losses.failed and not b._modulator._compiled.failed
-    assert b._edge_losses._compiled is not None and b._modulator._compiled._compiled is not None
+    assert not b._compiled_losses.failed and not b._modulator._compiled.failed
+    assert b._compiled_losses._compiled is not None and b._modulator._compiled._compiled is not None
     assert a.num_points == b.num_points > 80 and sum("nbr_normal" in x for x in lb) >= 6
     for x, y in zip(la, lb):
         for k in ("nbr_normal", "nbr_tangent"):

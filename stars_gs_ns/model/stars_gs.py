@@ -32,7 +32,7 @@ from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
 from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quats_from_normals
 from stars_gs_ns.model.order import permute_gaussians
-from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses_and_grads
+from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, GraphReplay, edge_losses_and_grads
 from stars_gs_ns.neighbourhood.graph import (build_graph, interpolate_attributes, morton_order, relabel_edges,
                                             update_graph_after_densify)
 from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, median_edge_length
@@ -99,6 +99,10 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """On CUDA only, queue the graph work on a second CUDA stream: L_nor/L_tan and their gradients at
     the step's start (overlapping the render) and the modulation's commit after the geometric Adam
     steps (overlapping the other parameters'). Same arithmetic as serial; False: one stream."""
+    nbr_cuda_graphs: bool = True
+    """On CUDA only, replay the losses' and the commit's kernels from CUDA graphs: one launch each
+    instead of one per kernel (the step is host-bound). Captured again whenever the Gaussians or the
+    graph change (densification, rebuilds); falls back with a warning if capture fails."""
     nbr_spatial_order: bool = False
     """While the graph is on, store the Gaussians in Z-order of their centres (re-sorted at each full
     graph build and after each densification), so that the graph's gathers hit the cache. Opt-in:
@@ -214,8 +218,11 @@ class StarsGSModel(SplatfactoModel):
         self._nbr_built_at = -1
         cfg = self.config
         self._side = SideStream(enabled=cfg.nbr_overlap)
-        self._modulator = ModulatedStep(enabled=False, compile=cfg.nbr_compile, side=self._side)
-        self._edge_losses = CompiledOnCuda(edge_losses_and_grads) if cfg.nbr_compile else edge_losses_and_grads
+        self._modulator = ModulatedStep(enabled=False, compile=cfg.nbr_compile, cuda_graphs=cfg.nbr_cuda_graphs,
+                                        side=self._side)
+        self._compiled_losses = CompiledOnCuda(edge_losses_and_grads)
+        losses = self._compiled_losses if cfg.nbr_compile else edge_losses_and_grads
+        self._edge_losses = GraphReplay(losses) if cfg.nbr_cuda_graphs else losses
         self._nbr_terms: Optional[Tuple[tuple, tuple]] = None  # (inputs key, losses and gradients)
         self._modulated_optimizers = None
 
@@ -564,7 +571,8 @@ class StarsGSModel(SplatfactoModel):
         if self.training and self.config.neighbourhood == "graph" and self.neighbourhood_weight() > 0:
             terms = self.graph_terms()
             if terms is not None:  # unweighted; the loss dict has lambda (L_nor + L_tan) as nbr_graph
-                metrics["nbr_normal"], metrics["nbr_tangent"] = terms[0].detach(), terms[1].detach()
+                # copies: a CUDA graph's outputs are overwritten at its next replay
+                metrics["nbr_normal"], metrics["nbr_tangent"] = terms[0].detach().clone(), terms[1].detach().clone()
         if "mask" in batch:  # region runs: training PSNR over the region's pixels
             metrics["psnr"] = masked_psnr(outputs["rgb"], self.composite_with_background(
                 self.get_gt_img(batch["image"]), outputs["background"]),

@@ -17,6 +17,8 @@ recompile).
 - `CompiledOnCuda`: a function through `torch.compile` for CUDA inputs; off CUDA it simply calls
   the eager function, so CPU results are unchanged. If compiling fails (no Triton, an unsupported
   op) it warns once and stays eager from then on: slower, never wrong.
+- `GraphReplay`: a (compiled) function replayed from a CUDA graph while its inputs keep their
+  addresses, one launch instead of one per kernel; captured again when they move.
 """
 
 from __future__ import annotations
@@ -81,3 +83,67 @@ class CompiledOnCuda:
         except Exception as err:  # dynamo/inductor raise many types; eager is always a valid answer
             self.failed = _give_up(f"torch.compile of {getattr(self.fn, '__name__', 'call')}", err)
             return self.fn(*args)
+
+
+def _address_key(args) -> tuple:
+    """What a captured CUDA graph depends on: each tensor argument's memory and layout (a graph
+    replays fixed addresses), each other argument's value."""
+    return tuple((a.data_ptr(), tuple(a.shape), a.stride(), a.dtype, a.device) if torch.is_tensor(a) else a
+                 for a in args)
+
+
+class GraphReplay:
+    """`fn` replayed from a CUDA graph while its tensor arguments keep their addresses and shapes.
+
+    A compiled call launches its dozen or so Triton kernels one by one from Python, tens of
+    microseconds each on a busy host; a graph replay is one launch. The graph reads its inputs'
+    memory when it replays, so in-place updates between calls (Adam's steps) are seen; when an
+    argument's address or shape changes (densification, a graph rebuild) it is captured again.
+
+    Outputs live in the graph's memory and are overwritten by the next call: use them before
+    calling again. A capture first runs `fn` once on copies of the arguments (compilation and lazy
+    initialisation must not happen inside a capture, and `fn` may write its inputs). Off CUDA, or
+    after a failed capture (it warns once), `fn` is simply called.
+    """
+
+    def __init__(self, fn: Callable) -> None:
+        self.fn = fn
+        self.failed = False
+        self.captures = 0
+        self._key: Optional[tuple] = None
+        self._graph = None
+        self._out = None
+
+    def __call__(self, *args):
+        if self.failed or not torch.is_tensor(args[0]) or args[0].device.type != "cuda":
+            return self.fn(*args)
+        key = _address_key(args)
+        if key != self._key and not self._capture(args, key):
+            return self.fn(*args)
+        self._graph.replay()
+        return self._out
+
+    def _capture(self, args, key: tuple) -> bool:
+        self._key = self._graph = self._out = None  # frees the previous graph's memory
+        main = torch.cuda.current_stream(args[0].device)
+        self.fn(*[a.clone() if torch.is_tensor(a) else a for a in args])  # warm-up, outside the capture
+        graph = torch.cuda.CUDAGraph()
+        stream = torch.cuda.Stream(device=args[0].device)
+        stream.wait_stream(main)
+        try:
+            with torch.cuda.stream(stream):
+                # thread-local: the viewer's thread may use CUDA meanwhile; no gc/empty_cache as
+                # in torch.cuda.graph(), which would cost milliseconds at every re-capture
+                graph.capture_begin(capture_error_mode="thread_local")
+                try:
+                    out = self.fn(*args)
+                finally:
+                    graph.capture_end()
+        except Exception as err:  # an op that cannot be captured: eager kernels are always valid
+            self.failed = _give_up(f"CUDA graph capture of {getattr(self.fn, '__name__', 'call')}", err,
+                                   "nbr_cuda_graphs=False")
+            return False
+        main.wait_stream(stream)
+        self._key, self._graph, self._out = key, graph, out
+        self.captures += 1
+        return True

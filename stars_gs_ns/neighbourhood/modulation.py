@@ -30,7 +30,7 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from stars_gs_ns.model.geometry import gaussian_normals
-from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda
+from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, GraphReplay
 from stars_gs_ns.neighbourhood.losses import align_signs
 from stars_gs_ns.neighbourhood.overlap import SideStream
 
@@ -127,6 +127,9 @@ class ModulatedStep:
     compile: bool = False
     """On CUDA, run the commit (weights + lerp, ~40 kernels) through torch.compile (a few fused
     kernels); the model passes its nbr_compile."""
+    cuda_graphs: bool = False
+    """On CUDA, replay the commit from a CUDA graph (one launch instead of one per kernel); the
+    snapshots then go to persistent buffers, so the graph's addresses stay fixed between densifications."""
     side: Optional[SideStream] = field(default=None, repr=False)
     """Queue the commit on this side stream (overlapping the other parameters' Adam steps); the
     owner must `side.join()` before the geometric tensors are read again. `step()` joins itself."""
@@ -135,6 +138,8 @@ class ModulatedStep:
 
     def __post_init__(self) -> None:
         self._compiled = CompiledOnCuda(self._commit_rows)
+        self._replay = GraphReplay(self._compiled if self.compile else self._commit_rows)
+        self._buffers: Dict[str, Tensor] = {}
 
     @property
     def names(self) -> Tuple[str, str, str]:
@@ -142,7 +147,16 @@ class ModulatedStep:
 
     def snapshot(self, optimizers: Mapping[str, Optimizer]) -> Dict[str, Tensor]:
         """Copies of the geometric tensors before the step: name -> [N, ...]."""
-        return {name: _param(optimizers[name]).detach().clone() for name in self.names}
+        return {name: self._copy(name, _param(optimizers[name])) for name in self.names}
+
+    def _copy(self, name: str, param: Tensor) -> Tensor:
+        """A copy of `param`; with cuda_graphs, in a buffer kept while the shape stays."""
+        if not self.cuda_graphs:
+            return param.detach().clone()
+        buf = self._buffers.get(name)
+        if buf is None or buf.shape != param.shape or buf.device != param.device:
+            buf = self._buffers[name] = torch.empty_like(param.detach())
+        return buf.copy_(param.detach())
 
     def _weights(self, old_s: Tensor, old_q: Tensor, new_s: Tensor, new_q: Tensor, edges: Tensor) -> Tensor:
         """w [N] from the pre-step (old_*) and stepped (provisional, new_*) scales and quats."""
@@ -168,7 +182,7 @@ class ModulatedStep:
         if any(_param(optimizers[n]).shape != snapshot[n].shape for n in self.names):
             return None  # Gaussians were added or removed in between: the snapshot is stale.
         tensors = [snapshot[n] for n in self.names] + [_param(optimizers[n]) for n in self.names] + [edges]
-        fn = self._compiled if self.compile else self._commit_rows
+        fn = self._replay if self.cuda_graphs else self._compiled if self.compile else self._commit_rows
         w = fn(*tensors) if self.side is None else self.side.run(fn, *tensors)
         self.last_weights = w
         return w
@@ -237,7 +251,7 @@ class ModulatedStep:
                     stepped.clear()
                 if self.side is not None:  # side-stream work may still read the tensor Adam is about to write
                     self.side.join()
-                snap[name] = _param(opt).detach().clone()
+                snap[name] = self._copy(name, _param(opt))
 
             return hook
 
