@@ -116,6 +116,13 @@ def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str, profil
     if phases:
         syncs = list_syncs(model, opts, cam, image, steps + 7 + profile + phases)
         print(f"-- {mode}: host-device syncs in one step: " + (", ".join(f"{n}x {w}" for w, n in syncs) or "none"))
+    if "graph" in mode and device == "cuda":  # what actually ran: a failed compile or capture falls back
+        mod = model._modulator
+        print(f"-- {mode}: compiled losses {'failed' if model._compiled_losses.failed else 'ok'}, commit "
+              f"{'failed' if mod._compiled.failed else 'ok'}; CUDA graphs: losses "
+              f"{getattr(model._edge_losses, 'captures', '-')} captures"
+              f"{' (failed)' if getattr(model._edge_losses, 'failed', False) else ''}, commit "
+              f"{mod._replay.captures if mod.cuda_graphs else '-'}{' (failed)' if mod._replay.failed else ''}")
     edges = 0 if model.nbr_edges is None else len(model.nbr_edges)
     return dict(mode=mode, ms=1000 * sum(times) / len(times), build_s=build if "graph" in mode else 0.0, edges=edges,
                 ops=ops, first_s=first, phases=split)

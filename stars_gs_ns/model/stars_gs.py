@@ -90,11 +90,10 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """Full graph rebuild every this many steps (safety net for the incremental updates); 0: never."""
     nbr_backend: Literal["auto", "open3d", "grid", "brute"] = "auto"
     nbr_compile: bool = True
-    """On CUDA only, run L_nor/L_tan (forward and backward) and the modulation through torch.compile:
-    Inductor fuses their edge-sized passes into a few kernels. Compiles once, at the first step with
-    the graph on (~8 s on an H100); falls back to eager with a warning if compilation fails.
-    Measured at 1M Gaussians on an H100: step cost 1.64x (eager) -> 1.25-1.33x (compiled) of the
-    plain step. No effect on CPU; set False to debug."""
+    """On CUDA only, run L_nor/L_tan with their (analytic) gradients and the modulation's commit
+    through torch.compile: Inductor fuses their edge-sized passes into a few kernels. Compiles once,
+    at the first step with the graph on (seconds); falls back to eager with a warning if compilation
+    fails. No effect on CPU; set False to debug."""
     nbr_overlap: bool = True
     """On CUDA only, queue the graph work on a second CUDA stream: L_nor/L_tan and their gradients at
     the step's start (overlapping the render) and the modulation's commit after the geometric Adam

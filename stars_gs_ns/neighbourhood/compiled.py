@@ -117,6 +117,8 @@ class GraphReplay:
     def __call__(self, *args):
         if self.failed or not torch.is_tensor(args[0]) or args[0].device.type != "cuda":
             return self.fn(*args)
+        if any(torch.is_tensor(a) and (a.requires_grad or type(a) is not torch.Tensor) for a in args):
+            raise ValueError("GraphReplay takes plain tensors without grad (pass .detach() views)")
         key = _address_key(args)
         if key != self._key and not self._capture(args, key):
             return self.fn(*args)
@@ -136,7 +138,10 @@ class GraphReplay:
                 # in torch.cuda.graph(), which would cost milliseconds at every re-capture
                 graph.capture_begin(capture_error_mode="thread_local")
                 try:
-                    out = self.fn(*args)
+                    # compiling inside a capture fails and spoils it: a recompile there must raise
+                    # (CompiledOnCuda then records eager kernels, which capture fine)
+                    with torch.compiler.set_stance("fail_on_recompile"):
+                        out = self.fn(*args)
                 finally:
                     graph.capture_end()
         except Exception as err:  # an op that cannot be captured: eager kernels are always valid

@@ -181,7 +181,9 @@ class ModulatedStep:
             return None
         if any(_param(optimizers[n]).shape != snapshot[n].shape for n in self.names):
             return None  # Gaussians were added or removed in between: the snapshot is stale.
-        tensors = [snapshot[n] for n in self.names] + [_param(optimizers[n]) for n in self.names] + [edges]
+        # detached views (same memory): plain tensors, so a CUDA graph's warm-up on copies sees the
+        # same argument types as the capture (a Parameter would make torch.compile recompile in it)
+        tensors = [snapshot[n] for n in self.names] + [_param(optimizers[n]).detach() for n in self.names] + [edges]
         fn = self._replay if self.cuda_graphs else self._compiled if self.compile else self._commit_rows
         w = fn(*tensors) if self.side is None else self.side.run(fn, *tensors)
         self.last_weights = w
