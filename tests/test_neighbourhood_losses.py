@@ -346,6 +346,41 @@ def test_hooks_match_explicit_step():
         h.remove()
 
 
+def test_persistent_snapshot_buffers_train_like_fresh_copies():
+    """cuda_graphs keeps the snapshots in buffers reused across steps (a CUDA graph replays fixed
+    addresses): through the hooks the result must be bit-identical to fresh copies, the buffers
+    must be reused while the shape stays, and a new row count must get a new buffer."""
+    params, edges = _scene()
+    grads = _grads(params)
+    fresh_t, fresh_o = _optimizers(params)
+    kept_t, kept_o = _optimizers(params)
+    ModulatedStep().attach(fresh_o, lambda: edges)
+    kept = ModulatedStep(cuda_graphs=True)
+    kept.attach(kept_o, lambda: edges)
+    seen = []
+    for _ in range(3):
+        for t, o in ((fresh_t, fresh_o), (kept_t, kept_o)):
+            _set_grads(t, grads)
+            for opt in o.values():
+                opt.step()
+        seen.append({k: v.data_ptr() for k, v in kept._buffers.items()})
+    assert seen[0] == seen[2] and set(seen[0]) == {"means", "scales", "quats"}
+    for k in fresh_t:
+        assert torch.equal(kept_t[k], fresh_t[k])
+    # a snapshot of another row count gets a new buffer of that shape
+    assert kept._copy("means", torch.zeros(7, 3)).shape == (7, 3) and kept._buffers["means"].shape == (7, 3)
+
+
+def test_graph_replay_calls_the_function_off_cuda():
+    from stars_gs_ns.neighbourhood.compiled import GraphReplay
+
+    calls = []
+    replay = GraphReplay(lambda x: calls.append(1) or 2 * x)
+    x = torch.arange(4.0)
+    assert torch.equal(replay(x), 2 * x) and torch.equal(replay(x), 2 * x)
+    assert len(calls) == 2 and replay.captures == 0 and not replay.failed
+
+
 def test_fused_graph_losses_equal_the_separate_losses_and_their_gradients():
     from stars_gs_ns.neighbourhood.losses import graph_losses, median_edge_length
 

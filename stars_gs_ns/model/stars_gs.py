@@ -106,9 +106,8 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """While the graph is on, store the Gaussians in Z-order of their centres (re-sorted at each full
     graph build and after each densification), so that the graph's gathers hit the cache. Opt-in:
     on an H100 at 1M Gaussians it cut the step's device time from 10.0 to 9.3 ms (profile of one
-    step). In wall clock it was slower on one CPU-bound host (23.2 against 19.9 ms per step) and
-    faster on another (17.9 against 19.1 ms at 800x600, 20.8 against 21.6 ms at 1600x1200), so it
-    stays off until more runs settle it. A pure
+    step). In wall clock it was faster in five comparisons and slower in four (benchmarks/RESULTS.md,
+    "Step cost"), so it stays off. A pure
     permutation of every per-Gaussian tensor: results are unchanged up to float rounding, the
     random offsets of split children (drawn in storage order) and how the graph breaks exact
     distance ties between duplicated Gaussians."""
