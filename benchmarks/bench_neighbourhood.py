@@ -4,10 +4,12 @@ regularizer on vs off, equal Gaussian count.
     python benchmarks/bench_neighbourhood.py --gaussians 1000000 --steps 50      # GPU
     python benchmarks/bench_neighbourhood.py --gaussians 20000 --steps 5 --width 160 --height 120   # CPU smoke
     python benchmarks/bench_neighbourhood.py --modes off,graph --profile 5      # + operator tables
+    python benchmarks/bench_neighbourhood.py --modes off,graph --steps 20 --rounds 5   # modes interleaved
 
 A synthetic 2.5D surface (ground + boxes) of N seed points, one nadir camera; densification is off
 so both variants keep exactly N Gaussians. Each step: render, loss (+ L_nor/L_tan), backward,
-Adam (+ provisional-update modulation). Prints ms/step for each mode and its ratio to `off`, the
+Adam (+ provisional-update modulation). Prints ms/step for each mode and its ratio to `off` (with
+--rounds, medians over rounds in which the modes take turns, and the range of the ratio), the
 operators launched per step (device-independent), the one-off graph build time and the first
 step's time (which includes torch.compile on CUDA). Modes: off; graph (the default: L_nor/L_tan with
 their gradients and the modulation through torch.compile, replayed from CUDA graphs on a second
@@ -86,35 +88,57 @@ def camera(W: int, H: int, device: str):
     return Cameras(camera_to_worlds=c2w, fx=f, fy=f, cx=W / 2, cy=H / 2, width=W, height=H).to(device)
 
 
-def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str, profile: int = 0, phases: int = 0,
-              trace: str = "") -> dict:
+def prepare_mode(n: int, mode: str, W: int, H: int, device: str) -> dict:
+    """A model of `mode` past its first steps: graph built, kernels compiled, allocator warm."""
     model, opts = make_model(n, mode, device)
-    cam = camera(W, H, device)
-    image = torch.full((H, W, 3), 0.5, device=device)
-    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    st = dict(mode=mode, model=model, opts=opts, cam=camera(W, H, device),
+              image=torch.full((H, W, 3), 0.5, device=device), device=device, step=1, times=[])
+    sync = _sync(device)
     model.train()
-    build = first = 0.0
-    times = []
-    for step in range(1, steps + 4):  # gsplat resets opacities at step 0
+    sync()
+    t0 = time.perf_counter()
+    model.step_cb(opts, 1)  # builds the graph on the first active step (gsplat resets opacities at step 0)
+    sync()
+    st["build_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    _render_and_step(model, opts, st["cam"], st["image"], 1)
+    sync()
+    st["first_s"] = time.perf_counter() - t0  # includes torch.compile on CUDA
+    time_steps(st, 2)  # warm-up: allocator, kernels
+    st["times"].clear()
+    return st
+
+
+def _sync(device: str):
+    return torch.cuda.synchronize if device == "cuda" else (lambda: None)
+
+
+def time_steps(st: dict, steps: int) -> float:
+    """Mean ms of `steps` more steps (synchronized around each); appended to st['times']."""
+    sync, model, opts = _sync(st["device"]), st["model"], st["opts"]
+    total = 0.0
+    for _ in range(steps):
+        st["step"] += 1
         sync()
         t0 = time.perf_counter()
-        model.step_cb(opts, step)  # builds the graph on the first active step
-        if step == 1:
-            sync()
-            build = time.perf_counter() - t0
-            t0 = time.perf_counter()
-        _render_and_step(model, opts, cam, image, step)
+        model.step_cb(opts, st["step"])
+        _render_and_step(model, opts, st["cam"], st["image"], st["step"])
         sync()
-        if step == 1:  # includes torch.compile on CUDA
-            first = time.perf_counter() - t0
-        if step >= 4:  # warm-up: allocator, kernels
-            times.append(time.perf_counter() - t0)
-    ops = count_ops(model, opts, cam, image, steps + 4)
+        total += time.perf_counter() - t0
+    st["times"].append(1000 * total / steps)
+    return st["times"][-1]
+
+
+def finish_mode(st: dict, profile: int = 0, phases: int = 0, trace: str = "") -> dict:
+    """Operator count, optional profile and phase split of a timed mode; its table row."""
+    model, opts, cam, image, mode, device = (st[k] for k in ("model", "opts", "cam", "image", "mode", "device"))
+    nxt = st["step"] + 1
+    ops = count_ops(model, opts, cam, image, nxt)
     if profile:
-        _profile(model, opts, cam, image, mode, profile, steps + 5, trace)
-    split = phase_times(model, opts, cam, image, phases, steps + 6 + profile) if phases else None
+        _profile(model, opts, cam, image, mode, profile, nxt + 1, trace)
+    split = phase_times(model, opts, cam, image, phases, nxt + 1 + profile) if phases else None
     if phases:
-        syncs = list_syncs(model, opts, cam, image, steps + 7 + profile + phases)
+        syncs = list_syncs(model, opts, cam, image, nxt + 1 + profile + phases)
         print(f"-- {mode}: host-device syncs in one step: " + (", ".join(f"{n}x {w}" for w, n in syncs) or "none"))
     if "graph" in mode and device == "cuda":  # what actually ran: a failed compile or capture falls back
         mod = model._modulator
@@ -124,8 +148,35 @@ def time_mode(n: int, mode: str, steps: int, W: int, H: int, device: str, profil
               f"{' (failed)' if getattr(model._edge_losses, 'failed', False) else ''}, commit "
               f"{mod._replay.captures if mod.cuda_graphs else '-'}{' (failed)' if mod._replay.failed else ''}")
     edges = 0 if model.nbr_edges is None else len(model.nbr_edges)
-    return dict(mode=mode, ms=1000 * sum(times) / len(times), build_s=build if "graph" in mode else 0.0, edges=edges,
-                ops=ops, first_s=first, phases=split)
+    return dict(mode=mode, times=list(st["times"]), build_s=st["build_s"] if "graph" in mode else 0.0, edges=edges,
+                ops=ops, first_s=st["first_s"], phases=split)
+
+
+def run_modes(n: int, modes: list, steps: int, rounds: int, W: int, H: int, device: str, profile: int = 0,
+              phases: int = 0, trace: str = "") -> list:
+    """Every mode prepared first, then `rounds` rounds of `steps` timed steps each, the modes taking
+    turns within a round: a slow spell of the host then hits all modes of that round, and each
+    round gives its own ratio to `off`."""
+    states = [prepare_mode(n, m, W, H, device) for m in modes]
+    for _ in range(rounds):
+        for st in states:
+            time_steps(st, steps)
+    rows = [finish_mode(st, profile, phases, trace) for st in states]
+    for st in states:
+        st.clear()  # free the models
+    return rows
+
+
+def summarize(rows: list) -> list:
+    """Per mode: median ms over rounds, and the median, min and max over rounds of the ratio to
+    `off` (rows[0]) in the same round."""
+    import statistics
+
+    base = rows[0]["times"]
+    for r in rows:
+        ratios = [t / b for t, b in zip(r["times"], base)]
+        r.update(ms=statistics.median(r["times"]), ratio=statistics.median(ratios), lo=min(ratios), hi=max(ratios))
+    return rows
 
 
 PHASES = ("render", "loss", "backward", "optimizer", "zero_grad", "strategy")
@@ -274,7 +325,9 @@ def check_compile(n: int, steps: int, W: int, H: int, device: str) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--gaussians", type=int, default=1_000_000)
-    ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--steps", type=int, default=50, help="timed steps per mode and round")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="rounds in which the modes take turns; ms/step and ratio are medians over rounds")
     ap.add_argument("--width", type=int, default=800)
     ap.add_argument("--height", type=int, default=600)
     ap.add_argument("--profile", type=int, default=0, help="also profile this many steps per mode")
@@ -288,15 +341,16 @@ def main() -> None:
     if bad or modes[:1] != ["off"]:
         raise SystemExit(f"--modes: unknown {bad} or 'off' not first; choose from {', '.join(VARIANTS)}")
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    rows = [time_mode(args.gaussians, m, args.steps, args.width, args.height, device, args.profile, args.phases,
-                      args.trace) for m in modes]
+    rows = summarize(run_modes(args.gaussians, modes, args.steps, args.rounds, args.width, args.height, device,
+                               args.profile, args.phases, args.trace))
     name = torch.cuda.get_device_name(0) if device == "cuda" else "cpu"
-    print(f"\n== neighbourhood overhead, {args.gaussians:,} Gaussians, {args.width}x{args.height}, {name} ==")
-    print(f"  {'mode':<14} {'ms/step':>8} {'ratio':>6} {'ops/step':>9} {'edges':>10} {'graph build s':>14} "
-          f"{'first step s':>13}")
+    print(f"\n== neighbourhood overhead, {args.gaussians:,} Gaussians, {args.width}x{args.height}, {name}, "
+          f"{args.rounds} round(s) of {args.steps} steps ==")
+    print(f"  {'mode':<14} {'ms/step':>8} {'ratio':>6} {'ratio range':>12} {'ops/step':>9} {'edges':>10} "
+          f"{'graph build s':>14} {'first step s':>13}")
     for r in rows:
-        print(f"  {r['mode']:<14} {r['ms']:8.2f} {r['ms'] / rows[0]['ms']:6.3f} {r['ops']:9d} {r['edges']:>10,} "
-              f"{r['build_s']:14.3f} {r['first_s']:13.3f}")
+        print(f"  {r['mode']:<14} {r['ms']:8.2f} {r['ratio']:6.3f} {r['lo']:5.3f}-{r['hi']:<6.3f} {r['ops']:9d} "
+              f"{r['edges']:>10,} {r['build_s']:14.3f} {r['first_s']:13.3f}")
     if args.phases:
         print(f"\n  per phase, ms (host / device), mean of {args.phases} steps")
         names = ("step_cb",) + PHASES

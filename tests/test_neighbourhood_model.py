@@ -315,3 +315,18 @@ def test_side_stream_runs_inline_off_cuda_and_precomputed_loss_scales_its_gradie
     assert float(value) == 2.5
     (3.0 * value).backward()
     assert torch.equal(means.grad, 3.0 * gm) and torch.equal(quats.grad, 3.0 * gq)
+
+
+def test_overhead_benchmark_takes_ratios_within_rounds():
+    """bench_neighbourhood --rounds: a round in which the host is slow for every mode must not move
+    the ratio; the ratio is the median over rounds of mode / off in the same round."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_neighbourhood.py"
+    spec = importlib.util.spec_from_file_location("bench_neighbourhood", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    rows = bench.summarize([dict(times=[10.0, 20.0, 10.0]), dict(times=[11.0, 22.0, 13.0])])
+    assert rows[0]["ratio"] == 1.0 and rows[1]["ms"] == 13.0
+    assert abs(rows[1]["ratio"] - 1.1) < 1e-12 and abs(rows[1]["hi"] - 1.3) < 1e-12 and abs(rows[1]["lo"] - 1.1) < 1e-12
