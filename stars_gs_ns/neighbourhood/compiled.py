@@ -23,6 +23,7 @@ recompile).
 
 from __future__ import annotations
 
+import contextlib
 import warnings
 from typing import Callable, Optional, Tuple
 
@@ -85,6 +86,12 @@ class CompiledOnCuda:
             return self.fn(*args)
 
 
+def _no_recompile():
+    """A context in which torch.compile raises instead of recompiling (torch >= 2.6; else no-op)."""
+    set_stance = getattr(torch.compiler, "set_stance", None)
+    return set_stance("fail_on_recompile") if set_stance is not None else contextlib.nullcontext()
+
+
 def _address_key(args) -> tuple:
     """What a captured CUDA graph depends on: each tensor argument's memory and layout (a graph
     replays fixed addresses), each other argument's value."""
@@ -140,7 +147,7 @@ class GraphReplay:
                 try:
                     # compiling inside a capture fails and spoils it: a recompile there must raise
                     # (CompiledOnCuda then records eager kernels, which capture fine)
-                    with torch.compiler.set_stance("fail_on_recompile"):
+                    with _no_recompile():
                         out = self.fn(*args)
                 finally:
                     graph.capture_end()
