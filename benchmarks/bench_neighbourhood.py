@@ -144,12 +144,15 @@ def finish_mode(st: dict, profile: int = 0, phases: int = 0, trace: str = "") ->
         mod = model._modulator
         print(f"-- {mode}: compiled losses {'failed' if model._compiled_losses.failed else 'ok'}, commit "
               f"{'failed' if mod._compiled.failed else 'ok'}; CUDA graphs: losses "
-              f"{getattr(model._edge_losses, 'captures', '-')} captures"
-              f"{' (failed)' if getattr(model._edge_losses, 'failed', False) else ''}, commit "
-              f"{mod._replay.captures if mod.cuda_graphs else '-'}{' (failed)' if mod._replay.failed else ''}")
+              f"{_captures(model._edge_losses)} captures, commit {_captures(mod._run)}")
     edges = 0 if model.nbr_edges is None else len(model.nbr_edges)
     return dict(mode=mode, times=list(st["times"]), build_s=st["build_s"] if "graph" in mode else 0.0, edges=edges,
                 ops=ops, first_s=st["first_s"], phases=split)
+
+
+def _captures(fn) -> str:
+    """CUDA-graph captures of a GraphReplay ('-' for a plain or compiled function)."""
+    return f"{fn.captures}{' (failed)' if fn.failed else ''}" if hasattr(fn, "captures") else "-"
 
 
 def run_modes(n: int, modes: list, steps: int, rounds: int, W: int, H: int, device: str, profile: int = 0,

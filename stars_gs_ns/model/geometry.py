@@ -25,6 +25,13 @@ def quat_to_rotmat(quats: Tensor) -> Tensor:
     ).reshape(-1, 3, 3)
 
 
+def _unit_quats_and_axes(quats: Tensor, scales: Tensor):
+    """(q [N, 4] normalized as F.normalize does, |q| [N, 1] clamped, v [N, 3] one-hot shortest axis)."""
+    length = quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # F.normalize's eps
+    v = torch.nn.functional.one_hot(scales.argmin(dim=-1), 3).to(quats.dtype)
+    return quats / length, length, v
+
+
 def gaussian_normals(quats: Tensor, scales: Tensor) -> Tensor:
     """World-space normal of each Gaussian: its shortest principal axis.
 
@@ -38,9 +45,8 @@ def gaussian_normals(quats: Tensor, scales: Tensor) -> Tensor:
     """
     # Column k of R(q) is q e_k q*: rotating the one-hot axis (v + 2w u x v + 2u x (u x v)) takes a
     # third of the kernels of building R and gathering a column (the loss and modulation run it every step).
-    q = torch.nn.functional.normalize(quats, dim=-1)
+    q, _, v = _unit_quats_and_axes(quats, scales)
     w, u = q[:, :1], q[:, 1:]
-    v = torch.nn.functional.one_hot(scales.argmin(dim=-1), 3).to(q.dtype)
     c = torch.cross(u, v, dim=-1)
     return v + 2.0 * (w * c + torch.cross(u, c, dim=-1))
 
@@ -60,10 +66,8 @@ def gaussian_normals_vjp(quats: Tensor, scales: Tensor, grad_normals: Tensor) ->
     Returns:
         [N, 4]
     """
-    length = quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # F.normalize's eps
-    q = quats / length
+    q, length, v = _unit_quats_and_axes(quats, scales)
     w, u = q[:, :1], q[:, 1:]
-    v = torch.nn.functional.one_hot(scales.argmin(dim=-1), 3).to(q.dtype)
     g = grad_normals
     dot = lambda a, b: (a * b).sum(-1, keepdim=True)  # noqa: E731
     g_w = 2.0 * dot(g, torch.cross(u, v, dim=-1))

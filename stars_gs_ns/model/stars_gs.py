@@ -32,7 +32,7 @@ from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
 from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quats_from_normals
 from stars_gs_ns.model.order import permute_gaussians
-from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, GraphReplay, edge_losses_and_grads
+from stars_gs_ns.neighbourhood.compiled import accelerated, edge_losses_and_grads
 from stars_gs_ns.neighbourhood.graph import (build_graph, interpolate_attributes, morton_order, relabel_edges,
                                             update_graph_after_densify)
 from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, median_edge_length
@@ -218,9 +218,8 @@ class StarsGSModel(SplatfactoModel):
         self._side = SideStream(enabled=cfg.nbr_overlap)
         self._modulator = ModulatedStep(enabled=False, compile=cfg.nbr_compile, cuda_graphs=cfg.nbr_cuda_graphs,
                                         side=self._side)
-        self._compiled_losses = CompiledOnCuda(edge_losses_and_grads)
-        losses = self._compiled_losses if cfg.nbr_compile else edge_losses_and_grads
-        self._edge_losses = GraphReplay(losses) if cfg.nbr_cuda_graphs else losses
+        self._edge_losses, self._compiled_losses = accelerated(edge_losses_and_grads, cfg.nbr_compile,
+                                                               cfg.nbr_cuda_graphs)
         self._nbr_terms: Optional[Tuple[tuple, tuple]] = None  # (inputs key, losses and gradients)
         self._modulated_optimizers = None
 
@@ -472,10 +471,9 @@ class StarsGSModel(SplatfactoModel):
         if edges is None or not edges.numel():
             return None
         key, inputs = self._graph_inputs(edges)
+        self._side.join()  # before a recompute too: the launched call writes the same outputs
         if self._nbr_terms is None or self._nbr_terms[0] != key:
-            self._side.join()
             self._nbr_terms = (key, self._edge_losses(*inputs))
-        self._side.join()
         return self._nbr_terms[1]
 
     def _refines_at(self, step: int) -> bool:

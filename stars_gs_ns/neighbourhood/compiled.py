@@ -19,6 +19,7 @@ recompile).
   op) it warns once and stays eager from then on: slower, never wrong.
 - `GraphReplay`: a (compiled) function replayed from a CUDA graph while its inputs keep their
   addresses, one launch instead of one per kernel; captured again when they move.
+- `accelerated`: a function through either or both, as the model's switches say.
 """
 
 from __future__ import annotations
@@ -159,3 +160,12 @@ class GraphReplay:
         self._key, self._graph, self._out = key, graph, out
         self.captures += 1
         return True
+
+
+def accelerated(fn: Callable, compile: bool, cuda_graphs: bool) -> Tuple[Callable, CompiledOnCuda]:
+    """`fn` as training runs it on CUDA: through torch.compile if `compile`, replayed from a CUDA
+    graph if `cuda_graphs` (either alone, or both). Returns (the callable, its CompiledOnCuda, for
+    inspection; unused when `compile` is off)."""
+    compiled = CompiledOnCuda(fn)
+    base = compiled if compile else fn
+    return (GraphReplay(base) if cuda_graphs else base), compiled

@@ -29,7 +29,7 @@ is robust to a few long edges. Pass ``length_scale`` to use a fixed length inste
 
 from __future__ import annotations
 
-from typing import Optional, Union
+from typing import NamedTuple, Optional, Union
 
 import torch
 import torch.nn.functional as F
@@ -128,10 +128,45 @@ def tangent_plane_loss(
     return (offset**2).mean() / (scale**2)
 
 
+class _EdgePairs(NamedTuple):
+    """Both ends of every edge and the quantities L_nor and L_tan share ([E] or [E, k])."""
+
+    i: Tensor
+    j: Tensor
+    n_i: Tensor
+    n_j: Tensor
+    dot: Tensor
+    """[E, 1] n_i . n_j"""
+    s: Tensor
+    """[E, 1] sign(n_i . n_j), +1 at 0"""
+    a: Tensor
+    """[E, 3] (n_i + s n_j) / 2, the pair's mean normal"""
+    d: Tensor
+    """[E, 3] mu_j - mu_i"""
+    o: Tensor
+    """[E, 1] d . a, the out-of-plane offset"""
+
+
+def _edge_pairs(means: Tensor, normals: Tensor, edges: Tensor) -> _EdgePairs:
+    """Gather both edge ends from one [N, 6] table of means [N, 3] and normals [N, 3] (used as
+    given) with index_select: its backward is an index_add, whereas `table[idx]` backpropagates
+    through a sorting index_put (several ms at millions of edges). edges: [E, 2] int64."""
+    i, j = edges[:, 0].contiguous(), edges[:, 1].contiguous()
+    table = torch.cat([means, normals], dim=-1)
+    end_i, end_j = table.index_select(0, i), table.index_select(0, j)
+    n_i, n_j = end_i[:, 3:], end_j[:, 3:]
+    dot = (n_i * n_j).sum(-1, keepdim=True)
+    s = torch.where(dot < 0, -1.0, 1.0).to(dot.dtype)
+    a = 0.5 * (n_i + s * n_j)
+    d = end_j[:, :3] - end_i[:, :3]
+    return _EdgePairs(i, j, n_i, n_j, dot, s, a, d, (d * a).sum(-1, keepdim=True))
+
+
 def graph_losses(means: Tensor, normals: Tensor, edges: Tensor, length_scale: Union[float, Tensor]
                  ) -> tuple[Tensor, Tensor]:
-    """(L_nor, L_tan) in one pass over the edges: the two losses share the normalized, gathered and
-    sign-aligned edge normals, so training gathers them once (the step is launch-bound).
+    """(L_nor, L_tan) in one pass over the edges, through autograd: the two losses share the
+    normalized, gathered and sign-aligned edge normals. Training uses `graph_losses_and_grads`,
+    its gradients computed in the same pass; this is the differentiable form (and its reference).
 
     Same values as `normal_consistency_loss(normals, edges)` and
     `tangent_plane_loss(means, normals, edges, length_scale)`.
@@ -145,17 +180,8 @@ def graph_losses(means: Tensor, normals: Tensor, edges: Tensor, length_scale: Un
     if edges.numel() == 0:
         zero = _empty_edge_loss(means, normals)
         return zero, zero
-    # One [N, 6] table gathered per edge end with index_select: its backward is an index_add,
-    # whereas `table[idx]` backpropagates through a sorting index_put (several ms at millions of edges).
-    table = torch.cat([means, F.normalize(normals, dim=-1)], dim=-1)
-    end_i = table.index_select(0, edges[:, 0].contiguous())
-    end_j = table.index_select(0, edges[:, 1].contiguous())
-    n_i, n_j = end_i[:, 3:], end_j[:, 3:]
-    dot = (n_i * n_j).sum(-1, keepdim=True)
-    l_nor = (1.0 - dot.abs()).mean()
-    n_avg = 0.5 * (n_i + torch.where(dot < 0, -n_j, n_j))
-    offset = ((end_j[:, :3] - end_i[:, :3]) * n_avg).sum(-1)
-    return l_nor, (offset**2).mean() / (length_scale**2)
+    e = _edge_pairs(means, F.normalize(normals, dim=-1), edges)
+    return (1.0 - e.dot.abs()).mean(), (e.o**2).mean() / (length_scale**2)
 
 
 def graph_losses_and_grads(means: Tensor, normals: Tensor, edges: Tensor, length_scale: Tensor
@@ -178,24 +204,16 @@ def graph_losses_and_grads(means: Tensor, normals: Tensor, edges: Tensor, length
     Returns:
         l_nor, l_tan: scalars; grad_means [N, 3]; grad_normals [N, 3].
     """
-    i, j = edges[:, 0].contiguous(), edges[:, 1].contiguous()
-    table = torch.cat([means, normals], dim=-1)
-    end_i, end_j = table.index_select(0, i), table.index_select(0, j)
-    n_i, n_j = end_i[:, 3:], end_j[:, 3:]
-    dot = (n_i * n_j).sum(-1, keepdim=True)
-    s = torch.where(dot < 0, -1.0, 1.0).to(dot.dtype)
+    e = _edge_pairs(means, normals, edges)
     inv_e = 1.0 / edges.shape[0]
-    a = 0.5 * (n_i + s * n_j)
-    d = end_j[:, :3] - end_i[:, :3]
-    o = (d * a).sum(-1, keepdim=True)
     inv_l2 = 1.0 / (length_scale * length_scale)
-    l_nor = (1.0 - dot.abs()).mean()
-    l_tan = (o * o).mean() * inv_l2
-    c = (2.0 * inv_e) * inv_l2 * o
-    ca, half_cd = c * a, (0.5 * c) * d
+    l_nor = (1.0 - e.dot.abs()).mean()
+    l_tan = (e.o * e.o).mean() * inv_l2
+    c = (2.0 * inv_e) * inv_l2 * e.o
+    ca, half_cd = c * e.a, (0.5 * c) * e.d
     acc = torch.zeros(means.shape[0], 6, dtype=means.dtype, device=means.device)
-    acc = acc.index_add(0, i, torch.cat([-ca, half_cd - inv_e * s * n_j], dim=-1))
-    acc = acc.index_add(0, j, torch.cat([ca, s * half_cd - inv_e * s * n_i], dim=-1))
+    acc = acc.index_add(0, e.i, torch.cat([-ca, half_cd - inv_e * e.s * e.n_j], dim=-1))
+    acc = acc.index_add(0, e.j, torch.cat([ca, e.s * half_cd - inv_e * e.s * e.n_i], dim=-1))
     return l_nor, l_tan, acc[:, :3], acc[:, 3:]
 
 

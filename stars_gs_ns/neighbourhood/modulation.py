@@ -30,7 +30,7 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from stars_gs_ns.model.geometry import gaussian_normals
-from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, GraphReplay
+from stars_gs_ns.neighbourhood.compiled import accelerated
 from stars_gs_ns.neighbourhood.losses import align_signs
 from stars_gs_ns.neighbourhood.overlap import SideStream
 
@@ -137,8 +137,7 @@ class ModulatedStep:
     """[N] weights of the last commit, for logging (after the side stream's join)."""
 
     def __post_init__(self) -> None:
-        self._compiled = CompiledOnCuda(self._commit_rows)
-        self._replay = GraphReplay(self._compiled if self.compile else self._commit_rows)
+        self._run, self._compiled = accelerated(self._commit_rows, self.compile, self.cuda_graphs)
         self._buffers: Dict[str, Tensor] = {}
 
     @property
@@ -184,8 +183,7 @@ class ModulatedStep:
         # detached views (same memory): plain tensors, so a CUDA graph's warm-up on copies sees the
         # same argument types as the capture (a Parameter would make torch.compile recompile in it)
         tensors = [snapshot[n] for n in self.names] + [_param(optimizers[n]).detach() for n in self.names] + [edges]
-        fn = self._replay if self.cuda_graphs else self._compiled if self.compile else self._commit_rows
-        w = fn(*tensors) if self.side is None else self.side.run(fn, *tensors)
+        w = self._run(*tensors) if self.side is None else self.side.run(self._run, *tensors)
         self.last_weights = w
         return w
 
