@@ -317,16 +317,43 @@ def test_side_stream_runs_inline_off_cuda_and_precomputed_loss_scales_its_gradie
     assert torch.equal(means.grad, 3.0 * gm) and torch.equal(quats.grad, 3.0 * gq)
 
 
-def test_overhead_benchmark_takes_ratios_within_rounds():
-    """bench_neighbourhood --rounds: a round in which the host is slow for every mode must not move
-    the ratio; the ratio is the median over rounds of mode / off in the same round."""
+def _benchmark_module(name: str):
     import importlib.util
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_neighbourhood.py"
-    spec = importlib.util.spec_from_file_location("bench_neighbourhood", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_overhead_benchmark_takes_ratios_within_rounds():
+    """bench_neighbourhood --rounds: a round in which the host is slow for every mode must not move
+    the ratio; the ratio is the median over rounds of mode / off in the same round."""
+    bench = _benchmark_module("bench_neighbourhood")
     rows = bench.summarize([dict(times=[10.0, 20.0, 10.0]), dict(times=[11.0, 22.0, 13.0])])
     assert rows[0]["ratio"] == 1.0 and rows[1]["ms"] == 13.0
     assert abs(rows[1]["ratio"] - 1.1) < 1e-12 and abs(rows[1]["hi"] - 1.3) < 1e-12 and abs(rows[1]["lo"] - 1.1) < 1e-12
+
+
+def test_trace_summary_busy_and_overlap_against_a_time_grid():
+    """trace_summary's per-stream busy and overlapped times equal a brute-force count on a 1 us grid
+    of random integer intervals on two streams; non-device events are ignored."""
+    ts = _benchmark_module("trace_summary")
+    g = torch.Generator().manual_seed(3)
+    events, grid = [], torch.zeros(2, 400, dtype=torch.bool)
+    for k in range(30):
+        stream = k % 2
+        start = int(torch.randint(0, 350, (1,), generator=g))
+        dur = int(torch.randint(1, 40, (1,), generator=g))
+        events.append(dict(ph="X", cat="kernel", name=f"k{k % 3}", ts=start, dur=dur, args=dict(stream=7 + stream)))
+        grid[stream, start:start + dur] = True
+    events.append(dict(ph="X", cat="cpu_op", name="aten::add", ts=0, dur=1000, args={}))
+    res = ts.summarize(ts.device_events(dict(traceEvents=events)), steps=2)
+    for stream in (0, 1):
+        st = res["streams"][7 + stream]
+        assert abs(st["busy_ms"] - grid[stream].sum().item() / 1000 / 2) < 1e-12
+        assert abs(st["overlap_ms"] - (grid[0] & grid[1]).sum().item() / 1000 / 2) < 1e-12
+        assert st["count"] == 7.5
+    assert res["span_ms"] == (max(e["ts"] + e["dur"] for e in events[:-1]) - min(e["ts"] for e in events[:-1])) / 2000
