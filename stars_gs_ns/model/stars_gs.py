@@ -32,7 +32,7 @@ from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
 from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quats_from_normals
 from stars_gs_ns.model.order import permute_gaussians
-from stars_gs_ns.neighbourhood.compiled import accelerated, edge_losses_and_grads
+from stars_gs_ns.neighbourhood.compiled import edge_losses_fn
 from stars_gs_ns.neighbourhood.graph import (build_graph, interpolate_attributes, morton_order, relabel_edges,
                                             update_graph_after_densify)
 from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, median_edge_length
@@ -98,6 +98,12 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """On CUDA only, queue the graph work on a second CUDA stream: L_nor/L_tan and their gradients at
     the step's start (overlapping the render) and the modulation's commit after the geometric Adam
     steps (overlapping the other parameters'). Same arithmetic as serial; False: one stream."""
+    nbr_triton: bool = True
+    """On CUDA only, run the graph's two edge passes per step (L_nor/L_tan with their gradients, the
+    modulation's neighbour sum) as hand-written Triton kernels that read each edge once
+    (`neighbourhood/kernels.py`); the node-sized parts around them still go through torch.compile.
+    False: Inductor's kernels for everything. Same results to float rounding; falls back to torch
+    ops with a warning if a kernel fails to build."""
     nbr_cuda_graphs: bool = True
     """On CUDA only, replay the losses' and the commit's kernels from CUDA graphs: one launch each
     instead of one per kernel (the step is host-bound). Captured again whenever the Gaussians or the
@@ -217,9 +223,10 @@ class StarsGSModel(SplatfactoModel):
         cfg = self.config
         self._side = SideStream(enabled=cfg.nbr_overlap)
         self._modulator = ModulatedStep(enabled=False, compile=cfg.nbr_compile, cuda_graphs=cfg.nbr_cuda_graphs,
-                                        side=self._side)
-        self._edge_losses, self._compiled_losses = accelerated(edge_losses_and_grads, cfg.nbr_compile,
-                                                               cfg.nbr_cuda_graphs)
+                                        triton=cfg.nbr_triton, side=self._side)
+        self._edge_losses, self._compiled_losses = edge_losses_fn(cfg.nbr_compile, cfg.nbr_cuda_graphs,
+                                                                  cfg.nbr_triton)
+        self._int32_edges: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
         self._nbr_terms: Optional[Tuple[tuple, tuple]] = None  # (inputs key, losses and gradients)
         self._modulated_optimizers = None
 
@@ -447,7 +454,7 @@ class StarsGSModel(SplatfactoModel):
         active = self.config.nbr_modulation and edges is not None
         if active and self._modulated_optimizers is not optimizers.optimizers:
             # hooks on the optimizers themselves: nerfstudio's trainer calls optimizer.step()
-            self._modulator.attach(optimizers.optimizers, lambda: self.nbr_edges)
+            self._modulator.attach(optimizers.optimizers, lambda: self._step_edges(self.nbr_edges))
             self._modulated_optimizers = optimizers.optimizers
         self._modulator.enabled = active
         if edges is not None and self.training and edges.numel():
@@ -458,7 +465,16 @@ class StarsGSModel(SplatfactoModel):
         in-place write: `_version`), so a result computed ahead is used only for these values."""
         tensors = (self.means, self.quats, self.scales)
         key = tuple((t.data_ptr(), t._version) for t in tensors) + (id(edges),)
-        return key, tuple(t.detach() for t in tensors) + (edges, self._nbr_length_scale())
+        return key, tuple(t.detach() for t in tensors) + (self._step_edges(edges), self._nbr_length_scale())
+
+    def _step_edges(self, edges: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
+        """The graph as the per-step passes read it: an int32 copy of `edges` (half the index
+        traffic of int64), made once per graph, while node labels fit in int32."""
+        if edges is None or self.num_points >= 2**31:
+            return edges
+        if self._int32_edges is None or self._int32_edges[0] is not edges:
+            self._int32_edges = (edges, edges.to(torch.int32))
+        return self._int32_edges[1]
 
     def _launch_graph_terms(self, edges: torch.Tensor) -> None:
         key, inputs = self._graph_inputs(edges)

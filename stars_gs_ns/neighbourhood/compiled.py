@@ -20,6 +20,8 @@ recompile).
 - `GraphReplay`: a (compiled) function replayed from a CUDA graph while its inputs keep their
   addresses, one launch instead of one per kernel; captured again when they move.
 - `accelerated`: a function through either or both, as the model's switches say.
+- `KernelEdgeLosses`, `edge_losses_fn`: the losses with their edge pass in a hand-written Triton
+  kernel (`kernels`), which reads each edge once where Inductor's kernels read it several times.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import torch
 from torch import Tensor
 
 from stars_gs_ns.model.geometry import gaussian_normals, gaussian_normals_vjp
+from stars_gs_ns.neighbourhood import kernels
 from stars_gs_ns.neighbourhood.losses import graph_losses_and_grads
 
 
@@ -52,6 +55,27 @@ def edge_losses_and_grads(means: Tensor, quats: Tensor, scales: Tensor, edges: T
     l_nor, l_tan, grad_means, grad_normals = graph_losses_and_grads(
         means, gaussian_normals(quats, scales), edges, length_scale)
     return l_nor, l_tan, grad_means, gaussian_normals_vjp(quats, scales, grad_normals)
+
+
+class KernelEdgeLosses:
+    """`edge_losses_and_grads` with its edge pass in one Triton kernel (`kernels.graph_losses_and_grads`)
+    and its node-sized parts (the normals, their VJP) through torch.compile if `compile`. Off CUDA
+    the kernel's torch reference runs, so results are those of `edge_losses_and_grads`."""
+
+    __name__ = "edge_losses_and_grads"
+
+    def __init__(self, compile: bool = True) -> None:
+        self.normals = CompiledOnCuda(gaussian_normals)
+        self.vjp = CompiledOnCuda(gaussian_normals_vjp)
+        self.compile = compile
+
+    @torch.no_grad()
+    def __call__(self, means: Tensor, quats: Tensor, scales: Tensor, edges: Tensor, length_scale: Tensor
+                 ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+        normals_fn, vjp_fn = (self.normals, self.vjp) if self.compile else (gaussian_normals, gaussian_normals_vjp)
+        l_nor, l_tan, grad_means, grad_normals = kernels.graph_losses_and_grads(
+            means, normals_fn(quats, scales), edges, length_scale)
+        return l_nor, l_tan, grad_means, vjp_fn(quats, scales, grad_normals)
 
 
 def _give_up(what: str, err: Exception, option: str = "nbr_compile=False") -> bool:
@@ -169,3 +193,13 @@ def accelerated(fn: Callable, compile: bool, cuda_graphs: bool) -> Tuple[Callabl
     compiled = CompiledOnCuda(fn)
     base = compiled if compile else fn
     return (GraphReplay(base) if cuda_graphs else base), compiled
+
+
+def edge_losses_fn(compile: bool, cuda_graphs: bool, triton: bool) -> Tuple[Callable, object]:
+    """The losses' function as the model's switches say: with `triton`, `KernelEdgeLosses` (its
+    own node-sized parts compiled), else `edge_losses_and_grads` compiled whole. Returns (the
+    callable, the object whose `.failed` tells whether compiling fell back)."""
+    if not triton:
+        return accelerated(edge_losses_and_grads, compile, cuda_graphs)
+    fn = KernelEdgeLosses(compile)
+    return (GraphReplay(fn) if cuda_graphs else fn), fn.normals

@@ -30,7 +30,9 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from stars_gs_ns.model.geometry import gaussian_normals
-from stars_gs_ns.neighbourhood.compiled import accelerated
+from stars_gs_ns.neighbourhood import kernels
+from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, GraphReplay, accelerated
+from stars_gs_ns.neighbourhood.kernels import neighbour_sums_torch
 from stars_gs_ns.neighbourhood.losses import align_signs
 from stars_gs_ns.neighbourhood.overlap import SideStream
 
@@ -67,15 +69,14 @@ def neighbour_mean_normals(normals: Tensor, edges: Tensor) -> Tensor:
     n = F.normalize(normals, dim=-1)
     if edges.numel() == 0:
         return n.clone()
-    i, j = edges[:, 0].contiguous(), edges[:, 1].contiguous()
-    n_i, n_j = n.index_select(0, i), n.index_select(0, j)
-    # one sign per edge serves both directions: sign(n_i . n_j) = sign(n_j . n_i)
-    sign = torch.where((n_i * n_j).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(n.dtype)
-    acc = torch.zeros_like(n)
-    acc = acc.index_add(0, i, n_j * sign)
-    acc = acc.index_add(0, j, n_i * sign)
-    length = acc.norm(dim=-1, keepdim=True)
-    return torch.where(length > _EPS, acc / length.clamp_min(_EPS), n)
+    return mean_from_sums(n, neighbour_sums_torch(n, edges))
+
+
+def mean_from_sums(normals: Tensor, sums: Tensor) -> Tensor:
+    """The normalized neighbour sums [N, 3] (`kernels.neighbour_sums` of the unit `normals` [N, 3]);
+    a node whose sum vanishes keeps its own normal. Returns [N, 3] unit vectors."""
+    length = sums.norm(dim=-1, keepdim=True)
+    return torch.where(length > _EPS, sums / length.clamp_min(_EPS), normals)
 
 
 def modulation_weights(n_hat: Tensor, n_bar: Tensor) -> Tensor:
@@ -130,6 +131,9 @@ class ModulatedStep:
     cuda_graphs: bool = False
     """On CUDA, replay the commit from a CUDA graph (one launch instead of one per kernel); the
     snapshots then go to persistent buffers, so the graph's addresses stay fixed between densifications."""
+    triton: bool = False
+    """On CUDA, run the neighbour sum (the commit's edge pass) as one Triton kernel
+    (`kernels.neighbour_sums`); its node-sized parts then go through torch.compile if `compile`."""
     side: Optional[SideStream] = field(default=None, repr=False)
     """Queue the commit on this side stream (overlapping the other parameters' Adam steps); the
     owner must `side.join()` before the geometric tensors are read again. `step()` joins itself."""
@@ -137,7 +141,13 @@ class ModulatedStep:
     """[N] weights of the last commit, for logging (after the side stream's join)."""
 
     def __post_init__(self) -> None:
-        self._run, self._compiled = accelerated(self._commit_rows, self.compile, self.cuda_graphs)
+        if self.triton:
+            self._compiled = CompiledOnCuda(self._provisional)
+            self._finish = CompiledOnCuda(self._finish_rows)
+            run = self._commit_rows_kernel
+            self._run = GraphReplay(run) if self.cuda_graphs else run
+        else:
+            self._run, self._compiled = accelerated(self._commit_rows, self.compile, self.cuda_graphs)
         self._buffers: Dict[str, Tensor] = {}
 
     @property
@@ -156,12 +166,6 @@ class ModulatedStep:
         if buf is None or buf.shape != param.shape or buf.device != param.device:
             buf = self._buffers[name] = torch.empty_like(param.detach())
         return buf.copy_(param.detach())
-
-    def _weights(self, old_s: Tensor, old_q: Tensor, new_s: Tensor, new_q: Tensor, edges: Tensor) -> Tensor:
-        """w [N] from the pre-step (old_*) and stepped (provisional, new_*) scales and quats."""
-        n_hat = provisional_normals(old_q, old_s, new_q - old_q, new_s - old_s)
-        source = n_hat if self.neighbours_from == "provisional" else gaussian_normals(old_q, old_s)
-        return modulation_weights(n_hat, neighbour_mean_normals(source, edges))
 
     @torch.no_grad()
     def commit(
@@ -192,10 +196,32 @@ class ModulatedStep:
                      edges: Tensor) -> Tensor:
         """Weights [N] from the pre-step (old_*) and stepped (new_*) tensors; each new_* becomes
         old + w (new - old) in place. Tensors only, no host sync: compilable."""
-        w = self._weights(old_s, old_q, new_s, new_q, edges)
+        n_hat, source = self._provisional(old_s, old_q, new_s, new_q)
+        return self._finish_rows(n_hat, source, neighbour_sums_torch(source, edges), old_m, old_s, old_q, new_m, new_s,
+                                 new_q)
+
+    def _provisional(self, old_s: Tensor, old_q: Tensor, new_s: Tensor, new_q: Tensor) -> Tuple[Tensor, Tensor]:
+        """(n_hat [N, 3], the unit normals that form nbar [N, 3]) from the pre-step and stepped tensors."""
+        n_hat = provisional_normals(old_q, old_s, new_q - old_q, new_s - old_s)
+        source = n_hat if self.neighbours_from == "provisional" else gaussian_normals(old_q, old_s)
+        return n_hat, F.normalize(source, dim=-1)
+
+    def _finish_rows(self, n_hat: Tensor, source: Tensor, sums: Tensor, old_m: Tensor, old_s: Tensor, old_q: Tensor,
+                     new_m: Tensor, new_s: Tensor, new_q: Tensor) -> Tensor:
+        """`_commit_rows` after its edge pass: weights from the neighbour sums [N, 3] of `source`."""
+        w = modulation_weights(n_hat, mean_from_sums(source, sums))
         for old, new in ((old_m, new_m), (old_s, new_s), (old_q, new_q)):
             new.copy_(_lerp_rows(old, new, w))
         return w
+
+    @torch.no_grad()
+    def _commit_rows_kernel(self, old_m: Tensor, old_s: Tensor, old_q: Tensor, new_m: Tensor, new_s: Tensor,
+                            new_q: Tensor, edges: Tensor) -> Tensor:
+        """`_commit_rows` with the edge pass in `kernels.neighbour_sums`, the node-sized parts around it
+        compiled (if `compile`): same results to float rounding."""
+        provisional, finish = (self._compiled, self._finish) if self.compile else (self._provisional, self._finish_rows)
+        n_hat, source = provisional(old_s, old_q, new_s, new_q)
+        return finish(n_hat, source, kernels.neighbour_sums(source, edges), old_m, old_s, old_q, new_m, new_s, new_q)
 
     def step(
         self,
