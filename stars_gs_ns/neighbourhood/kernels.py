@@ -67,10 +67,11 @@ if triton is not None:
 
     @triton.jit
     def _add3(ptr, row, stride, x, y, z, mask):
+        # relaxed: only the sums matter, not the order (the default acq_rel fences every add)
         base = ptr + row * stride
-        tl.atomic_add(base, x, mask=mask)
-        tl.atomic_add(base + 1, y, mask=mask)
-        tl.atomic_add(base + 2, z, mask=mask)
+        tl.atomic_add(base, x, mask=mask, sem="relaxed")
+        tl.atomic_add(base + 1, y, mask=mask, sem="relaxed")
+        tl.atomic_add(base + 2, z, mask=mask, sem="relaxed")
 
     @triton.jit
     def _edge_ends(edge_ptr, n_edges, BLOCK: tl.constexpr):
@@ -104,8 +105,8 @@ if triton is not None:
         _add3(grad_ptr, j, 6, c * ax, c * ay, c * az, mask)
         _add3(grad_ptr + 3, i, 6, hc * dx - se * njx, hc * dy - se * njy, hc * dz - se * njz, mask)
         _add3(grad_ptr + 3, j, 6, s * hc * dx - se * nix, s * hc * dy - se * niy, s * hc * dz - se * niz, mask)
-        tl.atomic_add(sums_ptr, tl.sum(tl.where(mask, 1.0 - tl.abs(dot), 0.0), axis=0))
-        tl.atomic_add(sums_ptr + 1, tl.sum(tl.where(mask, o * o, 0.0), axis=0))
+        tl.atomic_add(sums_ptr, tl.sum(tl.where(mask, 1.0 - tl.abs(dot), 0.0), axis=0), sem="relaxed")
+        tl.atomic_add(sums_ptr + 1, tl.sum(tl.where(mask, o * o, 0.0), axis=0), sem="relaxed")
 
     @triton.jit
     def _neighbour_sum_kernel(normals_ptr, edge_ptr, acc_ptr, n_edges, BLOCK: tl.constexpr):
