@@ -2,9 +2,10 @@
 
 Each step with the graph on runs L_nor and L_tan with their gradients over every edge and the
 modulation's commit over every Gaussian: about 30 edge-sized gathers, products and scatter-adds.
-Inductor fuses them into a few kernels that read each edge once. Neither function needs autograd
-(the losses' gradients are analytic, `losses.graph_losses_and_grads`), so each step crosses two
-compiled boundaries: one for the losses, one for the commit.
+Inductor fuses them into a few kernels (still about five passes over the edges for the losses, since
+each scatter and each reduction is its own kernel; `kernels` does each edge pass in one). Neither
+function needs autograd (the losses' gradients are analytic, `losses.graph_losses_and_grads`), so
+each step crosses two compiled boundaries: one for the losses, one for the commit.
 
 Measured on an NVIDIA H100 (1M Gaussians, 800x600, `benchmarks/bench_neighbourhood.py`, session 6,
 autograd losses): the plain step 10.20 ms; eager graph work 16.70 ms (1.64x); compiled 12.92 ms
