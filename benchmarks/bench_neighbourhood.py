@@ -143,9 +143,12 @@ def finish_mode(st: dict, profile: int = 0, phases: int = 0, trace: str = "") ->
         syncs = list_syncs(model, opts, cam, image, nxt + 1 + profile + phases)
         print(f"-- {mode}: host-device syncs in one step: " + (", ".join(f"{n}x {w}" for w, n in syncs) or "none"))
     if "graph" in mode and device == "cuda":  # what actually ran: a failed compile or capture falls back
+        from stars_gs_ns.neighbourhood import kernels
+
         mod = model._modulator
+        triton = ("failed" if kernels._failed else "ok") if model.config.nbr_triton else "off"
         print(f"-- {mode}: compiled losses {'failed' if model._compiled_losses.failed else 'ok'}, commit "
-              f"{'failed' if mod._compiled.failed else 'ok'}; CUDA graphs: losses "
+              f"{'failed' if mod._compiled.failed else 'ok'}; Triton edge kernels {triton}; CUDA graphs: losses "
               f"{_captures(model._edge_losses)} captures, commit {_captures(mod._run)}")
     edges = 0 if model.nbr_edges is None else len(model.nbr_edges)
     return dict(mode=mode, times=list(st["times"]), build_s=st["build_s"] if "graph" in mode else 0.0, edges=edges,
