@@ -51,6 +51,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--gaussians", type=int, default=1_000_000)
     ap.add_argument("--reps", type=int, default=50)
+    ap.add_argument("--blocks", type=int, nargs="*", default=[256, 1024],
+                    help="also time the Triton passes (int32 edges) with these edges-per-program")
     args = ap.parse_args()
     device = "cuda" if torch.cuda.is_available() else "cpu"
     model, opts = make_model(args.gaussians, "graph", device)
@@ -82,6 +84,14 @@ def main() -> None:
     for label, fn, ref in rows:
         ms = _time(fn, args.reps, device)
         print(f"  {label:<34} {ms:8.3f} {_max_diff(fn(), ref):26.3e}")
+    default = kernels._BLOCK
+    for block in (b for b in args.blocks if b != default):
+        kernels._BLOCK = block  # edges per Triton program
+        for label, fn, ref in rows:
+            if "triton int32" in label:
+                ms = _time(fn, args.reps, device)
+                print(f"  {label + f' block {block}':<34} {ms:8.3f} {_max_diff(fn(), ref):26.3e}")
+    kernels._BLOCK = default
 
 
 if __name__ == "__main__":
