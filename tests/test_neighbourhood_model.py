@@ -201,6 +201,43 @@ def test_compile_option_matches_eager_through_densification():
         assert torch.allclose(a.gauss_params[name], b.gauss_params[name], atol=1e-4, rtol=1e-4), name
 
 
+def test_triton_option_routes_both_edge_passes_and_trains_identically_off_cuda():
+    """nbr_triton splits the losses and the commit around their edge passes (kernels.*); off CUDA
+    the passes are the torch references, so training through densification is bit-identical, and
+    both passes really went through the kernels' entry points."""
+    from stars_gs_ns.neighbourhood import kernels
+
+    calls = {"losses": 0, "sums": 0}
+    real_losses, real_sums = kernels.graph_losses_and_grads, kernels.neighbour_sums
+
+    def counted(name, fn):
+        def wrapper(*args):
+            calls[name] += 1
+            assert args[-1 if name == "sums" else 2].dtype == torch.int32  # the per-step int32 copy
+            return fn(*args)
+        return wrapper
+
+    cam = _nadir_camera()
+    runs = []
+    for triton in (False, True):
+        torch.manual_seed(0)
+        model, opts = _model(nbr_triton=triton)
+        model.gauss_params["quats"].data = torch.randn(80, 4, generator=torch.Generator().manual_seed(3))
+        torch.manual_seed(1)
+        if triton:
+            kernels.graph_losses_and_grads = counted("losses", real_losses)
+            kernels.neighbour_sums = counted("sums", real_sums)
+        try:
+            runs.append((model, _train(model, opts, 8, cam)))
+        finally:
+            kernels.graph_losses_and_grads, kernels.neighbour_sums = real_losses, real_sums
+    (a, la), (b, lb) = runs
+    assert a.num_points == b.num_points > 80 and calls["losses"] >= 6 and calls["sums"] >= 6
+    assert la == lb
+    for name in ("means", "scales", "quats", "opacities"):
+        assert torch.equal(a.gauss_params[name], b.gauss_params[name]), name
+
+
 def test_permute_gaussians_moves_parameters_moments_and_statistics_together():
     from stars_gs_ns.model.order import permute_gaussians
 

@@ -98,12 +98,13 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """On CUDA only, queue the graph work on a second CUDA stream: L_nor/L_tan and their gradients at
     the step's start (overlapping the render) and the modulation's commit after the geometric Adam
     steps (overlapping the other parameters'). Same arithmetic as serial; False: one stream."""
-    nbr_triton: bool = True
+    nbr_triton: bool = False
     """On CUDA only, run the graph's two edge passes per step (L_nor/L_tan with their gradients, the
     modulation's neighbour sum) as hand-written Triton kernels that read each edge once
     (`neighbourhood/kernels.py`); the node-sized parts around them still go through torch.compile.
-    False: Inductor's kernels for everything. Same results to float rounding; falls back to torch
-    ops with a warning if a kernel fails to build."""
+    False: Inductor's kernels for everything. Same results to float rounding (tested in Triton's
+    interpreter); falls back to torch ops with a warning if a kernel fails to build. Opt-in until
+    it has been timed on a GPU (benchmarks/RESULTS.md, "Step cost")."""
     nbr_cuda_graphs: bool = True
     """On CUDA only, replay the losses' and the commit's kernels from CUDA graphs: one launch each
     instead of one per kernel (the step is host-bound). Captured again whenever the Gaussians or the
