@@ -469,9 +469,9 @@ class StarsGSModel(SplatfactoModel):
         return key, tuple(t.detach() for t in tensors) + (self._step_edges(edges), self._nbr_length_scale())
 
     def _step_edges(self, edges: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
-        """The graph as the per-step passes read it: an int32 copy of `edges` (half the index
-        traffic of int64), made once per graph, while node labels fit in int32."""
-        if edges is None or self.num_points >= 2**31:
+        """The graph as the per-step passes read it: with nbr_triton, an int32 copy of `edges` (half
+        the index traffic of int64), made once per graph, while node labels fit in int32."""
+        if edges is None or not self.config.nbr_triton or self.num_points >= 2**31:
             return edges
         if self._int32_edges is None or self._int32_edges[0] is not edges:
             self._int32_edges = (edges, edges.to(torch.int32))
