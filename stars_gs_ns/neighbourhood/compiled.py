@@ -67,13 +67,13 @@ class KernelEdgeLosses:
 
     def __init__(self, compile: bool = True) -> None:
         self.normals = CompiledOnCuda(gaussian_normals)
-        self.vjp = CompiledOnCuda(gaussian_normals_vjp)
-        self.compile = compile
+        self._parts = (self.normals, CompiledOnCuda(gaussian_normals_vjp)) if compile else (gaussian_normals,
+                                                                                          gaussian_normals_vjp)
 
     @torch.no_grad()
     def __call__(self, means: Tensor, quats: Tensor, scales: Tensor, edges: Tensor, length_scale: Tensor
                  ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
-        normals_fn, vjp_fn = (self.normals, self.vjp) if self.compile else (gaussian_normals, gaussian_normals_vjp)
+        normals_fn, vjp_fn = self._parts
         l_nor, l_tan, grad_means, grad_normals = kernels.graph_losses_and_grads(
             means, normals_fn(quats, scales), edges, length_scale)
         return l_nor, l_tan, grad_means, vjp_fn(quats, scales, grad_normals)

@@ -119,8 +119,16 @@ if triton is not None:
         _add3(acc_ptr, j, 3, s * nix, s * niy, s * niz, mask)
 
 
-def _grid(n_edges: int) -> Tuple[int]:
-    return (triton.cdiv(n_edges, _BLOCK),)
+def _launched(kernel, n_edges: int, *args) -> bool:
+    """Run `kernel` over `n_edges` edges, `_BLOCK` per program; False (warned once, and the kernels
+    stay off from then on) if it fails to build: an unsupported GPU or a Triton mismatch, where the
+    torch references are always valid."""
+    try:
+        kernel[(triton.cdiv(n_edges, _BLOCK),)](*args, BLOCK=_BLOCK)
+    except Exception as err:
+        _give_up(err)
+        return False
+    return True
 
 
 def _float32_rows(t: Tensor) -> Tensor:
@@ -140,16 +148,13 @@ def graph_losses_and_grads(means: Tensor, normals: Tensor, edges: Tensor, length
     if not usable(means.device) or means.dtype != torch.float32:
         return losses.graph_losses_and_grads(means, normals, edges, length_scale)
     n_edges = edges.shape[0]
+    inv_e = 1.0 / n_edges
     grads = torch.zeros(means.shape[0], 6, dtype=torch.float32, device=means.device)
     sums = torch.zeros(2, dtype=torch.float32, device=means.device)
     scale = length_scale.detach().to(device=means.device, dtype=torch.float32).reshape(1)
-    try:
-        _graph_loss_kernel[_grid(n_edges)](_float32_rows(means), _float32_rows(normals), edges.contiguous(), grads,
-                                           sums, scale, n_edges, 1.0 / n_edges, BLOCK=_BLOCK)
-    except Exception as err:  # a failed build (unsupported GPU, Triton mismatch): torch ops are always valid
-        _give_up(err)
+    if not _launched(_graph_loss_kernel, n_edges, _float32_rows(means), _float32_rows(normals), edges.contiguous(),
+                     grads, sums, scale, n_edges, inv_e):
         return losses.graph_losses_and_grads(means, normals, edges, length_scale)
-    inv_e = 1.0 / n_edges
     return sums[0] * inv_e, sums[1] * inv_e / (scale[0] * scale[0]), grads[:, :3], grads[:, 3:]
 
 
@@ -174,10 +179,7 @@ def neighbour_sums(normals: Tensor, edges: Tensor) -> Tensor:
     if not usable(normals.device) or normals.dtype != torch.float32 or edges.numel() == 0:
         return neighbour_sums_torch(normals, edges)
     acc = torch.zeros(normals.shape[0], 3, dtype=torch.float32, device=normals.device)
-    try:
-        _neighbour_sum_kernel[_grid(edges.shape[0])](_float32_rows(normals), edges.contiguous(), acc,
-                                                     edges.shape[0], BLOCK=_BLOCK)
-    except Exception as err:
-        _give_up(err)
+    if not _launched(_neighbour_sum_kernel, edges.shape[0], _float32_rows(normals), edges.contiguous(), acc,
+                     edges.shape[0]):
         return neighbour_sums_torch(normals, edges)
     return acc

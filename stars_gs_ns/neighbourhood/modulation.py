@@ -32,7 +32,6 @@ from torch.optim import Optimizer
 from stars_gs_ns.model.geometry import gaussian_normals
 from stars_gs_ns.neighbourhood import kernels
 from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, GraphReplay, accelerated
-from stars_gs_ns.neighbourhood.kernels import neighbour_sums_torch
 from stars_gs_ns.neighbourhood.losses import align_signs
 from stars_gs_ns.neighbourhood.overlap import SideStream
 
@@ -69,7 +68,7 @@ def neighbour_mean_normals(normals: Tensor, edges: Tensor) -> Tensor:
     n = F.normalize(normals, dim=-1)
     if edges.numel() == 0:
         return n.clone()
-    return mean_from_sums(n, neighbour_sums_torch(n, edges))
+    return mean_from_sums(n, kernels.neighbour_sums_torch(n, edges))
 
 
 def mean_from_sums(normals: Tensor, sums: Tensor) -> Tensor:
@@ -143,7 +142,9 @@ class ModulatedStep:
     def __post_init__(self) -> None:
         if self.triton:
             self._compiled = CompiledOnCuda(self._provisional)
-            self._finish = CompiledOnCuda(self._finish_rows)
+            # the node-sized parts around the kernel, as `compile` says
+            self._parts = ((self._compiled, CompiledOnCuda(self._finish_rows)) if self.compile
+                           else (self._provisional, self._finish_rows))
             run = self._commit_rows_kernel
             self._run = GraphReplay(run) if self.cuda_graphs else run
         else:
@@ -197,8 +198,8 @@ class ModulatedStep:
         """Weights [N] from the pre-step (old_*) and stepped (new_*) tensors; each new_* becomes
         old + w (new - old) in place. Tensors only, no host sync: compilable."""
         n_hat, source = self._provisional(old_s, old_q, new_s, new_q)
-        return self._finish_rows(n_hat, source, neighbour_sums_torch(source, edges), old_m, old_s, old_q, new_m, new_s,
-                                 new_q)
+        return self._finish_rows(n_hat, source, kernels.neighbour_sums_torch(source, edges), old_m, old_s, old_q, new_m,
+                                 new_s, new_q)
 
     def _provisional(self, old_s: Tensor, old_q: Tensor, new_s: Tensor, new_q: Tensor) -> Tuple[Tensor, Tensor]:
         """(n_hat [N, 3], the unit normals that form nbar [N, 3]) from the pre-step and stepped tensors."""
@@ -219,7 +220,7 @@ class ModulatedStep:
                             new_q: Tensor, edges: Tensor) -> Tensor:
         """`_commit_rows` with the edge pass in `kernels.neighbour_sums`, the node-sized parts around it
         compiled (if `compile`): same results to float rounding."""
-        provisional, finish = (self._compiled, self._finish) if self.compile else (self._provisional, self._finish_rows)
+        provisional, finish = self._parts
         n_hat, source = provisional(old_s, old_q, new_s, new_q)
         return finish(n_hat, source, kernels.neighbour_sums(source, edges), old_m, old_s, old_q, new_m, new_s, new_q)
 
