@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from stars_gs_ns import render
-from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quat_to_rotmat
+from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quat_to_rotmat, shortest_axis
 from stars_gs_ns.partition.features import covariance_features
 
 
@@ -50,6 +50,17 @@ def test_gaussian_normal_is_the_rotation_column_of_the_shortest_axis():
     (g1,) = torch.autograd.grad((n * probe).sum(), quats)
     (g2,) = torch.autograd.grad((ref * probe).sum(), quats)
     assert torch.allclose(g1, g2, atol=1e-12)
+
+
+def test_shortest_axis_matches_argmin_including_ties():
+    """Every ordering and tie pattern of three values (drawn from {0, 1, 2}) plus random rows."""
+    import itertools
+
+    rows = torch.tensor(list(itertools.product([0.0, 1.0, 2.0], repeat=3)))
+    rows = torch.cat([rows, torch.randn(500, 3, generator=torch.Generator().manual_seed(1))])
+    got = shortest_axis(rows)
+    assert got.dtype == torch.bool and torch.equal(got.sum(-1), torch.ones(len(rows), dtype=torch.long))
+    assert torch.equal(got.int().argmax(-1), rows.argmin(-1))
 
 
 def test_orient_towards_camera():

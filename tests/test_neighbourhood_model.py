@@ -213,7 +213,7 @@ def test_triton_option_routes_both_edge_passes_and_trains_identically_off_cuda()
     def counted(name, fn):
         def wrapper(*args):
             calls[name] += 1
-            assert args[-1 if name == "sums" else 2].dtype == torch.int32  # the per-step int32 copy
+            assert args[-1 if name == "sums" else 2].dim() == 2  # off CUDA the kernels' adjacency is not made
             return fn(*args)
         return wrapper
 
@@ -236,6 +236,23 @@ def test_triton_option_routes_both_edge_passes_and_trains_identically_off_cuda()
     assert la == lb
     for name in ("means", "scales", "quats", "opacities"):
         assert torch.equal(a.gauss_params[name], b.gauss_params[name]), name
+
+
+def test_triton_option_gives_the_passes_the_adjacency_once_per_graph(monkeypatch):
+    """Where the kernels run (pretended here), the per-step passes read `kernels.adjacency` of the
+    current graph, made once per graph and again after the graph changes."""
+    from stars_gs_ns.neighbourhood import kernels
+
+    model, _ = _model(nbr_triton=True)
+    edges = model.rebuild_graph()
+    assert torch.equal(model._step_edges(edges), edges)  # CPU: the edge list
+    monkeypatch.setattr(kernels, "usable", lambda device: True)
+    adj = model._step_edges(edges)
+    assert torch.equal(adj, kernels.adjacency(edges, model.num_points)) and model._step_edges(edges) is adj
+    other = edges[: len(edges) // 2].clone()
+    assert torch.equal(model._step_edges(other), kernels.adjacency(other, model.num_points))
+    model.config.nbr_triton = False
+    assert model._step_edges(edges) is edges
 
 
 def test_permute_gaussians_moves_parameters_moments_and_statistics_together():

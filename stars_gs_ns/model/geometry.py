@@ -28,8 +28,22 @@ def quat_to_rotmat(quats: Tensor) -> Tensor:
 def _unit_quats_and_axes(quats: Tensor, scales: Tensor):
     """(q [N, 4] normalized as F.normalize does, |q| [N, 1] clamped, v [N, 3] one-hot shortest axis)."""
     length = quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # F.normalize's eps
-    v = torch.nn.functional.one_hot(scales.argmin(dim=-1), 3).to(quats.dtype)
-    return quats / length, length, v
+    return quats / length, length, shortest_axis(scales).to(quats.dtype)
+
+
+def shortest_axis(scales: Tensor) -> Tensor:
+    """One-hot [N, 3] bool of argmin(scales, -1), ties to the lower index as argmin breaks them.
+
+    Written as comparisons because Inductor turns a 3-wide argmin into a reduction kernel that
+    took 0.3 ms at 1M Gaussians on an H100 (two per step); comparisons fuse into the pointwise work.
+
+    Args:
+        scales: [N, 3].
+    """
+    s0, s1, s2 = scales.unbind(-1)
+    a0 = (s0 <= s1) & (s0 <= s2)
+    a1 = ~a0 & (s1 <= s2)
+    return torch.stack([a0, a1, ~(a0 | a1)], dim=-1)
 
 
 def gaussian_normals(quats: Tensor, scales: Tensor) -> Tensor:

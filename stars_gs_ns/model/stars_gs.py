@@ -32,6 +32,7 @@ from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
 from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quats_from_normals
 from stars_gs_ns.model.order import permute_gaussians
+from stars_gs_ns.neighbourhood import kernels
 from stars_gs_ns.neighbourhood.compiled import edge_losses_fn
 from stars_gs_ns.neighbourhood.graph import (build_graph, interpolate_attributes, morton_order, relabel_edges,
                                             update_graph_after_densify)
@@ -227,7 +228,7 @@ class StarsGSModel(SplatfactoModel):
                                         triton=cfg.nbr_triton, side=self._side)
         self._edge_losses, self._compiled_losses = edge_losses_fn(cfg.nbr_compile, cfg.nbr_cuda_graphs,
                                                                   cfg.nbr_triton)
-        self._int32_edges: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
+        self._adjacency: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
         self._nbr_terms: Optional[Tuple[tuple, tuple]] = None  # (inputs key, losses and gradients)
         self._modulated_optimizers = None
 
@@ -469,13 +470,13 @@ class StarsGSModel(SplatfactoModel):
         return key, tuple(t.detach() for t in tensors) + (self._step_edges(edges), self._nbr_length_scale())
 
     def _step_edges(self, edges: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
-        """The graph as the per-step passes read it: with nbr_triton, an int32 copy of `edges` (half
-        the index traffic of int64), made once per graph, while node labels fit in int32."""
-        if edges is None or not self.config.nbr_triton or self.num_points >= 2**31:
+        """The graph as the per-step passes read it: with nbr_triton where its kernels run, the
+        adjacency they walk (`kernels.adjacency`), made once per graph; else the edge list."""
+        if edges is None or not edges.numel() or not self.config.nbr_triton or not kernels.usable(edges.device):
             return edges
-        if self._int32_edges is None or self._int32_edges[0] is not edges:
-            self._int32_edges = (edges, edges.to(torch.int32))
-        return self._int32_edges[1]
+        if self._adjacency is None or self._adjacency[0] is not edges:
+            self._adjacency = (edges, kernels.adjacency(edges, self.num_points))
+        return self._adjacency[1]
 
     def _launch_graph_terms(self, edges: torch.Tensor) -> None:
         key, inputs = self._graph_inputs(edges)
