@@ -12,13 +12,13 @@ Adam (+ provisional-update modulation). Prints ms/step for each mode and its rat
 --rounds, medians over rounds in which the modes take turns, and the range of the ratio), the
 operators launched per step (device-independent), the one-off graph build time and the first
 step's time (which includes torch.compile on CUDA). Modes: off; graph (the default: L_nor/L_tan with
-their gradients and the modulation through torch.compile, replayed from CUDA graphs on a second
-CUDA stream); graph-triton (nbr_triton=True: the two edge passes in hand-written Triton kernels,
-the rest as in graph); graph-serial (nbr_overlap=False: one stream); graph-nocg
+their gradients and the modulation, their two edge passes in hand-written Triton kernels over the
+graph's adjacency and the rest through torch.compile, replayed from CUDA graphs on a second CUDA
+stream); graph-inductor (nbr_triton=False: the edge passes through torch.compile too); graph-serial (nbr_overlap=False: one stream); graph-nocg
 (nbr_cuda_graphs=False); graph-serial-nocg (neither); graph-eager (torch ops only, one stream);
 depth-normal; surface; graph+surface; off-morton (seeds stored in Z-order) and graph-ordered
 (nbr_spatial_order). --check trains graph and graph-serial against graph-eager and compares the
-results (and graph-triton). --phases splits the step into host and device time per phase and lists its syncs.
+results (and graph-inductor). --phases splits the step into host and device time per phase and lists its syncs.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ VARIANTS = {
     "graph-nocg": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, nbr_cuda_graphs=False),
     "graph-serial-nocg": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, nbr_overlap=False,
                               nbr_cuda_graphs=False),
-    "graph-triton": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, nbr_triton=True),
+    "graph-inductor": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, nbr_triton=False),
     "graph-eager": dict(neighbourhood="graph", surface_reg="none", nbr_compile=False, nbr_overlap=False,
                         nbr_cuda_graphs=False, nbr_triton=False),
     "depth-normal": dict(neighbourhood="depth-normal", surface_reg="none"),
@@ -311,7 +311,7 @@ def check_compile(n: int, steps: int, W: int, H: int, device: str) -> None:
                          ("densify every 10", dict(warmup_length=5, refine_every=10, stop_split_at=10**9,
                                                    densify_grad_thresh=1e-7))):
         runs = {}
-        for mode in ("graph-eager", "graph-serial-nocg", "graph-serial", "graph-triton", "graph"):
+        for mode in ("graph-eager", "graph-serial-nocg", "graph-serial", "graph-inductor", "graph"):
             model, opts = make_model(n, mode, device, **extra)
             model.train()
             torch.manual_seed(1)

@@ -99,13 +99,14 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """On CUDA only, queue the graph work on a second CUDA stream: L_nor/L_tan and their gradients at
     the step's start (overlapping the render) and the modulation's commit after the geometric Adam
     steps (overlapping the other parameters'). Same arithmetic as serial; False: one stream."""
-    nbr_triton: bool = False
+    nbr_triton: bool = True
     """On CUDA only, run the graph's two edge passes per step (L_nor/L_tan with their gradients, the
-    modulation's neighbour sum) as hand-written Triton kernels that read each edge once
-    (`neighbourhood/kernels.py`); the node-sized parts around them still go through torch.compile.
-    False: Inductor's kernels for everything. Same results to float rounding (tested in Triton's
-    interpreter); falls back to torch ops with a warning if a kernel fails to build. Opt-in until
-    it has been timed on a GPU (benchmarks/RESULTS.md, "Step cost")."""
+    modulation's neighbour sum) as hand-written Triton kernels that walk the graph's adjacency node
+    by node, without atomics (`neighbourhood/kernels.py`); the node-sized parts around them still go
+    through torch.compile. 3.4x and 1.8x faster than Inductor's kernels for the two passes at 1M
+    Gaussians (H100, benchmarks/RESULTS.md, "Step cost"). Same results to float rounding (tested in
+    Triton's interpreter); falls back to torch ops with a warning if a kernel fails to build.
+    False: Inductor's kernels for everything."""
     nbr_cuda_graphs: bool = True
     """On CUDA only, replay the losses' and the commit's kernels from CUDA graphs: one launch each
     instead of one per kernel (the step is host-bound). Captured again whenever the Gaussians or the
@@ -473,6 +474,8 @@ class StarsGSModel(SplatfactoModel):
         """The graph as the per-step passes read it: with nbr_triton where its kernels run, the
         adjacency they walk (`kernels.adjacency`), made once per graph; else the edge list."""
         if edges is None or not edges.numel() or not self.config.nbr_triton or not kernels.usable(edges.device):
+            return edges
+        if self.num_points + 1 + 2 * edges.shape[0] >= 2**31:  # beyond int32 offsets: the torch passes
             return edges
         if self._adjacency is None or self._adjacency[0] is not edges:
             self._adjacency = (edges, kernels.adjacency(edges, self.num_points))

@@ -22,7 +22,7 @@ recompile).
   addresses, one launch instead of one per kernel; captured again when they move.
 - `accelerated`: a function through either or both, as the model's switches say.
 - `KernelEdgeLosses`, `edge_losses_fn`: the losses with their edge pass in a hand-written Triton
-  kernel (`kernels`), which reads each edge once where Inductor's kernels read it several times.
+  kernel (`kernels`) that walks the graph's adjacency without atomics (the model's default).
 """
 
 from __future__ import annotations
@@ -59,8 +59,8 @@ def edge_losses_and_grads(means: Tensor, quats: Tensor, scales: Tensor, edges: T
 
 
 class KernelEdgeLosses:
-    """`edge_losses_and_grads` with its edge pass in one Triton kernel (`kernels.graph_losses_and_grads`)
-    and its node-sized parts (the normals, their VJP) through torch.compile if `compile`. Off CUDA
+    """`edge_losses_and_grads` with its edge pass in one Triton kernel (`kernels.graph_losses_and_grads`,
+    over an edge list or an `adjacency`) and its node-sized parts (the normals, their VJP) through torch.compile if `compile`. Off CUDA
     the kernel's torch reference runs, so results are those of `edge_losses_and_grads`."""
 
     __name__ = "edge_losses_and_grads"

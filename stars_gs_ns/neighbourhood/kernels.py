@@ -9,8 +9,10 @@ kernels, but the scatters are float atomics, 12 per edge for the losses, and the
 Here the graph is read node by node instead, from its adjacency (CSR: each node's neighbours
 contiguous, both directions of every edge stored): one program lane per node walks its own
 neighbours, accumulates in registers and writes its row once. No atomics; each undirected edge is
-visited twice (once from each end), each time gathering only the other end, whose rows mostly sit
-in L2 (the Gaussians are stored in spatial order, so neighbours are near in memory).
+visited twice (once from each end), each time gathering only the other end, whose row is mostly
+in L2 (the gathered table is 24 MB at 1M Gaussians; an H100's L2 is 50 MB). Measured at 1M
+Gaussians, 6.5M edges on an H100 (`benchmarks/bench_edge_kernels.py`): losses with gradients
+0.30 ms (Inductor 1.04 ms), neighbour sums 0.165 ms (Inductor 0.30 ms).
 
 - `adjacency(edges, n)`: the packed int32 CSR [N + 1 + 2E] the kernels read (made once per graph);
   `edges_of(adjacency, n)` turns it back into an edge list.

@@ -132,7 +132,8 @@ class ModulatedStep:
     snapshots then go to persistent buffers, so the graph's addresses stay fixed between densifications."""
     triton: bool = False
     """On CUDA, run the neighbour sum (the commit's edge pass) as one Triton kernel
-    (`kernels.neighbour_sums`); its node-sized parts then go through torch.compile if `compile`."""
+    (`kernels.neighbour_sums`; pass the graph as `kernels.adjacency`); its node-sized parts then go
+    through torch.compile if `compile`."""
     side: Optional[SideStream] = field(default=None, repr=False)
     """Queue the commit on this side stream (overlapping the other parameters' Adam steps); the
     owner must `side.join()` before the geometric tensors are read again. `step()` joins itself."""
