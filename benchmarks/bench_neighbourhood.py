@@ -14,11 +14,12 @@ operators launched per step (device-independent), the one-off graph build time a
 step's time (which includes torch.compile on CUDA). Modes: off; graph (the default: L_nor/L_tan with
 their gradients and the modulation, their two edge passes in hand-written Triton kernels over the
 graph's adjacency and the rest through torch.compile, replayed from CUDA graphs on a second CUDA
-stream); graph-inductor (nbr_triton=False: the edge passes through torch.compile too); graph-serial (nbr_overlap=False: one stream); graph-nocg
-(nbr_cuda_graphs=False); graph-serial-nocg (neither); graph-eager (torch ops only, one stream);
-depth-normal; surface; graph+surface; off-morton (seeds stored in Z-order) and graph-ordered
-(nbr_spatial_order). --check trains graph and graph-serial against graph-eager and compares the
-results (and graph-inductor). --phases splits the step into host and device time per phase and lists its syncs.
+stream); graph-inductor (nbr_triton=False: the edge passes through torch.compile too);
+graph-serial (nbr_overlap=False: one stream); graph-nocg (nbr_cuda_graphs=False);
+graph-serial-nocg (neither); graph-eager (torch ops only, one stream); depth-normal; surface;
+graph+surface; off-morton (seeds stored in Z-order) and graph-ordered (nbr_spatial_order).
+--check trains graph, graph-inductor, graph-serial and graph-serial-nocg against graph-eager and
+compares the results. --phases splits the step into host and device time per phase and lists its syncs.
 """
 
 from __future__ import annotations

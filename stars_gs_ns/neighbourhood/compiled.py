@@ -3,7 +3,8 @@
 Each step with the graph on runs L_nor and L_tan with their gradients over every edge and the
 modulation's commit over every Gaussian: about 30 edge-sized gathers, products and scatter-adds.
 Inductor fuses them into a few kernels (still about five passes over the edges for the losses, since
-each scatter and each reduction is its own kernel; `kernels` does each edge pass in one). Neither
+each scatter and each reduction is its own kernel, and the scatters are float atomics; `kernels`
+walks the graph's adjacency once per pass, without atomics, and is the default). Neither
 function needs autograd (the losses' gradients are analytic, `losses.graph_losses_and_grads`), so
 each step crosses two compiled boundaries: one for the losses, one for the commit.
 
@@ -60,8 +61,9 @@ def edge_losses_and_grads(means: Tensor, quats: Tensor, scales: Tensor, edges: T
 
 class KernelEdgeLosses:
     """`edge_losses_and_grads` with its edge pass in one Triton kernel (`kernels.graph_losses_and_grads`,
-    over an edge list or an `adjacency`) and its node-sized parts (the normals, their VJP) through torch.compile if `compile`. Off CUDA
-    the kernel's torch reference runs, so results are those of `edge_losses_and_grads`."""
+    given the graph as an `adjacency`; an edge list takes the torch reference) and its node-sized
+    parts (the normals, their VJP) through torch.compile if `compile`. Off CUDA the kernel's torch
+    reference runs, so results are those of `edge_losses_and_grads`."""
 
     __name__ = "edge_losses_and_grads"
 

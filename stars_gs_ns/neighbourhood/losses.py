@@ -150,7 +150,7 @@ class _EdgePairs(NamedTuple):
 def _edge_pairs(means: Tensor, normals: Tensor, edges: Tensor) -> _EdgePairs:
     """Gather both edge ends from one [N, 6] table of means [N, 3] and normals [N, 3] (used as
     given) with index_select: its backward is an index_add, whereas `table[idx]` backpropagates
-    through a sorting index_put (several ms at millions of edges). edges: [E, 2] int64."""
+    through a sorting index_put (several ms at millions of edges). edges: [E, 2] int64 or int32."""
     i, j = edges[:, 0].contiguous(), edges[:, 1].contiguous()
     table = torch.cat([means, normals], dim=-1)
     end_i, end_j = table.index_select(0, i), table.index_select(0, j)
