@@ -411,3 +411,19 @@ def test_trace_summary_busy_and_overlap_against_a_time_grid():
         assert abs(st["overlap_ms"] - (grid[0] & grid[1]).sum().item() / 1000 / 2) < 1e-12
         assert st["count"] == 7.5
     assert res["span_ms"] == (max(e["ts"] + e["dur"] for e in events[:-1]) - min(e["ts"] for e in events[:-1])) / 2000
+
+
+def test_graph_scores_edges_by_curvature_not_planarity():
+    """The paper's sigma in s_ij is the curvature: the model's graph is build_graph on the curvature,
+    and differs from the graph the planarity would give."""
+    from stars_gs_ns.neighbourhood.graph import build_graph
+
+    model, _ = _model(n=150)
+    g = torch.Generator().manual_seed(5)
+    model.gauss_params["planarity"].data = torch.rand(150, 1, generator=g)
+    model.gauss_params["curvature"].data = torch.rand(150, 1, generator=g) / 3
+    edges = model.rebuild_graph()
+    args = (model.means.detach(), model.gaussian_normals().detach())
+    kw = dict(k=model.config.nbr_k, r_max=model._nbr_r, keep_fraction=model.config.nbr_keep_fraction)
+    assert torch.equal(edges, build_graph(*args, model.curvature[:, 0], **kw))
+    assert not torch.equal(edges, build_graph(*args, model.planarity[:, 0], **kw))

@@ -27,16 +27,16 @@ def test_entropy_and_weights_match_hand_computed_values():
     assert torch.equal(adaptive_weights(c, "uniform"), torch.ones(3))
 
 
-def test_binarization_loss_uses_visible_gaussians_and_curvature():
+def test_binarization_loss_uses_visible_gaussians_and_planarity():
     alpha = torch.tensor([0.5, 0.2, 0.9, 0.5])
     visible = torch.tensor([True, True, True, False])
-    curv = torch.tensor([1.0, 0.0, 0.0, 5.0])
+    plan = torch.tensor([1.0, 0.0, 0.0, 5.0])
     w = torch.tensor([2.0, 1.0, 1.0]) / (4 / 3)
     want = (w * opacity_entropy(alpha[:3])).mean()
-    assert torch.allclose(binarization_loss(alpha, visible, curv, "adaptive"), want)
-    assert torch.allclose(binarization_loss(alpha, visible, curv, "uniform"), opacity_entropy(alpha[:3]).mean())
-    assert float(binarization_loss(alpha, visible, curv, "none")) == 0.0
-    assert float(binarization_loss(alpha, torch.zeros(4, dtype=torch.bool), curv)) == 0.0
+    assert torch.allclose(binarization_loss(alpha, visible, plan, "adaptive"), want)
+    assert torch.allclose(binarization_loss(alpha, visible, plan, "uniform"), opacity_entropy(alpha[:3]).mean())
+    assert float(binarization_loss(alpha, visible, plan, "none")) == 0.0
+    assert float(binarization_loss(alpha, torch.zeros(4, dtype=torch.bool), plan)) == 0.0
 
 
 def test_binarization_gradient_pushes_alpha_away_from_one_half():
@@ -128,7 +128,7 @@ def test_short_training_lowers_opacity_entropy_and_depth_variance():
         # model's own rendering as the target, so the photometric term starts at its optimum
         g = torch.Generator().manual_seed(1)
         model.gauss_params["opacities"].data = torch.logit(0.3 + 0.65 * torch.rand(120, 1, generator=g))
-        model.gauss_params["curvature"].data = torch.rand(120, 1, generator=g) * 0.2
+        model.gauss_params["planarity"].data = torch.rand(120, 1, generator=g)
         model.eval()
         with torch.no_grad():
             image = model.get_outputs(cam)["rgb"].clone()
@@ -159,10 +159,10 @@ def test_set_means_match_indexing_the_sets(mode):
     """The sync-free masked sums give the formulas' values and gradients (reference: boolean indexing)."""
     g = torch.Generator().manual_seed(3)
     alpha = torch.rand(50, generator=g).requires_grad_()
-    curv = torch.rand(50, generator=g)
+    plan = torch.rand(50, generator=g)
     visible = torch.rand(50, generator=g) > 0.4
-    got = binarization_loss(alpha, visible, curv, mode)
-    w = torch.ones(int(visible.sum())) if mode == "uniform" else (1 + curv[visible]) / (1 + curv[visible]).mean()
+    got = binarization_loss(alpha, visible, plan, mode)
+    w = torch.ones(int(visible.sum())) if mode == "uniform" else (1 + plan[visible]) / (1 + plan[visible]).mean()
     a = alpha[visible]
     ref = (w * -(a * torch.log(a + 1e-6) + (1 - a) * torch.log(1 - a + 1e-6))).mean()
     assert torch.allclose(got, ref, rtol=1e-6)
@@ -179,3 +179,29 @@ def test_set_means_match_indexing_the_sets(mode):
     w = torch.ones_like(var) if mode == "uniform" else (1 + plan[..., 0][u]) / (1 + plan[..., 0][u]).mean()
     assert torch.allclose(got, (w * var).mean(), rtol=1e-6)
     assert float(depth_variance_loss(d, d2, plan, torch.zeros_like(acc), mode)) == 0.0  # empty U
+
+
+def test_model_weights_l_bin_by_planarity_not_curvature():
+    """The paper's M_adapt uses the planarity c_p: with planarity and curvature set to different
+    values, the model's L_bin equals the planarity-weighted loss and not the curvature-weighted one."""
+    from test_model_parts import _nadir_camera
+    from test_neighbourhood_model import _model
+
+    model, opts = _model(n=120, neighbourhood="off", surface_reg="adaptive", surf_start_step=0, surf_ramp_steps=1,
+                         surf_lambda_max=1.0, refine_every=10**6, warmup_length=10**6)
+    g = torch.Generator().manual_seed(4)
+    a = 0.05 + 0.9 * torch.rand(120, 1, generator=g)
+    model.gauss_params["opacities"].data = torch.logit(a)
+    # planar where the opacity is ambiguous, curved where it is nearly binary: the two weightings differ
+    model.gauss_params["planarity"].data = 1.0 - (2 * a - 1).abs()
+    model.gauss_params["curvature"].data = (2 * a - 1).abs() / 3
+    model.step_cb(opts, 1)
+    out = model.get_outputs(_nadir_camera())
+    loss = model.get_loss_dict(out, {"image": out["rgb"].detach()})
+    radii = model.info["radii"]
+    visible = radii.reshape(radii.shape[0], radii.shape[1], -1).amax(-1)[0] > 0
+    alpha = torch.sigmoid(model.opacities)[:, 0].detach()
+    by_plan = binarization_loss(alpha, visible, model.planarity[:, 0], "adaptive")
+    by_curv = binarization_loss(alpha, visible, model.curvature[:, 0], "adaptive")
+    assert abs(float(by_plan) - float(by_curv)) > 1e-3  # the test can tell the two apart
+    assert torch.allclose(loss["surf_bin"].detach(), by_plan, rtol=1e-5)

@@ -431,7 +431,8 @@ class StarsGSModel(SplatfactoModel):
         self.nbr_edges = None  # replaced below: not worth relabelling in the reorder
         self.store_in_spatial_order()
         self._nbr_r = self.nbr_radius()
-        self.nbr_edges = build_graph(self.means.detach(), self.gaussian_normals().detach(), self.planarity[:, 0],
+        # sigma of the edge score is the curvature (the paper's "normal and curvature similarity")
+        self.nbr_edges = build_graph(self.means.detach(), self.gaussian_normals().detach(), self.curvature[:, 0],
                                      k=cfg.nbr_k, r_max=self._nbr_r, keep_fraction=cfg.nbr_keep_fraction,
                                      backend=cfg.nbr_backend)
         self._nbr_built_at = self.step
@@ -542,7 +543,7 @@ class StarsGSModel(SplatfactoModel):
         cfg = self.config
         self._nbr_nodes = self.num_points
         self.nbr_edges = update_graph_after_densify(
-            self.nbr_edges, parent, self.means.detach(), self.gaussian_normals().detach(), self.planarity[:, 0],
+            self.nbr_edges, parent, self.means.detach(), self.gaussian_normals().detach(), self.curvature[:, 0],
             k=cfg.nbr_k, r_max=getattr(self, "_nbr_r", self.nbr_radius()), keep_fraction=cfg.nbr_keep_fraction,
         )
         copies = torch.bincount(parent, minlength=n_old)
@@ -564,7 +565,7 @@ class StarsGSModel(SplatfactoModel):
             visible = radii.reshape(radii.shape[0], radii.shape[1], -1).amax(-1)[0] > 0
             mode = self.config.surface_reg
             loss["surf_bin"] = surf * binarization_loss(torch.sigmoid(self.opacities)[:, 0], visible,
-                                                        self.curvature[:, 0], mode)
+                                                        self.planarity[:, 0], mode)
             loss["surf_var"] = surf * depth_variance_loss(outputs["depth"], outputs["depth_sq"], outputs["planarity"],
                                                           outputs["accumulation"], mode,
                                                           self.config.surf_alpha_threshold)

@@ -11,7 +11,8 @@ below ``r_max`` (:func:`~stars_gs_ns.neighbourhood.knn.radius_knn`). Each candid
     s_ij = 0.5 * (|n_i . n_j| + 1 - 3 |sigma_i - sigma_j|)
 
 with n the unit normals (normalized here, so callers may pass unnormalized axes) and sigma the
-planarity (used as given, expected in [0, 1], so s_ij lies in [-1, 1]). Node i keeps the
+curvature l3 / (l1 + l2 + l3) (the paper's "normal and curvature similarity"; used as given, in
+[0, 1/3] for covariance eigenvalues, so s_ij lies in [0, 1]). Node i keeps the
 ``ceil(keep_fraction * c_i)`` best-scored of its own ``c_i`` candidates (a node with no candidate
 keeps none; score ties go to the nearer candidate). The edge set is the symmetric union (an edge
 exists when either endpoint keeps it), stored once as ``[E, 2]`` int64 with ``i < j``, unique,
@@ -39,20 +40,20 @@ from stars_gs_ns.neighbourhood.losses import align_signs
 # --------------------------------------------------------------------------------------------- scoring
 
 
-def edge_scores(normals: Tensor, planarity: Tensor, i: Tensor, j: Tensor) -> Tensor:
+def edge_scores(normals: Tensor, sigma: Tensor, i: Tensor, j: Tensor) -> Tensor:
     """Edge score s_ij = 0.5 * (|n_i . n_j| + 1 - 3 |sigma_i - sigma_j|).
 
     Normals are normalized first (a zero normal gives |n_i . n_j| = 0), so |n_i . n_j| is the
-    cosine of the (sign-free) angle between the two normals; planarity is used as given.
+    cosine of the (sign-free) angle between the two normals; sigma is used as given.
 
     Args:
-        normals: [N, 3]; planarity: [N]; i, j: [E] int64 node indices.
+        normals: [N, 3]; sigma: [N] per-Gaussian curvature; i, j: [E] int64 node indices.
     Returns:
-        [E] scores, dtype of normals; in [-1, 1] for planarity in [0, 1].
+        [E] scores, dtype of normals; in [0, 1] for sigma in [0, 1/3].
     """
     n = F.normalize(normals, dim=-1, eps=1e-12)
     cos = (n[i] * n[j]).sum(-1).abs()
-    sig = planarity.reshape(-1).to(n.dtype)
+    sig = sigma.reshape(-1).to(n.dtype)
     return 0.5 * (cos + 1.0 - 3.0 * (sig[i] - sig[j]).abs())
 
 
@@ -62,13 +63,13 @@ def _n_keep(count: Tensor, keep_fraction: float) -> Tensor:
 
 
 def select_edges(
-    rows: Tensor, nbr: Tensor, normals: Tensor, planarity: Tensor, keep_fraction: float
+    rows: Tensor, nbr: Tensor, normals: Tensor, sigma: Tensor, keep_fraction: float
 ) -> Tuple[Tensor, Tensor]:
     """Directed edges kept by each row node: the top ``keep_fraction`` of its own candidates.
 
     Args:
         rows: [R] int64 node of each row; nbr: [R, K] int64 its candidates, nearest first, -1
-        padded (a :func:`radius_knn` table); normals: [N, 3]; planarity: [N].
+        padded (a :func:`radius_knn` table); normals: [N, 3]; sigma: [N] curvature.
     Returns:
         src [E'], dst [E'] int64: row node -> kept candidate.
     """
@@ -76,7 +77,7 @@ def select_edges(
     valid = nbr >= 0
     src = rows[:, None].expand(R, K)
     dst = nbr.clamp(min=0)
-    s = edge_scores(normals, planarity, src.reshape(-1), dst.reshape(-1)).reshape(R, K)
+    s = edge_scores(normals, sigma, src.reshape(-1), dst.reshape(-1)).reshape(R, K)
     s = s.masked_fill(~valid, -float("inf"))
     # stable descending sort on a distance-sorted row: equal scores keep the nearer candidate
     order = torch.argsort(s, dim=1, descending=True, stable=True)
@@ -108,7 +109,7 @@ def canonical_edges(src: Tensor, dst: Tensor, n_nodes: int) -> Tensor:
 def build_graph(
     means: Tensor,
     normals: Tensor,
-    planarity: Tensor,
+    sigma: Tensor,
     k: int = 20,
     r_max: float = 1.0,
     keep_fraction: float = 0.5,
@@ -117,7 +118,7 @@ def build_graph(
     """Neighbourhood graph from scratch (module docstring, "Graph rule").
 
     Args:
-        means: [N, 3] Gaussian centres; normals: [N, 3]; planarity: [N].
+        means: [N, 3] Gaussian centres; normals: [N, 3]; sigma: [N] curvature (:func:`edge_scores`).
         k: candidates per node (nearest first); r_max: strict radius bound on candidates.
         keep_fraction: fraction of its own candidates each node keeps (rounded up).
         backend: kNN backend (see :func:`~stars_gs_ns.neighbourhood.knn.radius_knn`).
@@ -126,7 +127,7 @@ def build_graph(
     """
     n = means.shape[0]
     idx, _ = radius_knn(means.detach(), k, r_max, backend=backend)
-    src, dst = select_edges(torch.arange(n, device=means.device), idx, normals.detach(), planarity.detach(), keep_fraction)
+    src, dst = select_edges(torch.arange(n, device=means.device), idx, normals.detach(), sigma.detach(), keep_fraction)
     return canonical_edges(src, dst, n)
 
 
@@ -191,7 +192,7 @@ def update_graph_after_densify(
     parent: Tensor,
     means: Tensor,
     normals: Tensor,
-    planarity: Tensor,
+    sigma: Tensor,
     k: int = 20,
     r_max: float = 1.0,
     keep_fraction: float = 0.5,
@@ -200,7 +201,7 @@ def update_graph_after_densify(
     """Graph over the new Gaussians from the old graph and each new Gaussian's parent.
 
     Rule (``copies``, fresh and stable as in the module docstring; attributes are the *new*
-    ones, i.e. children carry their inherited normal / planarity):
+    ones, i.e. children carry their inherited normal / curvature):
 
     1. **Stable nodes keep their decisions.** Every old edge (a, b) becomes the edges
        copies(a) x copies(b), except those joining two fresh nodes. So edges between survivors
@@ -233,7 +234,7 @@ def update_graph_after_densify(
         edges: [E, 2] int64 over the N_old old nodes.
         parent: [M] int64, old index of each new Gaussian (identity-like for survivors; an old
             index appearing twice or more was split/cloned; one never appearing was pruned).
-        means: [M, 3], normals: [M, 3], planarity: [M] of the new Gaussians.
+        means: [M, 3], normals: [M, 3], sigma: [M] (curvature) of the new Gaussians.
         k, r_max, keep_fraction: as in :func:`build_graph`.
         keep: optional [N_old] bool, the old nodes still alive. Only used to size N_old (trailing
             isolated nodes) and checked against ``parent`` (every parent alive, every alive node
@@ -243,7 +244,7 @@ def update_graph_after_densify(
     """
     dev = means.device
     M = parent.numel()
-    means, normals, planarity = means.detach(), normals.detach(), planarity.detach()
+    means, normals, sigma = means.detach(), normals.detach(), sigma.detach()
     if keep is not None:
         n_old = keep.numel()
         present = torch.bincount(parent, minlength=n_old) > 0
@@ -287,7 +288,7 @@ def update_graph_after_densify(
     ok = (cand != c) & (d < r_max)
     # candidate table of the fresh nodes, k nearest first, then the same selection as build_graph
     nbr, _ = ragged_topk(f[ok], cand[ok], d[ok], fresh_nodes.numel(), k)
-    src2, dst2 = select_edges(fresh_nodes, nbr, normals, planarity, keep_fraction)
+    src2, dst2 = select_edges(fresh_nodes, nbr, normals, sigma, keep_fraction)
 
     # 3. union, radius re-check (the inherited pairs may have drifted apart), dedup
     src = torch.cat([src1, src2])

@@ -1,7 +1,9 @@
 """Adaptive surface regularization (STARS-GS step 6, paper section 3.4): L_surf = L_bin + L_var.
 
 * L_bin pushes the opacities of the Gaussians seen in the current view towards 0 or 1 (their
-  binary entropy), more strongly where the local surface is curved: M_adapt = (1 + c) / mean(1 + c).
+  binary entropy), more strongly on planar structure (roofs, facades, roads) than on vegetation:
+  M_adapt = (1 + c_p) / mean(1 + c_p), c_p the Gaussian's planarity (paper: "higher-planarity
+  structured regions are assigned larger weights").
 * L_var shrinks the per-pixel depth variance E[d^2] - E[d]^2 (from the same rasterizer pass as the
   colour) on surface pixels, more strongly where the rendered planarity R is high:
   W_adapt = (1 + R) / mean(1 + R).
@@ -54,20 +56,20 @@ def _weighted_set_mean(values: Tensor, weight_source: Tensor, member: Tensor, mo
     return (m * w * values).sum() / count
 
 
-def binarization_loss(opacities: Tensor, visible: Tensor, curvature: Tensor, mode: Mode = "adaptive",
+def binarization_loss(opacities: Tensor, visible: Tensor, planarity: Tensor, mode: Mode = "adaptive",
                       eps: float = 1e-6) -> Tensor:
-    """L_bin = mean over S of M_adapt(g) Phi(alpha_g).
+    """L_bin = mean over S of M_adapt(g) Phi(alpha_g), M_adapt = (1 + c_p) / mean_S(1 + c_p).
 
     Args:
         opacities: [N] activated opacities in (0, 1).
         visible: [N] bool, the Gaussians that contribute to the current view (S).
-        curvature: [N] per-Gaussian curvature c_g (>= 0).
+        planarity: [N] per-Gaussian planarity c_p(g) in [0, 1].
     Returns:
         scalar (0 for mode 'none' or an empty S, still attached to the graph).
     """
     if mode == "none":
         return opacities.sum() * 0.0
-    return _weighted_set_mean(opacity_entropy(opacities, eps), curvature, visible, mode)
+    return _weighted_set_mean(opacity_entropy(opacities, eps), planarity, visible, mode)
 
 
 def depth_variance(depth: Tensor, depth_sq: Tensor) -> Tensor:
