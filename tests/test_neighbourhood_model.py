@@ -427,3 +427,52 @@ def test_graph_scores_edges_by_curvature_not_planarity():
     kw = dict(k=model.config.nbr_k, r_max=model._nbr_r, keep_fraction=model.config.nbr_keep_fraction)
     assert torch.equal(edges, build_graph(*args, model.curvature[:, 0], **kw))
     assert not torch.equal(edges, build_graph(*args, model.planarity[:, 0], **kw))
+
+
+def test_stars_gs_densifies_every_250_steps_with_splatfacto_reset_period():
+    """The paper densifies every 250 steps; the opacity reset keeps splatfacto's period in steps,
+    at the full schedule (config defaults) and in the scaled one the benchmark and regions use."""
+    from nerfstudio.models.splatfacto import SplatfactoModelConfig
+
+    from stars_gs_ns.cli import neighbourhood_schedule, short_schedule
+    from stars_gs_ns.model.stars_gs import StarsGSModelConfig
+
+    cfg, splat = StarsGSModelConfig(), SplatfactoModelConfig()
+    assert cfg.refine_every == 250
+    assert cfg.refine_every * cfg.reset_alpha_every == splat.refine_every * splat.reset_alpha_every == 3000
+    for iters, every in ((10000, 250), (20000, 250), (2000, 100), (400, 20)):
+        stars = {**short_schedule(iters), **neighbourhood_schedule(iters)}
+        base = short_schedule(iters)
+        assert stars["pipeline.model.refine_every"] == every, iters
+        period = stars["pipeline.model.refine_every"] * stars["pipeline.model.reset_alpha_every"]
+        assert abs(period - 30 * base["pipeline.model.refine_every"]) <= every / 2, (iters, period)
+    assert neighbourhood_schedule(30000) == {}
+    # the model reads it: gsplat's strategy is built with the interval and the reset period
+    model, _ = _model(refine_every=250, reset_alpha_every=12)
+    assert model.strategy.refine_every == 250 and model.strategy.reset_every == 3000
+
+
+def test_paper_forms_of_the_graph_loss_and_radius():
+    """nbr_loss_reduction=sum gives the paper's sums over edges (L_tan unscaled), and
+    nbr_radius_from=diagonal the paper's r_max = 0.005 x the diagonal."""
+    from stars_gs_ns.neighbourhood.losses import normal_consistency_loss, tangent_plane_loss
+
+    cam = _nadir_camera()
+    for reduction in ("mean", "sum"):
+        torch.manual_seed(0)
+        model, opts = _model(nbr_loss_reduction=reduction, refine_every=10**6)
+        model.step_cb(opts, 5)
+        out = model.get_outputs(cam)
+        loss = model.get_loss_dict(out, {"image": out["rgb"].detach()})
+        edges, means, normals = model.nbr_edges, model.means.detach(), model.gaussian_normals().detach()
+        scale = 1.0 if reduction == "sum" else float(model._nbr_length_scale())
+        l_nor = normal_consistency_loss(normals, edges)
+        l_tan = tangent_plane_loss(means, normals, edges, scale)
+        n_e = len(edges) if reduction == "sum" else 1
+        want = model.neighbourhood_weight() * n_e * (l_nor + l_tan)
+        assert torch.allclose(loss["nbr_graph"].detach(), want, rtol=1e-3), (reduction, loss["nbr_graph"], want)
+        if reduction == "sum":
+            assert float(model._nbr_length_scale()) == 1.0 and len(edges) > 10
+    model.config.nbr_radius_from = "diagonal"
+    means = model.means.detach()
+    assert abs(model.nbr_radius() - 0.005 * float((means.amax(0) - means.amin(0)).norm())) < 1e-9

@@ -79,6 +79,13 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     nbr_r_max: float = 0.0
     """Neighbour radius (training-frame units); 0: 3 x the median largest Gaussian scale, re-read at
     each full rebuild."""
+    nbr_radius_from: Literal["scales", "diagonal"] = "scales"
+    """With nbr_r_max = 0: scales = 3 x the median largest Gaussian scale (follows densification);
+    diagonal = the paper's 0.005 x the diagonal of the Gaussians' bounding box."""
+    nbr_loss_reduction: Literal["mean", "sum"] = "mean"
+    """mean: L_nor and L_tan are means over the edges and L_tan is divided by the squared median
+    edge length, so lambda means the same at any scene size and Gaussian count; sum: the paper's
+    sums over the edges, L_tan in training-frame units (scale lambda down by about the edge count)."""
     nbr_keep_fraction: float = 0.5
     """Share of each node's best-scoring candidate edges kept (then symmetric union)."""
     nbr_lambda_max: float = 0.01
@@ -129,6 +136,10 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """lambda_surf ramps linearly from 0.5 to 1 x surf_lambda_max over this many steps after the start."""
     surf_alpha_threshold: float = 0.5
     """Pixels with more accumulated opacity are surface pixels for the depth-variance term."""
+    refine_every: int = 250
+    """Densify every this many steps (the paper's 250; splatfacto: 100); the graph is updated after each."""
+    reset_alpha_every: int = 12
+    """Reset opacities every this many densifications: 12 x 250 keeps splatfacto's 3,000 steps."""
 
 
 class StarsGSModel(SplatfactoModel):
@@ -401,6 +412,9 @@ class StarsGSModel(SplatfactoModel):
     def nbr_radius(self) -> float:
         if self.config.nbr_r_max > 0:
             return float(self.config.nbr_r_max)
+        if self.config.nbr_radius_from == "diagonal":
+            means = self.means.detach()
+            return 0.005 * float((means.amax(0) - means.amin(0)).norm())
         return 3.0 * float(torch.exp(self.scales.detach()).amax(-1).median())
 
     def _nbr_length_scale(self) -> torch.Tensor:
@@ -408,7 +422,10 @@ class StarsGSModel(SplatfactoModel):
         median over millions of edges is a sort; per step it would cost more than the losses)."""
         if getattr(self, "_nbr_length", None) is None or self._nbr_length[0] is not self.nbr_edges:
             edges = self.nbr_edges
-            scale = median_edge_length(self.means.detach(), edges) if edges.numel() else torch.ones(())
+            if self.config.nbr_loss_reduction == "sum" or not edges.numel():  # the paper's L_tan: no length scale
+                scale = torch.ones((), device=self.device)
+            else:
+                scale = median_edge_length(self.means.detach(), edges)
             self._nbr_length = (edges, scale)
         return self._nbr_length[1]
 
@@ -576,6 +593,8 @@ class StarsGSModel(SplatfactoModel):
             terms = self.graph_terms()
             if terms is not None:
                 l_nor, l_tan, grad_means, grad_quats = terms
+                if self.config.nbr_loss_reduction == "sum":  # the paper's sums: mean x edge count
+                    lam = lam * self.nbr_edges.shape[0]
                 # one term, L_nor + L_tan, with the gradients computed alongside (no edge pass in backward)
                 loss["nbr_graph"] = lam * PrecomputedLoss.apply(l_nor + l_tan, self.means, self.quats, grad_means,
                                                                 grad_quats)
