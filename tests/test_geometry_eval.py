@@ -64,7 +64,8 @@ def test_plane_against_itself_scores_f1_one():
     reference = verts  # the grid vertices: a regular (LiDAR-like) sample of the same surface
     res = evaluate_geometry((verts, faces), reference)
     assert res.tau == pytest.approx(1.5 * 0.1, rel=1e-6) and res.tau_estimated
-    assert res.n_mesh_input == len(verts) + len(faces)  # default sample count
+    # default sample count: 64 per tau^2 of area (100 m^2 here), not V + F
+    assert res.n_mesh_input == int(np.ceil(64.0 * 100.0 / res.tau**2)) and res.sampling["mode"] == "density"
     assert res.precision > 0.98 and res.recall > 0.98 and res.f1 > 0.98, res.to_dict()
 
 

@@ -11,12 +11,18 @@ cloud, using the Tanks-and-Temples style scores that CityGaussianV2 reports:
 
 Protocol implemented by :func:`evaluate_geometry`:
 
-1. the mesh is sampled evenly over its surface (:func:`sample_mesh`; skipped when points are given);
-2. ``tau`` = 1.5 x mean nearest-neighbour spacing of the reference (:func:`estimate_tau`) unless given;
+1. ``tau`` = 1.5 x mean nearest-neighbour spacing of the reference (:func:`estimate_tau`) unless given;
+2. the mesh is sampled evenly over its surface (:func:`sample_mesh`; skipped when points are given).
+   The default count is set by area, not by tessellation: :data:`SAMPLES_PER_TAU2` (64) samples per
+   ``tau^2`` of the mesh area that can reach the crop region (16 per ``(tau/2)^2`` downsampling
+   cell, so nearly every voxel the surface crosses gets a sample and the scores no longer change
+   with the sample count), at most ``max_samples`` (a warning says when the cap applies). Samples
+   are drawn in chunks that are cropped and downsampled as they come, so memory follows the
+   downsampled cloud, not the sample count;
 3. both clouds are cropped to the common region: the given XY polygon (and z range) or, when no
    polygon is given, the XY footprint of the reference (:func:`reference_footprint`);
-4. both clouds are voxel-downsampled at ``tau / 2`` (:func:`voxel_downsample`) so that density
-   differences do not bias the shares;
+4. both clouds are voxel-downsampled at ``tau / 2`` (:func:`voxel_downsample`, one grid anchored at
+   the cropped reference's minimum corner) so that density differences do not bias the shares;
 5. optional point-to-point ICP (open3d) aligns the mesh points to the reference;
 6. nearest-neighbour distances both ways (scipy ``cKDTree``, all cores) give precision and recall.
 
@@ -31,6 +37,22 @@ so the mesh is neither rewarded nor penalised where the reference has no data. A
 when its XY cell is in the mask. For very large extents the cell is enlarged so the mask has at
 most ``max_cells`` cells (the chosen cell is stored on the :class:`Footprint`). Every reference
 point lies in its own footprint, so this crop only removes mesh geometry.
+
+Per-class scores (:func:`split_by_class`)
+-----------------------------------------
+When the reference points carry a material id (the generated scenes' ``gt/lidar.ply`` property
+``material``; names in ``gt/meta.json`` ``"materials"``), the scores are also split by class. A
+material name maps to a class by :func:`material_class`; for the generator's materials:
+
+* ``roof``: roof_flat, roof_tiles, roof_dome;
+* ``facade``: facade;
+* ``ground``: road, pavement (sidewalks), grass, bare_soil (fields, empty lots): the terrain;
+* ``tree``: tree_canopy, tree_trunk;
+* ``other``: metal (poles, rooftop units), concrete (the overpass), and any unknown name.
+
+Recall of a class: its (cropped, downsampled) reference points within ``tau`` of the mesh.
+Precision of a class: the mesh samples whose nearest reference point is of that class, within
+``tau``. The per-class counts add up to the overall ones.
 
 This module is pure numpy / scipy / open3d / matplotlib (no nerfstudio), so it can run anywhere.
 """
@@ -50,19 +72,41 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 __all__ = [
+    "CLASSES",
     "Footprint",
     "GeometryResult",
+    "SAMPLES_PER_TAU2",
+    "SCORING_VERSION",
     "crop_points",
     "estimate_tau",
     "evaluate_geometry",
+    "material_class",
+    "point_classes",
     "reference_footprint",
     "sample_mesh",
     "save_result_json",
+    "split_by_class",
     "voxel_downsample",
     "write_report_png",
 ]
 
 ArrayLike = Union[np.ndarray, Sequence]
+
+SCORING_VERSION = 2
+"""Bumped whenever the scores of one mesh change (2: area-density sampling, one voxel grid for both
+clouds, per-class scores); stored in ``geometry.json`` and part of the benchmark's scoring key."""
+
+SAMPLES_PER_TAU2 = 64.0
+"""Default mesh samples per ``tau^2`` of surface area: 16 per ``(tau/2)^2`` downsampling cell."""
+
+MAX_SAMPLES = 200_000_000
+"""Default cap of the area-density sample count (time, not memory: samples are streamed)."""
+
+SAMPLE_CHUNK = 2_000_000
+"""Samples drawn, cropped and downsampled at a time."""
+
+CLASSES = ("roof", "facade", "ground", "tree", "other")
+"""The classes of :func:`split_by_class`, in table order."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -93,12 +137,17 @@ def _kdtree(points: np.ndarray) -> cKDTree:
 
 def _nn_distance(queries: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """``[Q]`` distance of each query point ``[Q, 3]`` to its nearest target ``[T, 3]`` (inf if T == 0)."""
+    return _nn_query(queries, targets)[0]
+
+
+def _nn_query(queries: np.ndarray, targets: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """``([Q] distance, [Q] index)`` of each query's nearest target (inf / -1 if T == 0)."""
     if len(queries) == 0:
-        return np.zeros(0, dtype=np.float64)
+        return np.zeros(0, dtype=np.float64), np.zeros(0, dtype=np.int64)
     if len(targets) == 0:
-        return np.full(len(queries), np.inf)
-    dist, _ = _kdtree(targets).query(queries, k=1, workers=-1)
-    return np.asarray(dist, dtype=np.float64)
+        return np.full(len(queries), np.inf), np.full(len(queries), -1, dtype=np.int64)
+    dist, idx = _kdtree(targets).query(queries, k=1, workers=-1)
+    return np.asarray(dist, dtype=np.float64), np.asarray(idx, dtype=np.int64)
 
 
 def _atomic_target(path: Union[str, Path]) -> Tuple[Path, str]:
@@ -126,25 +175,8 @@ def _discard(tmp: str) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def sample_mesh(
-    vertices: ArrayLike, faces: ArrayLike, n_points: Optional[int] = None, seed: int = 0
-) -> np.ndarray:
-    """Sample points evenly over the surface of a triangle mesh.
-
-    Args:
-        vertices: ``[V, 3]`` vertex positions.
-        faces: ``[F, 3]`` integer vertex indices per triangle.
-        n_points: number of samples ``n``; default ``V + F``.
-        seed: seed of the random generator; the same inputs and seed give identical samples.
-
-    Returns:
-        ``[n, 3]`` float64 points on the surface.
-
-    Each triangle receives a share of the samples proportional to its area (stratified: triangle
-    ``i`` gets ``floor(n * a_i / A)`` samples, the remaining few are drawn with probability
-    proportional to the fractional parts), and samples are uniform inside each triangle (the
-    ``sqrt`` barycentric rule). Degenerate (zero-area) triangles get none.
-    """
+def _mesh_arrays(vertices: ArrayLike, faces: ArrayLike) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validated ``(vertices [V, 3] float64, faces [F, 3] int64, areas [F])``."""
     verts = np.asarray(vertices, dtype=np.float64)
     tris = np.asarray(faces)
     if verts.ndim != 2 or verts.shape[1] != 3:
@@ -156,33 +188,93 @@ def sample_mesh(
     tris = tris.astype(np.int64, copy=False)
     if tris.min() < 0 or tris.max() >= len(verts):
         raise ValueError("faces index vertices that do not exist; the mesh file is corrupt")
-    n = int(len(verts) + len(tris)) if n_points is None else int(n_points)
-    if n < 0:
-        raise ValueError(f"n_points must be >= 0, got {n}")
-    a, b, c = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
-    areas = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    areas = np.empty(len(tris))
+    step = 1_000_000  # bounded temporaries on meshes of tens of millions of faces
+    for s in range(0, len(tris), step):
+        t = tris[s:s + step]
+        a = verts[t[:, 0]]
+        areas[s:s + step] = 0.5 * np.linalg.norm(np.cross(verts[t[:, 1]] - a, verts[t[:, 2]] - a), axis=1)
     areas[~np.isfinite(areas)] = 0.0
+    return verts, tris, areas
+
+
+def _face_counts(areas: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``[F]`` stratified sample count per face: ``floor(n a_i / A)`` plus the remainder drawn by
+    the fractional parts."""
     total = float(areas.sum())
-    if not total > 0.0:
-        raise ValueError("the mesh has zero surface area (all triangles degenerate); check the mesh file")
-    rng = np.random.default_rng(seed)
-    if n == 0:
-        return np.zeros((0, 3), dtype=np.float64)
     expected = areas * (n / total)
     counts = np.floor(expected).astype(np.int64)
     remainder = n - int(counts.sum())
     if remainder > 0:
         frac = expected - counts
         # `remainder` < F distinct triangles, chosen by their fractional parts
-        extra = rng.choice(len(tris), size=remainder, replace=False, p=frac / frac.sum())
+        extra = rng.choice(len(areas), size=remainder, replace=False, p=frac / frac.sum())
         counts[extra] += 1
-    face_idx = np.repeat(np.arange(len(tris)), counts)
-    r1 = np.sqrt(rng.random(n))
-    r2 = rng.random(n)
-    wa = 1.0 - r1
-    wb = r1 * (1.0 - r2)
-    wc = r1 * r2
-    return wa[:, None] * a[face_idx] + wb[:, None] * b[face_idx] + wc[:, None] * c[face_idx]
+    return counts
+
+
+def _iter_samples(verts: np.ndarray, tris: np.ndarray, counts: np.ndarray, rng: np.random.Generator,
+                  chunk: int = SAMPLE_CHUNK):
+    """Yield ``[m, 3]`` samples, about ``chunk`` at a time (whole faces per chunk), uniform inside
+    each face (the ``sqrt`` barycentric rule), ``counts[i]`` on face ``i``."""
+    ends = np.cumsum(counts)
+    n = int(ends[-1]) if len(ends) else 0
+    start_face, done = 0, 0
+    while done < n:
+        stop_face = int(np.searchsorted(ends, done + max(int(chunk), 1), side="left")) + 1
+        stop_face = min(stop_face, len(tris))
+        face_idx = start_face + np.repeat(np.arange(stop_face - start_face), counts[start_face:stop_face])
+        m = len(face_idx)
+        t = tris[face_idx]
+        r1 = np.sqrt(rng.random(m))
+        r2 = rng.random(m)
+        wb = r1 * (1.0 - r2)
+        wc = r1 * r2
+        wa = 1.0 - r1
+        yield wa[:, None] * verts[t[:, 0]] + wb[:, None] * verts[t[:, 1]] + wc[:, None] * verts[t[:, 2]]
+        done += m
+        start_face = stop_face
+
+
+def sample_mesh(
+    vertices: ArrayLike, faces: ArrayLike, n_points: Optional[int] = None, seed: int = 0,
+    *, density: Optional[float] = None,
+) -> np.ndarray:
+    """Sample points evenly over the surface of a triangle mesh.
+
+    Args:
+        vertices: ``[V, 3]`` vertex positions.
+        faces: ``[F, 3]`` integer vertex indices per triangle.
+        n_points: number of samples ``n``; default ``V + F`` (or from ``density``).
+        seed: seed of the random generator; the same inputs and seed give identical samples.
+        density: samples per unit of area (``n = round(density * area)``), used when ``n_points``
+            is None; independent of the tessellation, unlike ``V + F``.
+
+    Returns:
+        ``[n, 3]`` float64 points on the surface.
+
+    Each triangle receives a share of the samples proportional to its area (stratified: triangle
+    ``i`` gets ``floor(n * a_i / A)`` samples, the remaining few are drawn with probability
+    proportional to the fractional parts), and samples are uniform inside each triangle (the
+    ``sqrt`` barycentric rule). Degenerate (zero-area) triangles get none.
+    """
+    verts, tris, areas = _mesh_arrays(vertices, faces)
+    if n_points is not None:
+        n = int(n_points)
+    elif density is not None:
+        n = int(round(float(density) * float(areas.sum())))
+    else:
+        n = int(len(verts) + len(tris))
+    if n < 0:
+        raise ValueError(f"n_points must be >= 0, got {n}")
+    if not float(areas.sum()) > 0.0:
+        raise ValueError("the mesh has zero surface area (all triangles degenerate); check the mesh file")
+    rng = np.random.default_rng(seed)
+    if n == 0:
+        return np.zeros((0, 3), dtype=np.float64)
+    counts = _face_counts(areas, n, rng)
+    parts = list(_iter_samples(verts, tris, counts, rng))
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
 def _spread_bits(x: np.ndarray) -> np.ndarray:
@@ -196,29 +288,39 @@ def _spread_bits(x: np.ndarray) -> np.ndarray:
     return x
 
 
-def voxel_downsample(points: ArrayLike, voxel: float) -> np.ndarray:
+def voxel_downsample(
+    points: ArrayLike, voxel: float, anchor: Optional[ArrayLike] = None, return_index: bool = False
+) -> Union[np.ndarray, Tuple[np.ndarray, np.ndarray]]:
     """Keep one point per occupied voxel.
 
     Args:
         points: ``[N, 3]`` points.
         voxel: voxel edge length (> 0), same units as the points.
+        anchor: ``[3]`` a corner of the voxel grid (any point of the lattice); default the minimum
+            corner of ``points``. Clouds downsampled with one anchor share one grid, so
+            downsampling chunks and then their concatenation gives the same points as
+            downsampling everything at once.
+        return_index: also return the ``[M]`` indices of the kept points in ``points`` (after
+            non-finite rows are dropped).
 
     Returns:
-        ``[M, 3]`` points, ``M <= N``: for each voxel of the grid anchored at the minimum corner of
-        ``points``, its first point in input order (an actual input point, not a centroid, so
-        samples stay on the surface). Deterministic. The output is ordered along the Z-order
-        (Morton) curve of the voxels when the grid has at most 2^21 voxels per axis (row-major
-        otherwise): spatially coherent order makes the KD-tree queries that follow several times
-        faster than on randomly ordered points.
+        ``[M, 3]`` points, ``M <= N``: for each voxel, its first point in input order (an actual
+        input point, not a centroid, so samples stay on the surface). Deterministic. The output is
+        ordered along the Z-order (Morton) curve of the voxels when the occupied grid has at most
+        2^21 voxels per axis (row-major otherwise): spatially coherent order makes the KD-tree
+        queries that follow several times faster than on randomly ordered points.
     """
     pts = _as_points(points)
     voxel = float(voxel)
     if not (voxel > 0.0 and math.isfinite(voxel)):
         raise ValueError(f"voxel size must be a positive number, got {voxel}")
     if len(pts) <= 1:
-        return pts.copy()
-    origin = pts.min(axis=0)
+        first = np.arange(len(pts))
+        return (pts.copy(), first) if return_index else pts.copy()
+    origin = pts.min(axis=0) if anchor is None else np.asarray(anchor, dtype=np.float64).reshape(3)
     idx = np.floor((pts - origin) / voxel).astype(np.int64)
+    if anchor is not None:
+        idx -= idx.min(axis=0)
     dims = idx.max(axis=0) + 1
     if int(dims.max()) <= 1 << 21:
         u = idx.astype(np.uint64)
@@ -229,7 +331,7 @@ def voxel_downsample(points: ArrayLike, voxel: float) -> np.ndarray:
         _, first = np.unique(key, return_index=True)
     else:  # astronomically fine grid: fall back to row-wise unique
         _, first = np.unique(idx, axis=0, return_index=True)
-    return pts[first]
+    return (pts[first], first) if return_index else pts[first]
 
 
 def estimate_tau(
@@ -469,6 +571,16 @@ class GeometryResult:
     seconds: Dict[str, float] = field(default_factory=dict)
     by_planarity: Optional[Dict[str, Dict[str, float]]] = None
     """Filled by :func:`split_by_planarity` when asked for (``eval geometry --split-by-planarity``)."""
+    mesh_nearest: Optional[np.ndarray] = None
+    """``[M]`` index into ``reference_points`` of each mesh point's nearest reference point."""
+    reference_labels: Optional[np.ndarray] = None
+    """``[R]`` material id of each scored reference point (None when the reference has none)."""
+    material_names: Optional[Dict[int, str]] = None
+    """Material id -> name for ``reference_labels`` (e.g. ``gt/meta.json`` ``"materials"``)."""
+    by_class: Optional[Dict[str, Any]] = None
+    """Filled by :func:`split_by_class` (``eval geometry`` does when the reference has materials)."""
+    sampling: Dict[str, Any] = field(default_factory=dict)
+    """How the mesh was sampled: mode ('density' | 'count' | 'points'), samples, area, capped."""
 
     def to_dict(self) -> Dict[str, Any]:
         """JSON-ready summary (scalars, crop and distance statistics; no per-point arrays)."""
@@ -502,25 +614,41 @@ class GeometryResult:
             "icp": bool(self.icp),
             "transform": None if self.transform is None else np.asarray(self.transform).tolist(),
             "seed": int(self.seed),
+            "sampling": self.sampling,
+            "scoring_version": SCORING_VERSION,
             "seconds": {k: round(float(v), 3) for k, v in self.seconds.items()},
             "by_planarity": self.by_planarity,
+            "by_class": self.by_class,
         }
 
 
-def _mesh_to_points(mesh: Any, n_samples: Optional[int], seed: int) -> np.ndarray:
-    """Points ``[N, 3]`` from an array, a ``(vertices, faces)`` pair, a trimesh or an open3d mesh."""
+def _mesh_input(mesh: Any) -> Union[np.ndarray, Tuple[np.ndarray, np.ndarray]]:
+    """``[N, 3]`` points, or ``(vertices, faces)`` of a mesh (pair, trimesh, open3d mesh)."""
     if isinstance(mesh, np.ndarray):
         return _as_points(mesh, "mesh points")
     if isinstance(mesh, (tuple, list)) and len(mesh) == 2:
-        verts, faces = mesh
-        return sample_mesh(verts, faces, n_samples, seed)
+        return mesh[0], mesh[1]
     if hasattr(mesh, "vertices") and hasattr(mesh, "faces"):  # trimesh.Trimesh
-        return sample_mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), n_samples, seed)
+        return np.asarray(mesh.vertices), np.asarray(mesh.faces)
     if hasattr(mesh, "vertices") and hasattr(mesh, "triangles"):  # open3d TriangleMesh
-        return sample_mesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), n_samples, seed)
+        return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
     if hasattr(mesh, "points"):  # open3d PointCloud
         return _as_points(np.asarray(mesh.points), "mesh points")
     return _as_points(mesh, "mesh points")
+
+
+def _region_box(region: Union[np.ndarray, Footprint, None],
+                z_range: Optional[Tuple[float, float]]) -> Tuple[np.ndarray, np.ndarray]:
+    """``(lo [3], hi [3])`` bounding box of the crop region (infinite where unbounded)."""
+    lo, hi = np.full(3, -np.inf), np.full(3, np.inf)
+    if isinstance(region, Footprint):
+        x0, x1, y0, y1 = region.extent
+        lo[:2], hi[:2] = (x0, y0), (x1, y1)
+    elif region is not None:
+        lo[:2], hi[:2] = region.min(axis=0), region.max(axis=0)
+    if z_range is not None:
+        lo[2], hi[2] = z_range
+    return lo, hi
 
 
 def _icp(source: np.ndarray, target: np.ndarray, max_distance: float, iterations: int = 50) -> np.ndarray:
@@ -550,18 +678,22 @@ def evaluate_geometry(
     seed: int = 0,
     *,
     n_samples: Optional[int] = None,
+    sample_density: float = SAMPLES_PER_TAU2,
+    max_samples: int = MAX_SAMPLES,
     use_footprint: bool = True,
     footprint_alpha: Optional[float] = None,
     downsample: bool = True,
     icp_max_distance: Optional[float] = None,
     reference_voxel: Optional[float] = None,
+    reference_labels: Optional[ArrayLike] = None,
+    material_names: Optional[Dict[int, str]] = None,
 ) -> GeometryResult:
     """Precision / Recall / F1 of a surface against a reference cloud (see the module docstring).
 
     Args:
         mesh_points_or_mesh: ``[N, 3]`` points, a ``(vertices [V, 3], faces [F, 3])`` pair, a
             ``trimesh.Trimesh`` or an open3d ``TriangleMesh`` / ``PointCloud``. Meshes are sampled
-            with :func:`sample_mesh` (``n_samples``, default ``V + F``).
+            with :func:`sample_mesh`.
         reference: ``[R, 3]`` reference points (LiDAR-like).
         tau: distance threshold; default :func:`estimate_tau` of the reference.
         crop_polygon: ``[K, 2]`` XY polygon of the evaluated region; None: the reference footprint
@@ -571,7 +703,13 @@ def evaluate_geometry(
         icp: align the mesh points to the reference with point-to-point ICP (open3d, max
             correspondence distance ``icp_max_distance``, default ``3 * tau``) before scoring.
         seed: seed of the mesh sampling.
+        n_samples: explicit number of samples over the whole mesh. Default (None): by area,
+            ``sample_density`` samples per ``tau^2`` of the faces whose bounding box meets the
+            crop region's, at most ``max_samples`` (with a warning).
         downsample: voxel-downsample both clouds at ``tau / 2`` (protocol default True).
+        reference_labels: ``[R]`` integer material id per reference point (row-aligned with
+            ``reference``); kept through crop and downsampling for :func:`split_by_class`.
+        material_names: id -> name of those materials (stored on the result).
 
     Returns:
         a :class:`GeometryResult`.
@@ -585,17 +723,31 @@ def evaluate_geometry(
     def lap(name: str) -> None:
         nonlocal t
         now = time.perf_counter()
-        seconds[name] = now - t
+        seconds[name] = seconds.get(name, 0.0) + now - t
         t = now
 
+    ref_all = np.asarray(reference, dtype=np.float64)
+    labels: Optional[np.ndarray] = None
+    if reference_labels is not None:
+        labels = np.asarray(reference_labels).reshape(-1).astype(np.int64)
+        if ref_all.ndim != 2 or len(labels) != len(ref_all):
+            raise ValueError(f"reference_labels has {len(labels)} entries for {len(ref_all)} reference points")
+        if ref_all.ndim == 2 and ref_all.shape[1] >= 3:
+            labels = labels[np.isfinite(ref_all[:, :3]).all(axis=1)]
     ref = _as_points(reference, "reference")
     if len(ref) == 0:
         raise ValueError("the reference point cloud is empty; check the reference file")
-    mesh_pts = _mesh_to_points(mesh_points_or_mesh, n_samples, seed)
-    if len(mesh_pts) == 0:
+    n_ref_input = len(ref)
+    mesh_in = _mesh_input(mesh_points_or_mesh)
+    is_points = isinstance(mesh_in, np.ndarray)
+    if is_points and len(mesh_in) == 0:
         raise ValueError("the mesh gives no points (empty mesh or n_samples=0); check the mesh file")
-    n_mesh_input, n_ref_input = len(mesh_pts), len(ref)
-    lap("sample")
+    if not is_points:
+        verts, tris, areas = _mesh_arrays(*mesh_in)
+        if not float(areas.sum()) > 0.0:
+            raise ValueError("the mesh has zero surface area (all triangles degenerate); check the mesh file")
+        if n_samples is not None and int(n_samples) <= 0:
+            raise ValueError("the mesh gives no points (empty mesh or n_samples=0); check the mesh file")
 
     tau_estimated = tau is None
     if tau is None:
@@ -619,9 +771,74 @@ def evaluate_geometry(
         region = None
         crop = "none"
     zr = None if z_range is None else (float(z_range[0]), float(z_range[1]))
-    mesh_pts = mesh_pts[crop_points(mesh_pts, region, zr)]
-    ref = ref[crop_points(ref, region, zr)]
-    n_mesh_cropped, n_ref_cropped = len(mesh_pts), len(ref)
+    keep_ref = crop_points(ref, region, zr)
+    ref = ref[keep_ref]
+    if labels is not None:
+        labels = labels[keep_ref]
+    n_ref_cropped = len(ref)
+    voxel = tau / 2.0 if downsample else 0.0
+    anchor = ref.min(axis=0) if n_ref_cropped else None  # one voxel grid for both clouds
+    if downsample:
+        ref, kept = voxel_downsample(ref, voxel, anchor=anchor, return_index=True)
+        if labels is not None:
+            labels = labels[kept]
+    lap("crop")
+
+    # mesh: sample (in chunks), crop, downsample
+    def reduce(pts: np.ndarray) -> np.ndarray:
+        pts = pts[crop_points(pts, region, zr)]
+        return voxel_downsample(pts, voxel, anchor=anchor) if downsample and len(pts) else pts
+
+    if is_points:
+        sampling: Dict[str, Any] = {"mode": "points"}
+        n_mesh_input = len(mesh_in)
+        keep = crop_points(mesh_in, region, zr)
+        n_mesh_cropped = int(keep.sum())
+        mesh_pts = mesh_in[keep]
+        if downsample and len(mesh_pts):
+            mesh_pts = voxel_downsample(mesh_pts, voxel, anchor=anchor)
+    else:
+        rng = np.random.default_rng(seed)
+        if n_samples is not None:
+            faces_used = np.arange(len(tris))
+            n = int(n_samples)
+            sampling = {"mode": "count", "samples": n}
+        else:
+            lo, hi = _region_box(region, zr)
+            meets = areas > 0
+            for k in range(3):  # faces whose bounding box meets the region's
+                if np.isfinite(lo[k]) or np.isfinite(hi[k]):
+                    vk = verts[:, k][tris]  # [F, 3]
+                    meets &= (vk.max(axis=1) >= lo[k]) & (vk.min(axis=1) <= hi[k])
+                    del vk
+            faces_used = np.flatnonzero(meets)
+            area = float(areas[faces_used].sum())
+            n = int(math.ceil(float(sample_density) * area / tau**2))
+            capped = n > int(max_samples)
+            if capped:
+                import warnings
+
+                warnings.warn(
+                    f"mesh sampling capped at {int(max_samples):,} samples ({n:,} for {sample_density:g} per tau^2 "
+                    f"over {area:.4g} area units); the scores may depend on the sample count, pass n_samples "
+                    "(--samples) or a larger max_samples", RuntimeWarning, stacklevel=2)
+                n = int(max_samples)
+            sampling = {"mode": "density", "samples": n, "density_per_tau2": float(sample_density),
+                        "area": round(area, 6), "faces": int(len(faces_used)), "capped": bool(capped)}
+        parts, n_mesh_input, n_mesh_cropped = [], 0, 0
+        if n > 0 and len(faces_used):
+            counts = _face_counts(areas[faces_used], n, rng)
+            for chunk in _iter_samples(verts, tris[faces_used], counts, rng):
+                n_mesh_input += len(chunk)
+                chunk = chunk[np.isfinite(chunk).all(axis=1)]
+                chunk = chunk[crop_points(chunk, region, zr)]
+                n_mesh_cropped += len(chunk)
+                if downsample and len(chunk):
+                    chunk = voxel_downsample(chunk, voxel, anchor=anchor)
+                parts.append(chunk)
+        mesh_pts = np.concatenate(parts) if parts else np.zeros((0, 3))
+        if downsample and len(parts) > 1:
+            mesh_pts = voxel_downsample(mesh_pts, voxel, anchor=anchor)
     if n_mesh_cropped == 0:
         raise ValueError(
             f"no mesh points left inside the crop region ({n_mesh_input} before cropping, crop={crop}); "
@@ -632,13 +849,7 @@ def evaluate_geometry(
             f"no reference points left inside the crop region ({n_ref_input} before cropping, crop={crop}); "
             "check the crop polygon / z_range against the reference coordinates"
         )
-    lap("crop")
-
-    voxel = tau / 2.0 if downsample else 0.0
-    if downsample:
-        mesh_pts = voxel_downsample(mesh_pts, voxel)
-        ref = voxel_downsample(ref, voxel)
-    lap("downsample")
+    lap("sample")
 
     transform = None
     if icp:
@@ -647,7 +858,7 @@ def evaluate_geometry(
         mesh_pts = mesh_pts @ transform[:3, :3].T + transform[:3, 3]
         lap("icp")
 
-    mesh_dist = _nn_distance(mesh_pts, ref)
+    mesh_dist, mesh_nearest = _nn_query(mesh_pts, ref)
     ref_dist = _nn_distance(ref, mesh_pts)
     lap("distances")
     precision = float(np.mean(mesh_dist <= tau))
@@ -679,7 +890,97 @@ def evaluate_geometry(
         transform=transform,
         seed=int(seed),
         seconds=seconds,
+        mesh_nearest=mesh_nearest,
+        reference_labels=labels,
+        material_names=None if material_names is None else {int(k): str(v) for k, v in material_names.items()},
+        sampling=sampling,
     )
+
+
+_CLASS_KEYWORDS = (
+    ("roof", ("roof",)),
+    ("facade", ("facade", "wall")),
+    ("tree", ("tree", "canopy", "trunk", "veget", "shrub", "bush")),
+    ("ground", ("ground", "terrain", "grass", "soil", "road", "pavement", "sidewalk", "lot", "parking", "street")),
+)
+
+
+def material_class(name: str) -> str:
+    """The class (one of :data:`CLASSES`) of a material name: the first class whose keyword the
+    lower-cased name contains (roof: "roof"; facade: "facade", "wall"; tree: "tree", "canopy",
+    "trunk", "veget", "shrub", "bush"; ground: "ground", "terrain", "grass", "soil", "road",
+    "pavement", "sidewalk", "lot", "parking", "street"), else "other" (poles and rooftop units
+    ("metal"), the overpass ("concrete"), unknown names)."""
+    low = str(name).lower()
+    for cls, words in _CLASS_KEYWORDS:
+        if any(w in low for w in words):
+            return cls
+    return "other"
+
+
+def _prf(mesh_hit: int, n_mesh: int, ref_hit: int, n_ref: int) -> Dict[str, Any]:
+    p = mesh_hit / n_mesh if n_mesh else None
+    r = ref_hit / n_ref if n_ref else None
+    f1 = 0.0 if not p or not r else 2.0 * p * r / (p + r)
+    return dict(precision=p, recall=r, f1=f1, n_reference=int(n_ref), n_reference_hit=int(ref_hit),
+                n_mesh=int(n_mesh), n_mesh_hit=int(mesh_hit))
+
+
+def split_by_class(result: GeometryResult, material_names: Optional[Dict[int, str]] = None) -> Optional[Dict[str, Any]]:
+    """P/R/F1 per class and per material of the scored reference (None when it has no materials).
+
+    Recall of a class: its reference points (cropped, downsampled) within tau of the mesh.
+    Precision of a class: the mesh points whose nearest reference point is of that class, within
+    tau. Counts (``n_reference``, ``n_reference_hit``, ``n_mesh``, ``n_mesh_hit``) add up to the
+    overall ones. Precision is None for a class no mesh point is assigned to (its F1 is then 0).
+    Classes / materials without reference points in the crop are left out.
+
+    Returns:
+        {"classes": {class: {...}}, "materials": {name: {...}}, "grouping": {class: [names]}}.
+    """
+    labels = result.reference_labels
+    if labels is None:
+        return None
+    names = dict(result.material_names or {})
+    if material_names:
+        names.update({int(k): str(v) for k, v in material_names.items()})
+    tau = float(result.tau)
+    ref_hit = np.asarray(result.reference_dist) <= tau
+    mesh_hit = np.asarray(result.mesh_dist) <= tau
+    nearest = result.mesh_nearest
+    if nearest is None:
+        _, nearest = _kdtree(result.reference_points).query(result.mesh_points, k=1, workers=-1)
+    mesh_labels = labels[np.asarray(nearest, dtype=np.int64)] if len(labels) else np.zeros(0, np.int64)
+    ids = np.unique(labels)
+    materials: Dict[str, Dict[str, Any]] = {}
+    tally: Dict[str, list] = {c: [0, 0, 0, 0] for c in CLASSES}
+    grouping: Dict[str, list] = {c: [] for c in CLASSES}
+    for mid in ids.tolist():
+        name = names.get(int(mid), f"material_{int(mid)}")
+        on_ref, on_mesh = labels == mid, mesh_labels == mid
+        counts = [int(mesh_hit[on_mesh].sum()), int(on_mesh.sum()), int(ref_hit[on_ref].sum()), int(on_ref.sum())]
+        materials[name] = dict(_prf(*counts), id=int(mid), **{"class": material_class(name)})
+        cls = material_class(name)
+        grouping[cls].append(name)
+        tally[cls] = [a + b for a, b in zip(tally[cls], counts)]
+    classes = {c: _prf(*tally[c]) for c in CLASSES if tally[c][3] > 0}
+    return {"classes": classes, "materials": materials, "grouping": {c: v for c, v in grouping.items() if v}}
+
+
+def point_classes(result: GeometryResult) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """``([M] mesh, [R] reference)`` class name per scored point (None without materials)."""
+    labels = result.reference_labels
+    if labels is None:
+        return None
+    names = result.material_names or {}
+    ids = np.unique(labels)
+    lut = {int(m): material_class(names.get(int(m), f"material_{int(m)}")) for m in ids.tolist()}
+    ref_cls = np.array([lut[int(m)] for m in ids.tolist()], dtype=object)[np.searchsorted(ids, labels)] \
+        if len(labels) else np.zeros(0, dtype=object)
+    nearest = result.mesh_nearest
+    if nearest is None:
+        _, nearest = _kdtree(result.reference_points).query(result.mesh_points, k=1, workers=-1)
+    return ref_cls[np.asarray(nearest, dtype=np.int64)], ref_cls
 
 
 def split_by_planarity(result: GeometryResult, k: int = 16) -> Dict[str, Dict[str, float]]:
@@ -698,7 +999,9 @@ def split_by_planarity(result: GeometryResult, k: int = 16) -> Dict[str, Dict[st
     planarity = covariance_features(ref, k=min(k, len(ref)))["planarity"]
     median = float(np.median(planarity))
     high = planarity >= median
-    _, nearest = _kdtree(ref).query(result.mesh_points, k=1, workers=-1)
+    nearest = result.mesh_nearest
+    if nearest is None:
+        _, nearest = _kdtree(ref).query(result.mesh_points, k=1, workers=-1)
     out = {}
     for name, mask in (("low", ~high), ("high", high)):
         mesh_in = mask[nearest]
@@ -733,6 +1036,10 @@ def save_result_json(result: GeometryResult, path: Union[str, Path], extra: Opti
     return path
 
 
+def _f3(v: Optional[float]) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
 def _display_subset(n: int, max_points: int, rng: np.random.Generator) -> np.ndarray:
     if n <= max_points:
         return np.arange(n)
@@ -745,8 +1052,13 @@ def write_report_png(
     title: Optional[str] = None,
     max_points: int = 300_000,
     dpi: int = 110,
+    only_class: Optional[str] = None,
 ) -> Path:
     """Top-down (XY) picture of where the surface is right and wrong, written atomically.
+
+    ``only_class`` (one of :data:`CLASSES`; needs a result with reference materials): draw only
+    that class's points -- mesh points whose nearest reference point is of the class, and the
+    class's reference points -- with the class's P / R / F1 in the title.
 
     Left: mesh points coloured by distance to the reference (greens within ``tau``, orange to red
     beyond, saturating at ``3 tau``; the far points are drawn last so precision errors stay visible).
@@ -763,6 +1075,17 @@ def write_report_png(
     rng = np.random.default_rng(result.seed)
     mp, md = np.asarray(result.mesh_points), np.asarray(result.mesh_dist)
     rp, rd = np.asarray(result.reference_points), np.asarray(result.reference_dist)
+    scores = (result.precision, result.recall, result.f1)
+    if only_class is not None:
+        per_point = point_classes(result)
+        if per_point is None:
+            raise ValueError(f"only_class={only_class!r} needs a reference with per-point materials")
+        on_mesh, on_ref = per_point[0] == only_class, per_point[1] == only_class
+        mp, md, rp, rd = mp[on_mesh], md[on_mesh], rp[on_ref], rd[on_ref]
+        stats = (result.by_class or {}).get("classes", {}).get(only_class) or _prf(
+            int(np.sum(md <= tau)), len(md), int(np.sum(rd <= tau)), len(rd))
+        scores = (stats["precision"], stats["recall"], stats["f1"])
+        title = f"{title}  [{only_class}]" if title else f"class: {only_class}"
 
     fig = Figure(figsize=(15, 8), dpi=dpi, layout="constrained")
     FigureCanvasAgg(fig)
@@ -773,7 +1096,7 @@ def write_report_png(
     ax_leg = fig.add_subplot(grid[1, 1])
     ax_leg.set_axis_off()
     heading = (
-        f"P = {result.precision:.3f}    R = {result.recall:.3f}    F1 = {result.f1:.3f}    "
+        f"P = {_f3(scores[0])}    R = {_f3(scores[1])}    F1 = {_f3(scores[2])}    "
         f"\u03c4 = {tau:.4g}"
     )
     fig.suptitle(f"{title}\n{heading}" if title else heading, fontsize=13)

@@ -11,8 +11,17 @@ Crop file format (``--crop``, e.g. ``gt/meta.json``)::
       "z_range": [zmin, zmax]                                   # optional, inclusive
     }
 
-Other keys in the file are ignored. ``crop_polygon`` may be left out when only ``z_range`` is
-wanted; the XY crop is then the reference footprint, as without ``--crop``.
+Other keys in the file are ignored, except ``"materials"`` (see below). ``crop_polygon`` may be
+left out when only ``z_range`` is wanted; the XY crop is then the reference footprint, as without
+``--crop``.
+
+Per-class scores: when the reference is a ``.ply`` with an integer per-point ``material``
+property (the generated scenes' ``gt/lidar.ply``), P/R/F1 are also reported per class (roof,
+facade, ground, tree, other; :func:`stars_gs_ns.evaluation.geometry.material_class`) and per
+material, in ``geometry.json`` ``"by_class"``. Material names come from ``"materials"``
+(``{"id": "name"}``) of the ``--crop`` file, else of a ``meta.json`` next to the reference, else
+the generator's table (:data:`stars_gs_ns.synthetic.aerial.MATERIALS`). Without the property
+the per-class part is absent.
 
 Every input problem raises :class:`stars_gs_ns.data.errors.StarsDataError` (a ``ValueError``)
 with a one-line message saying what is wrong and how to fix it.
@@ -88,6 +97,42 @@ def load_points(path: Path, what: str = "reference", flag: str = "--reference") 
             f"{what} {path} contains no readable points (empty, or not a valid {suffix}); check the file or export it again"
         )
     return arr
+
+
+def load_reference(path: Path) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+    """``(points [N, 3], materials [N] int or None)``: :func:`load_points`, plus the per-point
+    integer ``material`` property of a ``.ply`` when it has one (rows kept aligned)."""
+    path = _require_file(path, "reference", "--reference")
+    if path.suffix.lower() == ".ply":
+        try:
+            import open3d as o3d
+
+            with _quiet_open3d():
+                pcd = o3d.t.io.read_point_cloud(str(path))
+            if "material" in pcd.point and "positions" in pcd.point:
+                pts = pcd.point.positions.numpy().astype(np.float64).reshape(-1, 3)
+                mat = pcd.point["material"].numpy().reshape(-1).astype(np.int64)
+                if len(pts) and len(mat) == len(pts):
+                    ok = np.isfinite(pts).all(axis=1)
+                    return pts[ok], mat[ok]
+        except Exception:  # noqa: BLE001 - fall back to the plain reader (its errors are clear)
+            pass
+    return load_points(path), None
+
+
+def material_names(crop: Optional[Path], reference: Path) -> Dict[int, str]:
+    """Material id -> name: ``"materials"`` of the crop file, else of ``meta.json`` beside the
+    reference, else the synthetic generator's table."""
+    for meta in ([Path(crop)] if crop is not None else []) + [Path(reference).expanduser().parent / "meta.json"]:
+        try:
+            names = json.loads(meta.read_text(encoding="utf-8")).get("materials")
+            if isinstance(names, dict) and names:
+                return {int(k): str(v) for k, v in names.items()}
+        except (OSError, ValueError, AttributeError, TypeError):
+            continue
+    from stars_gs_ns.synthetic.aerial import MATERIALS
+
+    return dict(MATERIALS)
 
 
 def load_mesh_or_points(path: Path) -> Tuple[Any, str]:
@@ -192,19 +237,30 @@ class EvalGeometry:
     seed: int = 0
     """Seed of the mesh surface sampling."""
     samples: Optional[int] = None
-    """Points sampled on the mesh (default: #vertices + #faces)."""
+    """Points sampled on the whole mesh. Default: by area, --sample-density per tau^2 of the
+    surface near the crop region (independent of the tessellation)."""
+    sample_density: float = 64.0
+    """Default mesh samples per tau^2 of surface area (64: 16 per tau/2 downsampling voxel)."""
     reference_voxel: Optional[float] = None
     """Downsample the reference at this voxel before estimating tau (the protocol's reference
     downsampling); e.g. the survey's ground sample distance. Default: the reference as is."""
 
     split_by_planarity: bool = False
     """Also report P/R/F1 on the low- and high-planarity halves of the reference (median split)."""
+    by_class: bool = True
+    """Report P/R/F1 per class (roof/facade/ground/tree/other) when the reference .ply has a
+    per-point "material" property."""
+    class_report: Optional[str] = None
+    """Also draw geometry_CLASS.png with only one class's points: a class name, or "worst" (the
+    class with the lowest F1 among those with at least 1 % of the reference points)."""
 
     def main(self):
         """Run the evaluation; returns the :class:`~stars_gs_ns.evaluation.geometry.GeometryResult`."""
         from stars_gs_ns.evaluation.geometry import (
+            CLASSES,
             evaluate_geometry,
             save_result_json,
+            split_by_class,
             split_by_planarity,
             write_report_png,
         )
@@ -213,13 +269,21 @@ class EvalGeometry:
             raise StarsDataError(f"--tau must be a positive distance, got {self.tau}; omit it to estimate tau")
         if self.samples is not None and int(self.samples) <= 0:
             raise StarsDataError(f"--samples must be a positive count, got {self.samples}; omit it for the default")
+        if not (float(self.sample_density) > 0 and np.isfinite(self.sample_density)):
+            raise StarsDataError(f"--sample-density must be a positive number, got {self.sample_density}")
+        if self.class_report is not None and self.class_report not in (*CLASSES, "worst"):
+            raise StarsDataError(f"--class-report must be one of {', '.join(CLASSES)} or worst, got {self.class_report!r}")
         mesh_input, kind = load_mesh_or_points(self.mesh)
-        reference = load_points(self.reference)
+        reference, materials = load_reference(self.reference)
+        if not self.by_class:
+            materials = None
         polygon, z_range = (None, None) if self.crop is None else load_crop(self.crop)
+        names = material_names(self.crop, self.reference) if materials is not None else None
         try:
             result = evaluate_geometry(
                 mesh_input, reference, tau=self.tau, crop_polygon=polygon, z_range=z_range,
-                icp=self.icp, seed=self.seed, n_samples=self.samples, reference_voxel=self.reference_voxel,
+                icp=self.icp, seed=self.seed, n_samples=self.samples, sample_density=float(self.sample_density),
+                reference_voxel=self.reference_voxel, reference_labels=materials, material_names=names,
             )
         except ValueError as err:
             raise StarsDataError(str(err)) from err
@@ -233,8 +297,16 @@ class EvalGeometry:
         }
         if self.split_by_planarity:
             result.by_planarity = split_by_planarity(result)
+        result.by_class = split_by_class(result)
+        title = f"{Path(self.mesh).name} vs {Path(self.reference).name}"
+        class_png = None
+        if self.class_report is not None and result.by_class:
+            cls = worst_class(result.by_class) if self.class_report == "worst" else self.class_report
+            if cls in result.by_class["classes"]:
+                class_png = write_report_png(result, out_dir / f"geometry_{cls}.png", title=title, only_class=cls)
+                extra["class_report"] = {"class": cls, "png": str(class_png)}
         json_path = save_result_json(result, out_dir / "geometry.json", extra=extra)
-        png_path = write_report_png(result, out_dir / "geometry.png", title=f"{Path(self.mesh).name} vs {Path(self.reference).name}")
+        png_path = write_report_png(result, out_dir / "geometry.png", title=title)
 
         rows = [
             ("precision", f"{result.precision:.4f}"),
@@ -249,6 +321,8 @@ class EvalGeometry:
             ("json", str(json_path)),
             ("report", str(png_path)),
         ]
+        if class_png is not None:
+            rows.append((f"report ({extra['class_report']['class']})", str(class_png)))
         for half, r in (result.by_planarity or {}).items():
             rows.insert(3, (f"{half} planarity", f"P {r['precision']:.4f}  R {r['recall']:.4f}  F1 {r['f1']:.4f}  "
                                                  f"({r['n_reference']:,} reference points)"))
@@ -256,4 +330,28 @@ class EvalGeometry:
         print("\ngeometry (CityGaussianV2 protocol)")
         for key, value in rows:
             print(f"  {key:<{width}}  {value}")
+        if result.by_class:
+            print("\n" + class_table(result.by_class))
         return result
+
+
+def worst_class(by_class: Dict[str, Any], min_share: float = 0.01) -> Optional[str]:
+    """The class with the lowest F1 among those with at least ``min_share`` of the reference points."""
+    classes = by_class.get("classes", {})
+    total = sum(c["n_reference"] for c in classes.values()) or 1
+    ranked = [(c["f1"], name) for name, c in classes.items() if c["n_reference"] >= min_share * total]
+    return min(ranked)[1] if ranked else None
+
+
+def class_table(by_class: Dict[str, Any]) -> str:
+    """The per-class table that ``eval geometry`` prints."""
+
+    def f(v):
+        return "    -" if v is None else f"{v:.3f}"
+
+    grouping = by_class.get("grouping", {})
+    lines = ["  by class     P      R      F1     reference  mesh     materials"]
+    for name, c in by_class.get("classes", {}).items():
+        lines.append(f"  {name:<9} {f(c['precision'])}  {f(c['recall'])}  {f(c['f1'])}  {c['n_reference']:>9,}  "
+                     f"{c['n_mesh']:>7,}  {', '.join(grouping.get(name, []))}")
+    return "\n".join(lines)
