@@ -205,3 +205,32 @@ def test_model_weights_l_bin_by_planarity_not_curvature():
     by_curv = binarization_loss(alpha, visible, model.curvature[:, 0], "adaptive")
     assert abs(float(by_plan) - float(by_curv)) > 1e-3  # the test can tell the two apart
     assert torch.allclose(loss["surf_bin"].detach(), by_plan, rtol=1e-5)
+
+
+def test_flatness_loss_is_the_mean_axis_ratio_and_pushes_only_the_shortest_axis():
+    from stars_gs_ns.regularization.surface import flatness_loss
+
+    s = torch.tensor([[1.0, 2.0, 0.5], [3.0, 3.0, 3.0]], requires_grad=True)
+    loss = flatness_loss(s)
+    assert torch.isclose(loss, torch.tensor((0.25 + 1.0) / 2))
+    loss.backward()
+    assert s.grad[0, 2] > 0 and s.grad[0, 0] == 0 and s.grad[0, 1] == 0  # descent shrinks the shortest
+    assert torch.isclose(flatness_loss(s * 10.0), loss)  # scale-free
+    assert float(flatness_loss(torch.zeros(0, 3))) == 0.0
+
+
+def test_model_adds_flatness_only_when_asked():
+    from test_model_parts import _nadir_camera
+    from test_neighbourhood_model import _model
+
+    from stars_gs_ns.regularization.surface import flatness_loss
+
+    cam = _nadir_camera()
+    for lam in (0.0, 0.5):
+        model, opts = _model(neighbourhood="off", surface_reg="none", flat_lambda=lam, refine_every=10**6)
+        model.step_cb(opts, 1)
+        out = model.get_outputs(cam)
+        loss = model.get_loss_dict(out, {"image": out["rgb"].detach()})
+        assert ("flat" in loss) == (lam > 0)
+        if lam:
+            assert torch.isclose(loss["flat"], lam * flatness_loss(torch.exp(model.scales.detach())))

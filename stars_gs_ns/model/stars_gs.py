@@ -40,7 +40,8 @@ from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, medi
 from stars_gs_ns.neighbourhood.modulation import ModulatedStep
 from stars_gs_ns.neighbourhood.overlap import PrecomputedLoss, SideStream
 from stars_gs_ns.utils.schedule import ramp_weight
-from stars_gs_ns.regularization.surface import binarization_loss, depth_variance, depth_variance_loss
+from stars_gs_ns.regularization.surface import (binarization_loss, depth_variance, depth_variance_loss,
+                                                flatness_loss)
 from stars_gs_ns.partition.features import covariance_features
 from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
 
@@ -136,6 +137,10 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """lambda_surf ramps linearly from 0.5 to 1 x surf_lambda_max over this many steps after the start."""
     surf_alpha_threshold: float = 0.5
     """Pixels with more accumulated opacity are surface pixels for the depth-variance term."""
+    flat_lambda: float = 0.0
+    """Weight of L_flat = mean(s_min / s_max), our addition (PGSR/GOF flatten Gaussians the same
+    way): 0 = off (the paper). Applies from flat_start_step."""
+    flat_start_step: int = 0
     refine_every: int = 250
     """Densify every this many steps (the paper's 250; splatfacto: 100); the graph is updated after each."""
     reset_alpha_every: int = 12
@@ -586,6 +591,8 @@ class StarsGSModel(SplatfactoModel):
             loss["surf_var"] = surf * depth_variance_loss(outputs["depth"], outputs["depth_sq"], outputs["planarity"],
                                                           outputs["accumulation"], mode,
                                                           self.config.surf_alpha_threshold)
+        if self.training and self.config.flat_lambda > 0 and self.step >= self.config.flat_start_step:
+            loss["flat"] = self.config.flat_lambda * flatness_loss(torch.exp(self.scales))
         lam = self.neighbourhood_weight() if self.training else 0.0
         if lam <= 0:
             return loss

@@ -92,3 +92,19 @@ def depth_variance_loss(depth: Tensor, depth_sq: Tensor, planarity: Tensor, accu
         return depth.sum() * 0.0
     surface = accumulation.detach().reshape(-1) > alpha_threshold
     return _weighted_set_mean(depth_variance(depth, depth_sq).reshape(-1), planarity.reshape(-1), surface, mode)
+
+
+def flatness_loss(scales: Tensor) -> Tensor:
+    """L_flat = mean over Gaussians of s_min / s_max (our addition, after PGSR/GOF's scale loss):
+    drives each Gaussian towards a disk, so its shortest axis is a well-defined normal and the
+    median depth a sharp surface. Dimensionless (the ratio), so its weight does not depend on the
+    scene scale; s_max is detached, only the shortest axis is pushed.
+
+    Args:
+        scales: [N, 3] activated (positive) scales.
+    Returns:
+        scalar (0 for N == 0, still attached).
+    """
+    if scales.shape[0] == 0:
+        return scales.sum() * 0.0
+    return (scales.amin(-1) / scales.detach().amax(-1).clamp_min(1e-12)).mean()
