@@ -51,6 +51,30 @@ for m in ${methods//,/ }; do
     echo "  $m FAILED: tail of its log"; tail -5 "$root/logs/${name}__$m.txt"
   fi
 done
-cd "$root" && tar -c logs cells/$name/*/train.json cells/$name/*/views cells/$name/*/run/run.json \
-  cells/$name/*/run/regions/*/done.json 2>/dev/null | xz -T0 -3 | split -b 15M - "$OUT/$name.tar.xz."
+# One file per cell, in the order of METHODS, while the return limits allow (8 files, 16 MiB each,
+# 64 MiB in all). The views' depth is stored uncompressed and xz'd with a delta filter: about half
+# the size of the archives' own deflate (neighbouring depths differ little); np.load reads both.
+cd "$root" || exit 1
+python3 - cells/$name/*/views <<'PY'
+import sys, pathlib, numpy as np
+for d in sys.argv[1:]:
+    for f in pathlib.Path(d).glob("*.npz"):
+        with np.load(f) as z:
+            arrays = {k: z[k] for k in z.files}
+        np.savez(f, **arrays)
+PY
+tar -c logs | xz -T0 -6 > "$OUT/${name}__logs.tar.xz"
+total=$(stat -c %s "$OUT/${name}__logs.tar.xz")
+for m in ${methods//,/ }; do
+  [ -f "cells/$name/$m/train.json" ] || continue
+  f="$OUT/${name}__$(echo "$m" | tr -c 'A-Za-z0-9._\n-' '_').tar.xz"
+  tar -c cells/$name/$m/train.json cells/$name/$m/views cells/$name/$m/run/run.json \
+    cells/$name/$m/run/regions/*/done.json 2>/dev/null | xz -T0 --delta=dist=2 --lzma2=preset=6 > "$f"
+  size=$(stat -c %s "$f")
+  if [ $((total + size)) -gt $((62 * 1024 * 1024)) ] || [ "$size" -gt $((16 * 1024 * 1024)) ]; then
+    echo "  $m: $((size / 1048576)) MiB packed, over the return limits: left on the machine"; rm -f "$f"
+  else
+    total=$((total + size))
+  fi
+done
 ls -la "$OUT"

@@ -7,6 +7,8 @@ against the same baseline. Structure attributes (planarity, curvature) ride alon
 
 from __future__ import annotations
 
+from typing import Optional
+
 import torch
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
@@ -56,9 +58,12 @@ def stars_gs_optimizers(max_steps: int = 30000) -> dict:
     return groups
 
 
-def stars_gs_trainer_config() -> TrainerConfig:
+def stars_gs_trainer_config(method_name: str = "stars-gs", model: Optional[StarsGSModelConfig] = None
+                            ) -> TrainerConfig:
+    """The stars-gs trainer; `method_name` and `model` let baselines on the same skeleton (stars-2dgs)
+    share everything else."""
     return TrainerConfig(
-        method_name="stars-gs",
+        method_name=method_name,
         steps_per_eval_image=100,
         steps_per_eval_batch=0,
         steps_per_save=2000,
@@ -72,7 +77,7 @@ def stars_gs_trainer_config() -> TrainerConfig:
                 dataparser=StarsColmapDataParserConfig(load_3D_points=True),
                 cache_images_type="uint8",
             ),
-            model=StarsGSModelConfig(),
+            model=model if model is not None else StarsGSModelConfig(),
         ),
         optimizers=stars_gs_optimizers(),
         viewer=ViewerConfig(num_rays_per_chunk=1 << 15),

@@ -137,37 +137,66 @@ class Demo:
         return summary
 
 
-def train_for_demo(scene: Path, output_dir: Path, iterations: int, method: str, rasterizer: str = "auto") -> Path:
-    """Train `method` (splatfacto, stars-gs or stars-gs-<ablation>) on a generated scene with the
-    demo schedule."""
+def train_for_demo(scene: Path, output_dir: Path, iterations: int, method: str, rasterizer: str = "auto",
+                   overrides: Optional[Dict[str, object]] = None) -> Path:
+    """Train `method` (splatfacto, stars-2dgs, stars-gs or stars-gs-<ablation>) on a generated scene
+    with the demo schedule."""
     from stars_gs_ns.training.ablations import method_overrides
     from stars_gs_ns.training.run import train_stars_gs
 
     extra = short_schedule(iterations)
-    if method != "splatfacto":
+    if method == "stars-2dgs":
+        extra.update(two_dgs_schedule(iterations))
+    elif method != "splatfacto":
         extra.update(neighbourhood_schedule(iterations))
         extra.update(method_overrides(method))
+    extra.update(overrides or {})  # study variants: on top of the schedule
     return train_stars_gs(data=scene, output_dir=output_dir, iterations=iterations, rasterizer=rasterizer,
-                          experiment_name=method, extra=extra, baseline=method == "splatfacto")
+                          experiment_name=method, extra=extra, baseline=method == "splatfacto",
+                          trainer="stars-2dgs" if method == "stars-2dgs" else "stars-gs")
+
+
+STARS_REFINE_EVERY = 250
+"""The paper's densification interval (section 4; the graph is updated after each)."""
 
 
 def neighbourhood_schedule(iterations: int) -> Dict[str, object]:
     """The paper's schedules (neighbourhood on at 7k, ramp over 15k; surface on at 15k, ramp over
-    7k; of 30k steps) scaled to `iterations`."""
+    7k; of 30k steps) scaled to `iterations`, and its densification every 250 steps (fewer on
+    schedules too short for it, as `short_schedule`), with splatfacto's opacity-reset period in steps."""
     if iterations >= 30000:
         return {}
     at = lambda v: int(iterations * v / 30000)  # noqa: E731
+    splat_every = short_schedule(iterations)["pipeline.model.refine_every"]
+    every = int(max(10, min(STARS_REFINE_EVERY, iterations // 20)))
     return {
         "pipeline.model.nbr_start_step": at(7000),
         "pipeline.model.nbr_ramp_steps": max(1, at(15000)),
         "pipeline.model.nbr_rebuild_every": max(10, at(3000)),
         "pipeline.model.surf_start_step": at(15000),
         "pipeline.model.surf_ramp_steps": max(1, at(7000)),
+        "pipeline.model.refine_every": every,
+        # gsplat resets opacities every reset_alpha_every x refine_every steps: keep splatfacto's period
+        "pipeline.model.reset_alpha_every": max(1, round(30 * splat_every / every)),
     }
 
 
-def score_mesh(scene: Path, mesh: Path, output_dir: Path, seed: int = 0, split_by_planarity: bool = False):
-    """P/R/F1 of `mesh` against a generated scene's LiDAR (writes geometry.json/png to output_dir)."""
+def two_dgs_schedule(iterations: int) -> Dict[str, object]:
+    """2DGS's loss schedule (distortion on at 3k, normal consistency at 7k, of 30k steps) scaled to
+    `iterations`."""
+    if iterations >= 30000:
+        return {}
+    return {
+        "pipeline.model.dist_start_step": int(iterations * 3000 / 30000),
+        "pipeline.model.normal_start_step": int(iterations * 7000 / 30000),
+    }
+
+
+def score_mesh(scene: Path, mesh: Path, output_dir: Path, seed: int = 0, split_by_planarity: bool = False,
+               class_report: Optional[str] = None):
+    """P/R/F1 of `mesh` against a generated scene's LiDAR (writes geometry.json/png to output_dir),
+    also per class (roof, facade, ground, tree, other: `result.by_class`); `class_report` ("worst" or a
+    class) also draws that class's errors (geometry_CLASS.png)."""
     from stars_gs_ns.evaluation.geometry_cli import EvalGeometry
 
     meta = json.loads((scene / "gt" / "meta.json").read_text())
@@ -176,6 +205,7 @@ def score_mesh(scene: Path, mesh: Path, output_dir: Path, seed: int = 0, split_b
     return EvalGeometry(
         mesh=mesh, reference=scene / "gt" / "lidar.ply", crop=scene / "gt" / "meta.json",
         output_dir=output_dir, seed=seed, reference_voxel=float(meta["gsd_m"]), split_by_planarity=split_by_planarity,
+        class_report=class_report,
     ).main()
 
 

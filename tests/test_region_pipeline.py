@@ -270,3 +270,40 @@ def test_local_executor_shares_gpus_round_robin_when_asked_for_more_slots(tmp_pa
     launched.clear()
     executors.LocalExecutor(poll_s=0.0).run(jobs[:3])
     assert max(n for *_, n in launched) == 2
+
+
+def test_boundary_loss_is_the_papers_composition():
+    """L_render + lambda_bd (L_ov + lambda_sp L_sparse), L_sparse the mean of the two band opacity
+    means; the legacy form put lambda_sp on their sum outside lambda_bd."""
+    from stars_gs_ns.regions.refine import boundary_loss
+
+    r, ov, ops = torch.tensor(0.7), torch.tensor(0.3), [torch.tensor(0.4), torch.tensor(0.2)]
+    got = boundary_loss(r, ov, ops, lambda_bd=0.01, lambda_sp=0.01)
+    assert torch.isclose(got, torch.tensor(0.7 + 0.01 * (0.3 + 0.01 * 0.3)))
+    legacy = boundary_loss(r, ov, ops, 0.01, 0.01, "legacy")
+    assert torch.isclose(legacy, torch.tensor(0.7 + 0.01 * 0.3 + 0.01 * 0.6))
+    # the sparsity's share of the gradient on the opacities: 200x smaller in the paper's form
+    assert RefineConfig().boundary_loss == "paper"
+    one = [torch.tensor(0.4)]
+    assert torch.isclose(boundary_loss(r, ov, one, 0.5, 0.1), torch.tensor(0.7 + 0.5 * (0.3 + 0.1 * 0.4)))
+
+
+def test_refine_pair_uses_the_configured_boundary_loss(run, monkeypatch):
+    """refine_pair feeds the paper's composition with the render loss of both models (L1 + SSIM)."""
+    from stars_gs_ns.orchestrate.refine_stage import SceneData
+    from stars_gs_ns.regions import refine as refine_mod
+
+    configs = _region_configs(run)
+    part = load_partition(run / "partitions")
+    band = part["bands"][0]
+    scene = SceneData(configs[0], torch.device("cpu"))
+    ma, mb = _load(configs[0]), _load(configs[1])
+    cams, imgs = scene.views(band["views"])
+    spacing = tuple(refine_mod.median_spacing(scene.points(r["point_ids"])) for r in part["regions"])
+    seen, renders = [], []
+    real_loss, real_render = refine_mod.boundary_loss, refine_mod.band_render_loss
+    monkeypatch.setattr(refine_mod, "boundary_loss", lambda *a: seen.append(a) or real_loss(*a))
+    monkeypatch.setattr(refine_mod, "band_render_loss", lambda *a: renders.append(a[-1]) or real_render(*a))
+    refine_mod.refine_pair(ma, mb, scene.points(band["point_ids"]), cams, imgs, spacing, RefineConfig(refine_iterations=3))
+    assert len(seen) == 3 and all(a[-1] == "paper" and len(a[2]) == 2 for a in seen)
+    assert len(renders) == 6 and all(c.boundary_loss == "paper" for c in renders)

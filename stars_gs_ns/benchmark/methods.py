@@ -7,8 +7,8 @@ stars-gs ablation, trained with `ns-train`) or the region pipeline of `stars-gs 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Dict, Optional
+from dataclasses import dataclass, replace
+from typing import Dict, Optional, Tuple
 
 
 @dataclass(frozen=True)
@@ -16,10 +16,12 @@ class Method:
     name: str
     kind: str  # "single" | "regions"
     model: str = "stars-gs"
-    """nerfstudio method (single) or region model (regions): splatfacto, stars-gs, stars-gs-<ablation>."""
+    """nerfstudio method (single) or region model (regions): splatfacto, stars-2dgs, stars-gs, stars-gs-<ablation>."""
     partition: str = "structure"
     refine: bool = True
     description: str = ""
+    overrides: Tuple[Tuple[str, object], ...] = ()
+    """Dotted config overrides on top of the model (study variants, see :func:`get_method`)."""
 
 
 METHODS: Dict[str, Method] = {m.name: m for m in (
@@ -35,16 +37,41 @@ METHODS: Dict[str, Method] = {m.name: m for m in (
     Method("uniform-surface", "single", model="stars-gs-uniform-surface", description="stars-gs, uniform regularization"),
     Method("stars-gs", "single", description="one stars-gs model over the whole scene"),
     Method("splatfacto", "single", model="splatfacto", description="nerfstudio splatfacto, same mesh extraction"),
+    Method("2dgs", "single", model="stars-2dgs", description="2DGS surfels (gsplat), same mesh extraction"),
 )}
 
-TABLE_ORDER = ("splatfacto", "no-neighbourhood", "depth-normal", "no-surface", "uniform-surface", "stars-gs",
+TABLE_ORDER = ("splatfacto", "2dgs", "no-neighbourhood", "depth-normal", "no-surface", "uniform-surface", "stars-gs",
                "grid", "density", "no-refine", "full")
 
 
+def _option_value(text: str) -> object:
+    """A command-line value as the config field would take it: int, float, bool or string."""
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(text.lower(), text)
+
+
 def get_method(name: str) -> Method:
-    if name not in METHODS:
-        raise ValueError(f"unknown benchmark method {name!r}; choose from {', '.join(TABLE_ORDER)}")
-    return METHODS[name]
+    """A method of the table, or a study variant `BASE+OPTION=VALUE[+...]` of a single-model method:
+    OPTION is a model option (`stars-gs+nbr_lambda_max=0.1+refine_every=100`) or a dotted config path."""
+    base, *options = name.split("+")
+    if base not in METHODS:
+        raise ValueError(f"unknown benchmark method {base!r}; choose from {', '.join(TABLE_ORDER)}")
+    method = METHODS[base]
+    if not options:
+        return method
+    if method.kind != "single":
+        raise ValueError(f"method {name!r}: options apply to single-model methods only, not {base!r}")
+    overrides = []
+    for opt in options:
+        key, eq, value = opt.partition("=")
+        if not eq or not key:
+            raise ValueError(f"method {name!r}: write each option as OPTION=VALUE, e.g. stars-gs+nbr_lambda_max=0.1")
+        overrides.append((key if "." in key else f"pipeline.model.{key}", _option_value(value)))
+    return replace(method, name=name, overrides=tuple(overrides), description=f"{method.description}, {', '.join(options)}")
 
 
 def parse_methods(text: Optional[str]):

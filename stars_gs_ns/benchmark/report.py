@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 from typing import Dict, List, Optional
 
-from stars_gs_ns.benchmark.methods import METHODS, TABLE_ORDER
+from stars_gs_ns.benchmark.methods import TABLE_ORDER, get_method
 from stars_gs_ns.utils.atomic import atomic_file, atomic_write_text
 
 
@@ -30,9 +30,28 @@ def _sizes(rows: List[Dict]) -> str:
     return ", ".join(f"{k} ({', '.join(v)})" for k, v in by.items())
 
 
+def _classes(rows: List[Dict]) -> List[str]:
+    """The LiDAR classes any row has a per-class F1 for (`f1_roof`, ...), in table order."""
+    from stars_gs_ns.evaluation.geometry import CLASSES
+
+    found = {k[3:] for r in rows for k in r if k.startswith("f1_") and r[k] is not None}
+    return [c for c in CLASSES if c in found] + sorted(found - set(CLASSES))
+
+
+def _grouping_text(rows: List[Dict]) -> str:
+    """'roof: roof_flat, roof_tiles; ...' from the rows' per-class grouping."""
+    grouping: Dict[str, List[str]] = {}
+    for r in rows:
+        for c, names in ((r.get("by_class") or {}).get("grouping") or {}).items():
+            grouping.setdefault(c, [])
+            grouping[c] += [n for n in names if n not in grouping[c]]
+    return "; ".join(f"{c}: {', '.join(v)}" for c, v in grouping.items()) or "-"
+
+
 def markdown(rows: List[Dict], scenes: List[str], methods: List[str]) -> str:
     """Per-scene P / R / F1 / PSNR per method (PSNR / SSIM for scenes without ground truth), then
-    the mean, the planarity split (when any scene has one) and the costs."""
+    the mean, the planarity split (when any scene has one), the F1 per LiDAR class (when any row
+    has one: a column per class) and the costs."""
     cell = {(r["scene"], r["method"]): r for r in rows}
     order = [m for m in TABLE_ORDER if m in methods] + [m for m in methods if m not in TABLE_ORDER]
     scored = {s for (s, _), r in cell.items() if r.get("f1") is not None}
@@ -59,6 +78,16 @@ def markdown(rows: List[Dict], scenes: List[str], methods: List[str]) -> str:
         for m in order:
             bp = [cell[(s, m)].get("by_planarity") for s in scenes if (s, m) in cell and cell[(s, m)].get("by_planarity")]
             lines.append(f"| {m} | {_f(_mean(b['low']['f1'] for b in bp))} | {_f(_mean(b['high']['f1'] for b in bp))} |")
+    classes = _classes(rows)
+    if classes:
+        lines += ["", "## F1 per LiDAR class (mean over scenes)", "",
+                  "| method | " + " | ".join(f"F1 {c}" for c in classes) + " |", "|---|" + "---|" * len(classes)]
+        for m in order:
+            rs = [cell[(s, m)] for s in scenes if (s, m) in cell]
+            lines.append(f"| {m} | " + " | ".join(_f(_mean(r.get(f"f1_{c}") for r in rs)) for c in classes) + " |")
+        lines += ["", "Classes of the LiDAR's materials: " + _grouping_text(rows) + ". Recall of a class: its "
+                  "LiDAR points within tau of the mesh; precision: the mesh samples whose nearest LiDAR point "
+                  "is of the class."]
     lines += ["", "## Cost (mean over scenes)", "", "| method | train s | Gaussians | peak GPU GiB | SSIM | surface px | device |",
               "|---|---|---|---|---|---|---|"]
     for m in order:
@@ -69,7 +98,7 @@ def markdown(rows: List[Dict], scenes: List[str], methods: List[str]) -> str:
                      f"{_f(_mean(r.get('peak_gpu_gib') for r in rs), '{:.2f}')} | "
                      f"{_f(_mean(r.get('ssim') for r in rs))} | {_f(_mean(r.get('coverage') for r in rs))} | {dev} |")
     lines += ["", "surface px: mean fraction of rendered pixels with a surface (median depth found) over the views.",
-              "", "Methods: " + "; ".join(f"`{m}`: {METHODS[m].description}" for m in order if m in METHODS)]
+              "", "Methods: " + "; ".join(f"`{m}`: {get_method(m).description}" for m in order)]
     return "\n".join(lines) + "\n"
 
 
@@ -101,6 +130,17 @@ def f1_plot(rows: List[Dict], scenes: List[str], methods: List[str], path: Path)
     return path
 
 
+def copy_class_maps(out: Path, rows: List[Dict]) -> None:
+    """The worst class's error picture of each scored cell as maps/SCENE__METHOD__CLASS.png."""
+    import shutil
+
+    (out / "maps").mkdir(exist_ok=True)
+    for r in rows:
+        picture, cls = r.get("class_error_map"), r.get("worst_class")
+        if picture and cls and Path(picture).exists():
+            shutil.copy(picture, out / "maps" / f"{r['scene']}__{r['method']}__{cls}.png")
+
+
 def write_report(out: Path, scenes: List[str], methods: List[str]) -> Path:
     from stars_gs_ns.benchmark.run import collect, copy_maps
 
@@ -110,6 +150,7 @@ def write_report(out: Path, scenes: List[str], methods: List[str]) -> Path:
     atomic_write_text(out / "results.md", md)
     f1_plot(rows, scenes, methods, out / "f1.png")
     copy_maps(out, rows)
+    copy_class_maps(out, rows)
     print("\n" + md)
     print(f"report: {out / 'results.md'}  plots: {out / 'f1.png'}, {out / 'maps'}/")
     return out / "results.md"

@@ -165,7 +165,8 @@ class Benchmark:
 
             offline_lpips_for_splatfacto()
 
-            return train_for_demo(scene.path, cell / "train", iters, method.model), None
+            return train_for_demo(scene.path, cell / "train", iters, method.model,
+                                  overrides=dict(method.overrides)), None
         from stars_gs_ns.orchestrate.pipeline import Train
         from stars_gs_ns.partition.pipeline import PartitionConfig
         from stars_gs_ns.regions.refine import RefineConfig
@@ -214,7 +215,9 @@ class Benchmark:
         return frames[scene.name]
 
     def mesh_cell(self, scene: Scene, method: Method, cell: Path) -> Optional[dict]:
-        from stars_gs_ns.cli import score_mesh
+        """Fuse (when the mesh key -- training key, voxel -- changed) and score (also when only the
+        scoring key -- mesh key, scoring version, seed -- changed, e.g. a cell meshed before the
+        per-class scores: it is re-scored, not re-fused) one cell; writes geometry.json."""
         from stars_gs_ns.export.mesh import extract_mesh
         from stars_gs_ns.export.mesh_preview import write_mesh_preview
         from stars_gs_ns.export.tsdf import TSDFParams
@@ -222,24 +225,65 @@ class Benchmark:
         train = _read(cell / "train.json")
         voxel = self._voxel(scene)
         key = _key([train["key"], voxel])
+        score_key = _score_key(key, self.seed)
         done = _read(cell / "geometry.json")
-        row = done if done and done.get("key") == key else None
-        if row and Path(row.get("preview") or "").exists():
+        row = done if done and done.get("key") == key and (cell / "mesh.ply").exists() else None
+        scored = row is not None and (not scene.has_gt or row.get("score_key") == score_key)
+        if scored and Path(row.get("preview") or "").exists():
             return row
         if row is None:
             print(f"\n== {scene.name} / {method.name}: mesh (voxel {voxel}) ==", flush=True)
             info = extract_mesh(None, cell / "mesh.ply", TSDFParams(voxel_size=voxel), views=[Path(train["views"])],
                                 preview=False)
             row = {"key": key, "voxel": voxel, "triangles": info["triangles"], "fuse_s": info["seconds"]}
-            if scene.has_gt:
-                geo = score_mesh(scene.path, cell / "mesh.ply", cell / "eval", self.seed, split_by_planarity=True)
-                row.update(precision=geo.precision, recall=geo.recall, f1=geo.f1, tau=geo.tau,
-                           by_planarity=geo.by_planarity, error_map=str(cell / "eval" / "geometry.png"))
+        if scene.has_gt and row.get("score_key") != score_key:
+            row = {k: v for k, v in row.items() if not _is_score_key(k)}
+            row.update(_score_cell(scene, cell, self.seed), score_key=score_key)
         # every method of a scene drawn in one frame and colour range, so the pictures compare
         row["preview"] = str(write_mesh_preview(cell / "mesh.ply", cell / "mesh.png", title=f"{scene.name} / {method.name}",
                                                 frame=self._preview_frame(scene, Path(train["views"]))))
         atomic_write_text(cell / "geometry.json", json.dumps(row, indent=1))
         return row
+
+
+_SCORE_FIELDS = ("precision", "recall", "f1", "tau", "by_planarity", "by_class", "error_map", "class_error_map",
+                 "worst_class", "scoring_version", "score_key")
+
+
+def _is_score_key(k: str) -> bool:
+    """Whether a geometry.json field comes from scoring (dropped before a re-score)."""
+    return k in _SCORE_FIELDS or k.startswith(("f1_", "precision_", "recall_"))
+
+
+def _score_key(mesh_key: str, seed: int) -> str:
+    """The scoring key of a cell: its mesh, the scoring protocol's version and the sampling seed."""
+    from stars_gs_ns.evaluation.geometry import SCORING_VERSION
+
+    return _key([mesh_key, "score", SCORING_VERSION, seed])
+
+
+def _score_cell(scene: Scene, cell: Path, seed: int) -> dict:
+    """Score `cell/mesh.ply` against the scene's LiDAR: the geometry row's score fields, with flat
+    per-class keys (`f1_roof`, `precision_roof`, `recall_roof`, ... for each class the LiDAR has)
+    and the worst class's error picture."""
+    from stars_gs_ns.cli import score_mesh
+    from stars_gs_ns.evaluation.geometry_cli import worst_class
+
+    geo = score_mesh(scene.path, cell / "mesh.ply", cell / "eval", seed, split_by_planarity=True, class_report="worst")
+    out = dict(precision=geo.precision, recall=geo.recall, f1=geo.f1, tau=geo.tau, by_planarity=geo.by_planarity,
+               error_map=str(cell / "eval" / "geometry.png"))
+    if geo.by_class:
+        classes = geo.by_class["classes"]
+        out["by_class"] = {"classes": classes, "grouping": geo.by_class["grouping"]}
+        for name, c in classes.items():
+            out.update({f"f1_{name}": c["f1"], f"precision_{name}": c["precision"], f"recall_{name}": c["recall"]})
+        worst = worst_class(geo.by_class)
+        if worst and (cell / "eval" / f"geometry_{worst}.png").exists():
+            out.update(worst_class=worst, class_error_map=str(cell / "eval" / f"geometry_{worst}.png"))
+    from stars_gs_ns.evaluation.geometry import SCORING_VERSION
+
+    out["scoring_version"] = SCORING_VERSION
+    return out
 
 
 def _gaussian_count(config: Path) -> int:

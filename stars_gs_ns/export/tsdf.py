@@ -309,7 +309,9 @@ def model_views(pipeline, params: TSDFParams, transform: np.ndarray, scale: floa
         if downscale != 1:
             cam.rescale_output_resolution(1.0 / downscale)
         outputs = model.get_outputs_for_camera(cam)
-        median = splat_median_depth(model, cam)[..., 0]
+        # a model with its own median (stars-2dgs: the surfels' render_median) uses it
+        get_median = getattr(model, "get_median_depth", None)
+        median = (get_median(cam) if get_median is not None else splat_median_depth(model, cam))[..., 0]
         ok = (outputs["accumulation"][..., 0] >= params.alpha_min) & (median > 0)
         depth = torch.where(ok, median / scale, torch.zeros_like(median)).cpu().numpy()
         rgb = outputs["rgb"].clamp(0, 1).cpu().numpy()

@@ -4,9 +4,13 @@ Both region models are loaded; every Gaussian outside the pair's overlap band is
 even a leaf of the optimizer, so it stays bit-identical), and the band Gaussians of A and of B are
 refined together on the band's co-visible views:
 
-    L = L1_band(I_A, I) + L1_band(I_B, I)                       both still fit the images
-      + lambda_bd (|I_A - I_B|_1 + |D_A - D_B|_1)_band             and agree with each other
-      + lambda_sp (mean opacity of A's band + of B's band)          while shedding floaters
+    L = L_render(A) + L_render(B)                               both still fit the images
+      + lambda_bd (L_ov + lambda_sp L_sparse)                      and agree, shedding floaters
+    L_ov = (|I_A - I_B|_1 + |D_A - D_B|_1)_band,  L_sparse = 1/2 (mean band opacity of A + of B)
+
+(the paper's composition; L_render is the regions' training loss, (1 - l) L1 + l (1 - SSIM), over
+the band pixels). `boundary_loss="legacy"` restores the form used before, L1 only and lambda_sp on
+the sum of the two means outside lambda_bd (about 200x the paper's sparsity weight).
 
 "band pixels" are those a band Gaussian dominates in either model: the band indicator, rendered
 as an extra channel of the same pass, composites to more than half of the pixel's opacity. D is
@@ -20,12 +24,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Literal, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
+from pytorch_msssim import SSIM
 
 from stars_gs_ns import render
+from stars_gs_ns.model.stars_gs import masked_photometric_loss
 
 GEOMETRIC = ("means", "scales", "quats", "features_dc", "features_rest", "opacities")
 LEARNING_RATES = {"means": 1.6e-5, "scales": 0.005, "quats": 0.001, "features_dc": 0.0025,
@@ -40,7 +46,13 @@ class RefineConfig:
     lambda_bd: float = 0.01
     """Weight of L_ov (the two models' band renders agree)."""
     lambda_sp: float = 0.01
-    """Weight of L_sparse (mean opacity of the band Gaussians)."""
+    """Weight of L_sparse (mean opacity of the band Gaussians), inside lambda_bd (paper)."""
+    boundary_loss: Literal["paper", "legacy"] = "paper"
+    """paper: L_render + lambda_bd (L_ov + lambda_sp L_sparse), L_render = L1 + SSIM as in training,
+    L_sparse the mean of the two models' mean band opacities. legacy: L1 + lambda_bd L_ov +
+    lambda_sp (sum of the two mean band opacities)."""
+    ssim_lambda: float = 0.2
+    """SSIM share of L_render (splatfacto's ssim_lambda)."""
     band_radius_factor: float = 3.0
     """Band radius = this x the median nearest-neighbour spacing of the region's SfM points."""
 
@@ -139,6 +151,34 @@ def overlap_loss(a: Dict[str, torch.Tensor], b: Dict[str, torch.Tensor], pixels:
     return (a["rgb"] - b["rgb"]).abs().sum(-1)[pixels].mean() + (a["depth"] - b["depth"]).abs()[..., 0][pixels].mean()
 
 
+def boundary_loss(l_render: torch.Tensor, l_ov: torch.Tensor, opacity_means: Sequence[torch.Tensor],
+                  lambda_bd: float, lambda_sp: float, form: str = "paper") -> torch.Tensor:
+    """The refinement objective (scalars in, scalar out).
+
+    Args:
+        l_render: the two models' summed image loss on the band pixels.
+        l_ov: L_ov (:func:`overlap_loss`).
+        opacity_means: mean band opacity of each model that has band Gaussians (0, 1 or 2 scalars).
+    paper: l_render + lambda_bd (l_ov + lambda_sp mean(opacity_means)); legacy: l_render +
+    lambda_bd l_ov + lambda_sp sum(opacity_means).
+    """
+    sparse = sum(opacity_means) if len(opacity_means) else l_ov * 0.0
+    if form == "legacy":
+        return l_render + lambda_bd * l_ov + lambda_sp * sparse
+    if form != "paper":
+        raise ValueError(f"boundary_loss {form!r}: choose paper or legacy")
+    return l_render + lambda_bd * (l_ov + lambda_sp * sparse / max(1, len(opacity_means)))
+
+
+def band_render_loss(rendered: torch.Tensor, gt: torch.Tensor, pixels: torch.Tensor, ssim, config: RefineConfig
+                     ) -> torch.Tensor:
+    """One model's image loss over the band pixels [H, W] bool: the regions' training loss (L1 +
+    SSIM) for the paper's form, the L1 summed over RGB for the legacy form. rendered, gt: [H, W, 3]."""
+    if config.boundary_loss == "legacy":
+        return (rendered - gt).abs().sum(-1)[pixels].mean()
+    return masked_photometric_loss(rendered, gt, pixels[..., None], ssim, config.ssim_lambda)
+
+
 def _backend(model) -> render.Backend:
     return model.backend if hasattr(model, "backend") else render.resolve_backend("auto", model.device)
 
@@ -178,6 +218,7 @@ def refine_pair(model_a, model_b, band_xyz: np.ndarray, cameras: Sequence, image
               for k in GEOMETRIC]
     opt = torch.optim.Adam(groups, eps=1e-15)
     gen = torch.Generator().manual_seed(0)
+    ssim = SSIM(data_range=1.0, size_average=True, channel=3)
     history: List[float] = []
     every = max(1, config.refine_iterations // 100)
     for step in range(config.refine_iterations):
@@ -187,11 +228,12 @@ def refine_pair(model_a, model_b, band_xyz: np.ndarray, cameras: Sequence, image
         pixels = band_pixels(ra, rb)
         l_ov = overlap_loss(ra, rb, pixels)
         if pixels.any():
-            l_img = (ra["rgb"] - gt).abs().sum(-1)[pixels].mean() + (rb["rgb"] - gt).abs().sum(-1)[pixels].mean()
+            l_img = band_render_loss(ra["rgb"], gt, pixels, ssim, config) + band_render_loss(rb["rgb"], gt, pixels,
+                                                                                             ssim, config)
         else:
             l_img = l_ov * 0.0
-        sparse = sum(torch.sigmoid(p.train_params["opacities"]).mean() for p in (pa, pb) if len(p.band))
-        loss = l_img + config.lambda_bd * l_ov + config.lambda_sp * sparse
+        opacity = [torch.sigmoid(p.train_params["opacities"]).mean() for p in (pa, pb) if len(p.band)]
+        loss = boundary_loss(l_img, l_ov, opacity, config.lambda_bd, config.lambda_sp, config.boundary_loss)
         opt.zero_grad(set_to_none=True)
         if loss.requires_grad:
             loss.backward()

@@ -1,7 +1,7 @@
 """Rasterizer dispatch: gsplat on CUDA, a pure-torch rasterizer on CPU, one signature.
 
-Both backends implement `gsplat.rendering.rasterization` (gsplat 1.4.0, pinhole, packed=False)
-and a median-depth renderer. The model only calls the functions here.
+Both backends implement `gsplat.rendering.rasterization` and `rasterization_2dgs` (gsplat 1.4.0,
+pinhole, packed=False) and a median-depth renderer. The model only calls the functions here.
 """
 
 from __future__ import annotations
@@ -43,6 +43,18 @@ def rasterization(backend: Backend, **kwargs):
     from stars_gs_ns.render.torch_rasterizer import rasterization as torch_rasterization
 
     return torch_rasterization(**kwargs)
+
+
+def rasterization_2dgs(backend: Backend, **kwargs):
+    """Render surfels with the chosen backend; arguments and the 7-tuple it returns as
+    `gsplat.rendering.rasterization_2dgs` (gsplat 1.4.0)."""
+    if backend == "gsplat":
+        from gsplat.rendering import rasterization_2dgs as gsplat_rasterization_2dgs
+
+        return gsplat_rasterization_2dgs(**kwargs)
+    from stars_gs_ns.render.torch_rasterizer_2dgs import rasterization_2dgs as torch_rasterization_2dgs
+
+    return torch_rasterization_2dgs(**kwargs)
 
 
 def eval_sh(backend: Backend, degree: int, dirs: Tensor, coeffs: Tensor, masks: Optional[Tensor] = None) -> Tensor:

@@ -309,14 +309,29 @@ def _block_weights(
     alpha = torch.clamp_max(opac[:, None, :] * torch.exp(-sigma), _ALPHA_MAX)
     with torch.no_grad():
         skip = (sigma < 0) | (alpha < _ALPHA_MIN)  # padded Gaussians have alpha 0
-        # Stop rule: the Gaussian that would bring T to <= 1e-4 and all behind it are
-        # dropped.  T is non-increasing, so this is a prefix mask.
+    _, weights, _, trans = composite(alpha, skip)
+    return dx, dy, weights, trans
+
+
+def composite(alpha: Tensor, skip: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """gsplat's front-to-back walk over depth-sorted alphas [..., K] (shared by the 2DGS rasterizer).
+
+    Skipped entries (``skip`` [..., K] bool) contribute nothing; the walk stops (exclusively)
+    at the first entry that would bring T to <= 1e-4.
+
+    Returns:
+        alpha with skipped / stopped entries zeroed, weights ``alpha_k * T_k``, T before and
+        T after each entry, all [..., K].
+    """
+    with torch.no_grad():
+        # Stop rule: the entry that would bring T to <= 1e-4 and all behind it are dropped.
+        # T is non-increasing, so this is a prefix mask.
         t_try = torch.cumprod(1.0 - alpha.masked_fill(skip, 0.0), dim=-1)
         drop = skip | (t_try <= _T_MIN)
-    alpha = torch.where(drop, torch.zeros((), dtype=dtype, device=ids.device), alpha)
+    alpha = torch.where(drop, torch.zeros((), dtype=alpha.dtype, device=alpha.device), alpha)
     trans = torch.cumprod(1.0 - alpha, dim=-1)  # T after each Gaussian
     trans_before = torch.cat([torch.ones_like(trans[..., :1]), trans[..., :-1]], dim=-1)
-    return dx, dy, alpha * trans_before, trans
+    return alpha, alpha * trans_before, trans_before, trans
 
 
 def _make_absgrad_hook(buffer: Tensor, ids: Tensor, axis: int, state: Dict[str, int]):
@@ -396,6 +411,25 @@ def _rasterize_to_pixels(
     if backgrounds is not None:
         out_cols = out_cols + out_trans * backgrounds[:, None, None, :]
     return out_cols, 1.0 - out_trans
+
+
+def view_features(colors: Tensor, sh_degree: Optional[int], means: Tensor, viewmats: Tensor, radii: Tensor) -> Tensor:
+    """Per-camera features [C, N, D] as gsplat feeds its rasterizer (shared by the 2DGS rasterizer).
+
+    Args:
+        colors: [N, D] / [C, N, D] features, or with ``sh_degree`` [N, K, 3] / [C, N, K, 3] SH.
+        means: [N, 3]; viewmats: [C, 4, 4]; radii: [C, N] (0 = culled).
+    """
+    C, N = radii.shape
+    if sh_degree is None:
+        return colors if colors.dim() == 3 else colors[None].expand(C, N, colors.shape[-1])
+    campos = torch.linalg.inv(viewmats)[:, :3, 3]  # [C, 3]
+    dirs = means[None, :, :] - campos[:, None, :]  # [C, N, 3]
+    shs = colors if colors.dim() == 4 else colors[None].expand((C,) + colors.shape)
+    feats = eval_sh(sh_degree, dirs, shs)
+    # gsplat leaves culled Gaussians at 0 before the +0.5 offset (masked SH kernel)
+    feats = torch.where((radii > 0)[..., None], feats, torch.zeros_like(feats))
+    return torch.clamp_min(feats + 0.5, 0.0)  # same offset/clamp as Inria's 3DGS
 
 
 def _check_supported(packed: bool, distributed: bool, camera_model: str, rasterize_mode: str) -> None:
@@ -513,17 +547,7 @@ def rasterization(
     if proj.compensations is not None:
         opacities_c = opacities_c * proj.compensations
 
-    if sh_degree is None:
-        feats = colors if colors.dim() == 3 else colors[None].expand(C, N, colors.shape[-1])
-    else:
-        campos = torch.linalg.inv(viewmats)[:, :3, 3]  # [C, 3]
-        dirs = means[None, :, :] - campos[:, None, :]  # [C, N, 3]
-        shs = colors if colors.dim() == 4 else colors[None].expand((C,) + colors.shape)
-        feats = eval_sh(sh_degree, dirs, shs)
-        # gsplat leaves culled Gaussians at 0 before the +0.5 offset (masked SH kernel)
-        feats = torch.where((radii > 0)[..., None], feats, torch.zeros_like(feats))
-        feats = torch.clamp_min(feats + 0.5, 0.0)  # same offset/clamp as Inria's 3DGS
-    feats = feats.to(dtype)
+    feats = view_features(colors, sh_degree, means, viewmats, radii).to(dtype)
 
     if render_mode in ("RGB+D", "RGB+ED"):
         feats = torch.cat([feats, depths[..., None]], dim=-1)

@@ -36,10 +36,11 @@ def build_config(
     experiment_name: str = "run",
     extra: Optional[Dict[str, Any]] = None,
     baseline: bool = False,
+    trainer: str = "stars-gs",
 ):
-    """The TrainerConfig `train_stars_gs` runs: the stars-gs method (or splatfacto with
-    `baseline`) on `data`, `iterations` steps, outputs under `output_dir/experiment_name`;
-    `extra` holds dotted overrides (`pipeline.model.sh_degree`: 1)."""
+    """The TrainerConfig `train_stars_gs` runs: the `trainer` method (stars-gs or stars-2dgs; or
+    splatfacto with `baseline`) on `data`, `iterations` steps, outputs under
+    `output_dir/experiment_name`; `extra` holds dotted overrides (`pipeline.model.sh_degree`: 1)."""
     import torch
 
     from method_configs.stars_gs import stars_gs_trainer_config
@@ -53,8 +54,14 @@ def build_config(
             raise ValueError("the splatfacto baseline needs a CUDA GPU (nerfstudio's splatfacto has no CPU path)")
         config = method_configs["splatfacto"]
         config.pipeline.datamanager.dataparser = StarsColmapDataParserConfig(load_3D_points=True)
-    else:
+    elif trainer == "stars-2dgs":
+        from method_configs.stars_2dgs import stars_2dgs_trainer_config
+
+        config = stars_2dgs_trainer_config()
+    elif trainer == "stars-gs":
         config = stars_gs_trainer_config()
+    else:
+        raise ValueError(f"unknown trainer {trainer!r}; choose stars-gs or stars-2dgs")
     config.data = Path(data)
     config.pipeline.datamanager.data = Path(data)
     config.output_dir = Path(output_dir)

@@ -1,0 +1,26 @@
+"""The `stars-2dgs` method for `ns-train`: the 2DGS baseline (surfels) on the stars-gs skeleton.
+
+Same trainer, dataparser, optimizers and schedule as `stars-gs` (splatfacto's values, which are also
+2DGS's learning rates); the model is `Stars2DGSModel` (2DGS rasterizer, distortion and normal losses).
+"""
+
+from __future__ import annotations
+
+from nerfstudio.plugins.types import MethodSpecification
+
+from method_configs.stars_gs import stars_gs_trainer_config
+from stars_gs_ns.model.two_dgs import Stars2DGSModelConfig
+from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
+
+# ns-viewer / ns-eval / ns-export import this module before they load a checkpoint.
+allow_nerfstudio_checkpoints()
+
+
+def stars_2dgs_trainer_config():
+    return stars_gs_trainer_config(method_name="stars-2dgs", model=Stars2DGSModelConfig())
+
+
+stars_2dgs = MethodSpecification(
+    config=stars_2dgs_trainer_config(),
+    description="2DGS baseline: 2D Gaussian surfels with depth distortion and normal consistency (gsplat)",
+)

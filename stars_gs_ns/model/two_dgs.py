@@ -1,0 +1,197 @@
+"""Stars2DGSModel: the 2DGS baseline (surfels, gsplat's `rasterization_2dgs`) on the stars-gs skeleton.
+
+It reuses StarsGSModel's device-agnostic, offline set-up (no `.cuda()`, no LPIPS download, the
+torch rasterizer on CPU), its checkpoint and metrics code, with every STARS-GS addition off: no
+graph, no surface regularizer, splatfacto-style random rotations. What is 2DGS's own: surfels
+(only the first two scales are used; the third is set tiny and never gets a gradient), the 2DGS
+rasterizer, depth distortion and normal consistency losses with gsplat's 2DGS trainer's weights
+and start steps, densification from the surfels' pixel-shift gradient (`gradient_2dgs`), and the
+2DGS median depth for meshing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Dict, List, Literal, Optional, Type, Union
+
+import torch
+from gsplat.strategy import DefaultStrategy
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.models.splatfacto import get_viewmat
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from stars_gs_ns import render
+from stars_gs_ns.model.stars_gs import StarsGSModel, StarsGSModelConfig
+from stars_gs_ns.regularization.two_dgs import distortion_loss, normal_consistency_loss, start_weight
+
+# Third log-scale relative to the in-plane ones: the rasterizer ignores it; DefaultStrategy's
+# size tests (max scale), split offsets and 3DGS exports read it, so it must be negligible there.
+FLAT_LOG_RATIO = math.log(1e-3)
+
+
+@dataclass
+class Stars2DGSModelConfig(StarsGSModelConfig):
+    """2DGS baseline: surfels with depth distortion and normal consistency (gsplat's 2DGS trainer)."""
+
+    _target: Type = field(default_factory=lambda: Stars2DGSModel)
+    dist_lambda: float = 0.01
+    """Depth distortion weight (gsplat's 2DGS trainer: 1e-2, on its L1 z-depth distortion)."""
+    dist_start_step: int = 3000
+    normal_lambda: float = 0.05
+    """Normal consistency weight (2DGS and gsplat's 2DGS trainer: 0.05)."""
+    normal_start_step: int = 7000
+    depth_mode: Literal["expected", "median"] = "expected"
+    """Depth the surface normals are taken from (2DGS: expected for unbounded scenes, median for objects)."""
+    # 2DGS's defaults where they differ from stars-gs / splatfacto; the graph's CUDA machinery off
+    neighbourhood: Literal["graph", "depth-normal", "off"] = "off"
+    surface_reg: Literal["adaptive", "uniform", "none"] = "none"
+    align_init_to_normals: bool = False
+    nbr_compile: bool = False
+    nbr_overlap: bool = False
+    nbr_triton: bool = False
+    nbr_cuda_graphs: bool = False
+    use_absgrad: bool = False
+    """gsplat's `gradient_2dgs` has no absolute-gradient variant (2DGS trainer: absgrad off)."""
+    densify_grad_thresh: float = 0.0002
+    """2DGS / gsplat's 2DGS trainer value for the (non-absolute) pixel gradient."""
+    refine_every: int = 100
+    reset_alpha_every: int = 30
+    """2DGS densifies every 100 steps and resets opacities every 3,000 (stars-gs: 250 and 12)."""
+
+
+class Stars2DGSModel(StarsGSModel):
+    """2D Gaussian splatting (surfels) baseline."""
+
+    config: Stars2DGSModelConfig
+
+    def populate_modules(self):
+        cfg = self.config
+        if cfg.neighbourhood != "off" or cfg.surface_reg != "none":
+            raise ValueError("stars-2dgs is the 2DGS baseline: keep --pipeline.model.neighbourhood off and "
+                             "--pipeline.model.surface-reg none")
+        if cfg.use_absgrad:
+            raise ValueError("stars-2dgs densifies from gradient_2dgs, which has no absgrad: set "
+                             "--pipeline.model.use-absgrad False")
+        if cfg.use_scale_regularization:
+            raise ValueError("use_scale_regularization reads all three scales; surfels have two: turn it off")
+        super().populate_modules()
+        with torch.no_grad():
+            scales = self.gauss_params["scales"]
+            scales[:, 2] = scales[:, :2].min(dim=-1).values + FLAT_LOG_RATIO
+        old = self.strategy
+        # the same schedule as splatfacto's, but the 2D gradient comes from the surfels' pixel shift
+        self.strategy = DefaultStrategy(
+            prune_opa=old.prune_opa, grow_grad2d=old.grow_grad2d, grow_scale3d=old.grow_scale3d,
+            grow_scale2d=old.grow_scale2d, prune_scale3d=old.prune_scale3d, prune_scale2d=old.prune_scale2d,
+            refine_scale2d_stop_iter=old.refine_scale2d_stop_iter, refine_start_iter=old.refine_start_iter,
+            refine_stop_iter=old.refine_stop_iter, reset_every=old.reset_every, refine_every=old.refine_every,
+            pause_refine_after_reset=old.pause_refine_after_reset, absgrad=False, revised_opacity=False,
+            verbose=old.verbose, key_for_gradient="gradient_2dgs",
+        )
+        self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
+
+    # ---------------------------------------------------------------- rendering
+    def _render_2dgs(self, params: Dict[str, torch.Tensor], viewmat: torch.Tensor, K: torch.Tensor, W: int, H: int):
+        """One `rasterization_2dgs` call (RGB + expected depth) on the given Gaussians; its 7-tuple."""
+        features = torch.cat((params["features_dc"][:, None, :], params["features_rest"]), dim=1)
+        if self.config.sh_degree > 0:
+            colors, sh_degree = features, min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
+        else:
+            colors, sh_degree = torch.sigmoid(features[:, 0, :]), None
+        return render.rasterization_2dgs(
+            self.backend,
+            means=params["means"],
+            quats=params["quats"],
+            scales=torch.exp(params["scales"]),
+            opacities=torch.sigmoid(params["opacities"]).squeeze(-1),
+            colors=colors,
+            viewmats=viewmat,
+            Ks=K,
+            width=W,
+            height=H,
+            near_plane=0.01,
+            far_plane=1e10,
+            packed=False,
+            render_mode="RGB+ED",
+            sh_degree=sh_degree,
+            absgrad=False,
+            distloss=self.training and self.config.dist_lambda > 0,
+            depth_mode=self.config.depth_mode,
+        )
+
+    def _params(self) -> Dict[str, torch.Tensor]:
+        crop_ids = self._crop_ids()
+        return {k: (v if crop_ids is None else v[crop_ids]) for k, v in self.gauss_params.items()}
+
+    def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, List]]:
+        if not isinstance(camera, Cameras):
+            CONSOLE.print("[red]Stars2DGSModel.get_outputs needs a Cameras object")
+            return {}
+        viewmat, K, W, H = self._camera_tensors(camera)
+        self.last_size = (H, W)
+        self.last_K = K[0]
+        crop_ids = self._crop_ids()
+        if crop_ids is not None and crop_ids.sum() == 0:
+            return self.get_empty_outputs(W, H, self.background_color)
+        render_out, alpha, normals, surf_normals, distort, _, self.info = self._render_2dgs(
+            self._params(), viewmat, K, W, H)
+        if self.training:
+            self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step,
+                                            self.info)
+        render_out, alpha, normals, distort = render_out[0], alpha[0], normals[0], distort[0]
+        surf_normals = surf_normals.reshape(H, W, 3)  # gsplat squeezes the camera axis of one camera
+        background = self._get_background_color()
+        rgb = torch.clamp(render_out[..., :3] + (1 - alpha) * background, 0.0, 1.0)
+        if self.config.use_bilateral_grid and self.training:
+            if camera.metadata is not None and "cam_idx" in camera.metadata:
+                rgb = self._apply_bilateral_grid(rgb[None], camera.metadata["cam_idx"], H, W)[0]
+        depth = render_out[..., 3:4]
+        # viewer images: camera-frame normals, as stars-gs shows them, in nerfstudio's (n + 1) / 2 shading
+        w2c = viewmat[0, :3, :3]
+        outputs: Dict[str, Union[torch.Tensor, List]] = {
+            "rgb": rgb,
+            "accumulation": alpha,
+            "background": background.expand(H, W, 3) if not self.training else background,
+            "depth": torch.where(alpha > 0, depth, depth.detach().max()),
+            "normal": (torch.nn.functional.normalize(normals @ w2c.T, dim=-1) + 1.0) / 2.0,
+            "surf_normal": (surf_normals @ w2c.T + 1.0) / 2.0,
+            "distortion": distort,
+        }
+        if self.training:  # the losses' inputs: world frame, unnormalized composited normals
+            outputs["render_normals"] = normals
+            outputs["surf_normals"] = surf_normals
+        return outputs
+
+    @torch.no_grad()
+    def get_median_depth(self, camera: Cameras) -> torch.Tensor:
+        """2DGS median depth [H, W, 1] of one camera at full resolution (0 where no surfel contributes)."""
+        assert camera.shape[0] == 1, "one camera at a time"
+        camera = camera.to(self.device)
+        viewmat = get_viewmat(camera.camera_to_worlds)
+        K = camera.get_intrinsics_matrices().to(self.device)
+        W, H = int(camera.width.item()), int(camera.height.item())
+        median = self._render_2dgs(self._params(), viewmat, K, W, H)[5]
+        return median[0]
+
+    # ---------------------------------------------------------------- losses
+    def distortion_weight(self, step: Optional[int] = None) -> float:
+        cfg = self.config
+        return start_weight(self.step if step is None else step, cfg.dist_start_step, cfg.dist_lambda)
+
+    def normal_weight(self, step: Optional[int] = None) -> float:
+        cfg = self.config
+        return start_weight(self.step if step is None else step, cfg.normal_start_step, cfg.normal_lambda)
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
+        loss = super().get_loss_dict(outputs, batch, metrics_dict)  # photometric (mask-aware); graph/surface off
+        if not self.training or "render_normals" not in outputs:
+            return loss
+        lam = self.distortion_weight()
+        if lam > 0:
+            loss["distortion"] = lam * distortion_loss(outputs["distortion"])
+        lam = self.normal_weight()
+        if lam > 0:
+            loss["normal_consistency"] = lam * normal_consistency_loss(
+                outputs["render_normals"], outputs["surf_normals"], outputs["accumulation"])
+        return loss
