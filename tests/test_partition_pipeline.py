@@ -98,8 +98,8 @@ def test_partition_is_deterministic_and_atomic(aerial, tmp_path):
 def test_partition_errors(aerial, tmp_path):
     with pytest.raises(ValueError, match="k-total"):
         compute_partition(aerial, PartitionConfig(k_total=10**6), progress=False)
-    with pytest.raises(ValueError, match="no views"):
-        compute_partition(aerial, PartitionConfig(view_threshold=1.01), progress=False)
+    with pytest.raises(ValueError, match="--view-threshold must be in"):  # refused before any work
+        PartitionConfig(view_threshold=1.01)
     bad = tmp_path / "partitions.json"
     bad.write_text(json.dumps({"schema": "something-else", "version": 0}))
     with pytest.raises(ValueError, match="re-run `stars-gs partition`"):

@@ -9,6 +9,7 @@ every region of one scene trains in the same coordinates and their Gaussians can
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -141,11 +142,15 @@ class StarsGSDataManager(FullImageDatamanager):
 
     @cached_property
     def cached_train(self) -> List[Dict[str, torch.Tensor]]:
-        return self._with_masks(super().cached_train, self.train_dataset)
+        with _name_unreadable_image(self.train_dataset.image_filenames):
+            cache = super().cached_train
+        return self._with_masks(cache, self.train_dataset)
 
     @cached_property
     def cached_eval(self) -> List[Dict[str, torch.Tensor]]:
-        return self._with_masks(super().cached_eval, self.eval_dataset)
+        with _name_unreadable_image(self.eval_dataset.image_filenames):
+            cache = super().cached_eval
+        return self._with_masks(cache, self.eval_dataset)
 
     def _with_masks(self, cache: List[Dict[str, torch.Tensor]], dataset) -> List[Dict[str, torch.Tensor]]:
         """Attach the region's hull mask (resized to the cached image) to each cached image; a mask
@@ -161,6 +166,37 @@ class StarsGSDataManager(FullImageDatamanager):
             mask = region_mask(self.partition_dir / masks[name], W, H).to(data["image"].device)
             data["mask"] = mask if "mask" not in data else data["mask"].to(mask.device).bool() & mask
         return cache
+
+
+def first_unreadable_image(files: Sequence[Path]) -> Optional[tuple]:
+    """(path, reason) of the first image in ``files`` that does not decode fully, or None."""
+    from PIL import Image
+
+    for f in files:
+        try:
+            with Image.open(f) as im:
+                im.load()
+        except Exception as exc:  # noqa: BLE001 - PIL raises OSError, SyntaxError, ValueError, ...
+            return Path(f), " ".join(str(exc).split())[:120]
+    return None
+
+
+@contextlib.contextmanager
+def _name_unreadable_image(files: Sequence[Path]):
+    """Turn an image decoding error of nerfstudio's cache (which does not say which file) into a
+    one-line StarsDataError naming the file; the files are only re-read when loading failed."""
+    from PIL import UnidentifiedImageError
+
+    from stars_gs_ns.data.errors import StarsDataError
+
+    try:
+        yield
+    except (OSError, UnidentifiedImageError, SyntaxError) as exc:
+        bad = first_unreadable_image(files)
+        if bad is None:
+            raise
+        raise StarsDataError(f"cannot decode image {bad[0]} ({bad[1]}); replace it with the original image "
+                             "or remove it from the COLMAP model") from exc
 
 
 def region_mask(path: Path, width: int, height: int) -> torch.Tensor:

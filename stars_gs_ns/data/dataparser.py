@@ -10,7 +10,11 @@ Differences from nerfstudio's ``colmap`` dataparser:
 * the model folder is auto-detected (``colmap/sparse/0``, ``sparse/0``, ``sparse``), binary or text;
 * downscaled image folders (``images_N``) are created without prompting (atomically: written to a
   temporary folder, then renamed);
-* dataset problems raise :class:`~stars_gs_ns.data.errors.StarsDataError` with a one-line fix.
+* dataset problems raise :class:`~stars_gs_ns.data.errors.StarsDataError` with a one-line fix; the
+  model is validated before it is read (:mod:`stars_gs_ns.data.colmap_check`: truncated / zero-byte
+  ``.bin`` files, focal length or image size <= 0, fewer than 2 registered images, image files that do
+  not open or differ in size from their camera), and points with NaN / inf coordinates are dropped with
+  a message that counts them.
 
 Points are returned in nerfstudio's frame ``p' = s * (T @ [p; 1])``; see :mod:`stars_gs_ns.data.transforms`
 to map them (or meshes) back to the COLMAP frame with ``dataparser_transforms.json``.
@@ -22,6 +26,7 @@ import dataclasses
 import math
 import os
 import shutil
+import struct
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -40,6 +45,7 @@ from nerfstudio.data.dataparsers.colmap_dataparser import (
 from nerfstudio.data.utils import colmap_parsing_utils as colmap_utils
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from stars_gs_ns.data.colmap_check import check_cameras, check_images, check_min_images, check_model_files
 from stars_gs_ns.data.errors import StarsDataError
 
 # Model folders tried (relative to --data) when colmap_path is left at its default.
@@ -61,6 +67,13 @@ class StarsColmapDataParserConfig(ColmapDataParserConfig):
     sparse/0 and sparse are tried too (binary or text models)."""
     tau_track: int = 5
     """Keep only SfM points observed in at least this many images (COLMAP track length); 0 or 1 keeps all."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.tau_track, bool) or int(self.tau_track) != self.tau_track or self.tau_track < 0:
+            raise StarsDataError(f"--tau-track must be an integer >= 0 (0 or 1 keeps every point), got {self.tau_track}")
+        df = self.downscale_factor
+        if df is not None and (int(df) != df or df < 1):
+            raise StarsDataError(f"--downscale-factor must be an integer >= 1, got {df}; pass 1, 2, 4, ... or leave it unset")
 
 
 def _model_format(folder: Path) -> Optional[str]:
@@ -153,6 +166,7 @@ class StarsColmapDataParser(ColmapDataParser):
             )
         model_dir, colmap_path = self._resolve_colmap_path()
         self._model_dir = model_dir
+        check_model_files(model_dir)
         self._check_images_folder()
         # Work on a copy so the caller's config object keeps what the user wrote.
         self.config = dataclasses.replace(self.config, colmap_path=colmap_path)
@@ -172,6 +186,11 @@ class StarsColmapDataParser(ColmapDataParser):
                 ) from exc
             else:
                 raise
+        except (struct.error, ValueError, IndexError, UnicodeDecodeError) as exc:  # text files the check cannot walk
+            raise StarsDataError(
+                f"could not read the COLMAP model in {recon_dir} ({' '.join(str(exc).split())[:120]}); "
+                "re-export the model from COLMAP (colmap model_converter) or re-run the mapper"
+            ) from exc
         frames = meta.get("frames", [])
         if len(frames) == 0:
             raise StarsDataError(
@@ -179,10 +198,16 @@ class StarsColmapDataParser(ColmapDataParser):
                 "re-run COLMAP mapping (check that features matched) "
                 "or point --colmap-path at a model with registered images."
             )
-        self._check_frame_files([Path(f["file_path"]) for f in frames])
+        check_min_images(len(frames), recon_dir)
+        ext = "bin" if (recon_dir / "cameras.bin").is_file() else "txt"
+        check_cameras({i: ("PINHOLE", f["w"], f["h"], (f["fl_x"], f["fl_y"])) for i, f in enumerate(frames)},
+                      recon_dir / f"cameras.{ext}")
+        self._check_frame_files([Path(f["file_path"]) for f in frames], [(int(f["w"]), int(f["h"])) for f in frames])
         return meta
 
-    def _check_frame_files(self, files: List[Path]) -> None:
+    def _check_frame_files(self, files: List[Path], sizes: Optional[List[Tuple[int, int]]] = None) -> None:
+        """Every image exists; with ``sizes`` (camera width, height per file) the full-resolution images
+        also open and have their camera's size (headers only; a downscaled-only copy is not checked)."""
         img_dir = self.config.data / self.config.images_path
         df = self.config.downscale_factor
         if img_dir.is_dir():
@@ -196,6 +221,8 @@ class StarsColmapDataParser(ColmapDataParser):
                 f"{len(missing)} of {len(files)} images of the COLMAP model are missing from {root} "
                 f"(e.g. {missing[0].name}); copy them there or fix --images-path."
             )
+        if sizes is not None and root == img_dir:
+            check_images(check, sizes)
 
     def _load_3D_points(self, colmap_path: Path, transform_matrix: torch.Tensor, scale_factor: float):
         fmt = _model_format(colmap_path) or ("bin" if (colmap_path / "points3D.bin").exists() else "txt")
@@ -203,6 +230,15 @@ class StarsColmapDataParser(ColmapDataParser):
             points = colmap_utils.read_points3D_binary(colmap_path / "points3D.bin")
         else:
             points = colmap_utils.read_points3D_text(colmap_path / "points3D.txt")
+        n_read = len(points)
+        ids_read = list(points.keys())
+        bad = [pid for pid, p in points.items() if not np.isfinite(p.xyz).all()]
+        if bad and len(bad) < n_read:
+            points = {pid: p for pid, p in points.items() if np.isfinite(p.xyz).all()}
+            CONSOLE.log(f"[yellow]{colmap_path}: dropped {len(bad)} of {n_read} SfM points with NaN / inf coordinates")
+        elif bad:
+            raise StarsDataError(f"all {n_read} SfM points in {colmap_path} have NaN / inf coordinates; "
+                                 "re-run COLMAP triangulation, or pass --load-3D-points False")
         n = len(points)
         ids = np.fromiter(points.keys(), dtype=np.int64, count=n)
         track = np.fromiter((len(p.image_ids) for p in points.values()), dtype=np.int64, count=n)
@@ -225,6 +261,10 @@ class StarsColmapDataParser(ColmapDataParser):
         if self.config.max_2D_matches_per_3D_point != 0:
             # Rare path: let nerfstudio build its padded 2D-match arrays (re-reads the files, same order).
             out = super()._load_3D_points(colmap_path, transform_matrix, scale_factor)
+            if bad:  # drop the non-finite points it read again
+                finite = torch.from_numpy(np.array([pid not in set(bad) for pid in ids_read], bool))
+                out = {k: (v[finite] if torch.is_tensor(v) and v.ndim >= 1 and v.shape[0] == n_read else v)
+                       for k, v in out.items()}
         else:
             out = self._points_metadata(points, transform_matrix, scale_factor)
         out = {k: (v[torch.from_numpy(keep)] if torch.is_tensor(v) and v.ndim >= 1 and v.shape[0] == n else v)

@@ -64,6 +64,7 @@ import math
 import os
 import time
 import uuid
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Optional, Sequence, Tuple, Union
@@ -194,6 +195,12 @@ def _mesh_arrays(vertices: ArrayLike, faces: ArrayLike) -> Tuple[np.ndarray, np.
         t = tris[s:s + step]
         a = verts[t[:, 0]]
         areas[s:s + step] = 0.5 * np.linalg.norm(np.cross(verts[t[:, 1]] - a, verts[t[:, 2]] - a), axis=1)
+    bad_vertex = ~np.isfinite(verts).all(axis=1)
+    if bad_vertex.any():
+        bad_faces = int(bad_vertex[tris].any(axis=1).sum())
+        warnings.warn(f"the mesh has {int(bad_vertex.sum()):,} vertices with NaN / inf coordinates; "
+                      f"{bad_faces:,} of {len(tris):,} faces use them and are left out of the sampling "
+                      "(precision and recall are over the rest)", RuntimeWarning, stacklevel=3)
     areas[~np.isfinite(areas)] = 0.0
     return verts, tris, areas
 

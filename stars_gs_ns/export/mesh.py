@@ -64,6 +64,8 @@ def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Pa
     runs (e.g. one model per region) are stitched by the shared TSDF. With `views`, the archives
     written by :func:`export_views` are fused, no model loaded.
     """
+    _check_positive_int(downscale, "--downscale", "1 renders at full resolution")
+    _check_positive_int(stride, "--view-stride", "1 uses every view")
     t0 = time.time()
     configs = [] if config_path is None else [Path(config_path)] if isinstance(config_path, (str, Path)) \
         else [Path(c) for c in config_path]
@@ -135,6 +137,12 @@ def export_views(config_path: Path, out_dir: Path, split: str = "train", downsca
             "ms_per_view": round(1000 * seconds / len(index["views"]), 2), "size": index["views"][0]["size"]}
 
 
+def _check_positive_int(value, flag: str, hint: str) -> None:
+    """``ValueError`` naming ``flag`` unless ``value`` is an integer >= 1."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{flag} must be an integer >= 1 ({hint}), got {value}")
+
+
 @dataclass
 class ExportMesh:
     """Median-depth TSDF mesh of a trained stars-gs (or any splatfacto-based) run, COLMAP frame."""
@@ -149,6 +157,19 @@ class ExportMesh:
     view_stride: int = 1
     """Use every N-th training view (ignored with --views)."""
     params: TSDFParams = field(default_factory=TSDFParams)
+
+    def __post_init__(self) -> None:
+        # before the model load (~10 s): every number, and the inputs' existence
+        if not self.params.voxel_size > 0:
+            raise ValueError(f"--voxel-size must be a positive length (COLMAP units), got {self.params.voxel_size}")
+        _check_positive_int(self.downscale, "--downscale", "1 renders at full resolution")
+        _check_positive_int(self.view_stride, "--view-stride", "1 uses every view")
+        for c in self.load_config:
+            if not Path(c).is_file():
+                raise ValueError(f"--load-config {c} does not exist; pass the config.yml that ns-train wrote")
+        for v in self.views:
+            if not Path(v).exists():
+                raise ValueError(f"--views {v} does not exist; pass a folder written by `stars-gs export views`")
 
     def main(self) -> None:
         info = extract_mesh(self.load_config or None, self.output_dir / "mesh.ply", self.params,
@@ -168,6 +189,11 @@ class ExportViews:
     """Pixels with less accumulated opacity get no depth."""
     rgb: bool = True
     """Store colour too (for vertex colours)."""
+
+    def __post_init__(self) -> None:
+        _check_positive_int(self.downscale, "--downscale", "1 renders at full resolution")
+        if not 0 <= self.alpha_min <= 1:
+            raise ValueError(f"--alpha-min must be in [0, 1], got {self.alpha_min}")
 
     def main(self) -> None:
         info = export_views(self.load_config, self.output_dir, downscale=self.downscale, alpha_min=self.alpha_min,

@@ -3,7 +3,8 @@
 With LiDAR, the evaluation's `geometry.png` shows where the mesh is wrong. A real scene has no
 reference, and a user still wants to see what came out without opening a 3D viewer. COLMAP's frame
 has no "up", so the site frame comes from the mesh itself: an aerial site is much wider than it is
-tall, so its smallest principal axis is the vertical. The cameras, which fly above it, pick the sign.
+tall, so its smallest principal axis is the vertical. The cameras, which fly above it, pick the sign
+(:func:`stars_gs_ns.partition.frame.site_frame`, the same estimate the partition works in).
 """
 
 from __future__ import annotations
@@ -14,35 +15,11 @@ from typing import Optional, Tuple, Union
 
 import numpy as np
 
+from stars_gs_ns.partition.frame import site_frame  # noqa: F401  (one estimate of "up", shared with the partition)
 from stars_gs_ns.utils.atomic import atomic_file
 
 # A preview wider than this adds file size, not information.
 _MAX_PIXELS = 1000
-
-
-def site_frame(points: np.ndarray, cameras: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
-    """Orthonormal site axes from the points' principal axes: two horizontal axes and "up".
-
-    Args:
-        points: [M, 3] surface points (M >= 3).
-        cameras: [C, 3] camera centres, or None. Up points towards their mean; without them its
-            sign is arbitrary.
-    Returns:
-        axes [3, 3] (rows: first horizontal axis, second horizontal axis, up; right-handed),
-        origin [3] (the centroid of the points inside their 1st-99th percentile box).
-    """
-    # SfM outliers and mesh floaters would tilt the axes: fit them to the points within the
-    # 1st-99th percentile box
-    lo, hi = np.percentile(points, [1, 99], axis=0)
-    core = points[np.all((points >= lo) & (points <= hi), axis=1)]
-    core = core if len(core) >= 3 else points
-    origin = core.mean(0)
-    # eigh sorts eigenvalues ascending: the last two eigenvectors span the ground, the first is up
-    _, vecs = np.linalg.eigh(np.cov((core - origin).T))
-    up, e1 = vecs[:, 0], vecs[:, 2]
-    if cameras is not None and len(cameras) and float((np.asarray(cameras).mean(0) - origin) @ up) < 0:
-        up = -up
-    return np.stack([e1, np.cross(up, e1), up]), origin
 
 
 def height_grid(points: np.ndarray, axes: np.ndarray, origin: np.ndarray, cell: float

@@ -63,7 +63,12 @@ def export_regions(config_path: Path, partition: Path, output_dir: Path) -> dict
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     write_regions_ply(output_dir / "regions.ply", means.astype(np.float32), labels)
-    write_preview(output_dir / "regions.png", means, labels, None, [], title="Gaussians by region")
+    from stars_gs_ns.partition.pipeline import load_partition, partition_frame
+
+    frame = partition_frame(load_partition(Path(partition) if Path(partition).is_dir() else Path(partition).parent))
+    # top-down in the partition's site frame (COLMAP's z need not be up); the PLY stays in COLMAP's frame
+    write_preview(output_dir / "regions.png", frame.to_site(means), labels, None, [], title="Gaussians by region",
+                  axis_labels=("x", "y") if frame.method == "colmap" else ("site axis 1", "site axis 2"))
     counts = {int(r): int((labels == r).sum()) for r in np.unique(labels)}
     return {"ply": str(output_dir / "regions.ply"), "png": str(output_dir / "regions.png"), "gaussians": counts}
 

@@ -48,6 +48,35 @@ class TSDFParams:
     """Refuse (before fusing) or stop (while fusing) when the grid would need more than this share
     of the available RAM."""
 
+    def __post_init__(self) -> None:
+        for msg in tsdf_param_errors(self):
+            raise ValueError(msg)
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
+
+
+def tsdf_param_errors(p: TSDFParams) -> list:
+    """One-line messages for the out-of-range TSDF options (flag names as on the command line).
+    ``voxel_size`` 0 is let through: callers use it for "their default" (`export mesh` refuses it)."""
+    checks = [
+        (_finite(p.voxel_size) and p.voxel_size >= 0, f"--voxel-size must be a positive length, got {p.voxel_size}"),
+        (p.sdf_trunc is None or (_finite(p.sdf_trunc) and p.sdf_trunc > 0),
+         f"--sdf-trunc must be a positive distance (or left unset for 4 x --voxel-size), got {p.sdf_trunc}"),
+        (p.depth_trunc is None or (_finite(p.depth_trunc) and p.depth_trunc > 0),
+         f"--depth-trunc must be a positive distance (or left unset for no limit), got {p.depth_trunc}"),
+        (_finite(p.alpha_min) and 0 <= p.alpha_min <= 1, f"--alpha-min must be in [0, 1], got {p.alpha_min}"),
+        (_finite(p.weight_threshold) and p.weight_threshold >= 0, f"--weight-threshold must be >= 0, got {p.weight_threshold}"),
+        (_finite(p.min_cluster_triangles) and p.min_cluster_triangles >= 0,
+         f"--min-cluster-triangles must be >= 0, got {p.min_cluster_triangles}"),
+        (_finite(p.keep_largest) and p.keep_largest >= 0, f"--keep-largest must be >= 0 (0 keeps all), got {p.keep_largest}"),
+        (_finite(p.block_count) and p.block_count >= 0, f"--block-count must be >= 0 (0 sizes it from the scene), got {p.block_count}"),
+        (_finite(p.max_memory_fraction) and 0 < p.max_memory_fraction <= 1,
+         f"--max-memory-fraction must be in (0, 1], got {p.max_memory_fraction}"),
+    ]
+    return [msg for ok, msg in checks if not ok]
+
 
 BLOCK_RESOLUTION = 8
 BYTES_PER_VOXEL = 4 + 4 + 12  # tsdf, weight, colour (float32)

@@ -103,7 +103,9 @@ def neighbourhoods(
         # k-th neighbour distances of every point, or of an evenly strided sample of 65,536+ points
         step = max(1, n // _DENSITY_SAMPLE)
         dk = tree.query(xyz[::step], k=k, workers=-1)[0].reshape(-1, k)[:, -1]
-        r_max = max(r_max, float(np.quantile(dk, float(density_quantile))))
+        # just above the quantile: it is the distance of some neighbour pair, which must not be in or out
+        # by rounding (a rotated copy of the model would otherwise get other neighbourhoods)
+        r_max = max(r_max, float(np.quantile(dk, float(density_quantile))) * (1.0 + 1e-9))
     # the k nearest within r_max are the k nearest, filtered by distance; a bounded query prunes more
     dist, idx = tree.query(xyz, k=k, distance_upper_bound=r_max, workers=-1)
     dist, idx = dist.reshape(n, k), idx.reshape(n, k).astype(np.int64)

@@ -10,6 +10,11 @@
   COLMAP's measured keypoints, as stored (distorted image, pixel centres at +0.5).
 * Points are sorted by COLMAP ``point3D_id``; the observations of a point (its track, CSR layout) are
   ordered by view index. Observations in unregistered images are dropped.
+* The model is validated before it is read (:mod:`stars_gs_ns.data.colmap_check`): truncated or
+  zero-byte ``.bin`` files, cameras with focal length or size <= 0 and models with fewer than two
+  registered images fail at once with one line naming the file. Points with NaN / inf coordinates are
+  dropped with a warning that counts them (the rest of the model is usable; their observations go
+  with them).
 * :func:`filter_by_track` keeps points seen in at least ``tau_track`` views.
 * :func:`scene_diagonal` is the length of the axis-aligned bounding-box diagonal.
 """
@@ -18,6 +23,8 @@ from __future__ import annotations
 
 from pathlib import Path
 from typing import Optional, Tuple
+
+import warnings
 
 import numpy as np
 
@@ -38,6 +45,11 @@ def _has_model(folder: Path) -> bool:
 def find_model_dir(data_dir: Path, model_dir: Optional[Path] = None) -> Path:
     """The COLMAP model folder of a scene (see the module docstring); ``ValueError`` when there is none."""
     data_dir = Path(data_dir)
+    if not data_dir.is_dir():
+        raise ValueError(
+            f"data folder {data_dir} does not exist, so there is no COLMAP model to read; "
+            "pass --data with the scene folder (images/ and sparse/0 or colmap/sparse/0)"
+        )
     if model_dir is not None:
         folder = Path(model_dir)
         folder = folder if folder.is_absolute() else data_dir / folder
@@ -51,7 +63,7 @@ def find_model_dir(data_dir: Path, model_dir: Optional[Path] = None) -> Path:
             return data_dir / rel
     raise ValueError(
         f"no COLMAP model found under {data_dir} (tried {', '.join(MODEL_CANDIDATES)}): "
-        "expected cameras, images and points3D (.bin or .txt); pass model_dir to point at it"
+        "expected cameras, images and points3D (.bin or .txt) in one of them; put the model there"
     )
 
 
@@ -66,9 +78,13 @@ def load_colmap(data_dir: Path, model_dir: Optional[Path] = None) -> Tuple[Point
         with ``track_views`` indexing ``Views`` and ``track_xy`` the observation pixels) and ``Views``
         (registered images sorted by name).
     Raises:
-        ValueError: no model, an unreadable model, no registered image or no 3D point.
+        ValueError: no model, a truncated / corrupt / unreadable model, a camera with focal length or
+            size <= 0, fewer than two registered images, or no (finite) 3D point.
     """
+    from stars_gs_ns.data.colmap_check import check_min_images, check_model_files
+
     folder = find_model_dir(data_dir, model_dir)
+    check_model_files(folder)
     try:
         import pycolmap  # noqa: F401
     except ImportError:  # e.g. a GPU machine without it: nerfstudio's reader gives the same model
@@ -77,8 +93,11 @@ def load_colmap(data_dir: Path, model_dir: Optional[Path] = None) -> Tuple[Point
         cams, images, pts = _read_pycolmap(folder)
     if not images:
         raise ValueError(f"the COLMAP model in {folder} has no registered image")
+    check_min_images(len(images), folder)
+    _check_used_cameras(cams, images, folder)
     if len(pts[0]) == 0:
         raise ValueError(f"the COLMAP model in {folder} has no 3D points")
+    pts = drop_nonfinite_points(*pts, source=folder / "points3D")
 
     V = len(images)
     K = np.zeros((V, 3, 3))
@@ -120,6 +139,30 @@ def load_colmap(data_dir: Path, model_dir: Optional[Path] = None) -> Tuple[Point
     offsets[1:] = np.cumsum(np.bincount(pidx, minlength=len(ids)))
     points = PointSet(xyz=xyz, rgb=rgb, ids=ids, track_offsets=offsets, track_views=view[order], track_xy=xy[order])
     return points, views
+
+
+def _check_used_cameras(cams: dict, images: list, folder: Path) -> None:
+    """Focal lengths and sizes > 0 for the cameras of the registered images (cams: id -> (fx, fy, cx, cy,
+    width, height); text models are not checked by `check_model_files`)."""
+    from stars_gs_ns.data.colmap_check import check_cameras
+
+    ext = "bin" if (folder / "cameras.bin").is_file() else "txt"
+    check_cameras({cid: ("PINHOLE", c[4], c[5], (c[0], c[1])) for cid, c in cams.items()}, folder / f"cameras.{ext}",
+                  used={im["camera_id"] for im in images})
+
+
+def drop_nonfinite_points(ids: np.ndarray, xyz: np.ndarray, rgb: np.ndarray, source: Path = Path("points3D")):
+    """(ids [P'], xyz [P', 3], rgb [P', 3]) without the points whose coordinates are NaN / inf, with a
+    warning that counts them; ``ValueError`` when none is left."""
+    ok = np.isfinite(xyz).all(axis=1)
+    bad = int((~ok).sum())
+    if bad == 0:
+        return ids, xyz, rgb
+    if bad == len(ok):
+        raise ValueError(f"all {bad} points of {source} have NaN / inf coordinates; re-run COLMAP triangulation")
+    warnings.warn(f"{source}: dropped {bad} of {len(ok)} points with NaN / inf coordinates", RuntimeWarning,
+                  stacklevel=3)
+    return ids[ok], xyz[ok], rgb[ok]
 
 
 def _read_pycolmap(folder: Path):
@@ -211,3 +254,20 @@ def scene_diagonal(xyz: np.ndarray, quantile: float = 0.0) -> float:
     else:
         lo, hi = xyz.min(axis=0), xyz.max(axis=0)
     return float(np.linalg.norm(hi - lo))
+
+
+def check_view_images(images_dir: Path, views: Views) -> None:
+    """Each registered image in ``images_dir`` opens and has its camera's size (header only), so the
+    masks the partition writes fit the images training will read. Skipped when the folder is absent
+    (the partition itself reads no image)."""
+    from stars_gs_ns.data.colmap_check import check_images
+
+    images_dir = Path(images_dir)
+    if not images_dir.is_dir():
+        return
+    files = [images_dir / n for n in views.names]
+    missing = [f for f in files if not f.is_file()]
+    if missing:
+        raise ValueError(f"{len(missing)} of {len(files)} registered images are missing from {images_dir} "
+                         f"(e.g. {missing[0].name}); copy them there or remove {images_dir} to partition without images")
+    check_images(files, list(zip(views.width.tolist(), views.height.tolist())))

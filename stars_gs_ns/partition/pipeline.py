@@ -2,7 +2,17 @@
 
 Stages: load + track filter -> joint features -> regions (structure: seeds, supervoxels, RAG
 merge; or a baseline: camera grid / density kd split) -> view assignment + hull masks -> overlap
-bands -> outputs. Each stage is timed; `partitions/` is written into a temporary folder and swapped
+bands -> outputs.
+
+Frame: everything from the features on is computed in the site frame (:mod:`stars_gs_ns.partition.frame`:
+"up" is the track-filtered points' thinnest principal axis on the cameras' side; ``--frame colmap``
+keeps COLMAP's z for georeferenced models), so a rotated copy of a model gives the same partition.
+Every output stays in COLMAP coordinates (bounds, regions/*.npz, regions.ply, normals; masks are
+image space); partitions.json records the frame (``site_frame``, with each region's ``site_bounds``)
+and preview.png is drawn top-down in it. Both fields are optional: files without them (version 1
+from before) were computed with COLMAP's z up, which :func:`partition_frame` returns for them.
+
+Parameters are checked in :meth:`PartitionConfig.__post_init__`, before any work. Each stage is timed; `partitions/` is written into a temporary folder and swapped
 in at the end, so a failed run never leaves a half-written or mixed partition behind.
 """
 
@@ -18,6 +28,7 @@ from typing import Dict, List, Literal, Optional, Tuple
 
 import numpy as np
 
+from stars_gs_ns.partition.frame import SiteFrame
 from stars_gs_ns.partition.types import Features, PointSet, Views
 
 SCHEMA = "stars-gs-partitions"
@@ -54,6 +65,49 @@ class PartitionConfig:
     in oblique views) join every region's mask. With hull masks alone no region ever fits them and the
     merged model leaves them empty (several dB of whole-image PSNR on oblique views); the Gaussians
     the regions grow there are split by the merge's ownership rule like any others."""
+    frame: Literal["auto", "colmap"] = "auto"
+    """Where "up" is. auto: the SfM points' thinnest principal axis, on the cameras' side (any COLMAP
+    frame); colmap: COLMAP's z axis (a georeferenced, z-up model)."""
+
+    def __post_init__(self) -> None:
+        for msg in config_errors(self):
+            raise ValueError(msg)
+
+
+def config_errors(c: PartitionConfig) -> List[str]:
+    """One-line messages for the parameters of ``c`` that are out of range (flag names as on the
+    command line); empty when all are valid."""
+    from stars_gs_ns.partition.normals import parse_source
+
+    def num(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+
+    checks = [
+        (c.method in ("structure", "grid", "density"), f"--method must be structure, grid or density, got {c.method!r}"),
+        (num(c.tau_track) and c.tau_track >= 0, f"--tau-track must be >= 0 (0 or 1 keeps every point), got {c.tau_track}"),
+        (num(c.k_total) and int(c.k_total) == c.k_total and c.k_total >= 1, f"--k-total must be an integer >= 1, got {c.k_total}"),
+        (num(c.knn) and int(c.knn) == c.knn and c.knn >= 3,
+         f"--knn must be an integer >= 3 (a local plane needs 3 points; default 20), got {c.knn}"),
+        (num(c.r_max_fraction) and c.r_max_fraction > 0,
+         f"--r-max-fraction must be > 0 (a share of the scene diagonal; default 0.005), got {c.r_max_fraction}"),
+        (num(c.beta_z) and c.beta_z >= 0, f"--beta-z must be >= 0 (vertical weight; default 2), got {c.beta_z}"),
+        (num(c.merge_angle_deg) and 0 <= c.merge_angle_deg <= 90,
+         f"--merge-angle-deg must be in [0, 90] degrees, got {c.merge_angle_deg}"),
+        (num(c.max_region_fraction) and 0 < c.max_region_fraction <= 1,
+         f"--max-region-fraction must be in (0, 1] (1 turns the cap off; default 0.25), got {c.max_region_fraction}"),
+        (len(c.grid) == 2 and all(num(g) and int(g) == g and g >= 1 for g in c.grid),
+         f"--grid must be two integers >= 1 (cells along x and y), got {tuple(c.grid)}"),
+        (num(c.view_threshold) and 0 <= c.view_threshold <= 1,
+         f"--view-threshold must be in [0, 1] (a share of the region's points), got {c.view_threshold}"),
+        (num(c.band_grow) and c.band_grow >= 0, f"--band-grow must be >= 0 (default 0.2), got {c.band_grow}"),
+        (c.frame in ("auto", "colmap"), f"--frame must be auto or colmap, got {c.frame!r}"),
+    ]
+    out = [msg for ok, msg in checks if not ok]
+    try:
+        parse_source(c.normal_source)
+    except ValueError as err:
+        out.append(f"--normal-source: {err}")
+    return out
 
 
 @dataclass
@@ -66,6 +120,8 @@ class PartitionResult:
     bands: list
     seeds: np.ndarray
     timings: Dict[str, float] = field(default_factory=dict)
+    frame: Optional[SiteFrame] = None
+    """The site frame the regions were computed in (points, views and features are in COLMAP's)."""
 
 
 def fingerprint(model_dir: Path, config: PartitionConfig) -> Dict[str, str]:
@@ -100,13 +156,20 @@ def compute_partition(data_dir: Path, config: PartitionConfig, progress: bool = 
 
     try:
         t0 = time.perf_counter()
-        points, views = loaded if loaded is not None else io.load_colmap(Path(data_dir))
+        if loaded is None:
+            points, views = io.load_colmap(Path(data_dir))
+            io.check_view_images(Path(data_dir) / "images", views)
+        else:
+            points, views = loaded
         points = io.filter_by_track(points, config.tau_track)
         if len(points) < max(3 * config.k_total, 20):
             raise ValueError(
                 f"only {len(points)} points have track length >= {config.tau_track}; "
                 f"lower --tau-track or --k-total (needs >= {max(3 * config.k_total, 20)})"
             )
+        frame = estimate_frame(points, views, config.frame)
+        colmap_points, colmap_views = points, views
+        points, views = frame.points_to_site(points), frame.views_to_site(views)  # from here on: site frame
         tick("load", t0)
 
         t0 = time.perf_counter()
@@ -152,7 +215,30 @@ def compute_partition(data_dir: Path, config: PartitionConfig, progress: bool = 
         tick("bands", t0)
     finally:
         bar.close()
-    return PartitionResult(points, views, feats, labels, region_views, bands, seeds, timings)
+    return PartitionResult(colmap_points, colmap_views, features_to_colmap(feats, frame), labels, region_views, bands,
+                           seeds, timings, frame)
+
+
+def estimate_frame(points: PointSet, views: Views, how: str = "auto") -> SiteFrame:
+    """The site frame of a model: :meth:`SiteFrame.estimate` from the points [P] and camera centres
+    (``how="auto"``) or COLMAP's axes (``"colmap"``)."""
+    if how == "colmap":
+        return SiteFrame.identity()
+    return SiteFrame.estimate(points.xyz, views.centers)
+
+
+def features_to_colmap(feats: Features, frame: SiteFrame) -> Features:
+    """Features with their direction fields (e3, normal, view_normal [P, 3]) rotated from the site
+    frame back to COLMAP's."""
+    from dataclasses import replace
+
+    return replace(feats, e3=frame.directions_to_colmap(feats.e3), normal=frame.directions_to_colmap(feats.normal),
+                   view_normal=frame.directions_to_colmap(feats.view_normal))
+
+
+def partition_frame(doc: dict) -> SiteFrame:
+    """The site frame a partitions.json was computed in (COLMAP's axes for files without ``site_frame``)."""
+    return SiteFrame.from_dict(doc.get("site_frame"))
 
 
 def write_partition(result: PartitionResult, data_dir: Path, config: PartitionConfig,
@@ -173,6 +259,8 @@ def write_partition(result: PartitionResult, data_dir: Path, config: PartitionCo
         (tmp / "regions").mkdir()
 
         pts, views, feats, labels = result.points, result.views, result.features, result.labels
+        frame = result.frame if result.frame is not None else SiteFrame.identity()
+        site_xyz = frame.to_site(pts.xyz)
         regions = []
         rids = sorted(result.region_views)
         neighbours = {r: band_neighbours(result.bands, r) for r in rids}
@@ -209,6 +297,7 @@ def write_partition(result: PartitionResult, data_dir: Path, config: PartitionCo
                 "n_points": int(len(idx)),
                 "point_ids": pts.ids[idx].tolist(),
                 "bounds": [xyz.min(0).tolist(), xyz.max(0).tolist()],
+                "site_bounds": [site_xyz[idx].min(0).tolist(), site_xyz[idx].max(0).tolist()],
                 "normal": normal.tolist(),
                 "views": [views.names[v] for v in result.region_views[rid]],
                 "masks": masks,
@@ -220,6 +309,7 @@ def write_partition(result: PartitionResult, data_dir: Path, config: PartitionCo
             "schema": SCHEMA,
             "version": SCHEMA_VERSION,
             "frame": "colmap",
+            "site_frame": frame.to_dict(),
             "method": config.method,
             "params": asdict(config),
             "fingerprint": fingerprint(io.find_model_dir(data_dir), config),
@@ -233,9 +323,14 @@ def write_partition(result: PartitionResult, data_dir: Path, config: PartitionCo
         }
         (tmp / "partitions.json").write_text(json.dumps(doc, indent=1))
         write_regions_ply(tmp / "regions.ply", pts.xyz, labels)
-        write_preview(tmp / "preview.png", pts.xyz, labels, pts.xyz[result.seeds] if len(result.seeds) else None,
-                      [pts.xyz[b.point_index] for b in result.bands], views.centers, title=f"{config.method} partition")
+        write_preview(tmp / "preview.png", site_xyz, labels, site_xyz[result.seeds] if len(result.seeds) else None,
+                      [site_xyz[b.point_index] for b in result.bands], frame.to_site(views.centers),
+                      title=f"{config.method} partition", axis_labels=_axis_labels(frame))
     return out_dir
+
+
+def _axis_labels(frame: SiteFrame) -> Tuple[str, str]:
+    return ("x", "y") if frame.method == "colmap" else ("site axis 1", "site axis 2")
 
 
 def load_partition(path: Path) -> dict:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 import numpy as np
 
@@ -37,9 +37,11 @@ def write_regions_ply(path: Path, xyz: np.ndarray, labels: np.ndarray) -> None:
 
 
 def write_preview(path: Path, xyz: np.ndarray, labels: np.ndarray, seeds: Optional[np.ndarray],
-                  bands: List[np.ndarray], cameras: Optional[np.ndarray] = None, title: str = "") -> None:
-    """Top-down map: points coloured by region, region ids at their centroids, seeds (stars),
-    overlap-band points (black) and camera centres (grey triangles)."""
+                  bands: List[np.ndarray], cameras: Optional[np.ndarray] = None, title: str = "",
+                  axis_labels: Tuple[str, str] = ("x", "y")) -> None:
+    """Top-down map (looking down the third coordinate: pass site-frame coordinates,
+    :mod:`stars_gs_ns.partition.frame`): points coloured by region, region ids at their centroids,
+    seeds (stars), overlap-band points (black) and camera centres (grey triangles)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -63,8 +65,8 @@ def write_preview(path: Path, xyz: np.ndarray, labels: np.ndarray, seeds: Option
     n_regions = len(np.unique(labels))
     ax.set_title(f"{title}: {n_regions} regions, {len(xyz):,} points, {len(bands)} overlap bands (black)")
     ax.set_aspect("equal")
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
+    ax.set_xlabel(axis_labels[0])
+    ax.set_ylabel(axis_labels[1])
     if (seeds is not None and len(seeds)) or (cameras is not None and len(cameras)):
         ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()

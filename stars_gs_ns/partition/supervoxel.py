@@ -93,6 +93,18 @@ def _check_k_total(k_total, n_points: int) -> int:
     return k_total
 
 
+def _first_min(values: np.ndarray, rel_tol: float = 1e-9) -> int:
+    """Index of the first entry of ``values`` [N] within ``rel_tol`` (relative to the largest |value|, at
+    least 1e-300) of the minimum. Exact ties (e.g. two points equidistant from their centroid) would
+    otherwise go by rounding noise, which differs between frames; this makes them go by position."""
+    values = np.asarray(values, np.float64)
+    finite = values[np.isfinite(values)]
+    if len(finite) == 0:
+        return int(np.argmin(values))
+    tol = rel_tol * max(float(np.abs(finite).max()), 1e-300)
+    return int(np.flatnonzero(values <= finite.min() + tol)[0])
+
+
 def percentile_rank(values: np.ndarray) -> np.ndarray:
     """Percentile rank in [0, 1] of each entry of ``values`` [M]: (rank - 1) / (M - 1) with ranks
     1..M ascending and ties sharing their average rank (so equal values get equal ranks). M = 1 gives 0."""
@@ -210,11 +222,11 @@ def _spread_in_voxel(xy: np.ndarray, count: int, iters: int) -> Tuple[np.ndarray
     point nearest the centroid, then Lloyd iterations (on an evenly strided subsample of <= 20k points).
     Returns (centres [count, 2], cluster [N] int: nearest centre of each point)."""
     n = len(xy)
-    first = int(np.argmin(((xy - xy.mean(0)) ** 2).sum(1)))
+    first = _first_min(((xy - xy.mean(0)) ** 2).sum(1))
     chosen = [first]
     d2 = ((xy - xy[first]) ** 2).sum(1)
     for _ in range(count - 1):
-        nxt = int(np.argmax(d2))
+        nxt = _first_min(-d2)
         chosen.append(nxt)
         d2 = np.minimum(d2, ((xy - xy[nxt]) ** 2).sum(1))
     centres = xy[chosen].copy()
@@ -318,7 +330,7 @@ def place_seeds(
             if not np.isfinite(score).any():  # whole cluster taken: any free voxel point
                 pts = members[~taken[members]]
                 score = ((xyz[pts, :2] - centres[c]) ** 2).sum(1)
-            j = int(pts[np.argmin(score)])
+            j = int(pts[_first_min(score)])
             taken[j] = True
             seeds.append(j)
     seed_idx = np.asarray(seeds, dtype=np.int64)
