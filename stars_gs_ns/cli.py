@@ -310,8 +310,10 @@ Commands = Union[
 
 
 def entrypoint() -> None:
-    cmd = tyro.cli(Commands, config=(tyro.conf.OmitSubcommandPrefixes, tyro.conf.OmitArgPrefixes))
     try:
+        # inside the try: tyro does not report a nested config's __post_init__ ValueError itself
+        # (PartitionConfig is flattened into `partition` with an empty prefix)
+        cmd = tyro.cli(Commands, config=(tyro.conf.OmitSubcommandPrefixes, tyro.conf.OmitArgPrefixes))
         cmd.main()
     except (ValueError, FileNotFoundError, FileExistsError) as err:
         # input problems (StarsDataError is a ValueError) get one line, not a traceback

@@ -25,14 +25,15 @@ ITERS, REFINE_ITERS = 30, 10
 
 def _train(scene: Path, out: Path, **kw) -> Train:
     options = dict(partition=PartitionConfig(method="grid", grid=(2, 1)), iterations=ITERS,
-                   refine_config=RefineConfig(refine_iterations=REFINE_ITERS), mesh=False, quiet=True)
+                   refine_config=RefineConfig(refine_iterations=REFINE_ITERS), mesh=False, quiet=True,
+                   force_regions=True)  # two regions of the tiny scene (below the small-site rule)
     return Train(data=scene, output_dir=out, **{**options, **kw})
 
 
 def _cli_args(scene: Path, out: Path):
     return [sys.executable, "-m", "stars_gs_ns.cli", "train", "--data", str(scene), "--output-dir", str(out),
             "--method", "grid", "--grid", "2", "1", "--iterations", str(ITERS), "--refine-iterations",
-            str(REFINE_ITERS), "--no-mesh", "--quiet"]
+            str(REFINE_ITERS), "--no-mesh", "--quiet", "--force-regions"]
 
 
 @pytest.fixture(scope="module")

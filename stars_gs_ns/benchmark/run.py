@@ -176,7 +176,7 @@ class Benchmark:
         run = Train(data=scene.path, output_dir=cell / "run", iterations=iters, model=method.model,
                     partition=PartitionConfig(method=method.partition, grid=self.grid, k_total=n, seed=self.seed),
                     refine=method.refine, refine_config=RefineConfig(refine_iterations=refine), mesh=False, quiet=True,
-                    max_parallel=self.region_parallel)
+                    max_parallel=self.region_parallel, force_regions=True)  # as asked: no small-site rule
         merged = run.main()
         peaks = [json.loads(p.read_text()).get("peak_gpu_gib") for p in (cell / "run" / "regions").glob("*/done.json")]
         peaks = [p for p in peaks if p is not None]
@@ -288,12 +288,12 @@ def _score_cell(scene: Scene, cell: Path, seed: int) -> dict:
 
 def _gaussian_count(config: Path) -> int:
     """Gaussians in a run's latest checkpoint (read from the file; no pipeline is built)."""
-    import torch
-
     from stars_gs_ns.regions.merge import PREFIX
+    from stars_gs_ns.utils.checkpoints import load_checkpoint
 
     ckpt = sorted((Path(config).parent / "nerfstudio_models").glob("step-*.ckpt"))[-1]
-    return int(torch.load(ckpt, map_location="cpu", weights_only=False)["pipeline"][PREFIX + "means"].shape[0])
+    state = load_checkpoint(ckpt, f"delete {Path(config).parent} to retrain that cell")  # weights_only=True
+    return int(state["pipeline"][PREFIX + "means"].shape[0])
 
 
 def _read(path: Path) -> Optional[dict]:

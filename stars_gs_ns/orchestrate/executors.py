@@ -1,7 +1,9 @@
 """Executors run region jobs (`stars_gs_ns.regions.train.RegionJob`) and report per-region errors.
 
 Every job runs as `python -m stars_gs_ns.regions.train JOB.json` with its output in the job's log,
-so a crash (even a segfault or an out-of-memory kill) fails that region only. The local executor
+so a crash (even a segfault or an out-of-memory kill) fails that region only. A region process
+exits when the process that launched it dies ($STARS_GS_PARENT_PID, `utils.processes`), and an
+interrupted executor kills the region processes it started. The local executor
 keeps one job per visible GPU (`CUDA_VISIBLE_DEVICES` pinned) or `max_parallel` on CPU; the Ray
 executor submits one task per region with `num_gpus=1`, so a Ray cluster whose nodes share the
 output folder trains regions on all its machines.
@@ -19,6 +21,10 @@ from typing import Callable, Dict, List, Optional
 from stars_gs_ns.regions.train import RegionJob
 
 Poll = Callable[[], None]
+OnStart = Optional[Callable[[RegionJob, Optional[int]], None]]
+"""Called when a job starts, with its process id (None where unknown, e.g. a Ray task)."""
+OnFinish = Optional[Callable[[RegionJob, Optional[str]], None]]
+"""Called when a job ends, with its error (None: finished)."""
 
 
 def job_command(job: RegionJob) -> List[str]:
@@ -34,7 +40,12 @@ def job_error(job: RegionJob, rc: int) -> Optional[str]:
 
 
 def _launch(job: RegionJob, env: Dict[str, str]) -> subprocess.Popen:
+    """Start the job's process (in this process group, so a signal to the group reaches it too),
+    watching this process: it exits when we die."""
+    from stars_gs_ns.utils.processes import PARENT_ENV
+
     job.folder.mkdir(parents=True, exist_ok=True)
+    env = {**env, PARENT_ENV: str(os.getpid())}
     log = open(job.log_path, "ab")
     try:
         return subprocess.Popen(job_command(job), stdout=log, stderr=subprocess.STDOUT, env=env)
@@ -65,7 +76,8 @@ class LocalExecutor:
         self.slots = max_parallel or max(1, len(self.gpus))
         self.poll_s = poll_s
 
-    def run(self, jobs: List[RegionJob], on_poll: Poll = lambda: None) -> Dict[int, Optional[str]]:
+    def run(self, jobs: List[RegionJob], on_poll: Poll = lambda: None, on_start: OnStart = None,
+            on_finish: OnFinish = None) -> Dict[int, Optional[str]]:
         pending, running, errors = list(jobs), {}, {}
         free = [self.gpus[i % len(self.gpus)] for i in range(self.slots)] if self.gpus else [None] * self.slots
         try:
@@ -78,18 +90,25 @@ class LocalExecutor:
                     else:  # CPU jobs side by side: share the cores instead of oversubscribing them
                         env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // self.slots)))
                     running[job.region_id] = (job, _launch(job, env), gpu)
+                    if on_start is not None:
+                        on_start(job, getattr(running[job.region_id][1], "pid", None))
                 for rid, (job, proc, gpu) in list(running.items()):
                     rc = proc.poll()
                     if rc is not None:
                         errors[rid] = job_error(job, rc)
                         free.append(gpu)
                         del running[rid]
+                        if on_finish is not None:
+                            on_finish(job, errors[rid])
                 on_poll()
                 if running:
                     time.sleep(self.poll_s)
         finally:
             for _, proc, _ in running.values():  # interrupted: leave no orphan training behind
                 proc.kill()
+            for _, proc, _ in running.values():
+                if hasattr(proc, "wait"):
+                    proc.wait()
         return errors
 
 
@@ -117,7 +136,8 @@ class RayExecutor:
         self.address, self.num_cpus, self.poll_s = address, num_cpus, poll_s
         self.num_gpus = num_gpus if num_gpus is not None else (1.0 if visible_gpus() else 0.0)
 
-    def run(self, jobs: List[RegionJob], on_poll: Poll = lambda: None) -> Dict[int, Optional[str]]:
+    def run(self, jobs: List[RegionJob], on_poll: Poll = lambda: None, on_start: OnStart = None,
+            on_finish: OnFinish = None) -> Dict[int, Optional[str]]:
         import json
         from dataclasses import asdict
 
@@ -140,6 +160,8 @@ class RayExecutor:
                 job.folder.mkdir(parents=True, exist_ok=True)
                 job.write()
             refs = {task.remote(json.dumps(asdict(job))): job for job in jobs}
+            for job in jobs if on_start is not None else []:
+                on_start(job, None)
             while refs:
                 ready, _ = ray.wait(list(refs), num_returns=1, timeout=self.poll_s)
                 for ref in ready:
@@ -150,8 +172,10 @@ class RayExecutor:
                         last = (str(err).strip().splitlines() or [""])[-1][:200]
                         errors[job.region_id] = f"region {job.region_id} failed (Ray: {type(err).__name__}: {last}); " \
                                                 f"log: {job.log_path}"
-                        continue
-                    errors[job.region_id] = job_error(job, rc)
+                    else:
+                        errors[job.region_id] = job_error(job, rc)
+                    if on_finish is not None:
+                        on_finish(job, errors[job.region_id])
                 on_poll()
         finally:
             if started:

@@ -2,13 +2,20 @@
 
 One output folder holds everything and a manifest, `run.json` (stages, region and pair states,
 timings, config hashes), rewritten atomically after every state change. Rerunning the same command
-continues: a stage or region is redone only if its inputs' hashes changed or it never finished (a
-region is finished when its `done.json` exists, which is written after its checkpoint). A failed
-region is reported with its log; the other regions still train, and the run stops before the
-refinement with a non-zero exit.
+continues: a stage or region is redone only if its inputs' hashes changed, it never finished (a
+region is finished when its `done.json` exists, which is written after its checkpoint) or its
+output is gone. Keys hash content: each region checkpoint's sha256 (in its done.json), the pair
+files' sha256, the merged checkpoint's sha256. A failed region is reported with its log; the other
+regions still train, and the run stops before the refinement with a non-zero exit.
+
+Reliability: one run per folder (`train.lock`, `utils.lock`); Ctrl-C and SIGTERM stop the region
+processes, mark what was running "interrupted" in run.json and exit 130/143 with one line; region
+processes exit when the orchestrator dies (even on SIGKILL), and a new run stops any region
+process an earlier run left behind (recorded PID still alive, running that region's job).
 
 Layout of OUTPUT_DIR:
     run.json                 manifest
+    train.lock               held by the running `stars-gs train` (pid, host, start time)
     partitions/              `stars-gs partition` output (recomputed when the model or options change)
     regions/region_NNN/      job.json, progress.json, train.log, train/ (nerfstudio run), done.json
     refine/pair_A_B.pt       band updates of the pair (A's and B's refined band Gaussians)
@@ -21,6 +28,10 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shlex
+import signal
+import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -47,8 +58,12 @@ class Manifest:
 
     def __init__(self, path: Path, data: Path):
         self.path = path
-        self.doc = json.loads(path.read_text()) if path.exists() else {}
-        if self.doc and self.doc.get("schema") != SCHEMA:
+        try:
+            self.doc = json.loads(path.read_text()) if path.exists() else {}
+        except (OSError, ValueError) as err:
+            raise ValueError(f"{path} is unreadable ({type(err).__name__}); delete it and rerun (finished regions "
+                             "are kept: their done.json files are read again)") from None
+        if not isinstance(self.doc, dict) or self.doc and self.doc.get("schema") != SCHEMA:
             raise ValueError(f"{path} is not a stars-gs run manifest; choose another --output-dir")
         self.doc.setdefault("schema", SCHEMA)
         self.doc.setdefault("version", 1)
@@ -96,30 +111,72 @@ class Train:
     """Further dotted overrides of the region TrainerConfig, e.g. pipeline.model.sh_degree=1."""
     quiet: bool = False
     """No live table (logs only)."""
+    min_region_points: int = 20000
+    """Small-site rule: at most (SfM points after the track filter) / this regions ..."""
+    min_region_views: int = 30
+    """... and at most (views) / this; a site that fits one region is trained as one model."""
+    force_regions: bool = False
+    """Keep the requested region count (--k-total, --grid) even below the small-site rule's minimums."""
+
+    def __post_init__(self):
+        checks = [("--iterations", self.iterations, self.iterations >= 1, ">= 1"),
+                  ("--max-parallel", self.max_parallel, self.max_parallel is None or self.max_parallel >= 1, ">= 1"),
+                  ("--min-region-points", self.min_region_points, self.min_region_points >= 1, ">= 1"),
+                  ("--min-region-views", self.min_region_views, self.min_region_views >= 1, ">= 1")]
+        for flag, value, ok, need in checks:
+            if not ok:
+                raise ValueError(f"{flag} {value}: must be {need}")
 
     # ------------------------------------------------------------------ entry
     def main(self) -> Path:
+        """Run (or resume) the whole chain; returns the merged run's config.yml."""
+        from stars_gs_ns.utils.lock import RunLock
+
         out = Path(self.output_dir or Path(self.data) / "stars_gs_run")
         out.mkdir(parents=True, exist_ok=True)
-        manifest = Manifest(out / "run.json", self.data)
+        with RunLock(out), _sigterm_as_interrupt():
+            manifest = Manifest(out / "run.json", self.data)
+            try:
+                return self._run(out, manifest)
+            except KeyboardInterrupt as err:  # Ctrl-C or SIGTERM: the executors stopped the regions
+                _mark_running(manifest, "interrupted")
+                word, code = ("terminated", 143) if isinstance(err, Terminated) else ("interrupted", 130)
+                print(f"{word}; rerun the same command to resume", file=sys.stderr)
+                raise SystemExit(code) from None
+            except Exception:
+                _mark_running(manifest, "failed")
+                raise
+
+    def _run(self, out: Path, manifest: "Manifest") -> Path:
         t_all = time.time()
+        manifest.doc["orchestrator"] = {"pid": os.getpid(), "host": _host(),
+                                        "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        _stop_orphans(manifest)
+        manifest.save()
         part_dir = self._partition(out, manifest)
         jobs = self._region_jobs(out, part_dir)
+        _sigterm_as_interrupt.rearm()
         self._train_regions(jobs, manifest)
+        _sigterm_as_interrupt.rearm()
         updates = self._refine(out, part_dir, jobs, manifest) if self.refine else []
+        _sigterm_as_interrupt.rearm()
         merged = self._merge(out, part_dir, jobs, updates, manifest)
         if self.mesh:
+            _sigterm_as_interrupt.rearm()
             self._mesh(out, merged, manifest)
         manifest.doc["seconds_total_this_call"] = round(time.time() - t_all, 1)
         manifest.save()
-        print(f"\nmerged run: {merged}\n  viewer: ns-viewer --load-config {merged}")
+        print(f"\nmerged run: {merged}\n  viewer: ns-viewer --load-config {shlex.quote(str(merged))}")
         return merged
 
     # ------------------------------------------------------------------ stages
-    def _run_stage(self, manifest: Manifest, name: str, key: str, fn):
+    def _run_stage(self, manifest: Manifest, name: str, key: str, fn, ok=None):
+        """Run `fn` unless the stage is done with this key and `ok(result)` says its outputs exist."""
         st = manifest.stage(name)
         if st.get("state") == "done" and st.get("key") == key:
-            return st.get("result")
+            if ok is None or ok(st.get("result")):
+                return st.get("result")
+            print(f"{name}: its output is missing or changed; rebuilding it")
         st.update(state="running", key=key, started=time.strftime("%Y-%m-%dT%H:%M:%S"))
         manifest.save()
         t0 = time.time()
@@ -128,14 +185,43 @@ class Train:
         manifest.save()
         return result
 
+    def _fitted_partition(self, manifest: Manifest) -> PartitionConfig:
+        """The partition options after the small-site rule (`site_size`), printed when they change."""
+        from stars_gs_ns.orchestrate.site_size import fit_partition
+
+        if self.force_regions:
+            return self.partition
+        points, views = self._site_size(manifest)
+        fitted, note = fit_partition(self.partition, points, views, self.min_region_points, self.min_region_views)
+        if note:
+            print(f"stars-gs train: {note}")
+        manifest.doc["site"].update(rule=note)
+        return fitted
+
+    def _site_size(self, manifest: Manifest):
+        """(SfM points after the track filter, registered views), cached in run.json by model hash."""
+        from stars_gs_ns.partition import io
+        from stars_gs_ns.partition.pipeline import fingerprint
+
+        model_sha = fingerprint(io.find_model_dir(self.data), self.partition)["model_sha256"]
+        site = manifest.doc.get("site") or {}
+        if site.get("model_sha256") != model_sha or site.get("tau_track") != self.partition.tau_track:
+            points, views = io.load_colmap(Path(self.data))
+            points = io.filter_by_track(points, self.partition.tau_track)
+            site = {"model_sha256": model_sha, "tau_track": self.partition.tau_track, "points": len(points.xyz),
+                    "views": len(views.names)}
+        manifest.doc["site"] = site
+        return site["points"], site["views"]
+
     def _partition(self, out: Path, manifest: Manifest) -> Path:
         from stars_gs_ns.partition import io
         from stars_gs_ns.partition.pipeline import compute_partition, fingerprint, load_partition, write_partition
 
+        config = self._fitted_partition(manifest)
         part_dir = out / "partitions"
-        fp = fingerprint(io.find_model_dir(self.data), self.partition)
+        fp = fingerprint(io.find_model_dir(self.data), config)
         current = part_dir / "partitions.json"
-        if current.exists() and load_partition(part_dir).get("fingerprint") == fp:
+        if current.exists() and _partition_ok(load_partition(part_dir), part_dir, fp):
             st = manifest.stage("partition")
             if st.get("state") != "done":
                 st.update(state="done", key=_hash(fp), result=str(part_dir))
@@ -143,8 +229,8 @@ class Train:
             return part_dir
 
         def run():
-            result = compute_partition(self.data, self.partition, progress=not self.quiet)
-            write_partition(result, self.data, self.partition, part_dir, progress=not self.quiet)
+            result = compute_partition(self.data, config, progress=not self.quiet)
+            write_partition(result, self.data, config, part_dir, progress=not self.quiet)
             return str(part_dir)
 
         manifest.stage("partition")["state"] = "pending"  # force: the inputs changed
@@ -178,12 +264,12 @@ class Train:
         todo = []
         for job in jobs:
             rec = manifest.doc["regions"].setdefault(str(job.region_id), {})
-            same = job.job_path.exists() and json.loads(job.job_path.read_text()) == asdict(job)
-            done = job.result() if same else None
+            done = job.verified_result() if _same_job(job) else None
             if done is not None:
                 _record_done(rec, done)
             else:
-                rec.update(state="pending", log=str(job.log_path))
+                rec.clear()
+                rec.update(state="queued", log=str(job.log_path))
                 todo.append(job)
         st = manifest.stage("regions")
         st["state"] = "running" if todo else "done"
@@ -194,21 +280,36 @@ class Train:
         for job in todo:
             job.folder.mkdir(parents=True, exist_ok=True)
             job.progress_path.unlink(missing_ok=True)
-            manifest.doc["regions"][str(job.region_id)]["state"] = "running"
-        manifest.save()
+
+        def started(job: RegionJob, pid: Optional[int]) -> None:
+            manifest.doc["regions"][str(job.region_id)].update(
+                state="running" if pid else "submitted", pid=pid, host=_host(), job=str(job.job_path),
+                started=time.strftime("%Y-%m-%dT%H:%M:%S"))
+            manifest.save()
+
+        def finished(job: RegionJob, err: Optional[str]) -> None:
+            rec = manifest.doc["regions"][str(job.region_id)]
+            if err is None:
+                _record_done(rec, job.verified_result())
+            else:
+                rec.update(state="failed", error=err)
+                rec.pop("pid", None)
+            manifest.save()
+
         table = RegionTable(jobs, enabled=not self.quiet)
         t0 = time.time()
         with table:
-            errors = executor.run(todo, on_poll=table.refresh)
+            errors = executor.run(todo, on_poll=table.refresh, on_start=started, on_finish=finished)
             table.refresh()
         failed = []
         for job in todo:
             rec = manifest.doc["regions"][str(job.region_id)]
             err = errors.get(job.region_id, f"region {job.region_id} was not run; log: {job.log_path}")
             if err is None:
-                _record_done(rec, job.result())
+                _record_done(rec, job.verified_result())
             else:
                 rec.update(state="failed", error=err)
+                rec.pop("pid", None)
                 failed.append(err)
         st.update(state="failed" if failed else "done", seconds=round(time.time() - t0, 2))
         manifest.save()
@@ -223,11 +324,13 @@ class Train:
 
     def _merge(self, out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Path],
                manifest: Manifest) -> Path:
-        from stars_gs_ns.orchestrate.refine_stage import merge_all
+        from stars_gs_ns.orchestrate.refine_stage import merge_all, region_results
+        from stars_gs_ns.utils.fingerprint import file_sha256
 
-        key = _hash([[j.result()["checkpoint"] for j in jobs], [str(u) for u in updates],
-                     [os.path.getmtime(u) for u in updates]])
-        merged = self._run_stage(manifest, "merge", key, lambda: merge_all(out, part_dir, jobs, updates))
+        results = region_results(jobs)
+        key = _hash(["merge-v2", [results[r]["checkpoint_sha256"] for r in sorted(results)],
+                     [[u.name, file_sha256(u)] for u in updates]])
+        merged = self._run_stage(manifest, "merge", key, lambda: merge_all(out, part_dir, jobs, updates), ok=_merged_ok)
         return Path(merged["config"])
 
     def _mesh(self, out: Path, merged: Path, manifest: Manifest) -> None:
@@ -249,13 +352,117 @@ class Train:
             return {"path": str(out / "mesh.ply"), "triangles": info["triangles"], "voxel": params.voxel_size,
                     "picture": info["preview"]}
 
-        key = _hash([str(merged), os.path.getmtime(merged), asdict(self.tsdf)])
-        self._run_stage(manifest, "mesh", key, run)
+        merge = manifest.stage("merge").get("result") or {}
+        key = _hash(["mesh-v2", merge.get("checkpoint_sha256"), asdict(self.tsdf)])
+        self._run_stage(manifest, "mesh", key, run, ok=lambda res: bool(res) and Path(res["path"]).exists())
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as an interrupt (the region processes are stopped, run.json marked)."""
+
+
+class _sigterm_as_interrupt:
+    """Context manager: SIGTERM raises Terminated in the main thread (elsewhere: no change).
+
+    Native libraries may install their own SIGTERM handler when imported (pycolmap's glog prints a
+    stack trace and dies): pycolmap is imported first, and `rearm()` (called before each stage)
+    puts ours back."""
+
+    active = False
+
+    def __enter__(self):
+        self.previous = None
+        if threading.current_thread() is threading.main_thread():
+            try:
+                import pycolmap  # noqa: F401  (its glog failure handler, installed now, is then replaced)
+            except ImportError:
+                pass
+            self.previous = signal.signal(signal.SIGTERM, self._raise)
+            type(self).active = True
+        return self
+
+    @staticmethod
+    def _raise(signum, frame):
+        raise Terminated()
+
+    @classmethod
+    def rearm(cls) -> None:
+        if cls.active and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, cls._raise)
+
+    def __exit__(self, *exc):
+        if self.previous is not None:
+            signal.signal(signal.SIGTERM, self.previous)
+            type(self).active = False
+        return False
+
+
+def _host() -> str:
+    from stars_gs_ns.utils.processes import hostname
+
+    return hostname()
+
+
+def _mark_running(manifest: Manifest, state: str) -> None:
+    """After an interrupt or an error: what was running gets `state` (queued regions stay "queued")."""
+    groups = [manifest.doc["stages"].values(), manifest.doc["regions"].values(), manifest.doc["pairs"].values()]
+    for group in groups:
+        for rec in group:
+            if rec.get("state") in ("running", "submitted"):
+                rec["state"] = state
+                rec.pop("pid", None)
+    manifest.save()
+
+
+def _stop_orphans(manifest: Manifest) -> None:
+    """Stop region processes an earlier run left behind (a region's recorded PID, on this host, is
+    alive and still running that region's job): a warning per process, then SIGTERM/SIGKILL."""
+    from stars_gs_ns.utils.processes import cmdline, pid_alive, stop
+
+    for rid, rec in manifest.doc["regions"].items():
+        pid, job = rec.get("pid"), rec.get("job")
+        if not pid or rec.get("host") != _host() or not job:
+            continue
+        if pid_alive(int(pid)) and job in cmdline(int(pid)):
+            print(f"warning: region {rid}: stopping training process {pid} left running by an earlier run "
+                  f"({job})", file=sys.stderr)
+            stop(int(pid))
+        rec.pop("pid", None)
+        if rec.get("state") in ("running", "submitted"):
+            rec["state"] = "interrupted"
+
+
+def _same_job(job: RegionJob) -> bool:
+    """Whether the job's folder holds this very job (job.json equal; unreadable: no)."""
+    try:
+        return job.job_path.exists() and json.loads(job.job_path.read_text()) == asdict(job)
+    except (OSError, ValueError):
+        return False
+
+
+def _partition_ok(doc: dict, part_dir: Path, fp) -> bool:
+    """Whether a partition on disk is for these inputs and has every mask it lists."""
+    if doc.get("fingerprint") != fp:
+        return False
+    return all((part_dir / m).exists() for r in doc["regions"] for m in r.get("masks", {}).values())
+
+
+def _merged_ok(result) -> bool:
+    """Whether the merged run a merge result names is still there, checkpoint unchanged."""
+    from stars_gs_ns.utils.fingerprint import file_stamp
+
+    if not result or "checkpoint" not in result or not Path(result["config"]).exists():
+        return False
+    ckpt = Path(result["checkpoint"])
+    return ckpt.exists() and file_stamp(ckpt) == result.get("checkpoint_stamp")
 
 
 def _record_done(rec: dict, done: dict) -> None:
     """A finished region's manifest entry, from its done.json."""
-    rec.update(state="done", **{k: done[k] for k in ("seconds", "psnr", "gaussians", "config")})
+    for k in ("pid", "error"):
+        rec.pop(k, None)
+    rec.update(state="done", checkpoint_sha256=done.get("checkpoint_sha256"),
+               **{k: done[k] for k in ("seconds", "psnr", "gaussians", "config")})
 
 
 def _parse_value(text: str):

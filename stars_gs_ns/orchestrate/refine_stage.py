@@ -4,6 +4,11 @@ Each adjacent pair's refinement is stored as `refine/pair_A_B.pt` (written atomi
 refined band rows of both models; pairs run in a fixed order and a pair starts from its regions'
 checkpoints plus the updates of the earlier pairs that touch them. The merge applies all updates
 to the region checkpoints and keeps each region's owned Gaussians (see `regions.merge`).
+
+A pair's key hashes its regions' checkpoint *contents* (the sha256 in done.json), the options, the
+band and the earlier pairs' keys; each update records the fingerprint and Gaussian count of the
+model it was computed for and is refused by any other. Pair files and checkpoints are read with
+`torch.load(weights_only=True)` and configs with `utils.safe_config`: nothing we read runs code.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ import hashlib
 import json
 import time
 from pathlib import Path
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -32,10 +37,11 @@ class SceneData:
     SfM points with their COLMAP ids."""
 
     def __init__(self, region_config: Path, device: torch.device):
-        import yaml
         from nerfstudio.data.datasets.base_dataset import InputDataset
 
-        config = yaml.load(Path(region_config).read_text(), Loader=yaml.Loader)
+        from stars_gs_ns.utils.safe_config import load_config
+
+        config = load_config(region_config)
         dp = config.pipeline.datamanager.dataparser
         dp.data = config.pipeline.datamanager.data
         self.outputs = dp.setup().get_dataparser_outputs(split="train")
@@ -57,12 +63,53 @@ class SceneData:
         return cams, imgs
 
 
-def load_region_model(config: Path):
-    from nerfstudio.utils.eval_utils import eval_setup
+def load_region_model(config: Path, checkpoint: Optional[Path] = None, fix: Optional[str] = None):
+    """The model of a region run (as nerfstudio's eval_setup, but the config is read with the safe
+    loader and the checkpoint -- default the run's latest -- with weights_only=True)."""
+    from stars_gs_ns.utils.checkpoints import load_checkpoint
+    from stars_gs_ns.utils.safe_config import load_config
 
-    _, pipeline, _, _ = eval_setup(Path(config), test_mode="inference")
+    cfg = load_config(config)
+    cfg.load_dir = cfg.get_checkpoint_dir()
+    if checkpoint is None:
+        found = sorted(Path(cfg.load_dir).glob("step-*.ckpt"))
+        if not found:
+            raise ValueError(f"no checkpoint in {cfg.load_dir}; retrain the region (rerun the same command)")
+        checkpoint = found[-1]
+    state = load_checkpoint(checkpoint, fix or f"delete {checkpoint} to retrain its region")
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    pipeline = cfg.pipeline.setup(device=device, test_mode="inference")
+    pipeline.eval()
+    pipeline.load_pipeline(state["pipeline"], state["step"])
     pipeline.model.eval()
     return pipeline.model
+
+
+def _pair_fix(path: Path) -> str:
+    return f"delete {path} and rerun the same command to recompute that pair"
+
+
+def load_pair(path: Path) -> dict:
+    """A pair file (weights_only; one-line ValueError for anything else)."""
+    from stars_gs_ns.utils.checkpoints import load_safely
+
+    doc = load_safely(path, _pair_fix(path))
+    if not isinstance(doc, dict) or not {"key", "regions", "a", "b"} <= set(doc):
+        raise ValueError(f"{path} is not a refinement pair file; {_pair_fix(path)}")
+    return doc
+
+
+def region_results(jobs: List[RegionJob]) -> Dict[int, dict]:
+    """Region id -> done.json (with a current checkpoint fingerprint) of every job; a job that is
+    not finished is a one-line ValueError."""
+    out = {}
+    for job in jobs:
+        res = job.verified_result()
+        if res is None:
+            raise ValueError(f"region {job.region_id} has no finished training ({job.done_path}); rerun the same "
+                             "command to train it")
+        out[job.region_id] = res
+    return out
 
 
 def _pairs(partition: dict) -> List[Tuple[int, int, dict]]:
@@ -78,7 +125,8 @@ def refine_all(out: Path, part_dir: Path, jobs: List[RegionJob], config: RefineC
     from stars_gs_ns.partition.pipeline import load_partition
 
     partition = load_partition(part_dir)
-    results = {j.region_id: j.result() for j in jobs}
+    results = region_results(jobs)
+    fps = {rid: res["checkpoint_sha256"] for rid, res in results.items()}
     regions = {r["id"]: r for r in partition["regions"]}
     folder = out / "refine"
     folder.mkdir(exist_ok=True)
@@ -90,11 +138,11 @@ def refine_all(out: Path, part_dir: Path, jobs: List[RegionJob], config: RefineC
     for a, b, band in _pairs(partition):
         path = folder / f"pair_{a:03d}_{b:03d}.pt"
         earlier = [f for f in files if _touches(f, a, b)]
-        key = _key([results[a]["checkpoint"], results[b]["checkpoint"], vars(config), band["point_ids"][:50],
+        key = _key([fps[a], fps[b], vars(config), band["point_ids"][:50],
                     len(band["point_ids"]), [keys[str(f)] for f in earlier]])
         keys[str(path)] = key
         rec = manifest.doc["pairs"].setdefault(f"{a}-{b}", {})
-        if path.exists() and torch.load(path, map_location="cpu", weights_only=False).get("key") == key:
+        if path.exists() and load_pair(path).get("key") == key:
             files.append(path)
             rec["state"] = "done"
             continue
@@ -103,9 +151,10 @@ def refine_all(out: Path, part_dir: Path, jobs: List[RegionJob], config: RefineC
         t0 = time.time()
         device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
         scene = scene or SceneData(Path(results[a]["config"]), device)
-        ma, mb = load_region_model(Path(results[a]["config"])), load_region_model(Path(results[b]["config"]))
+        ma, mb = (load_region_model(Path(results[r]["config"]), Path(results[r]["checkpoint"]),
+                                    f"delete {results[r]['checkpoint']} to retrain region {r}") for r in (a, b))
         for f in earlier:
-            _apply_file(f, {a: ma.gauss_params, b: mb.gauss_params})
+            _apply_file(f, {a: (ma.gauss_params, fps[a]), b: (mb.gauss_params, fps[b])})
         cams, imgs = scene.views(band["views"])
         band_xyz = scene.points(band["point_ids"])
         spacing = (median_spacing(scene.points(regions[a]["point_ids"])),
@@ -123,8 +172,10 @@ def refine_all(out: Path, part_dir: Path, jobs: List[RegionJob], config: RefineC
         apply_update(ma.gauss_params, res["a"])
         apply_update(mb.gauss_params, res["b"])
         after = mean_l_ov(ma, mb, band_xyz, cams, spacing, config)
-        doc = {"key": key, "regions": (a, b), "a": res["a"], "b": res["b"], "l_ov_before": before,
-               "l_ov_after": after, "band_gaussians": res["band"], "views": len(cams)}
+        res["a"]["model"], res["b"]["model"] = fps[a], fps[b]
+        doc = {"key": key, "regions": (a, b), "a": res["a"], "b": res["b"], "l_ov_before": float(before),
+               "l_ov_after": float(after), "band_gaussians": tuple(int(n) for n in res["band"]),
+               "views": len(cams)}
         with atomic_file(path) as tmp:
             torch.save(doc, tmp)
         files.append(path)
@@ -142,13 +193,15 @@ def _touches(path: Path, a: int, b: int) -> bool:
     return bool({ra, rb} & {a, b})
 
 
-def _apply_file(path: Path, targets: Dict[int, Dict[str, torch.Tensor]]) -> None:
-    """Apply a pair's update file to the regions of `targets` (region id -> name -> [N, ...])."""
-    doc = torch.load(path, map_location="cpu", weights_only=False)
+def _apply_file(path: Path, targets: Dict[int, Tuple[Dict[str, torch.Tensor], str]]) -> None:
+    """Apply a pair's update file to the regions of `targets` (region id -> (name -> [N, ...],
+    fingerprint of the checkpoint they come from)); an update for another model is refused."""
+    doc = load_pair(path)
     ra, rb = doc["regions"]
     for rid, upd in ((ra, doc["a"]), (rb, doc["b"])):
         if rid in targets:
-            apply_update(targets[rid], upd)
+            tensors, model = targets[rid]
+            apply_update(tensors, upd, model=model, source=str(path))
 
 
 def merge_all(out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Path]) -> dict:
@@ -156,19 +209,33 @@ def merge_all(out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Pa
     merged run; returns {"config", "gaussians", "owned"}."""
     from stars_gs_ns.partition.pipeline import load_partition
 
-    results = {j.region_id: j.result() for j in jobs}
+    from stars_gs_ns.utils.checkpoints import load_checkpoint
+    from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
+
+    results = region_results(jobs)
     states, steps = {}, []
     for rid, res in results.items():
-        ckpt = torch.load(res["checkpoint"], map_location="cpu", weights_only=False)
+        ckpt = load_checkpoint(res["checkpoint"], f"delete {res['checkpoint']} to retrain region {rid}")
         states[rid] = dict(ckpt["pipeline"])
         steps.append(int(ckpt["step"]))
     # the checkpoints were just loaded for this merge: their tensors can be updated in place
-    gaussians = {rid: {k: st[PREFIX + k] for k in GEOMETRIC} for rid, st in states.items()}
+    gaussians = {rid: ({k: st[PREFIX + k] for k in GEOMETRIC}, results[rid]["checkpoint_sha256"])
+                 for rid, st in states.items()}
     for path in updates:
         _apply_file(path, gaussians)
     scene = SceneData(Path(results[min(results)]["config"]), torch.device("cpu"))
     rows, labels = partition_labels(load_partition(part_dir), scene.ids)
     merged, owned = merge_regions(states, scene.xyz[rows], labels)
     config = write_merged_run(Path(results[min(results)]["config"]), merged, max(steps), out)
+    ckpt = merged_checkpoint(config)
     return {"config": str(config), "gaussians": int(merged[PREFIX + "means"].shape[0]),
-            "owned": {str(k): v for k, v in owned.items()}}
+            "owned": {str(k): v for k, v in owned.items()}, "checkpoint": str(ckpt),
+            "checkpoint_sha256": file_sha256(ckpt), "checkpoint_stamp": file_stamp(ckpt)}
+
+
+def merged_checkpoint(config: Path) -> Path:
+    """The checkpoint of the merged run whose config is `config` (there is exactly one)."""
+    found = sorted((Path(config).parent / "nerfstudio_models").glob("step-*.ckpt"))
+    if not found:
+        raise ValueError(f"the merged run {Path(config).parent} has no checkpoint; delete it and rerun to merge again")
+    return found[-1]

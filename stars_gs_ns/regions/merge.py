@@ -53,8 +53,9 @@ def write_merged_run(template_config: Path, state: Dict[str, torch.Tensor], step
     import yaml
 
     from stars_gs_ns.utils.atomic import atomic_output_dir
+    from stars_gs_ns.utils.safe_config import load_config
 
-    config = yaml.load(Path(template_config).read_text(), Loader=yaml.Loader)
+    config = load_config(template_config)  # a config we wrote: read without running code
     config = copy.deepcopy(config)
     config.pipeline.datamanager.partition_file = None
     config.pipeline.datamanager.region_id = None

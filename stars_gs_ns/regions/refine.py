@@ -56,6 +56,17 @@ class RefineConfig:
     band_radius_factor: float = 3.0
     """Band radius = this x the median nearest-neighbour spacing of the region's SfM points."""
 
+    def __post_init__(self):
+        checks = [("--refine-iterations", self.refine_iterations, self.refine_iterations >= 1,
+                   ">= 1 (or --no-refine to skip the refinement)"),
+                  ("--lambda-bd", self.lambda_bd, self.lambda_bd >= 0, ">= 0"),
+                  ("--lambda-sp", self.lambda_sp, self.lambda_sp >= 0, ">= 0"),
+                  ("--ssim-lambda", self.ssim_lambda, 0 <= self.ssim_lambda <= 1, "in [0, 1]"),
+                  ("--band-radius-factor", self.band_radius_factor, self.band_radius_factor > 0, "> 0")]
+        for flag, value, ok, need in checks:
+            if not ok:
+                raise ValueError(f"{flag} {value}: must be {need}")
+
 
 def band_gaussians(means: torch.Tensor, band_xyz: np.ndarray, radius: float) -> torch.Tensor:
     """Indices [M] (long) of the Gaussians whose centre lies within `radius` of a band point.
@@ -101,16 +112,45 @@ class BandParams(torch.nn.Module):
         ind[self.band] = 1.0
         return ind
 
-    def update(self) -> Dict[str, torch.Tensor]:
-        """{"index": [M], name: [M, ...]} on the CPU: what refinement changed."""
-        out = {"index": self.band.cpu()}
+    def update(self) -> Dict[str, object]:
+        """{"index": [M], name: [M, ...], "gaussians": N} on the CPU: what refinement changed, and
+        the size of the model it applies to."""
+        out: Dict[str, object] = {"index": self.band.cpu(), "gaussians": int(len(self.frozen["means"]))}
         out.update({k: v.detach().cpu().clone() for k, v in self.train_params.items()})
         return out
 
 
-def apply_update(tensors, update: Dict[str, torch.Tensor]) -> None:
+class UpdateMismatch(ValueError):
+    """A refinement update computed for another model than the one it is applied to."""
+
+
+def check_update(tensors, update: Dict[str, object], model: Optional[str] = None, source: str = "the update") -> None:
+    """Refuse (one-line UpdateMismatch) an update that was not computed for this model: its
+    recorded model fingerprint ("model", when both are known) or Gaussian count ("gaussians")
+    differs, or its indices or row shapes do not fit `tensors`."""
+    n = int(tensors["means"].shape[0])
+    fix = f"delete {source} and rerun the same command to recompute it"
+    want = update.get("model")
+    if model is not None and want is not None and want != model:
+        raise UpdateMismatch(f"{source} was computed for another model (checkpoint sha256 {str(want)[:12]}, "
+                             f"this one {model[:12]}); {fix}")
+    count = update.get("gaussians")
+    idx = update["index"]
+    fits = len(idx) == 0 or (int(idx.min()) >= 0 and int(idx.max()) < n)
+    shapes = all(tuple(update[k].shape[1:]) == tuple(tensors[k].shape[1:]) and len(update[k]) == len(idx)
+                 for k in GEOMETRIC)
+    if (count is not None and int(count) != n) or not fits or not shapes:
+        raise UpdateMismatch(f"{source} was computed for another model ({count if count is not None else '?'} "
+                             f"Gaussians, this one {n}); {fix}")
+
+
+def apply_update(tensors, update: Dict[str, torch.Tensor], model: Optional[str] = None,
+                 source: str = "the update") -> None:
     """Write a refinement update (from :meth:`BandParams.update`) in place into `tensors`
-    (name -> [N, ...]: a model's gauss_params, or the Gaussian tensors of a checkpoint)."""
+    (name -> [N, ...]: a model's gauss_params, or the Gaussian tensors of a checkpoint), after
+    :func:`check_update` (`model`: the fingerprint of the checkpoint `tensors` come from;
+    `source`: the update's file, for the message)."""
+    check_update(tensors, update, model, source)
     idx = update["index"].to(tensors["means"].device)
     with torch.no_grad():
         for k in GEOMETRIC:

@@ -4,7 +4,12 @@ A job is a small JSON document (:class:`RegionJob`), so that any executor (a loc
 Ray task on another machine with the same shared storage) can run it. The job folder receives
 `progress.json` (step, PSNR, ETA; rewritten atomically every ~1 % of the steps), the nerfstudio run
 under `train/`, and last `done.json`: it is written only after the final checkpoint is on disk, so
-its presence is what marks a region finished.
+its presence is what marks a region finished. done.json also holds the checkpoint's content
+fingerprint (sha256, with the size and mtime it had), the key of every later stage that reads the
+checkpoint: a checkpoint replaced after training is re-hashed and its refinement and merge redone.
+
+Started by an executor (which sets $STARS_GS_PARENT_PID), the process exits when its parent dies,
+so a killed orchestrator leaves no region training on.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from pathlib import Path
 from typing import Any, Dict, Optional
 
 from stars_gs_ns.utils.atomic import atomic_write_text
+from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
 
 
 @dataclass
@@ -63,12 +69,47 @@ class RegionJob:
     def read(cls, path: Path) -> "RegionJob":
         return cls(**json.loads(Path(path).read_text()))
 
+    def retrain_hint(self, path: Path) -> str:
+        return f"delete {path} to retrain region {self.region_id}"
+
     def result(self) -> Optional[Dict[str, Any]]:
-        """done.json of a finished job whose checkpoint still exists, else None."""
+        """done.json of a finished job whose checkpoint and config still exist, else None; an
+        unreadable done.json is a one-line ValueError saying to delete it."""
         if not self.done_path.exists():
             return None
-        done = json.loads(self.done_path.read_text())
-        return done if Path(done["checkpoint"]).exists() else None
+        try:
+            done = json.loads(self.done_path.read_text())
+            paths = [Path(done["checkpoint"]), Path(done["config"])]
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise ValueError(f"region {self.region_id}: {self.done_path} is unreadable ({type(err).__name__}: "
+                             f"{str(err)[:120]}); {self.retrain_hint(self.done_path)}") from None
+        return done if all(p.exists() for p in paths) else None
+
+    def verified_result(self) -> Optional[Dict[str, Any]]:
+        """`result()` whose "checkpoint_sha256" matches the checkpoint on disk: hashed again (and
+        done.json rewritten) only when its size or mtime differ from those recorded; a changed
+        checkpoint must still load safely (else a one-line ValueError saying to delete it)."""
+        done = self.result()
+        if done is None:
+            return None
+        ckpt = Path(done["checkpoint"])
+        stamp = file_stamp(ckpt)
+        if done.get("checkpoint_sha256") and done.get("checkpoint_stamp") == stamp:
+            return done
+        sha = file_sha256(ckpt)
+        if done.get("checkpoint_sha256") not in (None, sha):
+            from stars_gs_ns.utils.checkpoints import load_checkpoint
+
+            state = load_checkpoint(ckpt, self.retrain_hint(ckpt))
+            means = state["pipeline"].get("_model.gauss_params.means")
+            if means is None:
+                raise ValueError(f"region {self.region_id}: {ckpt} holds no Gaussians; {self.retrain_hint(ckpt)}")
+            print(f"warning: region {self.region_id}: {ckpt} changed since training (sha256 differs); "
+                  "its refinement, merge and mesh are redone", file=sys.stderr)
+            done["gaussians"] = int(means.shape[0])
+        done.update(checkpoint_sha256=sha, checkpoint_stamp=stamp)
+        atomic_write_text(self.done_path, json.dumps(done, indent=1))
+        return done
 
 
 def region_config(job: RegionJob):
@@ -113,6 +154,8 @@ def train_region(job: RegionJob) -> Dict[str, Any]:
         "psnr": float(metrics["psnr"]),
         "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",
         "peak_gpu_gib": round(torch.cuda.max_memory_allocated() / 2**30, 2) if torch.cuda.is_available() else None,
+        "checkpoint_stamp": file_stamp(ckpts[-1]),
+        "checkpoint_sha256": file_sha256(ckpts[-1]),
     }
     atomic_write_text(job.done_path, json.dumps(done, indent=1))
     return done
@@ -145,6 +188,9 @@ def main(argv=None) -> int:
     if len(argv) != 1:
         print("usage: python -m stars_gs_ns.regions.train JOB.json", file=sys.stderr)
         return 2
+    from stars_gs_ns.utils.processes import die_with_parent
+
+    die_with_parent()
     done = train_region(RegionJob.read(Path(argv[0])))
     print(json.dumps(done))
     return 0
