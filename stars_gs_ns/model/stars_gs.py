@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple, Type, Union
 
 import torch
+from gsplat.strategy import DefaultStrategy
 from pytorch_msssim import SSIM
 from torch.nn import Parameter
 
@@ -151,6 +152,8 @@ class StarsGSModel(SplatfactoModel):
     """Gaussian splatting model of STARS-GS (see DESIGN.md, step 6)."""
 
     config: StarsGSModelConfig
+    gradient_key = "means2d"
+    """The rasterizer's `info` entry whose 2D gradient drives densification."""
 
     # ---------------------------------------------------------------- set-up
     def populate_modules(self):
@@ -216,8 +219,6 @@ class StarsGSModel(SplatfactoModel):
             self.bil_grids = BilateralGrid(
                 num=self.num_train_data, grid_X=cfg.grid_shape[0], grid_Y=cfg.grid_shape[1], grid_W=cfg.grid_shape[2]
             )
-        from gsplat.strategy import DefaultStrategy
-
         self.strategy = DefaultStrategy(
             prune_opa=cfg.cull_alpha_thresh,
             grow_grad2d=cfg.densify_grad_thresh,
@@ -234,6 +235,7 @@ class StarsGSModel(SplatfactoModel):
             absgrad=cfg.use_absgrad,
             revised_opacity=False,
             verbose=True,
+            key_for_gradient=self.gradient_key,
         )
         self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
         self.nbr_edges: Optional[torch.Tensor] = None  # [E, 2] over the current Gaussians

@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from typing import Dict, List, Literal, Optional, Type, Union
 
 import torch
-from gsplat.strategy import DefaultStrategy
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.models.splatfacto import get_viewmat
 from nerfstudio.utils.rich_utils import CONSOLE
@@ -64,6 +63,7 @@ class Stars2DGSModel(StarsGSModel):
     """2D Gaussian splatting (surfels) baseline."""
 
     config: Stars2DGSModelConfig
+    gradient_key = "gradient_2dgs"  # splatfacto's schedule, the 2D gradient from the surfels' pixel shift
 
     def populate_modules(self):
         cfg = self.config
@@ -79,17 +79,6 @@ class Stars2DGSModel(StarsGSModel):
         with torch.no_grad():
             scales = self.gauss_params["scales"]
             scales[:, 2] = scales[:, :2].min(dim=-1).values + FLAT_LOG_RATIO
-        old = self.strategy
-        # the same schedule as splatfacto's, but the 2D gradient comes from the surfels' pixel shift
-        self.strategy = DefaultStrategy(
-            prune_opa=old.prune_opa, grow_grad2d=old.grow_grad2d, grow_scale3d=old.grow_scale3d,
-            grow_scale2d=old.grow_scale2d, prune_scale3d=old.prune_scale3d, prune_scale2d=old.prune_scale2d,
-            refine_scale2d_stop_iter=old.refine_scale2d_stop_iter, refine_start_iter=old.refine_start_iter,
-            refine_stop_iter=old.refine_stop_iter, reset_every=old.reset_every, refine_every=old.refine_every,
-            pause_refine_after_reset=old.pause_refine_after_reset, absgrad=False, revised_opacity=False,
-            verbose=old.verbose, key_for_gradient="gradient_2dgs",
-        )
-        self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
 
     # ---------------------------------------------------------------- rendering
     def _render_2dgs(self, params: Dict[str, torch.Tensor], viewmat: torch.Tensor, K: torch.Tensor, W: int, H: int):
