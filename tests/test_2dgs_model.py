@@ -155,3 +155,27 @@ def test_median_depth_views_lie_on_the_scene_surfaces(trained, tiny_scene):
     # cameras fly at 5.5-7 m; the surfaces are between 0 and 1.2 m
     inside = (z > -0.4) & (z < 1.6)
     assert inside.mean() > 0.85, (inside.mean(), np.percentile(z, [5, 50, 95]))
+
+
+def test_expected_depth_views_are_the_models_own_depth_render(trained, tiny_scene):
+    """depth_kind="expected" fuses the render's alpha-normalized depth (not the median), in the
+    COLMAP frame, on the same pixels' surfaces; an unknown kind is refused."""
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from stars_gs_ns.data.transforms import load_dataparser_transform
+    from stars_gs_ns.export.tsdf import TSDFParams, backproject, model_views
+
+    config = trained["config"]
+    _, pipeline, _, _ = eval_setup(config, test_mode="test")
+    pipeline.model.get_median_depth = lambda cam: pytest.fail("expected depth must not read the median")
+    transform, scale = load_dataparser_transform(Path(config).parent / "dataparser_transforms.json")
+    cam = pipeline.datamanager.train_dataset.cameras[0:1].to(pipeline.model.device)
+    with torch.no_grad():
+        out = pipeline.model.get_outputs_for_camera(cam)
+    want = torch.where(out["accumulation"][..., 0] >= 0.5, out["depth"][..., 0] / scale, 0.0).cpu().numpy()
+    views = list(model_views(pipeline, TSDFParams(), transform, scale, stride=100, depth_kind="expected"))
+    assert len(views) == 1 and np.allclose(views[0][0], want, rtol=1e-5, atol=1e-6)
+    z = backproject(views[0][0], views[0][2], views[0][3])[:, 2]
+    assert ((z > -0.4) & (z < 1.6)).mean() > 0.85
+    with pytest.raises(ValueError, match="median or expected"):
+        next(model_views(pipeline, TSDFParams(), transform, scale, depth_kind="mean"))

@@ -90,6 +90,9 @@ class Benchmark:
     """Median depth rendered at 1/downscale resolution for the meshes. 2 makes the view archives
     4x smaller for transport but changes the ranking: flattened (stars-gs) Gaussians lose F1 at half
     resolution and gain it at full (benchmarks/RESULTS.md)."""
+    depth: Literal["median", "expected"] = "median"
+    """The depth every cell is meshed from (one choice for all methods): the median (T = 0.5
+    crossing) or the expected depth."""
     voxel_size: float = 0.0
     """TSDF voxel (COLMAP units); 0: the preset's, or 1/400 of the SfM extent for real scenes."""
     stage: Literal["all", "gpu", "mesh", "report"] = "all"
@@ -127,8 +130,9 @@ class Benchmark:
         return gpu if torch.cuda.is_available() else cpu
 
     def _train_key(self, scene: Scene, method: Method) -> str:
+        depth = [] if self.depth == "median" else [self.depth]  # median cells keep their keys
         return _key([vars(method), str(scene.path), self._iterations(scene, method), self.refine_iterations, self.grid,
-                     self.downscale, self.seed])
+                     self.downscale, self.seed, *depth])
 
     def train_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
         import torch
@@ -150,7 +154,7 @@ class Benchmark:
         if torch.cuda.is_available():
             peak = max(peak or 0.0, torch.cuda.max_memory_allocated() / 2**30)
         images = evaluate_images(config)
-        views = export_views(config, cell / "views", downscale=self.downscale, with_rgb=False)
+        views = export_views(config, cell / "views", downscale=self.downscale, with_rgb=False, depth=self.depth)
         row = {"key": key, "scene": scene.name, "method": method.name, "iterations": iters, "train_s": round(train_s, 1),
                "gaussians": _gaussian_count(config), "peak_gpu_gib": None if peak is None else round(peak, 2),
                "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",

@@ -6,7 +6,7 @@ import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import List, Sequence, Tuple, Union
+from typing import List, Literal, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -124,12 +124,14 @@ def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Pa
 
 
 def export_views(config_path: Path, out_dir: Path, split: str = "train", downscale: int = 1, alpha_min: float = 0.5,
-                 with_rgb: bool = True) -> dict:
-    """Render every view's median depth (and colour) of a run into a view archive; returns timing info."""
+                 with_rgb: bool = True, depth: str = "median") -> dict:
+    """Render every view's median (or expected) depth and colour of a run into a view archive;
+    returns timing info."""
     pipeline, transform, scale = load_run(config_path)
     t0 = time.time()
     index = write_view_archive(
-        model_views(pipeline, TSDFParams(alpha_min=alpha_min), transform, scale, split=split, downscale=downscale),
+        model_views(pipeline, TSDFParams(alpha_min=alpha_min), transform, scale, split=split, downscale=downscale,
+                    depth_kind=depth),
         out_dir, with_rgb=with_rgb,
     )
     seconds = time.time() - t0
@@ -189,6 +191,8 @@ class ExportViews:
     """Pixels with less accumulated opacity get no depth."""
     rgb: bool = True
     """Store colour too (for vertex colours)."""
+    depth: Literal["median", "expected"] = "median"
+    """The depth fused: median (T = 0.5 crossing) or expected (alpha-normalized mean)."""
 
     def __post_init__(self) -> None:
         _check_positive_int(self.downscale, "--downscale", "1 renders at full resolution")
@@ -197,6 +201,6 @@ class ExportViews:
 
     def main(self) -> None:
         info = export_views(self.load_config, self.output_dir, downscale=self.downscale, alpha_min=self.alpha_min,
-                            with_rgb=self.rgb)
+                            with_rgb=self.rgb, depth=self.depth)
         print(f"views: {info['archive']}  ({info['views']} views at {info['size'][0]}x{info['size'][1]}, "
               f"{info['ms_per_view']} ms/view)  mesh it with: stars-gs export mesh --views {info['archive']}")

@@ -318,13 +318,16 @@ def remove_small_clusters(mesh, min_triangles: int, keep_largest: int = 0):
 
 @torch.no_grad()
 def model_views(pipeline, params: TSDFParams, transform: np.ndarray, scale: float, split: str = "train",
-                downscale: int = 1, stride: int = 1):
-    """Yield fusable views of a trained nerfstudio pipeline: median depth, colour, K, w2c (COLMAP frame).
+                downscale: int = 1, stride: int = 1, depth_kind: str = "median"):
+    """Yield fusable views of a trained nerfstudio pipeline: depth, colour, K, w2c (COLMAP frame).
 
     `downscale` renders every view at 1/downscale of its resolution (a TSDF voxel usually spans
     several pixels on the ground, so full resolution mostly costs time); `stride` uses every
-    stride-th view only.
+    stride-th view only. `depth_kind`: "median" (the T = 0.5 crossing, the default) or "expected"
+    (the alpha-normalized mean depth of the model's own render), to compare the two for any method.
     """
+    if depth_kind not in ("median", "expected"):
+        raise ValueError(f"depth {depth_kind!r}: choose median or expected")
     from tqdm import tqdm
 
     from stars_gs_ns.model.stars_gs import splat_median_depth
@@ -338,9 +341,12 @@ def model_views(pipeline, params: TSDFParams, transform: np.ndarray, scale: floa
         if downscale != 1:
             cam.rescale_output_resolution(1.0 / downscale)
         outputs = model.get_outputs_for_camera(cam)
-        # a model with its own median (stars-2dgs: the surfels' render_median) uses it
-        get_median = getattr(model, "get_median_depth", None)
-        median = (get_median(cam) if get_median is not None else splat_median_depth(model, cam))[..., 0]
+        if depth_kind == "expected":
+            median = torch.where(outputs["accumulation"] > 0, outputs["depth"], torch.zeros_like(outputs["depth"]))[..., 0]
+        else:
+            # a model with its own median (stars-2dgs: the surfels' render_median) uses it
+            get_median = getattr(model, "get_median_depth", None)
+            median = (get_median(cam) if get_median is not None else splat_median_depth(model, cam))[..., 0]
         ok = (outputs["accumulation"][..., 0] >= params.alpha_min) & (median > 0)
         depth = torch.where(ok, median / scale, torch.zeros_like(median)).cpu().numpy()
         rgb = outputs["rgb"].clamp(0, 1).cpu().numpy()

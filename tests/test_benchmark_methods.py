@@ -1,0 +1,41 @@
+"""Benchmark method names: the table's methods and study variants METHOD+OPTION=VALUE."""
+
+from __future__ import annotations
+
+import pytest
+
+from stars_gs_ns.benchmark.methods import METHODS, get_method, parse_methods
+
+
+def test_study_variant_carries_typed_overrides_and_its_own_name():
+    m = get_method("stars-gs+nbr_lambda_max=0.1+refine_every=100+nbr_modulation=false+pipeline.model.rasterizer=torch")
+    assert m.kind == "single" and m.model == "stars-gs" and m.name.startswith("stars-gs+")
+    assert dict(m.overrides) == {"pipeline.model.nbr_lambda_max": 0.1, "pipeline.model.refine_every": 100,
+                                 "pipeline.model.nbr_modulation": False, "pipeline.model.rasterizer": "torch"}
+    assert get_method("stars-gs") is METHODS["stars-gs"] and METHODS["stars-gs"].overrides == ()
+    # a variant is a different cell: its key material (vars) differs from the base method's
+    assert vars(m) != vars(METHODS["stars-gs"])
+    assert [x.name for x in parse_methods("splatfacto, 2dgs,stars-gs+flat_lambda=0.1")] == [
+        "splatfacto", "2dgs", "stars-gs+flat_lambda=0.1"]
+
+
+@pytest.mark.parametrize("name, message", [("nosuch+a=1", "unknown benchmark method"),
+                                           ("full+refine_every=100", "single-model methods only"),
+                                           ("stars-gs+nbr_lambda_max", "OPTION=VALUE")])
+def test_bad_method_names_say_what_to_write(name, message):
+    with pytest.raises(ValueError, match=message):
+        get_method(name)
+
+
+def test_variant_overrides_reach_the_trainer_config(tmp_path, monkeypatch):
+    """train_for_demo applies a variant's overrides on top of the method's schedule."""
+    from stars_gs_ns import cli
+    from stars_gs_ns.training import run
+
+    seen = {}
+    monkeypatch.setattr(run, "train_stars_gs", lambda **kw: seen.update(kw) or tmp_path / "config.yml")
+    m = get_method("stars-gs+refine_every=77+flat_lambda=0.5")
+    cli.train_for_demo(tmp_path, tmp_path / "out", 10000, m.model, overrides=dict(m.overrides))
+    extra = seen["extra"]
+    assert extra["pipeline.model.refine_every"] == 77 and extra["pipeline.model.flat_lambda"] == 0.5
+    assert extra["pipeline.model.nbr_start_step"] == cli.neighbourhood_schedule(10000)["pipeline.model.nbr_start_step"]
