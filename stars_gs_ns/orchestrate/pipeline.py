@@ -45,6 +45,9 @@ from stars_gs_ns.partition.pipeline import PartitionConfig
 from stars_gs_ns.regions.refine import RefineConfig
 from stars_gs_ns.regions.train import RegionJob
 from stars_gs_ns.utils.atomic import atomic_write_text
+from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
+from stars_gs_ns.utils.lock import RunLock
+from stars_gs_ns.utils.processes import cmdline, hostname, pid_alive, stop
 
 SCHEMA = "stars-gs-run"
 
@@ -130,8 +133,6 @@ class Train:
     # ------------------------------------------------------------------ entry
     def main(self) -> Path:
         """Run (or resume) the whole chain; returns the merged run's config.yml."""
-        from stars_gs_ns.utils.lock import RunLock
-
         out = Path(self.output_dir or Path(self.data) / "stars_gs_run")
         out.mkdir(parents=True, exist_ok=True)
         with RunLock(out), _sigterm_as_interrupt():
@@ -149,7 +150,7 @@ class Train:
 
     def _run(self, out: Path, manifest: "Manifest") -> Path:
         t_all = time.time()
-        manifest.doc["orchestrator"] = {"pid": os.getpid(), "host": _host(),
+        manifest.doc["orchestrator"] = {"pid": os.getpid(), "host": hostname(),
                                         "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
         _stop_orphans(manifest)
         manifest.save()
@@ -283,7 +284,7 @@ class Train:
 
         def started(job: RegionJob, pid: Optional[int]) -> None:
             manifest.doc["regions"][str(job.region_id)].update(
-                state="running" if pid else "submitted", pid=pid, host=_host(), job=str(job.job_path),
+                state="running" if pid else "submitted", pid=pid, host=hostname(), job=str(job.job_path),
                 started=time.strftime("%Y-%m-%dT%H:%M:%S"))
             manifest.save()
 
@@ -325,7 +326,6 @@ class Train:
     def _merge(self, out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Path],
                manifest: Manifest) -> Path:
         from stars_gs_ns.orchestrate.refine_stage import merge_all, region_results
-        from stars_gs_ns.utils.fingerprint import file_sha256
 
         results = region_results(jobs)
         key = _hash(["merge-v2", [results[r]["checkpoint_sha256"] for r in sorted(results)],
@@ -397,12 +397,6 @@ class _sigterm_as_interrupt:
         return False
 
 
-def _host() -> str:
-    from stars_gs_ns.utils.processes import hostname
-
-    return hostname()
-
-
 def _mark_running(manifest: Manifest, state: str) -> None:
     """After an interrupt or an error: what was running gets `state` (queued regions stay "queued")."""
     groups = [manifest.doc["stages"].values(), manifest.doc["regions"].values(), manifest.doc["pairs"].values()]
@@ -417,11 +411,9 @@ def _mark_running(manifest: Manifest, state: str) -> None:
 def _stop_orphans(manifest: Manifest) -> None:
     """Stop region processes an earlier run left behind (a region's recorded PID, on this host, is
     alive and still running that region's job): a warning per process, then SIGTERM/SIGKILL."""
-    from stars_gs_ns.utils.processes import cmdline, pid_alive, stop
-
     for rid, rec in manifest.doc["regions"].items():
         pid, job = rec.get("pid"), rec.get("job")
-        if not pid or rec.get("host") != _host() or not job:
+        if not pid or rec.get("host") != hostname() or not job:
             continue
         if pid_alive(int(pid)) and job in cmdline(int(pid)):
             print(f"warning: region {rid}: stopping training process {pid} left running by an earlier run "
@@ -449,8 +441,6 @@ def _partition_ok(doc: dict, part_dir: Path, fp) -> bool:
 
 def _merged_ok(result) -> bool:
     """Whether the merged run a merge result names is still there, checkpoint unchanged."""
-    from stars_gs_ns.utils.fingerprint import file_stamp
-
     if not result or "checkpoint" not in result or not Path(result["config"]).exists():
         return False
     ckpt = Path(result["checkpoint"])

@@ -26,6 +26,9 @@ from stars_gs_ns.regions.merge import PREFIX, merge_regions, partition_labels, w
 from stars_gs_ns.regions.refine import GEOMETRIC, RefineConfig, apply_update, mean_l_ov, median_spacing, refine_pair
 from stars_gs_ns.regions.train import RegionJob
 from stars_gs_ns.utils.atomic import atomic_file
+from stars_gs_ns.utils.checkpoints import load_checkpoint, load_safely
+from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
+from stars_gs_ns.utils.safe_config import load_config
 
 
 def _key(obj) -> str:
@@ -38,8 +41,6 @@ class SceneData:
 
     def __init__(self, region_config: Path, device: torch.device):
         from nerfstudio.data.datasets.base_dataset import InputDataset
-
-        from stars_gs_ns.utils.safe_config import load_config
 
         config = load_config(region_config)
         dp = config.pipeline.datamanager.dataparser
@@ -66,9 +67,6 @@ class SceneData:
 def load_region_model(config: Path, checkpoint: Optional[Path] = None, fix: Optional[str] = None):
     """The model of a region run (as nerfstudio's eval_setup, but the config is read with the safe
     loader and the checkpoint -- default the run's latest -- with weights_only=True)."""
-    from stars_gs_ns.utils.checkpoints import load_checkpoint
-    from stars_gs_ns.utils.safe_config import load_config
-
     cfg = load_config(config)
     cfg.load_dir = cfg.get_checkpoint_dir()
     if checkpoint is None:
@@ -91,8 +89,6 @@ def _pair_fix(path: Path) -> str:
 
 def load_pair(path: Path) -> dict:
     """A pair file (weights_only; one-line ValueError for anything else)."""
-    from stars_gs_ns.utils.checkpoints import load_safely
-
     doc = load_safely(path, _pair_fix(path))
     if not isinstance(doc, dict) or not {"key", "regions", "a", "b"} <= set(doc):
         raise ValueError(f"{path} is not a refinement pair file; {_pair_fix(path)}")
@@ -208,9 +204,6 @@ def merge_all(out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Pa
     """Apply the refinement updates to the region checkpoints, keep the owned Gaussians, write the
     merged run; returns {"config", "gaussians", "owned"}."""
     from stars_gs_ns.partition.pipeline import load_partition
-
-    from stars_gs_ns.utils.checkpoints import load_checkpoint
-    from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
 
     results = region_results(jobs)
     states, steps = {}, []
