@@ -13,6 +13,7 @@ import tyro
 from typing_extensions import Annotated
 
 from stars_gs_ns.evaluation.geometry_cli import EvalGeometry
+from stars_gs_ns.evaluation.seams_cli import EvalSeams
 from stars_gs_ns.export.gaussians import ExportGaussians
 from stars_gs_ns.export.mesh import ExportMesh, ExportViews
 from stars_gs_ns.export.regions import ExportRegions
@@ -82,6 +83,8 @@ class Demo:
     rasterizer: Literal["auto", "gsplat", "torch"] = "auto"
     scene_dir: Optional[Path] = None
     """Use (or create) the scene here instead of OUTPUT_DIR/scene, e.g. to share it between methods."""
+    max_gaussians: Optional[int] = None
+    """Gaussian budget of the model (stars-gs only): densification never leaves more; None: no budget."""
     tsdf: TSDFParams = field(default_factory=lambda: TSDFParams(voxel_size=0.0))
     """TSDF options; voxel-size 0 means the preset's default."""
 
@@ -104,7 +107,8 @@ class Demo:
             make_aerial_scene(scene, preset=self.preset, seed=self.seed)
         times["scene"] = time.time() - t
         t = time.time()
-        config = train_for_demo(scene, out / "train", iterations, self.method, self.rasterizer)
+        config = train_for_demo(scene, out / "train", iterations, self.method, self.rasterizer,
+                                max_gaussians=self.max_gaussians)
         times["train"] = time.time() - t
         t = time.time()
         mesh_info = extract_mesh(config, out / "mesh.ply", tsdf)
@@ -118,6 +122,7 @@ class Demo:
             "method": self.method,
             "device": "cuda" if cuda else "cpu",
             "iterations": iterations,
+            "max_gaussians": self.max_gaussians,
             "precision": round(geo.precision, 4),
             "recall": round(geo.recall, 4),
             "f1": round(geo.f1, 4),
@@ -138,18 +143,26 @@ class Demo:
 
 
 def train_for_demo(scene: Path, output_dir: Path, iterations: int, method: str, rasterizer: str = "auto",
-                   overrides: Optional[Dict[str, object]] = None) -> Path:
+                   overrides: Optional[Dict[str, object]] = None, max_gaussians: Optional[int] = None) -> Path:
     """Train `method` (splatfacto, stars-2dgs, stars-gs or stars-gs-<ablation>) on a generated scene
-    with the demo schedule."""
+    with the demo schedule. `max_gaussians`: the model's Gaussian budget (None: none); a variant's
+    own `pipeline.model.max_gaussians` in `overrides` wins over it."""
+    from stars_gs_ns.model.budget import check_max_gaussians
     from stars_gs_ns.training.ablations import method_overrides
     from stars_gs_ns.training.run import train_stars_gs
 
+    check_max_gaussians(max_gaussians)
+    if max_gaussians is not None and method == "splatfacto":
+        raise ValueError("max_gaussians: the splatfacto baseline is nerfstudio's own model and has no Gaussian "
+                         "budget; leave splatfacto out or drop the budget")
     extra = short_schedule(iterations)
     if method == "stars-2dgs":
         extra.update(two_dgs_schedule(iterations))
     elif method != "splatfacto":
         extra.update(neighbourhood_schedule(iterations))
         extra.update(method_overrides(method))
+    if max_gaussians is not None:
+        extra["pipeline.model.max_gaussians"] = max_gaussians
     extra.update(overrides or {})  # study variants: on top of the schedule
     return train_stars_gs(data=scene, output_dir=output_dir, iterations=iterations, rasterizer=rasterizer,
                           experiment_name=method, extra=extra, baseline=method == "splatfacto",
@@ -197,7 +210,6 @@ def score_mesh(scene: Path, mesh: Path, output_dir: Path, seed: int = 0, split_b
     """P/R/F1 of `mesh` against a generated scene's LiDAR (writes geometry.json/png to output_dir),
     also per class (roof, facade, ground, tree, other: `result.by_class`); `class_report` ("worst" or a
     class) also draws that class's errors (geometry_CLASS.png)."""
-    from stars_gs_ns.evaluation.geometry_cli import EvalGeometry
 
     meta = json.loads((scene / "gt" / "meta.json").read_text())
     # tau from the LiDAR thinned to the images' ground sample distance: a surface cannot be
@@ -271,11 +283,12 @@ class Partition:
 
 @dataclass
 class Eval:
-    """Evaluate a mesh (geometry) or a trained run (images)."""
+    """Evaluate a mesh (geometry; seams: inside the overlap bands vs away) or a trained run (images)."""
 
     cmd: Union[
         Annotated[EvalGeometry, tyro.conf.subcommand("geometry")],
         Annotated[EvalImages, tyro.conf.subcommand("images")],
+        Annotated[EvalSeams, tyro.conf.subcommand("seams")],
     ]
 
     def main(self) -> None:

@@ -56,7 +56,8 @@ def _option_value(text: str) -> object:
 
 def get_method(name: str) -> Method:
     """A method of the table, or a study variant `BASE+OPTION=VALUE[+...]` of a single-model method:
-    OPTION is a model option (`stars-gs+nbr_lambda_max=0.1+refine_every=100`) or a dotted config path."""
+    OPTION is a model option (`stars-gs+nbr_lambda_max=0.1+refine_every=100`, a Gaussian budget
+    `stars-gs+max_gaussians=4000`) or a dotted config path."""
     base, *options = name.split("+")
     if base not in METHODS:
         raise ValueError(f"unknown benchmark method {base!r}; choose from {', '.join(TABLE_ORDER)}")
@@ -70,7 +71,15 @@ def get_method(name: str) -> Method:
         key, eq, value = opt.partition("=")
         if not eq or not key:
             raise ValueError(f"method {name!r}: write each option as OPTION=VALUE, e.g. stars-gs+nbr_lambda_max=0.1")
-        overrides.append((key if "." in key else f"pipeline.model.{key}", _option_value(value)))
+        key = key if "." in key else f"pipeline.model.{key}"
+        if key == "pipeline.model.max_gaussians":  # a budget variant: say what is wrong before any training
+            from stars_gs_ns.model.budget import check_max_gaussians
+
+            try:
+                check_max_gaussians(_option_value(value))
+            except ValueError as err:
+                raise ValueError(f"method {name!r}: {err}") from None
+        overrides.append((key, _option_value(value)))
     return replace(method, name=name, overrides=tuple(overrides), description=f"{method.description}, {', '.join(options)}")
 
 

@@ -16,11 +16,12 @@ import hashlib
 import json
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple
 
-from stars_gs_ns.benchmark.methods import Method, parse_methods
+from stars_gs_ns.benchmark.methods import Method, get_method, parse_methods
+from stars_gs_ns.model.budget import check_max_gaussians
 from stars_gs_ns.utils.atomic import atomic_write_text
 
 
@@ -97,12 +98,23 @@ class Benchmark:
     """TSDF voxel (COLMAP units); 0: the preset's, or 1/400 of the SfM extent for real scenes."""
     stage: Literal["all", "gpu", "mesh", "report"] = "all"
     seed: int = 0
+    max_gaussians: Optional[int] = None
+    """Gaussian budget of every model: each single model and each region model of a region method
+    prunes its lowest-opacity Gaussians down to it after densifying (a merged region run holds up
+    to regions x N). Part of the cells' keys; a variant's own +max_gaussians=N wins. Default: none."""
+
+    def __post_init__(self):
+        check_max_gaussians(self.max_gaussians)
 
     def main(self) -> Path:
         out = Path(self.out)
         out.mkdir(parents=True, exist_ok=True)
         scenes = [parse_scene(s, out) for s in self.scenes]
         methods = parse_methods(self.methods)
+        unbudgeted = [m.name for m in methods if m.model == "splatfacto" and self._max_gaussians(m) is not None]
+        if unbudgeted and self.stage in ("all", "gpu"):
+            raise ValueError(f"--max-gaussians: {', '.join(unbudgeted)} (nerfstudio's own splatfacto) has no "
+                             "Gaussian budget; leave it out of --methods or drop --max-gaussians")
         for scene in scenes:
             if self.stage in ("all", "gpu"):
                 ensure_scene(scene)
@@ -129,10 +141,16 @@ class Benchmark:
         cpu, gpu, _ = DEMO_PRESETS[scene.preset or "city"]
         return gpu if torch.cuda.is_available() else cpu
 
+    def _max_gaussians(self, method: Method) -> Optional[int]:
+        """The budget of `method`'s models: its variant's own max_gaussians, else --max-gaussians."""
+        return dict(method.overrides).get("pipeline.model.max_gaussians", self.max_gaussians)
+
     def _train_key(self, scene: Scene, method: Method) -> str:
         depth = [] if self.depth == "median" else [self.depth]  # median cells keep their keys
+        cap = self._max_gaussians(method)
+        budget = [] if cap is None else [{"max_gaussians": cap}]  # unbudgeted cells keep their keys
         return _key([vars(method), str(scene.path), self._iterations(scene, method), self.refine_iterations, self.grid,
-                     self.downscale, self.seed, *depth])
+                     self.downscale, self.seed, *depth, *budget])
 
     def train_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
         import torch
@@ -155,7 +173,9 @@ class Benchmark:
             peak = max(peak or 0.0, torch.cuda.max_memory_allocated() / 2**30)
         images = evaluate_images(config)
         views = export_views(config, cell / "views", downscale=self.downscale, with_rgb=False, depth=self.depth)
-        row = {"key": key, "scene": scene.name, "method": method.name, "iterations": iters, "train_s": round(train_s, 1),
+        row = {"key": key, "scene": scene.name, "method": method.name, "iterations": iters,
+               "region_iterations": iters if method.kind == "regions" else None,
+               "max_gaussians": self._max_gaussians(method), "train_s": round(train_s, 1),
                "gaussians": _gaussian_count(config), "peak_gpu_gib": None if peak is None else round(peak, 2),
                "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",
                "config": str(config), "views": views["archive"], **images}
@@ -170,17 +190,23 @@ class Benchmark:
             offline_lpips_for_splatfacto()
 
             return train_for_demo(scene.path, cell / "train", iters, method.model,
-                                  overrides=dict(method.overrides)), None
+                                  overrides=dict(method.overrides), max_gaussians=self.max_gaussians), None
         from stars_gs_ns.orchestrate.pipeline import Train
         from stars_gs_ns.partition.pipeline import PartitionConfig
         from stars_gs_ns.regions.refine import RefineConfig
 
         n = self.grid[0] * self.grid[1]
         refine = self.refine_iterations or max(1, iters // 10)
+        budget = {}
+        if self.max_gaussians is not None:
+            if "max_gaussians" in {f.name for f in fields(Train)}:
+                budget = {"max_gaussians": self.max_gaussians}
+            else:  # a Train without the field: the same model-config override, as text (Train.extra's type)
+                budget = {"extra": {"pipeline.model.max_gaussians": str(self.max_gaussians)}}
         run = Train(data=scene.path, output_dir=cell / "run", iterations=iters, model=method.model,
                     partition=PartitionConfig(method=method.partition, grid=self.grid, k_total=n, seed=self.seed),
                     refine=method.refine, refine_config=RefineConfig(refine_iterations=refine), mesh=False, quiet=True,
-                    max_parallel=self.region_parallel, force_regions=True)  # as asked: no small-site rule
+                    max_parallel=self.region_parallel, force_regions=True, **budget)  # force: no small-site rule
         merged = run.main()
         peaks = [json.loads(p.read_text()).get("peak_gpu_gib") for p in (cell / "run" / "regions").glob("*/done.json")]
         peaks = [p for p in peaks if p is not None]
@@ -318,6 +344,14 @@ def collect(out: Path, scenes: List[str], methods: List[str]) -> List[Dict]:
                 continue
             geo = _read(cell / "geometry.json") or {}
             row = {**train, **{k: v for k, v in geo.items() if k != "key"}}
+            # cells trained before these fields: no budget; a region cell's iterations were per region
+            row.setdefault("max_gaussians", None)
+            if "region_iterations" not in row:
+                try:
+                    regions = get_method(m).kind == "regions"
+                except ValueError:
+                    regions = False
+                row["region_iterations"] = row.get("iterations") if regions else None
             index = Path(train.get("views") or "") / "views.json"
             if train.get("views") and index.exists():
                 if "coverage" not in row:

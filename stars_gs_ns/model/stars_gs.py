@@ -14,6 +14,7 @@ from typing import Dict, List, Literal, Optional, Tuple, Type, Union
 
 import torch
 from gsplat.strategy import DefaultStrategy
+from gsplat.strategy import ops as strategy_ops
 from pytorch_msssim import SSIM
 from torch.nn import Parameter
 
@@ -31,6 +32,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 
 from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
+from stars_gs_ns.model import budget
 from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quats_from_normals
 from stars_gs_ns.model.order import permute_gaussians
 from stars_gs_ns.neighbourhood import kernels
@@ -146,6 +148,14 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """Densify every this many steps (the paper's 250; splatfacto: 100); the graph is updated after each."""
     reset_alpha_every: int = 12
     """Reset opacities every this many densifications: 12 x 250 keeps splatfacto's 3,000 steps."""
+    max_gaussians: Optional[int] = None
+    """Gaussian budget: the model never holds more than this many Gaussians after a densification
+    (refine) step; when densification grows past it, the lowest-opacity Gaussians are pruned down to
+    it (their structure attributes and graph nodes with them). Seed points beyond it are cut at
+    set-up to a fixed random subset (`model/budget.py` says why). None: no budget."""
+
+    def __post_init__(self):
+        budget.check_max_gaussians(self.max_gaussians)
 
 
 class StarsGSModel(SplatfactoModel):
@@ -166,6 +176,14 @@ class StarsGSModel(SplatfactoModel):
         else:
             means = (torch.rand((cfg.num_random, 3)) - 0.5) * cfg.random_scale
             seed_rgb = None
+        # the budget from the start: seed Gaussians share one opacity, so a fixed random subset
+        # (checked here too: dotted overrides set the field after __post_init__)
+        seed_rows = budget.seed_keep_rows(means.shape[0], cfg.max_gaussians)
+        if seed_rows is not None:
+            CONSOLE.log(f"max_gaussians {cfg.max_gaussians}: keeping a fixed random subset of the {means.shape[0]} "
+                        "seed points")
+            means = means[seed_rows]
+            seed_rgb = None if seed_rgb is None else seed_rgb[seed_rows]
         n = means.shape[0]
         distances, _ = self.k_nearest_sklearn(means, 3)
         avg_dist = torch.from_numpy(distances).mean(dim=-1, keepdim=True).clamp_min(1e-7)
@@ -181,7 +199,7 @@ class StarsGSModel(SplatfactoModel):
         # region training (StarsGSDataManager) names its partition in the metadata
         partition = cfg.partition or (self.kwargs.get("metadata") or {}).get("partition_dir")
         if partition is not None and self.seed_points is not None and not cfg.random_init:
-            self._apply_partition_features(shape, Path(partition))
+            self._apply_partition_features(shape, Path(partition), seed_rows)
         scales = torch.log(avg_dist.repeat(1, 3))
         quats = random_quat_tensor(n)
         if cfg.align_init_to_normals and self.seed_points is not None and not cfg.random_init:
@@ -251,9 +269,10 @@ class StarsGSModel(SplatfactoModel):
         self._nbr_terms: Optional[Tuple[tuple, tuple]] = None  # (inputs key, losses and gradients)
         self._modulated_optimizers = None
 
-    def _apply_partition_features(self, shape: Dict[str, "np.ndarray"], partition: Path) -> None:
+    def _apply_partition_features(self, shape: Dict[str, "np.ndarray"], partition: Path,
+                                  seed_rows: Optional[torch.Tensor] = None) -> None:
         """Overwrite kNN features of seed points with the partition's (robust normals rotated into
-        the training frame)."""
+        the training frame). `seed_rows`: the seed points kept under the budget (None: all)."""
         import numpy as np
 
         from stars_gs_ns.export.regions import load_partition_points
@@ -262,6 +281,8 @@ class StarsGSModel(SplatfactoModel):
         if "points3D_ids" not in meta or "colmap_to_ns_rotation" not in meta:
             raise ValueError("--pipeline.model.partition needs the stars-colmap dataparser (COLMAP point ids)")
         seed_ids = np.asarray(meta["points3D_ids"])
+        if seed_rows is not None:
+            seed_ids = seed_ids[seed_rows.numpy()]
         part = load_partition_points(partition)
         order = np.argsort(part["point_ids"])
         pos = np.clip(np.searchsorted(part["point_ids"], seed_ids, sorter=order), 0, len(order) - 1)
@@ -549,6 +570,7 @@ class StarsGSModel(SplatfactoModel):
             try:
                 self.strategy.step_post_backward(params=self.gauss_params, optimizers=optimizers,
                                                  state=self.strategy_state, step=self.step, info=self.info, packed=False)
+                self._enforce_budget(optimizers)  # parent_id still carried: survivors keep their parents
             finally:
                 parent = self.gauss_params.pop("parent_id").detach()[:, 0].round().long()
         finally:
@@ -559,6 +581,23 @@ class StarsGSModel(SplatfactoModel):
                                                                                  requires_grad=False)
         if parent is not None and self.nbr_edges is not None and self.config.neighbourhood == "graph":
             self._after_densify(parent, n_old=n_old)
+
+    @torch.no_grad()
+    def _enforce_budget(self, optimizers) -> int:
+        """Prune the lowest-opacity Gaussians down to max_gaussians (`budget.budget_prune_mask`)
+        through gsplat's `ops.remove`, which slices the parameters, their Adam moments and the
+        strategy's running statistics alike. Every entry of gauss_params needs an optimizer in
+        `optimizers`. Returns the number removed."""
+        cap = self.config.max_gaussians
+        budget.check_max_gaussians(cap)
+        if cap is None or self.num_points <= cap:
+            return 0
+        excess = self.num_points - cap
+        remove = budget.budget_prune_mask(self.gauss_params["opacities"], cap)
+        strategy_ops.remove(self.gauss_params, optimizers, self.strategy_state, remove)
+        if self.strategy.verbose:
+            print(f"Step {self.step}: {excess} GSs pruned to the budget. Now having {self.num_points} GSs.")
+        return excess
 
     @torch.no_grad()
     def _after_densify(self, parent: torch.Tensor, n_old: int) -> None:
