@@ -8,6 +8,8 @@
 #
 # At most JOBS (default 4) trainings share the card at once: more only add context switching.
 # REGION_PARALLEL (default: one per GPU) is the benchmark's --region-parallel: 4 trains a 2x2 partition's regions side by side.
+# MAX_GAUSSIANS (default none) is the benchmark's --max-gaussians: every model's and region's budget
+# (a variant stars-gs+max_gaussians=N keeps its own, e.g. the single model at 4N).
 # DOWNSCALE (default 1) is the benchmark's --downscale: 2 packs 4x smaller view archives, but meshes
 # from half-resolution depth rank methods differently (benchmarks/RESULTS.md); give the mesh stage the same value.
 #
@@ -40,7 +42,7 @@ smi=$!
 t0=$(date +%s)
 echo "${methods//,/ }" | tr ' ' '\n' | OMP_NUM_THREADS=2 xargs -P "${JOBS:-4}" -I{} sh -c \
   "left=\$(( $t0 + ${BUDGET_S:-420} - \$(date +%s) )); [ \$left -gt 30 ] || exit 0; timeout \$left python3 -m stars_gs_ns.cli benchmark --stage gpu --scenes $spec --methods {} --out $root \
-   --iterations $iters --region-iterations $region_iters --refine-iterations $refine --downscale ${DOWNSCALE:-1} ${REGION_PARALLEL:+--region-parallel $REGION_PARALLEL} > $root/logs/${name}__{}.txt 2>&1"
+   --iterations $iters --region-iterations $region_iters --refine-iterations $refine --downscale ${DOWNSCALE:-1} ${REGION_PARALLEL:+--region-parallel $REGION_PARALLEL} ${MAX_GAUSSIANS:+--max-gaussians $MAX_GAUSSIANS} > $root/logs/${name}__{}.txt 2>&1"
 kill $smi
 echo "$name: all methods in $(( $(date +%s) - t0 )) s"
 for m in ${methods//,/ }; do
