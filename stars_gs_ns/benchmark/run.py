@@ -16,7 +16,7 @@ import hashlib
 import json
 import shutil
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple
 
@@ -197,16 +197,11 @@ class Benchmark:
 
         n = self.grid[0] * self.grid[1]
         refine = self.refine_iterations or max(1, iters // 10)
-        budget = {}
-        if self.max_gaussians is not None:
-            if "max_gaussians" in {f.name for f in fields(Train)}:
-                budget = {"max_gaussians": self.max_gaussians}
-            else:  # a Train without the field: the same model-config override, as text (Train.extra's type)
-                budget = {"extra": {"pipeline.model.max_gaussians": str(self.max_gaussians)}}
         run = Train(data=scene.path, output_dir=cell / "run", iterations=iters, model=method.model,
                     partition=PartitionConfig(method=method.partition, grid=self.grid, k_total=n, seed=self.seed),
                     refine=method.refine, refine_config=RefineConfig(refine_iterations=refine), mesh=False, quiet=True,
-                    max_parallel=self.region_parallel, force_regions=True, **budget)  # force: no small-site rule
+                    max_parallel=self.region_parallel, force_regions=True,  # force: no small-site rule
+                    max_gaussians=self.max_gaussians)
         merged = run.main()
         peaks = [json.loads(p.read_text()).get("peak_gpu_gib") for p in (cell / "run" / "regions").glob("*/done.json")]
         peaks = [p for p in peaks if p is not None]

@@ -13,8 +13,15 @@ processes, mark what was running "interrupted" in run.json and exit 130/143 with
 processes exit when the orchestrator dies (even on SIGKILL), and a new run stops any region
 process an earlier run left behind (recorded PID still alive, running that region's job).
 
+Before any region trains, the plan (`orchestrate.plan`: views, SfM points, estimated Gaussians and
+GPU memory per region, total steps, a rough ETA) is printed and written to plan.json; a plan whose
+regions do not fit the GPU is refused with the flag that fixes it (--max-gaussians N or more
+regions), before anything trains (the refused plan goes to plan-refused.json; plan.json keeps the
+plan the folder was trained with).
+
 Layout of OUTPUT_DIR:
     run.json                 manifest
+    plan.json                the plan of the last call that trained (plan-refused.json: one refused)
     train.lock               held by the running `stars-gs train` (pid, host, start time)
     partitions/              `stars-gs partition` output (recomputed when the model or options change)
     regions/region_NNN/      job.json, progress.json, train.log, train/ (nerfstudio run), done.json
@@ -27,6 +34,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shlex
 import signal
@@ -120,9 +128,20 @@ class Train:
     """... and at most (views) / this; a site that fits one region is trained as one model."""
     force_regions: bool = False
     """Keep the requested region count (--k-total, --grid) even below the small-site rule's minimums."""
+    max_gaussians: Optional[int] = None
+    """Per-model Gaussian budget, enforced by densification (the lowest-opacity Gaussians are pruned
+    down to it): given to every region's model, and to the one model of a site trained as a single
+    region (pipeline.model.max_gaussians); the plan's estimate uses it. None: no budget."""
+    gpu_memory_gib: Optional[float] = None
+    """GPU memory the plan checks each region against (default: the free memory of the visible GPU
+    with the least, from torch.cuda.mem_get_info; without CUDA the check is skipped unless this is set)."""
 
     def __post_init__(self):
         checks = [("--iterations", self.iterations, self.iterations >= 1, ">= 1"),
+                  ("--max-gaussians", self.max_gaussians, self.max_gaussians is None or self.max_gaussians >= 1,
+                   ">= 1"),
+                  ("--gpu-memory-gib", self.gpu_memory_gib, self.gpu_memory_gib is None or self.gpu_memory_gib > 0,
+                   "> 0"),
                   ("--max-parallel", self.max_parallel, self.max_parallel is None or self.max_parallel >= 1, ">= 1"),
                   ("--min-region-points", self.min_region_points, self.min_region_points >= 1, ">= 1"),
                   ("--min-region-views", self.min_region_views, self.min_region_views >= 1, ">= 1")]
@@ -156,6 +175,7 @@ class Train:
         manifest.save()
         part_dir = self._partition(out, manifest)
         jobs = self._region_jobs(out, part_dir)
+        self._plan(out, part_dir, jobs, manifest)
         _sigterm_as_interrupt.rearm()
         self._train_regions(jobs, manifest)
         _sigterm_as_interrupt.rearm()
@@ -219,6 +239,7 @@ class Train:
         from stars_gs_ns.partition.pipeline import compute_partition, fingerprint, load_partition, write_partition
 
         config = self._fitted_partition(manifest)
+        self._used_partition = config  # the plan's refusal names the flag that changes it
         part_dir = out / "partitions"
         fp = fingerprint(io.find_model_dir(self.data), config)
         current = part_dir / "partitions.json"
@@ -246,6 +267,8 @@ class Train:
                                     **method_overrides(self.model)}
         extra["pipeline.datamanager.dataparser.tau_track"] = self.partition.tau_track
         extra.update({k: _parse_value(v) for k, v in self.extra.items()})
+        if self.max_gaussians is not None:  # only when set: unchanged jobs (and resumes) otherwise
+            extra["pipeline.model.max_gaussians"] = int(self.max_gaussians)
         return extra
 
     def _region_jobs(self, out: Path, part_dir: Path) -> List[RegionJob]:
@@ -257,6 +280,96 @@ class Train:
         return [RegionJob(data=str(self.data), partition_dir=str(part_dir), region_id=int(r["id"]),
                           out_dir=str(out / "regions" / f"region_{int(r['id']):03d}"), iterations=self.iterations,
                           extra=extra, rasterizer=self.rasterizer, tag=tag) for r in doc["regions"]]
+
+    def _plan(self, out: Path, part_dir: Path, jobs: List[RegionJob], manifest: Manifest) -> dict:
+        """Print (unless quiet) and write plan.json; refuse (SystemExit, one line) a plan whose regions
+        still to train do not fit the GPU. Regions already trained (resumed) count as done."""
+        from stars_gs_ns.orchestrate import plan as planning
+        from stars_gs_ns.orchestrate.executors import visible_gpus
+        from stars_gs_ns.orchestrate.site_size import region_cap
+        from stars_gs_ns.partition.pipeline import load_partition
+
+        doc = load_partition(part_dir)
+        extra = jobs[0].extra if jobs else self._region_extra()
+        model = _model_defaults()
+        get = lambda key, default: extra.get(key, default)  # noqa: E731
+        rounds = planning.densify_rounds(get("pipeline.model.warmup_length", model["warmup_length"]),
+                                         get("pipeline.model.refine_every", model["refine_every"]),
+                                         get("pipeline.model.stop_split_at", model["stop_split_at"]))
+        sizes = _view_sizes(part_dir, doc, Path(self.data))
+        factor = _downscale(Path(self.data), extra, max((max(wh) for wh in sizes.values()), default=0))
+        scale = float(get("pipeline.datamanager.camera_res_scale_factor", 1.0))
+        pixels = {n: planning.train_pixels(w, h, factor, scale) for n, (w, h) in sizes.items()}
+        done = {}
+        for job in jobs:
+            try:
+                res = job.result() if _same_job(job) else None
+            except ValueError:  # unreadable done.json: the region stage reports it
+                res = None
+            if res is not None:
+                done[job.region_id] = int(res.get("gaussians", 0))
+        pairs = sorted((min(b["regions"]), max(b["regions"])) for b in doc["bands"])
+        pairs_done = [(a, b) for a, b in pairs if a in done and b in done
+                      and manifest.doc["pairs"].get(f"{a}-{b}", {}).get("state") == "done"
+                      and (out / "refine" / f"pair_{a:03d}_{b:03d}.pt").exists()]
+        gpus = visible_gpus()
+        local_gpus = self.executor == "local" or self.ray_address is None
+        parallel = self.max_parallel or max(1, len(gpus))
+        per_gpu = math.ceil(parallel / len(gpus)) if gpus and self.executor == "local" else 1
+        used = getattr(self, "_used_partition", self.partition)
+        site = manifest.doc.get("site") or {}
+        cap = (None if self.force_regions or "points" not in site else
+               region_cap(site["points"], site["views"], self.min_region_points, self.min_region_views))
+        if self.partition.method == "grid":
+            part = {"method": "grid", "grid": list(used.grid)}
+        else:
+            part = {"method": self.partition.method, "k_total": used.k_total if used.method == self.partition.method
+                    else len(doc["regions"])}
+        part.update(cap=cap, force_regions=self.force_regions)
+        plan = planning.build_plan(
+            doc["regions"], pixels, iterations=self.iterations, rounds=rounds, pairs=pairs,
+            refine_iterations=self.refine_config.refine_iterations, refine=self.refine,
+            max_gaussians=get("pipeline.model.max_gaussians", None), done=done, pairs_done=pairs_done,
+            device="cuda" if gpus else "cpu", parallel=parallel, regions_per_gpu=per_gpu,
+            cache_images=str(get("pipeline.datamanager.cache_images", "gpu")), partition=part)
+        gpu, source = self._gpu_memory(bool(gpus), local_gpus)
+        refusal = None
+        if gpu is None:
+            plan["check"] = f"skipped: {source} (set --gpu-memory-gib to check)"
+        else:
+            plan["gpu"] = {"bytes": int(gpu), "gib": round(gpu / 2**30, 2), "source": source}
+            try:
+                planning.check_fits(plan, gpu)
+                todo = [r["gpu_gib"] for r in plan["regions"] if r["state"] == "todo"]
+                plan["check"] = (f"fits: largest region to train ~{max(todo):.2f} GiB of {gpu / 2**30:.1f} GiB "
+                                 f"({source})" if todo else f"every region is trained ({gpu / 2**30:.1f} GiB GPU)")
+            except planning.PlanDoesNotFit as err:
+                plan["check"] = f"refused: {err}"
+                refusal = str(err)
+        if not self.quiet:
+            print(planning.plan_table(plan))
+        manifest.doc["plan"] = {k: plan[k] for k in ("steps_total", "steps_remaining", "eta_s", "check")}
+        if refusal is not None:
+            planning.write_plan(out / "plan-refused.json", plan)
+            manifest.save()
+            raise SystemExit(f"stars-gs train: {refusal}")
+        planning.write_plan(out / "plan.json", plan)
+        (out / "plan-refused.json").unlink(missing_ok=True)
+        manifest.save()
+        return plan
+
+    def _gpu_memory(self, cuda: bool, local: bool):
+        """(bytes the plan checks a region against, where they come from) -- or (None, why not)."""
+        from stars_gs_ns.orchestrate.plan import query_gpu_memory
+
+        if self.gpu_memory_gib is not None:
+            return float(self.gpu_memory_gib) * 2**30, "--gpu-memory-gib"
+        if not cuda:
+            return None, "no CUDA GPU here"
+        if not local:
+            return None, "the Ray cluster's GPUs are not visible here"
+        info = query_gpu_memory()
+        return (float(info[0]), "torch.cuda.mem_get_info, free") if info else (None, "the GPU's memory could not be read")
 
     def _train_regions(self, jobs: List[RegionJob], manifest: Manifest) -> None:
         from stars_gs_ns.orchestrate.executors import make_executor
@@ -453,6 +566,59 @@ def _record_done(rec: dict, done: dict) -> None:
         rec.pop(k, None)
     rec.update(state="done", checkpoint_sha256=done.get("checkpoint_sha256"),
                **{k: done[k] for k in ("seconds", "psnr", "gaussians", "config")})
+
+
+def _model_defaults() -> Dict[str, object]:
+    """The region model config's field defaults (the densification schedule the plan counts)."""
+    import dataclasses
+
+    from stars_gs_ns.model.stars_gs import StarsGSModelConfig
+
+    return {f.name: f.default for f in dataclasses.fields(StarsGSModelConfig)
+            if f.default is not dataclasses.MISSING}
+
+
+def _view_sizes(part_dir: Path, doc: dict, data: Path) -> Dict[str, tuple]:
+    """View name -> (width, height) at full resolution for every region view: read from the header of
+    its hull mask (written at the camera's size), else from the COLMAP model."""
+    from PIL import Image
+
+    sizes: Dict[str, tuple] = {}
+    missing = False
+    for region in doc["regions"]:
+        masks = region.get("masks", {})
+        for name in region.get("views", []):
+            if name in sizes:
+                continue
+            path = part_dir / masks[name] if name in masks else None
+            if path is None or not path.exists():
+                missing = True
+                continue
+            with Image.open(path) as im:
+                sizes[name] = tuple(int(v) for v in im.size)
+    if missing:
+        from stars_gs_ns.partition import io
+
+        _, views = io.load_colmap(data)
+        for name, w, h in zip(views.names, views.width.tolist(), views.height.tolist()):
+            sizes.setdefault(name, (int(w), int(h)))
+    return sizes
+
+
+def _downscale(data: Path, extra: Dict[str, object], max_side: int) -> int:
+    """The training images' downscale factor, as the dataparser picks it: the configured
+    downscale_factor, else the finest images_N copy when the images folder is missing, else
+    nerfstudio's automatic power of 2 (longest side <= 1600)."""
+    from stars_gs_ns.orchestrate.plan import downscale_factor
+
+    configured = extra.get("pipeline.datamanager.dataparser.downscale_factor")
+    if configured is None:
+        img_dir = data / str(extra.get("pipeline.datamanager.dataparser.images_path", "images"))
+        if not img_dir.is_dir():
+            suffixes = (p.name[len(img_dir.name) + 1:] for p in img_dir.parent.glob(f"{img_dir.name}_*") if p.is_dir())
+            factors = sorted(int(v) for v in suffixes if v.isdigit() and int(v) > 1)
+            configured = factors[0] if factors else None
+    return downscale_factor(max_side, None if configured is None else int(configured))
 
 
 def _parse_value(text: str):

@@ -5,6 +5,10 @@ refined band rows of both models; pairs run in a fixed order and a pair starts f
 checkpoints plus the updates of the earlier pairs that touch them. The merge applies all updates
 to the region checkpoints and keeps each region's owned Gaussians (see `regions.merge`).
 
+Each pair's results (the pair file and its run.json entry) record the no-holes guard's counts
+(`regions.refine.guard_coverage`): pixels of the band views covered before refinement, those
+uncovered before the guard, after it (0 with the guard on), and the band Gaussians it restored.
+
 A pair's key hashes its regions' checkpoint *contents* (the sha256 in done.json), the options, the
 band and the earlier pairs' keys; each update records the fingerprint and Gaussian count of the
 model it was computed for and is refused by any other. Pair files and checkpoints are read with
@@ -169,14 +173,24 @@ def refine_all(out: Path, part_dir: Path, jobs: List[RegionJob], config: RefineC
         apply_update(mb.gauss_params, res["b"])
         after = mean_l_ov(ma, mb, band_xyz, cams, spacing, config)
         res["a"]["model"], res["b"]["model"] = fps[a], fps[b]
+        coverage = res["coverage"]
         doc = {"key": key, "regions": (a, b), "a": res["a"], "b": res["b"], "l_ov_before": float(before),
                "l_ov_after": float(after), "band_gaussians": tuple(int(n) for n in res["band"]),
-               "views": len(cams)}
+               "views": len(cams), "coverage": coverage}
         with atomic_file(path) as tmp:
             torch.save(doc, tmp)
         files.append(path)
         rec.update(state="done", l_ov_before=round(before, 5), l_ov_after=round(after, 5),
-                   band_gaussians=list(res["band"]), views=len(cams), seconds=round(time.time() - t0, 2))
+                   band_gaussians=list(res["band"]), views=len(cams), seconds=round(time.time() - t0, 2),
+                   coverage={k: coverage[k] for k in ("guard", "alpha", "covered_before", "uncovered_before_guard",
+                                                      "uncovered_after", "restored_gaussians", "restored_opacity",
+                                                      "reverted")})
+        if coverage["uncovered_before_guard"] and not quiet:
+            print(f"refine {a}-{b}: {coverage['uncovered_before_guard']:,} of {coverage['covered_before']:,} covered "
+                  f"band-view pixels were uncovered; " + (
+                      f"restored {coverage['restored_gaussians']:,} band Gaussians "
+                      f"({coverage['reverted']:,} reverted), {coverage['uncovered_after']} left uncovered"
+                      if coverage["guard"] else "kept (--no-coverage-guard)"))
         manifest.save()
         del ma, mb
     st.update(state="done", seconds=round(time.time() - t_stage, 2), pairs=len(files))

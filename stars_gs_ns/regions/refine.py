@@ -18,6 +18,28 @@ the alpha-normalized expected depth. A Gaussian is in the band when an SfM point
 within `radius` of its centre (default: 3 x the median nearest-neighbour spacing of the region's
 SfM points). The result is a small update (band indices + refined values per model) that is
 applied on top of the region checkpoint, so a pair can be redone without touching the others.
+
+No holes (:func:`guard_coverage`, on by default; `--no-coverage-guard` turns it off). The sparsity
+term pushes band opacities down and could uncover pixels. Rule: a pixel of a band view that a
+model covers before refinement (its accumulated alpha >= `coverage_alpha`, 0.5) is covered after
+it, in that model, on every pixel of every co-visible view the refinement used (so every band
+pixel). After the optimization, each model's renders before and after are compared; for the pixels
+that lost coverage the guard finds the band Gaussians that contribute to them (the gradient of the
+pixels' rendered value with respect to per-Gaussian colours is alpha_i T_i, non-zero exactly for
+the Gaussians the rasterizer composites there) and
+
+1. restores the pre-refinement opacity (the larger of refined and original) of the contributors
+   before and after refinement: accumulated alpha only grows with any opacity;
+2. then, while pixels are still uncovered, reverts every parameter of the band Gaussians that
+   contributed to them *before* refinement. A pixel whose pre-refinement contributors are all
+   back composites at least the factors it had: 1 - prod(1 - a_i) can only grow with Gaussians
+   added in front or behind, and the early stop (transmittance <= 1e-4) only happens once alpha
+   >= 0.9 -- so `coverage_alpha` is at most 0.9. Each round reverts at least one more Gaussian;
+3. after 8 rounds, reverts the whole band of that model (its render is then the original one).
+
+So on the views used no covered pixel is lost; the counts (pixels covered before, uncovered before
+the guard, after it; Gaussians whose opacity was restored or that were reverted) go into the pair's
+results and run.json.
 """
 
 from __future__ import annotations
@@ -55,6 +77,12 @@ class RefineConfig:
     """SSIM share of L_render (splatfacto's ssim_lambda)."""
     band_radius_factor: float = 3.0
     """Band radius = this x the median nearest-neighbour spacing of the region's SfM points."""
+    coverage_guard: bool = True
+    """No holes: every pixel of the band's views that a model covers before refinement (accumulated
+    alpha >= --coverage-alpha) is covered after it (regions/refine.py says how); --no-coverage-guard
+    turns it off (ablation; the pixels it would have kept are still counted)."""
+    coverage_alpha: float = 0.5
+    """Accumulated alpha from which a pixel counts as covered (in (0, 0.9])."""
 
     def __post_init__(self):
         checks = [("--refine-iterations", self.refine_iterations, self.refine_iterations >= 1,
@@ -62,7 +90,9 @@ class RefineConfig:
                   ("--lambda-bd", self.lambda_bd, self.lambda_bd >= 0, ">= 0"),
                   ("--lambda-sp", self.lambda_sp, self.lambda_sp >= 0, ">= 0"),
                   ("--ssim-lambda", self.ssim_lambda, 0 <= self.ssim_lambda <= 1, "in [0, 1]"),
-                  ("--band-radius-factor", self.band_radius_factor, self.band_radius_factor > 0, "> 0")]
+                  ("--band-radius-factor", self.band_radius_factor, self.band_radius_factor > 0, "> 0"),
+                  ("--coverage-alpha", self.coverage_alpha, 0 < self.coverage_alpha <= 0.9,
+                   "in (0, 0.9] (the rasterizer's early stop only guarantees alpha >= 0.9)")]
         for flag, value, ok, need in checks:
             if not ok:
                 raise ValueError(f"{flag} {value}: must be {need}")
@@ -157,24 +187,34 @@ def apply_update(tensors, update: Dict[str, torch.Tensor], model: Optional[str] 
             tensors[k].data[idx] = update[k].to(tensors[k].device, tensors[k].dtype)
 
 
+def _rasterize(model, tensors: Dict[str, torch.Tensor], colors: torch.Tensor, camera, backend: render.Backend):
+    """(image [H, W, C], alpha [H, W, 1]) of Gaussians `tensors` (name -> [N, ...], raw: log scales,
+    logit opacities) with per-Gaussian `colors` [N, C], as the refinement renders them."""
+    from nerfstudio.models.splatfacto import get_viewmat
+
+    viewmat = get_viewmat(camera.camera_to_worlds)
+    K = camera.get_intrinsics_matrices().to(model.device)
+    W, H = int(camera.width.item()), int(camera.height.item())
+    img, alpha, _ = render.rasterization(
+        backend, means=tensors["means"], quats=tensors["quats"], scales=torch.exp(tensors["scales"]),
+        opacities=torch.sigmoid(tensors["opacities"])[:, 0], colors=colors, viewmats=viewmat, Ks=K, width=W,
+        height=H, packed=False, near_plane=0.01, far_plane=1e10, render_mode="RGB",
+        rasterize_mode=model.config.rasterize_mode)
+    return img[0], alpha[0]
+
+
 def render_band(model, params: BandParams, camera, backend: render.Backend) -> Dict[str, torch.Tensor]:
     """RGB [H, W, 3], alpha-normalized depth [H, W, 1], alpha [H, W, 1] and band share [H, W, 1]
     of one camera, in one rasterizer pass (RGB, z and the band indicator as channels)."""
     from nerfstudio.models.splatfacto import get_viewmat
 
     viewmat = get_viewmat(camera.camera_to_worlds)
-    K = camera.get_intrinsics_matrices().to(model.device)
-    W, H = int(camera.width.item()), int(camera.height.item())
-    means, quats, scales = params.full("means"), params.full("quats"), torch.exp(params.full("scales"))
-    features = torch.cat((params.full("features_dc")[:, None, :], params.full("features_rest")), dim=1)
-    rgb = model._gaussian_colors(means, features, viewmat, backend)
-    z = (means @ viewmat[0, 2, :3] + viewmat[0, 2, 3])[:, None]
+    full = {k: params.full(k) for k in GEOMETRIC}
+    features = torch.cat((full["features_dc"][:, None, :], full["features_rest"]), dim=1)
+    rgb = model._gaussian_colors(full["means"], features, viewmat, backend)
+    z = (full["means"] @ viewmat[0, 2, :3] + viewmat[0, 2, 3])[:, None]
     colors = torch.cat([rgb, z, params.indicator()], dim=-1)
-    img, alpha, _ = render.rasterization(
-        backend, means=means, quats=quats, scales=scales, opacities=torch.sigmoid(params.full("opacities"))[:, 0],
-        colors=colors, viewmats=viewmat, Ks=K, width=W, height=H, packed=False, near_plane=0.01, far_plane=1e10,
-        render_mode="RGB", rasterize_mode=model.config.rasterize_mode)
-    img, alpha = img[0], alpha[0]
+    img, alpha = _rasterize(model, full, colors, camera, backend)
     safe = alpha.clamp_min(1e-6)
     return {"rgb": img[..., :3], "depth": img[..., 3:4] / safe, "alpha": alpha, "band": img[..., 4:5] / safe}
 
@@ -247,8 +287,9 @@ def refine_pair(model_a, model_b, band_xyz: np.ndarray, cameras: Sequence, image
         spacing: (median SfM spacing of A's region, of B's) for the band radius.
         progress: optional callable(step, l_ov) called every ~1 % of the steps.
     Returns:
-        {"a": update, "b": update, "l_ov": [per-step L_ov], "band": (M_a, M_b)}; the models' own
-        parameters are left as they were (apply the updates with :func:`apply_update`).
+        {"a": update, "b": update, "l_ov": [per-step L_ov], "band": (M_a, M_b), "coverage": the
+        no-holes counts (:func:`coverage_summary`)}; the models' own parameters are left as they
+        were (apply the updates with :func:`apply_update`).
     """
     if len(cameras) == 0:
         raise ValueError("the band has no co-visible view; re-run `stars-gs partition` with a larger --band-grow")
@@ -281,7 +322,110 @@ def refine_pair(model_a, model_b, band_xyz: np.ndarray, cameras: Sequence, image
         history.append(float(l_ov.detach()))
         if progress is not None and (step % every == 0 or step == config.refine_iterations - 1):
             progress(step + 1, history[-1])
-    return {"a": pa.update(), "b": pb.update(), "l_ov": history, "band": (len(pa.band), len(pb.band))}
+    coverage = {name: guard_coverage(m, p, cameras, backend, config.coverage_alpha, restore=config.coverage_guard)
+                for name, m, p in (("a", model_a, pa), ("b", model_b, pb))}
+    return {"a": pa.update(), "b": pb.update(), "l_ov": history, "band": (len(pa.band), len(pb.band)),
+            "coverage": coverage_summary(coverage, config)}
+
+
+GUARD_ROUNDS = 8
+"""Rounds of restoring/reverting before the guard reverts a model's whole band."""
+
+
+def _alphas(model, tensors: Dict[str, torch.Tensor], cameras: Sequence, backend) -> List[torch.Tensor]:
+    """Accumulated alpha [H, W] of each camera (no gradient)."""
+    ones = torch.ones(len(tensors["means"]), 1, device=tensors["means"].device)
+    with torch.no_grad():
+        return [_rasterize(model, tensors, ones, cam, backend)[1][..., 0] for cam in cameras]
+
+
+def contributors(model, tensors: Dict[str, torch.Tensor], camera, backend, pixels: torch.Tensor) -> torch.Tensor:
+    """[N] bool: the Gaussians the rasterizer composites into any of `pixels` ([H, W] bool) of
+    `camera` -- those whose colour has a non-zero gradient there (d C / d c_i = alpha_i T_i)."""
+    detached = {k: v.detach() for k, v in tensors.items()}
+    colors = torch.ones(len(detached["means"]), 1, device=detached["means"].device, requires_grad=True)
+    with torch.enable_grad():
+        img, _ = _rasterize(model, detached, colors, camera, backend)
+        img[..., 0][pixels].sum().backward()
+    return colors.grad[:, 0] > 0
+
+
+def guard_coverage(model, params: BandParams, cameras: Sequence, backend, alpha_min: float = 0.5,
+                   restore: bool = True, rounds: int = GUARD_ROUNDS) -> Dict[str, int]:
+    """The no-holes rule for one model (module docstring): after refinement, put back what it takes
+    for every pixel of `cameras` covered before (alpha >= alpha_min) to be covered again, writing
+    into `params.train_params` (the band's refined values; `params.frozen` holds the originals).
+    With `restore=False` only counts. Returns {"covered_before", "uncovered_before_guard",
+    "uncovered_after", "restored_opacity", "reverted", "rounds"} (pixels summed over the views;
+    Gaussians)."""
+    band, tp = params.band, params.train_params
+    before = {k: params.frozen[k] for k in GEOMETRIC}
+    covered = [a >= alpha_min for a in _alphas(model, before, cameras, backend)]
+    stats = {"covered_before": int(sum(int(c.sum()) for c in covered)), "uncovered_before_guard": 0,
+             "uncovered_after": 0, "restored_opacity": 0, "reverted": 0, "rounds": 0}
+    if len(band) == 0:
+        return stats
+
+    def current() -> Dict[str, torch.Tensor]:
+        return {k: params.full(k).detach() for k in GEOMETRIC}
+
+    def lost() -> List[torch.Tensor]:
+        return [c & (a < alpha_min) for c, a in zip(covered, _alphas(model, current(), cameras, backend))]
+
+    missing = lost()
+    stats["uncovered_before_guard"] = int(sum(int(m.sum()) for m in missing))
+    if not restore:
+        stats["uncovered_after"] = stats["uncovered_before_guard"]
+        return stats
+    n = len(before["means"])
+    row = torch.full((n,), -1, dtype=torch.long, device=band.device)
+    row[band] = torch.arange(len(band), device=band.device)
+    original = {k: before[k][band] for k in GEOMETRIC}
+    opacity_restored = torch.zeros(len(band), dtype=torch.bool, device=band.device)
+    reverted = torch.zeros(len(band), dtype=torch.bool, device=band.device)
+    step = 0
+    while any(bool(m.any()) for m in missing) and step < rounds:
+        step += 1
+        hit = torch.zeros(n, dtype=torch.bool, device=band.device)
+        for cam, m in zip(cameras, missing):
+            if m.any():
+                hit |= contributors(model, before, cam, backend, m)
+                if step == 1:  # opacities: the contributors of now as well
+                    hit |= contributors(model, current(), cam, backend, m)
+        rows = row[hit]
+        rows = rows[rows >= 0]
+        with torch.no_grad():
+            if step == 1:
+                tp["opacities"].data[rows] = torch.maximum(tp["opacities"].data[rows], original["opacities"][rows])
+                opacity_restored[rows] = True
+            else:
+                rows = rows[~reverted[rows]]
+                if len(rows) == 0:
+                    break
+                for k in GEOMETRIC:
+                    tp[k].data[rows] = original[k][rows]
+                reverted[rows] = True
+        missing = lost()
+    if any(bool(m.any()) for m in missing):  # the last resort: this model's band as it was
+        with torch.no_grad():
+            for k in GEOMETRIC:
+                tp[k].data.copy_(original[k])
+        reverted[:] = True
+        missing = lost()
+    stats.update(uncovered_after=int(sum(int(m.sum()) for m in missing)),
+                 restored_opacity=int((opacity_restored & ~reverted).sum()), reverted=int(reverted.sum()),
+                 rounds=step)
+    return stats
+
+
+def coverage_summary(per_model: Dict[str, Dict[str, int]], config: RefineConfig) -> Dict[str, object]:
+    """The pair's coverage record: the two models' counts summed, and each model's."""
+    keys = ("covered_before", "uncovered_before_guard", "uncovered_after", "restored_opacity", "reverted")
+    out: Dict[str, object] = {k: int(sum(m[k] for m in per_model.values())) for k in keys}
+    out["restored_gaussians"] = int(out["restored_opacity"] + out["reverted"])
+    out.update(guard=bool(config.coverage_guard), alpha=float(config.coverage_alpha),
+               per_model={k: dict(v) for k, v in per_model.items()})
+    return out
 
 
 def mean_l_ov(model_a, model_b, band_xyz, cameras, spacing, config: RefineConfig) -> float:
