@@ -20,7 +20,8 @@ def test_study_variant_carries_typed_overrides_and_its_own_name():
 
 
 @pytest.mark.parametrize("name, message", [("nosuch+a=1", "unknown benchmark method"),
-                                           ("full+refine_every=100", "single-model methods only"),
+                                           ("full+refine_every=100", "steps=total"),
+                                           ("full+steps=all", "steps=total"),
                                            ("stars-gs+nbr_lambda_max", "OPTION=VALUE")])
 def test_bad_method_names_say_what_to_write(name, message):
     with pytest.raises(ValueError, match=message):
@@ -39,3 +40,19 @@ def test_variant_overrides_reach_the_trainer_config(tmp_path, monkeypatch):
     extra = seen["extra"]
     assert extra["pipeline.model.refine_every"] == 77 and extra["pipeline.model.flat_lambda"] == 0.5
     assert extra["pipeline.model.nbr_start_step"] == cli.neighbourhood_schedule(10000)["pipeline.model.nbr_start_step"]
+
+
+def test_region_steps_equal_per_region_or_equal_total(tmp_path):
+    """`full` trains each region the single model's steps; `full+steps=total` shares them out."""
+    from stars_gs_ns.benchmark.run import Benchmark, Scene
+
+    bench = Benchmark(scenes=["tiny:0"], out=tmp_path, iterations=8000, grid=(2, 2))
+    scene = Scene("tiny_0", tmp_path / "scenes" / "tiny_0", "tiny")
+    full, total, single = get_method("full"), get_method("full+steps=total"), get_method("stars-gs")
+    assert full.steps == "per-region" and total.steps == "total" and total.partition == full.partition
+    assert bench._iterations(scene, single) == 8000
+    assert bench._iterations(scene, full) == 8000 and bench._iterations(scene, total) == 2000
+    # --region-iterations sets the per-region schedule only
+    bench = Benchmark(scenes=["tiny:0"], out=tmp_path, iterations=8000, region_iterations=3000, grid=(3, 2))
+    assert bench._iterations(scene, full) == 3000 and bench._iterations(scene, total) == 8000 // 6
+    assert bench._train_key(scene, full) != bench._train_key(scene, total)

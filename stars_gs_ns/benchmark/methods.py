@@ -22,6 +22,9 @@ class Method:
     description: str = ""
     overrides: Tuple[Tuple[str, object], ...] = ()
     """Dotted config overrides on top of the model (study variants, see :func:`get_method`)."""
+    steps: str = "per-region"
+    """Region methods: "per-region" (each region trains --region-iterations, default the single
+    model's --iterations) or "total" (the regions share the single model's steps: iterations / regions)."""
 
 
 METHODS: Dict[str, Method] = {m.name: m for m in (
@@ -57,7 +60,8 @@ def _option_value(text: str) -> object:
 def get_method(name: str) -> Method:
     """A method of the table, or a study variant `BASE+OPTION=VALUE[+...]` of a single-model method:
     OPTION is a model option (`stars-gs+nbr_lambda_max=0.1+refine_every=100`, a Gaussian budget
-    `stars-gs+max_gaussians=4000`) or a dotted config path."""
+    `stars-gs+max_gaussians=4000`) or a dotted config path. A region method takes `+steps=total`
+    (equal total steps with the single model) or `+steps=per-region` (the default)."""
     base, *options = name.split("+")
     if base not in METHODS:
         raise ValueError(f"unknown benchmark method {base!r}; choose from {', '.join(TABLE_ORDER)}")
@@ -65,7 +69,11 @@ def get_method(name: str) -> Method:
     if not options:
         return method
     if method.kind != "single":
-        raise ValueError(f"method {name!r}: options apply to single-model methods only, not {base!r}")
+        if len(options) != 1 or options[0] not in ("steps=total", "steps=per-region"):
+            raise ValueError(f"method {name!r}: a region method takes one option, steps=total (the single model's "
+                             f"steps shared by the regions) or steps=per-region, e.g. {base}+steps=total")
+        steps = options[0].partition("=")[2]
+        return replace(method, name=name, steps=steps, description=f"{method.description}, {steps} steps")
     overrides = []
     for opt in options:
         key, eq, value = opt.partition("=")

@@ -134,8 +134,11 @@ class Benchmark:
 
         from stars_gs_ns.cli import DEMO_PRESETS
 
-        if method is not None and method.kind == "regions" and self.region_iterations:
-            return self.region_iterations
+        if method is not None and method.kind == "regions":
+            if method.steps == "total":  # the single model's steps, shared by the regions
+                return max(1, self._iterations(scene) // (self.grid[0] * self.grid[1]))
+            if self.region_iterations:
+                return self.region_iterations
         if self.iterations:
             return self.iterations
         cpu, gpu, _ = DEMO_PRESETS[scene.preset or "city"]
@@ -149,7 +152,8 @@ class Benchmark:
         depth = [] if self.depth == "median" else [self.depth]  # median cells keep their keys
         cap = self._max_gaussians(method)
         budget = [] if cap is None else [{"max_gaussians": cap}]  # unbudgeted cells keep their keys
-        return _key([vars(method), str(scene.path), self._iterations(scene, method), self.refine_iterations, self.grid,
+        fields = {k: v for k, v in vars(method).items() if not (k == "steps" and v == "per-region")}  # old keys stay
+        return _key([fields, str(scene.path), self._iterations(scene, method), self.refine_iterations, self.grid,
                      self.downscale, self.seed, *depth, *budget])
 
     def train_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
@@ -175,6 +179,7 @@ class Benchmark:
         views = export_views(config, cell / "views", downscale=self.downscale, with_rgb=False, depth=self.depth)
         row = {"key": key, "scene": scene.name, "method": method.name, "iterations": iters,
                "region_iterations": iters if method.kind == "regions" else None,
+               "total_steps": iters * self.grid[0] * self.grid[1] if method.kind == "regions" else iters,
                "max_gaussians": self._max_gaussians(method), "train_s": round(train_s, 1),
                "gaussians": _gaussian_count(config), "peak_gpu_gib": None if peak is None else round(peak, 2),
                "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",
