@@ -24,7 +24,8 @@ class Method:
     """Dotted config overrides on top of the model (study variants, see :func:`get_method`)."""
     steps: str = "per-region"
     """Region methods: "per-region" (each region trains --region-iterations, default the single
-    model's --iterations) or "total" (the regions share the single model's steps: iterations / regions)."""
+    model's --iterations) or "total" (the regions share the single model's steps: iterations / the
+    requested region count, --grid M x N; rows record the total actually trained, `total_steps`)."""
 
 
 METHODS: Dict[str, Method] = {m.name: m for m in (

@@ -41,6 +41,11 @@ class Scene:
         return (self.path / "gt" / "meta.json").exists()
 
 
+def _region_count(cell: Path) -> int:
+    """Regions a region cell trained (the partition may give fewer than --grid asks for)."""
+    return len(json.loads((cell / "run" / "run.json").read_text())["regions"])
+
+
 def parse_scene(spec: str, out: Path) -> Scene:
     """`PRESET:SEED` (generated under OUT/scenes) or `NAME=PATH` / `PATH` (a COLMAP folder)."""
     from stars_gs_ns.cli import DEMO_PRESETS
@@ -179,7 +184,7 @@ class Benchmark:
         views = export_views(config, cell / "views", downscale=self.downscale, with_rgb=False, depth=self.depth)
         row = {"key": key, "scene": scene.name, "method": method.name, "iterations": iters,
                "region_iterations": iters if method.kind == "regions" else None,
-               "total_steps": iters * self.grid[0] * self.grid[1] if method.kind == "regions" else iters,
+               "total_steps": iters * _region_count(cell) if method.kind == "regions" else iters,
                "max_gaussians": self._max_gaussians(method), "train_s": round(train_s, 1),
                "gaussians": _gaussian_count(config), "peak_gpu_gib": None if peak is None else round(peak, 2),
                "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",
