@@ -26,7 +26,7 @@ Layout of OUTPUT_DIR:
     partitions/              `stars-gs partition` output (recomputed when the model or options change)
     regions/region_NNN/      job.json, progress.json, train.log, train/ (nerfstudio run), done.json
     refine/pair_A_B.pt       band updates of the pair (A's and B's refined band Gaussians)
-    merged/stars-gs/final/   the merged run: config.yml + nerfstudio_models/
+    merged/stars-gs/final/   the merged run (--merge rule): config.yml + nerfstudio_models/
     mesh.ply                 the surface (when open3d is installed)
 """
 
@@ -107,6 +107,12 @@ class Train:
     refine: bool = True
     """Boundary refinement of each adjacent region pair (--no-refine: merge straight away)."""
     refine_config: Annotated[RefineConfig, tyro.conf.arg(name="")] = field(default_factory=RefineConfig)
+    merge: Literal["nearest-point", "band-render", "renormalise"] = "nearest-point"
+    """Which region keeps a Gaussian of an overlap band (regions/merge.py): nearest-point (the SfM
+    point nearest to it is the region's, as everywhere else), band-render (per band cell, the region
+    whose model renders the band's views with the lower L1 error), renormalise (both keep their
+    band Gaussians, opacity 1 - sqrt(1 - o) where both have some). Changing it redoes only the
+    merge and the mesh."""
     mesh: bool = True
     """Extract mesh.ply from the merged model (needs open3d)."""
     tsdf: Annotated[TSDFParams, tyro.conf.arg(name="")] = field(default_factory=lambda: TSDFParams(voxel_size=0.0))
@@ -441,9 +447,16 @@ class Train:
         from stars_gs_ns.orchestrate.refine_stage import merge_all, region_results
 
         results = region_results(jobs)
-        key = _hash(["merge-v2", [results[r]["checkpoint_sha256"] for r in sorted(results)],
-                     [[u.name, file_sha256(u)] for u in updates]])
-        merged = self._run_stage(manifest, "merge", key, lambda: merge_all(out, part_dir, jobs, updates), ok=_merged_ok)
+        parts = ["merge-v2", [results[r]["checkpoint_sha256"] for r in sorted(results)],
+                 [[u.name, file_sha256(u)] for u in updates]]
+        if self.merge != "nearest-point":  # the default's key is unchanged: earlier runs resume as they were
+            parts.append({"rule": self.merge, "band_radius_factor": self.refine_config.band_radius_factor})
+        merged = self._run_stage(manifest, "merge", _hash(parts), lambda: merge_all(
+            out, part_dir, jobs, updates, rule=self.merge, band_radius_factor=self.refine_config.band_radius_factor),
+            ok=_merged_ok)
+        for name, rec in (merged.get("pairs") or {}).items():  # per pair: band Gaussians kept by each region
+            manifest.doc["pairs"].setdefault(name, {})["merge"] = rec
+        manifest.save()
         return Path(merged["config"])
 
     def _mesh(self, out: Path, merged: Path, manifest: Manifest) -> None:

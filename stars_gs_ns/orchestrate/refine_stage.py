@@ -3,7 +3,10 @@
 Each adjacent pair's refinement is stored as `refine/pair_A_B.pt` (written atomically) holding the
 refined band rows of both models; pairs run in a fixed order and a pair starts from its regions'
 checkpoints plus the updates of the earlier pairs that touch them. The merge applies all updates
-to the region checkpoints and keeps each region's owned Gaussians (see `regions.merge`).
+to the region checkpoints and keeps each region's owned Gaussians (see `regions.merge`); inside
+the bands the merge rule (`--merge`: nearest-point, band-render, renormalise; `regions.merge`
+says what each does) decides, and the merge result (in run.json, and each pair's entry there
+under "merge") records per pair how many band Gaussians each region had and kept.
 
 Each pair's results (the pair file and its run.json entry) record the no-holes guard's counts
 (`regions.refine.guard_coverage`): pixels of the band views covered before refinement, those
@@ -26,7 +29,8 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 import torch
 
-from stars_gs_ns.regions.merge import PREFIX, merge_regions, partition_labels, write_merged_run
+from stars_gs_ns.regions.merge import (MERGE_RULES, PREFIX, band_rule_masks, merge_regions, partition_labels,
+                                       score_band, write_merged_run)
 from stars_gs_ns.regions.refine import GEOMETRIC, RefineConfig, apply_update, mean_l_ov, median_spacing, refine_pair
 from stars_gs_ns.regions.train import RegionJob
 from stars_gs_ns.utils.atomic import atomic_file
@@ -214,11 +218,18 @@ def _apply_file(path: Path, targets: Dict[int, Tuple[Dict[str, torch.Tensor], st
             apply_update(tensors, upd, model=model, source=str(path))
 
 
-def merge_all(out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Path]) -> dict:
-    """Apply the refinement updates to the region checkpoints, keep the owned Gaussians, write the
-    merged run; returns {"config", "gaussians", "owned"}."""
+def merge_all(out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Path], rule: str = "nearest-point",
+              band_radius_factor: float = 3.0) -> dict:
+    """Apply the refinement updates to the region checkpoints, keep each region's Gaussians under
+    the merge `rule` (`regions.merge`; band radius = `band_radius_factor` x the region's median SfM
+    spacing, as the refinement), write the merged run; returns {"config", "gaussians", "owned"
+    (kept per region), "rule", "pairs" ("A-B" -> band Gaussians and kept band Gaussians per
+    region), "checkpoint", ...}."""
     from stars_gs_ns.partition.pipeline import load_partition
 
+    if rule not in MERGE_RULES:
+        raise ValueError(f"--merge {rule!r}: choose one of {', '.join(MERGE_RULES)}")
+    t0 = time.time()
     results = region_results(jobs)
     states, steps = {}, []
     for rid, res in results.items():
@@ -230,14 +241,52 @@ def merge_all(out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Pa
                  for rid, st in states.items()}
     for path in updates:
         _apply_file(path, gaussians)
-    scene = SceneData(Path(results[min(results)]["config"]), torch.device("cpu"))
-    rows, labels = partition_labels(load_partition(part_dir), scene.ids)
-    merged, owned = merge_regions(states, scene.xyz[rows], labels)
+    device = torch.device("cuda" if rule == "band-render" and torch.cuda.is_available() else "cpu")
+    scene = SceneData(Path(results[min(results)]["config"]), device)
+    partition = load_partition(part_dir)
+    rows, labels = partition_labels(partition, scene.ids)
+    keeps, opacities, pairs = band_rule_keeps(rule, states, results, partition, scene, scene.xyz[rows], labels,
+                                              band_radius_factor)
+    merged, owned = merge_regions(states, scene.xyz[rows], labels, keeps=keeps, opacities=opacities)
     config = write_merged_run(Path(results[min(results)]["config"]), merged, max(steps), out)
     ckpt = merged_checkpoint(config)
     return {"config": str(config), "gaussians": int(merged[PREFIX + "means"].shape[0]),
-            "owned": {str(k): v for k, v in owned.items()}, "checkpoint": str(ckpt),
+            "owned": {str(k): v for k, v in owned.items()}, "rule": rule, "pairs": pairs,
+            "seconds": round(time.time() - t0, 2), "checkpoint": str(ckpt),
             "checkpoint_sha256": file_sha256(ckpt), "checkpoint_stamp": file_stamp(ckpt)}
+
+
+def band_rule_keeps(rule: str, states: Dict[int, Dict[str, torch.Tensor]], results: Dict[int, dict], partition: dict,
+                    scene: SceneData, point_xyz: np.ndarray, point_labels: np.ndarray, band_radius_factor: float
+                    ) -> Tuple[Dict[int, torch.Tensor], Dict[int, torch.Tensor], Dict[str, dict]]:
+    """`regions.merge.band_rule_masks` on the (updated) region `states` of a partition: bands and
+    radii as the refinement has them; for band-render each pair's two models are loaded (with the
+    updates) and rendered on the band's co-visible views."""
+    regions = {int(r["id"]): r for r in partition["regions"]}
+    radius = {rid: band_radius_factor * median_spacing(scene.points(regions[rid]["point_ids"])) for rid in states}
+    pairs = {(a, b): band for a, b, band in _pairs(partition) if a in states and b in states}
+    bands = {p: scene.points(band["point_ids"]) for p, band in pairs.items()}
+
+    def scorer(a: int, b: int, ia: torch.Tensor, ib: torch.Tensor) -> dict:
+        ma, mb = (_merge_model(results[r], states[r]) for r in (a, b))
+        cams, imgs = scene.views(pairs[(a, b)]["views"])
+        scores = score_band(ma, mb, ia, ib, bands[(a, b)], cams, imgs, depth_tol=max(radius[a], radius[b]))
+        return {**scores, "views": len(cams)}
+
+    means = {rid: st[PREFIX + "means"] for rid, st in states.items()}
+    opacities = {rid: st[PREFIX + "opacities"] for rid, st in states.items()}
+    return band_rule_masks(rule, means, opacities, bands, radius, point_xyz, point_labels,
+                           scorer if rule == "band-render" else None)
+
+
+def _merge_model(result: dict, state: Dict[str, torch.Tensor]):
+    """A region's model holding the Gaussians of `state` (its checkpoint with the updates applied)."""
+    model = load_region_model(Path(result["config"]), Path(result["checkpoint"]),
+                              f"delete {result['checkpoint']} to retrain its region")
+    with torch.no_grad():
+        for k in GEOMETRIC:
+            model.gauss_params[k].data.copy_(state[PREFIX + k].to(model.gauss_params[k].device))
+    return model
 
 
 def merged_checkpoint(config: Path) -> Path:
