@@ -270,7 +270,9 @@ def test_benchmark_rows_and_keys_carry_the_budget(tmp_path, monkeypatch):
     # keys: a budgeted cell is another cell; unbudgeted cells keep their earlier keys
     assert capped._train_key(scene, stars) != plain._train_key(scene, stars)
     assert capped._train_key(scene, grid) != plain._train_key(scene, grid)
-    assert plain._train_key(scene, stars) == _key([vars(stars), str(scene.path), 40, None, (2, 2), 1, 0])
+    # an unbudgeted cell keeps the key it had before budgets (and region step modes) existed
+    before = {k: v for k, v in vars(stars).items() if k != "steps"}
+    assert plain._train_key(scene, stars) == _key([before, str(scene.path), 40, None, (2, 2), 1, 0])
     assert Benchmark(scenes=(), max_gaussians=901, iterations=40)._train_key(scene, stars) != capped._train_key(
         scene, stars)
 

@@ -347,7 +347,7 @@ def test_second_run_on_the_same_folder_is_refused_then_ctrl_c_stops_cleanly(aeri
         lines = [ln for ln in second.stderr.splitlines() if ln.startswith("error:")]
         assert len(lines) == 1 and "in use by another stars-gs train" in lines[0] and f"pid {first.pid}" in lines[0]
         os.killpg(first.pid, signal.SIGINT)  # what Ctrl-C in the terminal does
-        _, err = first.communicate(timeout=60)
+        _, err = first.communicate(timeout=180)  # seconds unloaded; a loaded CI machine took over 60
     finally:
         if first.poll() is None:
             os.killpg(first.pid, signal.SIGKILL)

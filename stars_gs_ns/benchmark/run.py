@@ -41,9 +41,11 @@ class Scene:
         return (self.path / "gt" / "meta.json").exists()
 
 
-def _region_count(cell: Path) -> int:
-    """Regions a region cell trained (the partition may give fewer than --grid asks for)."""
-    return len(json.loads((cell / "run" / "run.json").read_text())["regions"])
+def _total_steps(cell: Path, iters: int) -> Optional[int]:
+    """Training steps of all regions of a region cell (the partition may give fewer regions than
+    --grid asks for); None when the cell's run.json does not say."""
+    doc = _read(cell / "run" / "run.json") or {}
+    return iters * len(doc["regions"]) if doc.get("regions") else None
 
 
 def parse_scene(spec: str, out: Path) -> Scene:
@@ -184,7 +186,7 @@ class Benchmark:
         views = export_views(config, cell / "views", downscale=self.downscale, with_rgb=False, depth=self.depth)
         row = {"key": key, "scene": scene.name, "method": method.name, "iterations": iters,
                "region_iterations": iters if method.kind == "regions" else None,
-               "total_steps": iters * _region_count(cell) if method.kind == "regions" else iters,
+               "total_steps": _total_steps(cell, iters) if method.kind == "regions" else iters,
                "max_gaussians": self._max_gaussians(method), "train_s": round(train_s, 1),
                "gaussians": _gaussian_count(config), "peak_gpu_gib": None if peak is None else round(peak, 2),
                "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",
