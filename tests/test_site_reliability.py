@@ -37,9 +37,9 @@ def _train(scene: Path, out: Path, **kw) -> Train:
     return Train(data=scene, output_dir=out, **{**options, **kw})
 
 
-def _cli_args(scene: Path, out: Path, *extra: str, iters: int = ITERS):
+def _cli_args(scene: Path, out: Path, *extra: str):
     return [sys.executable, "-m", "stars_gs_ns.cli", "train", "--data", str(scene), "--output-dir", str(out),
-            "--method", "grid", "--grid", "2", "1", "--iterations", str(iters), "--refine-iterations",
+            "--method", "grid", "--grid", "2", "1", "--iterations", str(ITERS), "--refine-iterations",
             str(REFINE_ITERS), "--no-mesh", "--quiet", "--force-regions", *extra]
 
 
@@ -297,14 +297,10 @@ def test_small_site_rule_lowers_the_region_count():
 
 
 # ---------------------------------------------------------------- 2. lock, 4. interrupts
-# runs that are interrupted: long enough that region 0 cannot finish first, however loaded the machine
-INTERRUPTED_ITERS = 100000
-
-
 def _start(scene: Path, out: Path) -> subprocess.Popen:
     """A `stars-gs train` in its own session (a terminal's process group), output captured."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen(_cli_args(scene, out, iters=INTERRUPTED_ITERS), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    return subprocess.Popen(_cli_args(scene, out), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True, env=env)
 
 
@@ -342,12 +338,12 @@ def test_second_run_on_the_same_folder_is_refused_then_ctrl_c_stops_cleanly(aeri
         region_pid = _wait_region_running(first, out)
         assert _manifest(out)["regions"]["1"]["state"] == "queued"
         t0 = time.time()
-        second = subprocess.run(_cli_args(aerial, out, iters=INTERRUPTED_ITERS), capture_output=True, text=True, timeout=120)
+        second = subprocess.run(_cli_args(aerial, out), capture_output=True, text=True, timeout=120)
         assert second.returncode == 2 and time.time() - t0 < 60
         lines = [ln for ln in second.stderr.splitlines() if ln.startswith("error:")]
         assert len(lines) == 1 and "in use by another stars-gs train" in lines[0] and f"pid {first.pid}" in lines[0]
         os.killpg(first.pid, signal.SIGINT)  # what Ctrl-C in the terminal does
-        _, err = first.communicate(timeout=180)  # seconds unloaded; a loaded CI machine took over 60
+        _, err = first.communicate(timeout=60)
     finally:
         if first.poll() is None:
             os.killpg(first.pid, signal.SIGKILL)
