@@ -36,9 +36,9 @@ def main() -> None:
     from stars_gs_ns.cli import DEMO_PRESETS, score_mesh
     from stars_gs_ns.export.mesh import extract_mesh
     from stars_gs_ns.export.tsdf import TSDFParams
-    from stars_gs_ns.orchestrate.pipeline import Train
-    from stars_gs_ns.partition.pipeline import PartitionConfig
-    from stars_gs_ns.regions.refine import RefineConfig
+    from stars_gs_ns.site.command import Train
+    from stars_gs_ns.partition.run import PartitionConfig
+    from stars_gs_ns.refine.boundary import RefineConfig
 
     args.out.mkdir(parents=True, exist_ok=True)
     scene = args.scene or args.out / "scene"

@@ -20,7 +20,7 @@ def main() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from stars_gs_ns.export.views import read_view_archive
+    from stars_gs_ns.export.view_archive import read_view_archive
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--a", type=Path, required=True, help="cell folder (with views/)")

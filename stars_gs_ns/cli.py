@@ -19,8 +19,8 @@ from stars_gs_ns.export.mesh import ExportMesh, ExportViews
 from stars_gs_ns.export.regions import ExportRegions
 from stars_gs_ns.export.tsdf import TSDFParams
 from stars_gs_ns.benchmark.run import Benchmark
-from stars_gs_ns.orchestrate.pipeline import Train
-from stars_gs_ns.partition.pipeline import PartitionConfig
+from stars_gs_ns.site.command import Train
+from stars_gs_ns.partition.run import PartitionConfig
 from stars_gs_ns.synthetic.synth_cli import Synth
 from stars_gs_ns.utils.atomic import atomic_write_text
 
@@ -263,8 +263,8 @@ class Partition:
     """Default: DATA/partitions."""
 
     def main(self) -> None:
-        from stars_gs_ns.partition.pipeline import compute_partition, write_partition
-        from stars_gs_ns.partition.views import band_neighbours
+        from stars_gs_ns.partition.run import compute_partition, write_partition
+        from stars_gs_ns.partition.view_assignment import band_neighbours
 
         result = compute_partition(self.data, self.config)
         t0 = time.perf_counter()

@@ -251,7 +251,7 @@ def test_benchmark_rows_and_keys_carry_the_budget(tmp_path, monkeypatch):
     from stars_gs_ns.benchmark.run import Benchmark, Scene, _key, collect
     from stars_gs_ns.evaluation import images
     from stars_gs_ns.export import mesh
-    from stars_gs_ns.orchestrate import pipeline
+    from stars_gs_ns.site import command
 
     trains = []
     monkeypatch.setattr(pipeline.Train, "main", lambda self: trains.append(self) or tmp_path / "config.yml")

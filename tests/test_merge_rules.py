@@ -1,4 +1,4 @@
-"""Issue K (merge): the band merge rules of `regions.merge` (nearest-point, band-render,
+"""Issue K (merge): the band merge rules of `merge.ownership` (nearest-point, band-render,
 renormalise) on constructed scenes rendered with the real (torch) rasterizer, and `stars-gs train
 --merge` redoing only the merge on a tiny two-region aerial scene."""
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from stars_gs_ns.regions import merge as M
+from stars_gs_ns.merge import ownership as M
 
 
 class ToyModel:
@@ -59,7 +59,7 @@ def _plane(n=20, extent=1.2, far=()):
 
 
 def _render(params, camera):
-    from stars_gs_ns.regions.refine import BandParams, render_band
+    from stars_gs_ns.refine.boundary import BandParams, render_band
 
     model = ToyModel(params)
     with torch.no_grad():
@@ -152,7 +152,7 @@ def test_band_render_takes_each_gaussian_from_one_region_and_leaves_no_band_cell
     keeps, _, rec = M.band_rule_masks("band-render", means, {r: m.gauss_params["opacities"] for r, m in models.items()},
                                       {(0, 1): band}, {0: 0.5, 1: 0.5}, pts, labels, _scorer(models, cam, image))
     states = {r: {M.PREFIX + k: v for k, v in m.gauss_params.items()} for r, m in models.items()}
-    merged, kept = M.merge_regions(states, pts, labels, keeps=keeps)
+    merged, kept = M.merge_region_gaussians(states, pts, labels, keeps=keeps)
     got = merged[M.PREFIX + "means"]
     assert len(got) == sum(kept.values()) == int(keeps[0].sum() + keeps[1].sum())
     # each merged row is exactly one source Gaussian, taken once
@@ -248,8 +248,8 @@ def aerial(tmp_path_factory) -> Path:
 
 
 def test_changing_merge_redoes_the_merge_but_not_the_regions(aerial, tmp_path):
-    from stars_gs_ns.orchestrate.pipeline import Train
-    from stars_gs_ns.partition.pipeline import PartitionConfig
+    from stars_gs_ns.site.command import Train
+    from stars_gs_ns.partition.run import PartitionConfig
 
     out = tmp_path / "out"
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 from test_model_parts import _nadir_camera
 
-from stars_gs_ns.model.geometry import gaussian_normals, quats_from_normals
-from stars_gs_ns.utils.schedule import ramp_weight
+from stars_gs_ns.model.gaussian_geometry import gaussian_normals, quats_from_normals
+from stars_gs_ns.training.schedule import ramp_weight
 
 
 def _model(n=80, seed=0, **overrides):
@@ -147,9 +147,9 @@ def test_partition_normals_initialise_the_seed_gaussians(tiny_scene, tmp_path):
     from nerfstudio.data.scene_box import SceneBox
 
     from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
-    from stars_gs_ns.export.regions import load_partition_points
+    from stars_gs_ns.partition.io import load_partition_points
     from stars_gs_ns.model.stars_gs import StarsGSModelConfig
-    from stars_gs_ns.partition.pipeline import PartitionConfig, compute_partition, write_partition
+    from stars_gs_ns.partition.run import PartitionConfig, compute_partition, write_partition
 
     parts = tmp_path / "partitions"
     write_partition(compute_partition(tiny_scene, PartitionConfig(k_total=2)), tiny_scene, PartitionConfig(k_total=2),

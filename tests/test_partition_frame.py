@@ -12,7 +12,7 @@ import pycolmap
 import pytest
 
 from stars_gs_ns.partition.frame import SiteFrame, site_frame
-from stars_gs_ns.partition.pipeline import (
+from stars_gs_ns.partition.run import (
     PartitionConfig,
     compute_partition,
     load_partition,
@@ -104,7 +104,7 @@ def test_partition_files_record_the_frame_and_stay_in_colmap_coordinates(aerial,
         r.pop("site_bounds")
     (out_a / "partitions.json").write_text(json.dumps(old))
     assert partition_frame(load_partition(out_a)).method == "colmap"
-    from stars_gs_ns.export.regions import load_region_points
+    from stars_gs_ns.partition.io import load_region_points
 
     xyz, region = load_region_points(out_a)
     assert len(xyz) == len(region) == a["n_points"]

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stars_gs_ns.partition.pipeline import PartitionConfig, compute_partition, load_partition, write_partition
+from stars_gs_ns.partition.run import PartitionConfig, compute_partition, load_partition, write_partition
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +62,7 @@ def test_partition_outputs(aerial, tmp_path, method):
 def test_offsite_pixels_join_every_region_mask(aerial, tmp_path):
     """Pixels outside the hull of all SfM points are in every region's mask (nobody else fits
     them); inside it, the mask is the region's own hull, as it is everywhere with the option off."""
-    from stars_gs_ns.partition.views import hull_mask, project_region
+    from stars_gs_ns.partition.view_assignment import hull_mask, project_region
 
     result = compute_partition(aerial, PartitionConfig(grid=(2, 1), method="grid"), progress=False)
     on = load_partition(write_partition(result, aerial, PartitionConfig(grid=(2, 1), method="grid"),

@@ -14,7 +14,7 @@ from stars_gs_ns.partition.baselines import density_partition, grid_partition, p
 from stars_gs_ns.partition.rag import (
     default_eps,
     keep_segments_whole,
-    merge_regions,
+    merge_supervoxels,
     merge_test,
     region_adjacency,
     regions_from_labels,
@@ -214,7 +214,7 @@ def _merge(parts, normals=None, eps=None, **kw):
     xyz = np.vstack(parts)
     labels = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)])
     nrm = np.tile(UP, (len(xyz), 1)) if normals is None else np.vstack(normals)
-    return merge_regions(xyz, nrm, labels, eps=eps, **kw), labels
+    return merge_supervoxels(xyz, nrm, labels, eps=eps, **kw), labels
 
 
 def test_coplanar_adjacent_patches_merge():
@@ -285,13 +285,13 @@ def test_merge_labels_contiguous_and_deterministic():
     xyz = np.vstack(parts)
     labels = np.concatenate([np.full(len(p), v) for p, v in zip(parts, [40, 7, 13, 2, 99])])
     nrm = np.tile(UP, (len(xyz), 1))
-    out1, info = merge_regions(xyz, nrm, labels, return_info=True)
-    out2 = merge_regions(xyz, nrm, labels)
+    out1, info = merge_supervoxels(xyz, nrm, labels, return_info=True)
+    out2 = merge_supervoxels(xyz, nrm, labels)
     assert np.array_equal(out1, out2)
     assert sorted(np.unique(out1)) == [0, 1, 2] and out1[0] == 0
     assert np.array_equal(out1, relabel_contiguous(out1))
     # the same partition whatever the label values
-    out3 = merge_regions(xyz, nrm, relabel_contiguous(labels) * 3 + 1)
+    out3 = merge_supervoxels(xyz, nrm, relabel_contiguous(labels) * 3 + 1)
     assert np.array_equal(out1, out3)
     assert info["adjacency"] == set() and len(info["merges"]) == 2
     regions = regions_from_labels(xyz, out1, nrm)
@@ -361,7 +361,7 @@ def test_assign_and_merge_scale_100k():
     seeds = relocate_seeds(xyz, nrm, lab, place_seeds(xyz, rng.random(p) * 0.01, 12, normals=nrm, lab=lab))
     t = time.perf_counter()
     labels = assign_supervoxels(xyz, nrm, lab, seeds)
-    merged = merge_regions(xyz, nrm, labels)
+    merged = merge_supervoxels(xyz, nrm, labels)
     elapsed = time.perf_counter() - t
     assert labels.shape == (p,) and set(np.unique(labels)) == set(range(12))
     assert merged.max() < labels.max()
@@ -478,7 +478,7 @@ def test_end_to_end_tiny_aerial_roofs(tmp_path):
     seeds = place_seeds(xyz, _curvature(xyz), 12, normals=nrm, lab=lab)
     seeds = relocate_seeds(xyz, nrm, lab, seeds)
     sv = assign_supervoxels(xyz, nrm, lab, seeds)
-    merged = merge_regions(xyz, nrm, sv)
+    merged = merge_supervoxels(xyz, nrm, sv)
     assert set(np.unique(sv)) == set(range(12))
     assert 2 <= merged.max() + 1 <= 12
     share = {k: _largest_share(merged, v) for k, v in roofs.items()}
@@ -503,7 +503,7 @@ def test_capped_merge_and_whole_roofs_beat_the_grid(tmp_path, scene_seed):
     xyz, nrm, lab, mat, meta = _sample_scene(scene, 30000)
     roofs = _roofs(xyz, mat, meta)
     seeds = relocate_seeds(xyz, nrm, lab, place_seeds(xyz, _curvature(xyz), 12, normals=nrm, lab=lab))
-    merged = merge_regions(xyz, nrm, assign_supervoxels(xyz, nrm, lab, seeds), max_points=len(xyz) // 4)
+    merged = merge_supervoxels(xyz, nrm, assign_supervoxels(xyz, nrm, lab, seeds), max_points=len(xyz) // 4)
     final = keep_segments_whole(merged, surface_segments(xyz, nrm), max_fraction=0.25)
     assert final.max() + 1 >= 4 and np.bincount(final).max() <= 0.4 * len(final)
     share = {k: _largest_share(final, v) for k, v in roofs.items()}

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from stars_gs_ns import render
-from stars_gs_ns.regions import refine as R
+from stars_gs_ns.refine import boundary as R
 
 W, H = 32, 24
 ALPHA = 0.5

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 import torch
 
-from stars_gs_ns.orchestrate.pipeline import Train
-from stars_gs_ns.partition.pipeline import PartitionConfig, load_partition
-from stars_gs_ns.regions.refine import GEOMETRIC, RefineConfig
+from stars_gs_ns.site.command import Train
+from stars_gs_ns.partition.run import PartitionConfig, load_partition
+from stars_gs_ns.refine.boundary import GEOMETRIC, RefineConfig
 
 ITERS, REFINE_ITERS = 30, 10
 
@@ -91,14 +91,14 @@ def test_rerun_with_mesh_keeps_every_stage_and_adds_the_mesh(run, aerial):
 
 
 def _load(config: Path):
-    from stars_gs_ns.orchestrate.refine_stage import load_region_model
+    from stars_gs_ns.refine.stage import load_region_model
 
     return load_region_model(config)
 
 
 def test_refinement_freezes_everything_outside_the_band_and_lowers_l_ov(run):
-    from stars_gs_ns.orchestrate.refine_stage import SceneData
-    from stars_gs_ns.regions.refine import apply_update, band_gaussians, mean_l_ov, median_spacing, refine_pair
+    from stars_gs_ns.refine.stage import SceneData
+    from stars_gs_ns.refine.boundary import apply_update, band_gaussians, mean_l_ov, median_spacing, refine_pair
 
     configs = _region_configs(run)
     part = load_partition(run / "partitions")
@@ -130,9 +130,9 @@ def test_refinement_freezes_everything_outside_the_band_and_lowers_l_ov(run):
 
 def test_merge_keeps_owned_gaussians_and_renders_regions_as_well(run):
     from stars_gs_ns.model.stars_gs import masked_psnr
-    from stars_gs_ns.orchestrate.refine_stage import SceneData, merge_all
-    from stars_gs_ns.regions.merge import PREFIX, partition_labels
-    from stars_gs_ns.regions.train import RegionJob
+    from stars_gs_ns.refine.stage import SceneData, merge_all
+    from stars_gs_ns.merge.ownership import PREFIX, partition_labels
+    from stars_gs_ns.training.regions import RegionJob
 
     doc = _manifest(run)
     jobs = [RegionJob.read(p) for p in sorted((run / "regions").glob("region_*/job.json"))]
@@ -183,7 +183,7 @@ def test_failed_region_is_reported_others_finish_and_rerun_resumes(aerial, tmp_p
     shutil.copytree(aerial, scene)
     out = tmp_path / "out"
     t = _train(scene, out)
-    from stars_gs_ns.partition.pipeline import compute_partition, write_partition
+    from stars_gs_ns.partition.run import compute_partition, write_partition
 
     write_partition(compute_partition(scene, t.partition, progress=False), scene, t.partition, out / "partitions",
                     progress=False)
@@ -233,8 +233,8 @@ def test_kill_after_first_region_then_resume(aerial, tmp_path):
 def test_local_executor_shares_gpus_round_robin_when_asked_for_more_slots(tmp_path, monkeypatch):
     """max_parallel above the GPU count runs that many regions at once, pinned to the GPUs in
     turn (the GPU's memory is ample for small regions; their steps are launch-bound)."""
-    from stars_gs_ns.orchestrate import executors
-    from stars_gs_ns.regions.train import RegionJob
+    from stars_gs_ns.site import executors
+    from stars_gs_ns.training.regions import RegionJob
 
     launched, live = [], set()
 
@@ -276,7 +276,7 @@ def test_local_executor_shares_gpus_round_robin_when_asked_for_more_slots(tmp_pa
 def test_boundary_loss_is_the_papers_composition():
     """L_render + lambda_bd (L_ov + lambda_sp L_sparse), L_sparse the mean of the two band opacity
     means; the legacy form put lambda_sp on their sum outside lambda_bd."""
-    from stars_gs_ns.regions.refine import boundary_loss
+    from stars_gs_ns.refine.boundary import boundary_loss
 
     r, ov, ops = torch.tensor(0.7), torch.tensor(0.3), [torch.tensor(0.4), torch.tensor(0.2)]
     got = boundary_loss(r, ov, ops, lambda_bd=0.01, lambda_sp=0.01)
@@ -291,8 +291,8 @@ def test_boundary_loss_is_the_papers_composition():
 
 def test_refine_pair_uses_the_configured_boundary_loss(run, monkeypatch):
     """refine_pair feeds the paper's composition with the render loss of both models (L1 + SSIM)."""
-    from stars_gs_ns.orchestrate.refine_stage import SceneData
-    from stars_gs_ns.regions import refine as refine_mod
+    from stars_gs_ns.refine.stage import SceneData
+    from stars_gs_ns.refine import boundary as refine_mod
 
     configs = _region_configs(run)
     part = load_partition(run / "partitions")

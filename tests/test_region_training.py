@@ -20,7 +20,7 @@ import torch
 from pytorch_msssim import SSIM
 
 from stars_gs_ns.model.stars_gs import masked_photometric_loss
-from stars_gs_ns.partition.pipeline import PartitionConfig, compute_partition, load_partition, write_partition
+from stars_gs_ns.partition.run import PartitionConfig, compute_partition, load_partition, write_partition
 from stars_gs_ns.training.run import build_config
 
 PARTITION_TAU = 5  # PartitionConfig's and the dataparser's default track filter
@@ -334,7 +334,7 @@ def test_model_loss_ignores_outside_pixels_at_downscaled_resolution(region_train
 
 # ---------------------------------------------------------------- 6. a short region job
 def test_region_job_writes_done_with_checkpoint(aerial, partition, tmp_path):
-    from stars_gs_ns.regions.train import RegionJob, train_region
+    from stars_gs_ns.training.regions import RegionJob, train_region
 
     part_dir, doc = partition
     rid, iters = 1, 20

@@ -64,9 +64,9 @@ def _write_ply(path: Path, verts, faces) -> Path:
 
 def _write_partition(scene: Path, out: Path) -> Path:
     """A 3-region, 2-band partition of SfM points on a 0.5 m grid, through the real writer."""
-    from stars_gs_ns.partition.pipeline import PartitionConfig, PartitionResult, write_partition
+    from stars_gs_ns.partition.run import PartitionConfig, PartitionResult, write_partition
     from stars_gs_ns.partition.types import Features, PointSet, Views
-    from stars_gs_ns.partition.views import Band
+    from stars_gs_ns.partition.view_assignment import Band
 
     model = scene / "sparse" / "0"
     model.mkdir(parents=True, exist_ok=True)

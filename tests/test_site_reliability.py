@@ -22,9 +22,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from stars_gs_ns.orchestrate.pipeline import Train
-from stars_gs_ns.partition.pipeline import PartitionConfig
-from stars_gs_ns.regions.refine import RefineConfig
+from stars_gs_ns.site.command import Train
+from stars_gs_ns.partition.run import PartitionConfig
+from stars_gs_ns.refine.boundary import RefineConfig
 
 ITERS, REFINE_ITERS = 30, 10
 PAIR = Path("refine") / "pair_000_001.pt"
@@ -95,8 +95,8 @@ def test_deleted_merged_run_is_rebuilt(site, aerial):
 def test_replaced_checkpoint_redoes_refinement_merge_and_mesh(site, aerial, tmp_path, capsys):
     """A different checkpoint at the same path: the pair, merge and mesh are recomputed from it.
     Before: the old model's band updates were applied to it and the old merge/mesh kept (exit 0)."""
-    from stars_gs_ns.orchestrate.refine_stage import merge_all
-    from stars_gs_ns.regions.train import RegionJob
+    from stars_gs_ns.refine.stage import merge_all
+    from stars_gs_ns.training.regions import RegionJob
     from stars_gs_ns.utils.fingerprint import file_sha256
 
     stale_pair = tmp_path / PAIR.name
@@ -143,7 +143,7 @@ def test_deleted_checkpoint_retrains_region_and_what_follows_tracks_its_content(
 
 
 def test_apply_update_refuses_an_update_for_another_model():
-    from stars_gs_ns.regions.refine import GEOMETRIC, UpdateMismatch, apply_update
+    from stars_gs_ns.refine.boundary import GEOMETRIC, UpdateMismatch, apply_update
 
     def model(n):
         shapes = {"means": (3,), "scales": (3,), "quats": (4,), "features_dc": (3,), "features_rest": (15, 3),
@@ -237,7 +237,7 @@ def test_orphan_region_process_is_reported_and_stopped(site, aerial, capsys):
     from stars_gs_ns.utils.processes import hostname, pid_alive
 
     job = str(site / "regions" / "region_000" / "job.json")
-    fake = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)", "stars_gs_ns.regions.train", job])
+    fake = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)", "stars_gs_ns.training.regions", job])
     try:
         doc = _manifest(site)
         doc["regions"]["0"].update(state="running", pid=fake.pid, host=hostname(), job=job)
@@ -284,7 +284,7 @@ def test_small_site_fits_one_model_and_viewer_command_is_quoted(aerial, tmp_path
 
 
 def test_small_site_rule_lowers_the_region_count():
-    from stars_gs_ns.orchestrate.site_size import fit_partition
+    from stars_gs_ns.site.size import fit_partition
 
     same, note = fit_partition(PartitionConfig(k_total=12), 10**6, 1000, 20000, 30)
     assert same.k_total == 12 and note is None

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from stars_gs_ns.export.views import decode_depth, encode_depth, read_view_archive, view_coverage, write_view_archive
+from stars_gs_ns.export.view_archive import decode_depth, encode_depth, read_view_archive, view_coverage, write_view_archive
 
 
 def test_depth_quantization_error_is_within_half_a_step():

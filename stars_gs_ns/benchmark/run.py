@@ -203,9 +203,9 @@ class Benchmark:
 
             return train_for_demo(scene.path, cell / "train", iters, method.model,
                                   overrides=dict(method.overrides), max_gaussians=self.max_gaussians), None
-        from stars_gs_ns.orchestrate.pipeline import Train
-        from stars_gs_ns.partition.pipeline import PartitionConfig
-        from stars_gs_ns.regions.refine import RefineConfig
+        from stars_gs_ns.site.command import Train
+        from stars_gs_ns.partition.run import PartitionConfig
+        from stars_gs_ns.refine.boundary import RefineConfig
 
         n = self.grid[0] * self.grid[1]
         refine = self.refine_iterations or max(1, iters // 10)
@@ -244,7 +244,7 @@ class Benchmark:
     def _preview_frame(self, scene: Scene, views: Path):
         """Top-down frame of `scene`'s mesh pictures, from its SfM points and cameras."""
         from stars_gs_ns.export.mesh_preview import PreviewFrame
-        from stars_gs_ns.export.views import camera_centres
+        from stars_gs_ns.export.view_archive import camera_centres
 
         frames = self.__dict__.setdefault("_frames", {})
         if scene.name not in frames:
@@ -325,7 +325,7 @@ def _score_cell(scene: Scene, cell: Path, seed: int) -> dict:
 
 def _gaussian_count(config: Path) -> int:
     """Gaussians in a run's latest checkpoint (read from the file; no pipeline is built)."""
-    from stars_gs_ns.regions.merge import PREFIX
+    from stars_gs_ns.merge.ownership import PREFIX
     from stars_gs_ns.utils.checkpoints import load_checkpoint
 
     ckpt = sorted((Path(config).parent / "nerfstudio_models").glob("step-*.ckpt"))[-1]
@@ -362,7 +362,7 @@ def collect(out: Path, scenes: List[str], methods: List[str]) -> List[Dict]:
             index = Path(train.get("views") or "") / "views.json"
             if train.get("views") and index.exists():
                 if "coverage" not in row:
-                    from stars_gs_ns.export.views import view_coverage
+                    from stars_gs_ns.export.view_archive import view_coverage
 
                     row["coverage"] = round(view_coverage(train["views"]), 4)
                 if "depth_size" not in row:  # the resolution meshed: it changes the ranking (RESULTS.md)

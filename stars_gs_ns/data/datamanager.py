@@ -98,7 +98,7 @@ class StarsGSDataManager(FullImageDatamanager):
             raise ValueError("give both --pipeline.datamanager.partition-file and --pipeline.datamanager.region-id "
                              "(or neither, to train the whole scene)")
         if config.partition_file is not None:
-            from stars_gs_ns.partition.pipeline import load_partition
+            from stars_gs_ns.partition.io import load_partition
 
             self.partition_dir = Path(config.partition_file)
             self.partition_dir = self.partition_dir if self.partition_dir.is_dir() else self.partition_dir.parent

@@ -1,7 +1,7 @@
 """Seam metrics: how good the surface is inside the overlap bands between regions, as numbers.
 
 The whole-site pipeline trains each region of a partition on its own, refines the overlap band of
-every neighbouring pair and merges (:mod:`stars_gs_ns.orchestrate.refine_stage`); a seam shows up
+every neighbouring pair and merges (:mod:`stars_gs_ns.refine.stage`); a seam shows up
 as a surface that is worse -- missing, doubled, raised or sunk -- where two regions meet. This
 module scores a mesh *inside each pair's band* and *away from all bands* with the protocol of
 :mod:`stars_gs_ns.evaluation.geometry` (same sampling, crop, ``tau / 2`` downsampling and
@@ -653,7 +653,7 @@ def load_bands(partition_dir: Union[str, Path], scene_dir: Optional[Union[str, P
         FileNotFoundError: no partitions.json. ValueError: another schema, no bands, band point ids
         whose coordinates cannot be found.
     """
-    from stars_gs_ns.partition.pipeline import load_partition
+    from stars_gs_ns.partition.io import load_partition
 
     path = _partition_file(partition_dir)
     try:
@@ -780,7 +780,7 @@ def seam_report(
     """
     from stars_gs_ns.data.errors import StarsDataError
     from stars_gs_ns.evaluation.geometry_cli import load_crop, load_mesh_or_points, load_points
-    from stars_gs_ns.partition.pipeline import partition_frame
+    from stars_gs_ns.partition.run import partition_frame
 
     mesh_path = Path(mesh_path).expanduser()
     if not mesh_path.is_file():

@@ -13,7 +13,7 @@ import numpy as np
 from stars_gs_ns.data.transforms import to_colmap_frame
 from stars_gs_ns.export.tsdf import TSDFParams, backproject, fuse_views, model_views, plan_grid
 from stars_gs_ns.export.mesh_preview import draw_mesh_preview
-from stars_gs_ns.export.views import camera_centre, read_view_archive, write_view_archive
+from stars_gs_ns.export.view_archive import camera_centre, read_view_archive, write_view_archive
 from stars_gs_ns.utils.atomic import atomic_file, atomic_write_text
 
 

@@ -13,33 +13,7 @@ from typing import Dict, Tuple
 
 import numpy as np
 
-
-def load_partition_points(partition_dir: Path) -> Dict[str, np.ndarray]:
-    """Per-point arrays of a partition folder, all regions concatenated: point_ids [N], xyz [N, 3]
-    (COLMAP frame), normal [N, 3], planarity [N], curvature [N], region [N]."""
-    from stars_gs_ns.partition.pipeline import load_partition
-
-    partition_dir = Path(partition_dir)
-    if partition_dir.name == "partitions.json":
-        partition_dir = partition_dir.parent
-    doc = load_partition(partition_dir)
-    keys = ("point_ids", "xyz", "normal", "planarity", "curvature")
-    parts: Dict[str, list] = {k: [] for k in keys + ("region",)}
-    for region in doc["regions"]:
-        f = partition_dir / "regions" / f"region_{int(region['id']):03d}.npz"
-        if not f.exists():
-            raise FileNotFoundError(f"{f} is missing; re-run `stars-gs partition` to regenerate the partition")
-        with np.load(f) as z:
-            for k in keys:
-                parts[k].append(z[k])
-        parts["region"].append(np.full(len(parts["xyz"][-1]), int(region["id"])))
-    return {k: np.concatenate(v) for k, v in parts.items()}
-
-
-def load_region_points(partition_dir: Path) -> Tuple[np.ndarray, np.ndarray]:
-    """(xyz [N, 3] COLMAP frame, region id [N]) of the points of a partition folder."""
-    p = load_partition_points(partition_dir)
-    return p["xyz"], p["region"]
+from stars_gs_ns.partition.io import load_region_points
 
 
 def label_by_nearest(points: np.ndarray, ref_xyz: np.ndarray, ref_labels: np.ndarray) -> np.ndarray:
@@ -63,7 +37,7 @@ def export_regions(config_path: Path, partition: Path, output_dir: Path) -> dict
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     write_regions_ply(output_dir / "regions.ply", means.astype(np.float32), labels)
-    from stars_gs_ns.partition.pipeline import load_partition, partition_frame
+    from stars_gs_ns.partition.run import load_partition, partition_frame
 
     frame = partition_frame(load_partition(Path(partition) if Path(partition).is_dir() else Path(partition).parent))
     # top-down in the partition's site frame (COLMAP's z need not be up); the PLY stays in COLMAP's frame

@@ -102,7 +102,7 @@ def parse_crop(spec: str) -> Tuple[np.ndarray, np.ndarray]:
             return lo, hi
     from pathlib import Path
 
-    from stars_gs_ns.partition.pipeline import load_partition
+    from stars_gs_ns.partition.io import load_partition
 
     path, _, rid = spec.partition(":") if not Path(spec).exists() else (spec, "", "")
     if not Path(path).exists():

@@ -33,7 +33,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
 from stars_gs_ns.model import budget
-from stars_gs_ns.model.geometry import gaussian_normals, orient_towards, quats_from_normals
+from stars_gs_ns.model.gaussian_geometry import gaussian_normals, orient_towards, quats_from_normals
 from stars_gs_ns.model.order import permute_gaussians
 from stars_gs_ns.neighbourhood import kernels
 from stars_gs_ns.neighbourhood.compiled import edge_losses_fn
@@ -42,7 +42,7 @@ from stars_gs_ns.neighbourhood.graph import (build_graph, interpolate_attributes
 from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, median_edge_length
 from stars_gs_ns.neighbourhood.modulation import ModulatedStep
 from stars_gs_ns.neighbourhood.overlap import PrecomputedLoss, SideStream
-from stars_gs_ns.utils.schedule import ramp_weight
+from stars_gs_ns.training.schedule import ramp_weight
 from stars_gs_ns.regularization.surface import (binarization_loss, depth_variance, depth_variance_loss,
                                                 flatness_loss)
 from stars_gs_ns.partition.features import covariance_features
@@ -275,7 +275,7 @@ class StarsGSModel(SplatfactoModel):
         the training frame). `seed_rows`: the seed points kept under the budget (None: all)."""
         import numpy as np
 
-        from stars_gs_ns.export.regions import load_partition_points
+        from stars_gs_ns.partition.io import load_partition_points
 
         meta = self.kwargs.get("metadata") or {}
         if "points3D_ids" not in meta or "colmap_to_ns_rotation" not in meta:

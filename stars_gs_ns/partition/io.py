@@ -17,18 +17,23 @@
   with them).
 * :func:`filter_by_track` keeps points seen in at least ``tau_track`` views.
 * :func:`scene_diagonal` is the length of the axis-aligned bounding-box diagonal.
+* :func:`load_partition`, :func:`load_partition_points`: a written partition folder back
+  (partitions.json and the per-point arrays of regions/*.npz), for training, export and evaluation.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Optional, Tuple
-
+import json
 import warnings
+from pathlib import Path
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 
 from stars_gs_ns.partition.types import PointSet, Views
+
+SCHEMA = "stars-gs-partitions"
+SCHEMA_VERSION = 1
 
 MODEL_CANDIDATES: Tuple[str, ...] = ("sparse/0", "colmap/sparse/0", "sparse")
 _MODEL_FILES = ("cameras", "images", "points3D")
@@ -271,3 +276,43 @@ def check_view_images(images_dir: Path, views: Views) -> None:
         raise ValueError(f"{len(missing)} of {len(files)} registered images are missing from {images_dir} "
                          f"(e.g. {missing[0].name}); copy them there or remove {images_dir} to partition without images")
     check_images(files, list(zip(views.width.tolist(), views.height.tolist())))
+
+
+def load_partition(path: Path) -> dict:
+    """Read partitions.json, refusing other schemas/versions with the fix in the message."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "partitions.json"
+    doc = json.loads(path.read_text())
+    if doc.get("schema") != SCHEMA or doc.get("version") != SCHEMA_VERSION:
+        raise ValueError(
+            f"{path}: schema {doc.get('schema')!r} v{doc.get('version')} is not {SCHEMA!r} v{SCHEMA_VERSION}; "
+            "re-run `stars-gs partition` to regenerate it"
+        )
+    return doc
+
+
+def load_partition_points(partition_dir: Path) -> Dict[str, np.ndarray]:
+    """Per-point arrays of a partition folder, all regions concatenated: point_ids [N], xyz [N, 3]
+    (COLMAP frame), normal [N, 3], planarity [N], curvature [N], region [N]."""
+    partition_dir = Path(partition_dir)
+    if partition_dir.name == "partitions.json":
+        partition_dir = partition_dir.parent
+    doc = load_partition(partition_dir)
+    keys = ("point_ids", "xyz", "normal", "planarity", "curvature")
+    parts: Dict[str, list] = {k: [] for k in keys + ("region",)}
+    for region in doc["regions"]:
+        f = partition_dir / "regions" / f"region_{int(region['id']):03d}.npz"
+        if not f.exists():
+            raise FileNotFoundError(f"{f} is missing; re-run `stars-gs partition` to regenerate the partition")
+        with np.load(f) as z:
+            for k in keys:
+                parts[k].append(z[k])
+        parts["region"].append(np.full(len(parts["xyz"][-1]), int(region["id"])))
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def load_region_points(partition_dir: Path) -> Tuple[np.ndarray, np.ndarray]:
+    """(xyz [N, 3] COLMAP frame, region id [N]) of the points of a partition folder."""
+    p = load_partition_points(partition_dir)
+    return p["xyz"], p["region"]

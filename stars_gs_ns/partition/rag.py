@@ -47,7 +47,7 @@ __all__ = [
     "region_adjacency",
     "region_stats",
     "merge_test",
-    "merge_regions",
+    "merge_supervoxels",
     "relabel_contiguous",
     "regions_from_labels",
 ]
@@ -211,7 +211,7 @@ def merge_test(n_a: np.ndarray, mu_a: np.ndarray, n_b: np.ndarray, mu_b: np.ndar
     return ok, np.abs(cos), cross
 
 
-def merge_regions(
+def merge_supervoxels(
     xyz: np.ndarray,
     normals: np.ndarray,
     labels: np.ndarray,

@@ -9,7 +9,7 @@ Pipeline::
     seeds = place_seeds(xyz, curvature, 12, normals=normals, lab=lab)  # allocate_seeds + FPS / Lloyd
     seeds = relocate_seeds(xyz, normals, lab, seeds)                   # lowest-gradient nearby point
     labels = assign_supervoxels(xyz, normals, lab, seeds)              # [P] in 0..K-1
-    # then stars_gs_ns.partition.rag.merge_regions(xyz, normals, labels)
+    # then stars_gs_ns.partition.rag.merge_supervoxels(xyz, normals, labels)
 
 Interpretation choices (the method text leaves them open)
 -----------------------------------------------------------

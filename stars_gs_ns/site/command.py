@@ -13,7 +13,7 @@ processes, mark what was running "interrupted" in run.json and exit 130/143 with
 processes exit when the orchestrator dies (even on SIGKILL), and a new run stops any region
 process an earlier run left behind (recorded PID still alive, running that region's job).
 
-Before any region trains, the plan (`orchestrate.plan`: views, SfM points, estimated Gaussians and
+Before any region trains, the plan (`site.plan`: views, SfM points, estimated Gaussians and
 GPU memory per region, total steps, a rough ETA) is printed and written to plan.json; a plan whose
 regions do not fit the GPU is refused with the flag that fixes it (--max-gaussians N or more
 regions), before anything trains (the refused plan goes to plan-refused.json; plan.json keeps the
@@ -49,9 +49,9 @@ import tyro
 from typing_extensions import Annotated
 
 from stars_gs_ns.export.tsdf import TSDFParams
-from stars_gs_ns.partition.pipeline import PartitionConfig
-from stars_gs_ns.regions.refine import RefineConfig
-from stars_gs_ns.regions.train import RegionJob
+from stars_gs_ns.partition.run import PartitionConfig
+from stars_gs_ns.refine.boundary import RefineConfig
+from stars_gs_ns.training.regions import RegionJob
 from stars_gs_ns.utils.atomic import atomic_write_text
 from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
 from stars_gs_ns.utils.lock import RunLock
@@ -108,7 +108,7 @@ class Train:
     """Boundary refinement of each adjacent region pair (--no-refine: merge straight away)."""
     refine_config: Annotated[RefineConfig, tyro.conf.arg(name="")] = field(default_factory=RefineConfig)
     merge: Literal["nearest-point", "band-render", "renormalise"] = "nearest-point"
-    """Which region keeps a Gaussian of an overlap band (regions/merge.py): nearest-point (the SfM
+    """Which region keeps a Gaussian of an overlap band (merge/ownership.py): nearest-point (the SfM
     point nearest to it is the region's, as everywhere else), band-render (per band cell, the region
     whose model renders the band's views with the lower L1 error), renormalise (both keep their
     band Gaussians, opacity 1 - sqrt(1 - o) where both have some). Changing it redoes only the
@@ -214,7 +214,7 @@ class Train:
 
     def _fitted_partition(self, manifest: Manifest) -> PartitionConfig:
         """The partition options after the small-site rule (`site_size`), printed when they change."""
-        from stars_gs_ns.orchestrate.site_size import fit_partition
+        from stars_gs_ns.site.size import fit_partition
 
         if self.force_regions:
             return self.partition
@@ -228,7 +228,7 @@ class Train:
     def _site_size(self, manifest: Manifest):
         """(SfM points after the track filter, registered views), cached in run.json by model hash."""
         from stars_gs_ns.partition import io
-        from stars_gs_ns.partition.pipeline import fingerprint
+        from stars_gs_ns.partition.run import fingerprint
 
         model_sha = fingerprint(io.find_model_dir(self.data), self.partition)["model_sha256"]
         site = manifest.doc.get("site") or {}
@@ -242,7 +242,7 @@ class Train:
 
     def _partition(self, out: Path, manifest: Manifest) -> Path:
         from stars_gs_ns.partition import io
-        from stars_gs_ns.partition.pipeline import compute_partition, fingerprint, load_partition, write_partition
+        from stars_gs_ns.partition.run import compute_partition, fingerprint, load_partition, write_partition
 
         config = self._fitted_partition(manifest)
         self._used_partition = config  # the plan's refusal names the flag that changes it
@@ -278,7 +278,7 @@ class Train:
         return extra
 
     def _region_jobs(self, out: Path, part_dir: Path) -> List[RegionJob]:
-        from stars_gs_ns.partition.pipeline import load_partition
+        from stars_gs_ns.partition.io import load_partition
 
         doc = load_partition(part_dir)
         extra = self._region_extra()
@@ -290,10 +290,10 @@ class Train:
     def _plan(self, out: Path, part_dir: Path, jobs: List[RegionJob], manifest: Manifest) -> dict:
         """Print (unless quiet) and write plan.json; refuse (SystemExit, one line) a plan whose regions
         still to train do not fit the GPU. Regions already trained (resumed) count as done."""
-        from stars_gs_ns.orchestrate import plan as planning
-        from stars_gs_ns.orchestrate.executors import visible_gpus
-        from stars_gs_ns.orchestrate.site_size import region_cap
-        from stars_gs_ns.partition.pipeline import load_partition
+        from stars_gs_ns.site import plan as planning
+        from stars_gs_ns.site.executors import visible_gpus
+        from stars_gs_ns.site.size import region_cap
+        from stars_gs_ns.partition.io import load_partition
 
         doc = load_partition(part_dir)
         extra = jobs[0].extra if jobs else self._region_extra()
@@ -366,7 +366,7 @@ class Train:
 
     def _gpu_memory(self, cuda: bool, local: bool):
         """(bytes the plan checks a region against, where they come from) -- or (None, why not)."""
-        from stars_gs_ns.orchestrate.plan import query_gpu_memory
+        from stars_gs_ns.site.plan import query_gpu_memory
 
         if self.gpu_memory_gib is not None:
             return float(self.gpu_memory_gib) * 2**30, "--gpu-memory-gib"
@@ -378,8 +378,8 @@ class Train:
         return (float(info[0]), "torch.cuda.mem_get_info, free") if info else (None, "the GPU's memory could not be read")
 
     def _train_regions(self, jobs: List[RegionJob], manifest: Manifest) -> None:
-        from stars_gs_ns.orchestrate.executors import make_executor
-        from stars_gs_ns.orchestrate.progress import RegionTable
+        from stars_gs_ns.site.executors import make_executor
+        from stars_gs_ns.site.progress import RegionTable
 
         todo = []
         for job in jobs:
@@ -438,13 +438,13 @@ class Train:
                              " -- fix the cause and rerun the same command (finished regions are kept)")
 
     def _refine(self, out: Path, part_dir: Path, jobs: List[RegionJob], manifest: Manifest) -> List[Path]:
-        from stars_gs_ns.orchestrate.refine_stage import refine_all
+        from stars_gs_ns.refine.stage import refine_all
 
         return refine_all(out, part_dir, jobs, self.refine_config, manifest, quiet=self.quiet)
 
     def _merge(self, out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Path],
                manifest: Manifest) -> Path:
-        from stars_gs_ns.orchestrate.refine_stage import merge_all, region_results
+        from stars_gs_ns.refine.stage import merge_all, region_results
 
         results = region_results(jobs)
         parts = ["merge-v2", [results[r]["checkpoint_sha256"] for r in sorted(results)],
@@ -622,7 +622,7 @@ def _downscale(data: Path, extra: Dict[str, object], max_side: int) -> int:
     """The training images' downscale factor, as the dataparser picks it: the configured
     downscale_factor, else the finest images_N copy when the images folder is missing, else
     nerfstudio's automatic power of 2 (longest side <= 1600)."""
-    from stars_gs_ns.orchestrate.plan import downscale_factor
+    from stars_gs_ns.site.plan import downscale_factor
 
     configured = extra.get("pipeline.datamanager.dataparser.downscale_factor")
     if configured is None:

@@ -29,10 +29,9 @@ from typing import Dict, List, Literal, Optional, Tuple
 import numpy as np
 
 from stars_gs_ns.partition.frame import SiteFrame
+from stars_gs_ns.partition.io import SCHEMA, SCHEMA_VERSION, load_partition  # noqa: F401 (re-exported)
 from stars_gs_ns.partition.types import Features, PointSet, Views
 
-SCHEMA = "stars-gs-partitions"
-SCHEMA_VERSION = 1
 
 
 @dataclass
@@ -186,7 +185,7 @@ def compute_partition(data_dir: Path, config: PartitionConfig, progress: bool = 
             seeds = supervoxel.relocate_seeds(points.xyz, feats.normal, feats.lab, seeds)
             labels = supervoxel.assign_supervoxels(points.xyz, feats.normal, feats.lab, seeds, beta_z=config.beta_z)
             cap = int(np.ceil(config.max_region_fraction * len(points))) if config.max_region_fraction < 1 else None
-            labels = rag.merge_regions(points.xyz, feats.normal, labels, angle_deg=config.merge_angle_deg,
+            labels = rag.merge_supervoxels(points.xyz, feats.normal, labels, angle_deg=config.merge_angle_deg,
                                        max_points=cap)
             if config.keep_roofs_whole:
                 segments = rag.surface_segments(points.xyz, feats.normal)
@@ -249,7 +248,7 @@ def write_partition(result: PartitionResult, data_dir: Path, config: PartitionCo
 
     from stars_gs_ns.partition import io
     from stars_gs_ns.partition.preview import write_preview, write_regions_ply
-    from stars_gs_ns.partition.views import band_neighbours, hull_mask, project_region
+    from stars_gs_ns.partition.view_assignment import band_neighbours, hull_mask, project_region
     from stars_gs_ns.utils.atomic import atomic_output_dir
 
     data_dir = Path(data_dir)
@@ -331,17 +330,3 @@ def write_partition(result: PartitionResult, data_dir: Path, config: PartitionCo
 
 def _axis_labels(frame: SiteFrame) -> Tuple[str, str]:
     return ("x", "y") if frame.method == "colmap" else ("site axis 1", "site axis 2")
-
-
-def load_partition(path: Path) -> dict:
-    """Read partitions.json, refusing other schemas/versions with the fix in the message."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "partitions.json"
-    doc = json.loads(path.read_text())
-    if doc.get("schema") != SCHEMA or doc.get("version") != SCHEMA_VERSION:
-        raise ValueError(
-            f"{path}: schema {doc.get('schema')!r} v{doc.get('version')} is not {SCHEMA!r} v{SCHEMA_VERSION}; "
-            "re-run `stars-gs partition` to regenerate it"
-        )
-    return doc

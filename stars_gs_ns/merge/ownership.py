@@ -10,7 +10,7 @@ constrained outside its mask). The merged run is an ordinary nerfstudio output f
 
 Merge rules (`stars-gs train --merge`; :data:`MERGE_RULES`). Outside every overlap band all three
 keep the nearest-SfM-point rule above. A region's *band Gaussians* of a pair are those the boundary
-refinement trains (:func:`stars_gs_ns.regions.refine.band_gaussians`: centre within `radius` =
+refinement trains (:func:`stars_gs_ns.refine.boundary.band_gaussians`: centre within `radius` =
 band_radius_factor x the region's median SfM spacing of a band point); a Gaussian in the bands of
 several pairs belongs to the pair with the nearest band point. The band is cut into *cells*, one
 per band SfM point, and each band Gaussian lies in the cell of its nearest band point
@@ -20,7 +20,7 @@ per band SfM point, and each band Gaussian lies in the cell of its nearest band 
 * ``band-render``: per cell, the region whose (refined) model explains the band's images better
   keeps its Gaussians of that cell and the other region drops its own. Both models are rendered
   on the band's co-visible views; each model's per-pixel photometric error (L1, mean over RGB) is
-  taken on the band pixels (:func:`stars_gs_ns.regions.refine.band_pixels`, the same pixels for
+  taken on the band pixels (:func:`stars_gs_ns.refine.boundary.band_pixels`, the same pixels for
   both). Each band pixel is attributed to the nearest projected band point that is visible in the
   view (its camera depth at most the two renders' mean depth there + the band radius) and within
   `radius_px` pixels (default 1.5 x the median spacing of the projected points, >= 1 px)
@@ -124,7 +124,7 @@ def partition_labels(partition: dict, ids: np.ndarray) -> Tuple[np.ndarray, np.n
     return rows, labels
 
 
-def merge_regions(region_states: Dict[int, Dict[str, torch.Tensor]], point_xyz: np.ndarray,
+def merge_region_gaussians(region_states: Dict[int, Dict[str, torch.Tensor]], point_xyz: np.ndarray,
                   point_labels: np.ndarray, keeps: Optional[Dict[int, torch.Tensor]] = None,
                   opacities: Optional[Dict[int, torch.Tensor]] = None
                   ) -> Tuple[Dict[str, torch.Tensor], Dict[int, int]]:
@@ -152,7 +152,7 @@ def band_membership(means: torch.Tensor, bands_xyz: Sequence[np.ndarray], radius
                     ) -> Tuple[torch.Tensor, torch.Tensor]:
     """(pair [N] long, cell [N] long) of each Gaussian: the index into `bands_xyz` of the band whose
     nearest point is closest (-1: within `radius` of no band point, i.e. not a band Gaussian of any
-    pair, as :func:`~stars_gs_ns.regions.refine.band_gaussians` decides), and the row of that
+    pair, as :func:`~stars_gs_ns.refine.boundary.band_gaussians` decides), and the row of that
     nearest point in its band (-1 likewise).
 
     Args:
@@ -292,7 +292,7 @@ def score_band(model_a, model_b, band_a: torch.Tensor, band_b: torch.Tensor, ban
     """
     from nerfstudio.models.splatfacto import get_viewmat
 
-    from stars_gs_ns.regions.refine import BandParams, _backend, band_pixels, render_band
+    from stars_gs_ns.refine.boundary import BandParams, _backend, band_pixels, render_band
 
     B = len(band_xyz)
     pa, pb = BandParams(model_a.gauss_params, band_a), BandParams(model_b.gauss_params, band_b)

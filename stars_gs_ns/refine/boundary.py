@@ -79,7 +79,7 @@ class RefineConfig:
     """Band radius = this x the median nearest-neighbour spacing of the region's SfM points."""
     coverage_guard: bool = True
     """No holes: every pixel of the band's views that a model covers before refinement (accumulated
-    alpha >= --coverage-alpha) is covered after it (regions/refine.py says how); --no-coverage-guard
+    alpha >= --coverage-alpha) is covered after it (refine/boundary.py says how); --no-coverage-guard
     turns it off (ablation; the pixels it would have kept are still counted)."""
     coverage_alpha: float = 0.5
     """Accumulated alpha from which a pixel counts as covered (in (0, 0.9])."""

@@ -1,4 +1,4 @@
-"""Train one partition region in its own process: `python -m stars_gs_ns.regions.train JOB.json`.
+"""Train one partition region in its own process: `python -m stars_gs_ns.training.regions JOB.json`.
 
 A job is a small JSON document (:class:`RegionJob`), so that any executor (a local subprocess, a
 Ray task on another machine with the same shared storage) can run it. The job folder receives
@@ -186,7 +186,7 @@ def _report_progress(trainer, job: RegionJob, t0: float) -> None:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1:
-        print("usage: python -m stars_gs_ns.regions.train JOB.json", file=sys.stderr)
+        print("usage: python -m stars_gs_ns.training.regions JOB.json", file=sys.stderr)
         return 2
     from stars_gs_ns.utils.processes import die_with_parent
 

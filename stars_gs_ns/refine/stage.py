@@ -1,15 +1,15 @@
-"""The refinement and merge stages of `stars-gs train` (file handling around `stars_gs_ns.regions`).
+"""The refinement and merge stages of `stars-gs train` (file handling around `stars_gs_ns.refine.boundary` and `stars_gs_ns.merge.ownership`).
 
 Each adjacent pair's refinement is stored as `refine/pair_A_B.pt` (written atomically) holding the
 refined band rows of both models; pairs run in a fixed order and a pair starts from its regions'
 checkpoints plus the updates of the earlier pairs that touch them. The merge applies all updates
-to the region checkpoints and keeps each region's owned Gaussians (see `regions.merge`); inside
-the bands the merge rule (`--merge`: nearest-point, band-render, renormalise; `regions.merge`
+to the region checkpoints and keeps each region's owned Gaussians (see `merge.ownership`); inside
+the bands the merge rule (`--merge`: nearest-point, band-render, renormalise; `merge.ownership`
 says what each does) decides, and the merge result (in run.json, and each pair's entry there
 under "merge") records per pair how many band Gaussians each region had and kept.
 
 Each pair's results (the pair file and its run.json entry) record the no-holes guard's counts
-(`regions.refine.guard_coverage`): pixels of the band views covered before refinement, those
+(`refine.boundary.guard_coverage`): pixels of the band views covered before refinement, those
 uncovered before the guard, after it (0 with the guard on), and the band Gaussians it restored.
 
 A pair's key hashes its regions' checkpoint *contents* (the sha256 in done.json), the options, the
@@ -29,10 +29,10 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 import torch
 
-from stars_gs_ns.regions.merge import (MERGE_RULES, PREFIX, band_rule_masks, merge_regions, partition_labels,
+from stars_gs_ns.merge.ownership import (MERGE_RULES, PREFIX, band_rule_masks, merge_region_gaussians, partition_labels,
                                        score_band, write_merged_run)
-from stars_gs_ns.regions.refine import GEOMETRIC, RefineConfig, apply_update, mean_l_ov, median_spacing, refine_pair
-from stars_gs_ns.regions.train import RegionJob
+from stars_gs_ns.refine.boundary import GEOMETRIC, RefineConfig, apply_update, mean_l_ov, median_spacing, refine_pair
+from stars_gs_ns.training.regions import RegionJob
 from stars_gs_ns.utils.atomic import atomic_file
 from stars_gs_ns.utils.checkpoints import load_checkpoint, load_safely
 from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
@@ -126,7 +126,7 @@ def refine_all(out: Path, part_dir: Path, jobs: List[RegionJob], config: RefineC
     the update files in order."""
     from tqdm import tqdm
 
-    from stars_gs_ns.partition.pipeline import load_partition
+    from stars_gs_ns.partition.io import load_partition
 
     partition = load_partition(part_dir)
     results = region_results(jobs)
@@ -221,11 +221,11 @@ def _apply_file(path: Path, targets: Dict[int, Tuple[Dict[str, torch.Tensor], st
 def merge_all(out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Path], rule: str = "nearest-point",
               band_radius_factor: float = 3.0) -> dict:
     """Apply the refinement updates to the region checkpoints, keep each region's Gaussians under
-    the merge `rule` (`regions.merge`; band radius = `band_radius_factor` x the region's median SfM
+    the merge `rule` (`merge.ownership`; band radius = `band_radius_factor` x the region's median SfM
     spacing, as the refinement), write the merged run; returns {"config", "gaussians", "owned"
     (kept per region), "rule", "pairs" ("A-B" -> band Gaussians and kept band Gaussians per
     region), "checkpoint", ...}."""
-    from stars_gs_ns.partition.pipeline import load_partition
+    from stars_gs_ns.partition.io import load_partition
 
     if rule not in MERGE_RULES:
         raise ValueError(f"--merge {rule!r}: choose one of {', '.join(MERGE_RULES)}")
@@ -247,7 +247,7 @@ def merge_all(out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Pa
     rows, labels = partition_labels(partition, scene.ids)
     keeps, opacities, pairs = band_rule_keeps(rule, states, results, partition, scene, scene.xyz[rows], labels,
                                               band_radius_factor)
-    merged, owned = merge_regions(states, scene.xyz[rows], labels, keeps=keeps, opacities=opacities)
+    merged, owned = merge_region_gaussians(states, scene.xyz[rows], labels, keeps=keeps, opacities=opacities)
     config = write_merged_run(Path(results[min(results)]["config"]), merged, max(steps), out)
     ckpt = merged_checkpoint(config)
     return {"config": str(config), "gaussians": int(merged[PREFIX + "means"].shape[0]),
@@ -259,7 +259,7 @@ def merge_all(out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Pa
 def band_rule_keeps(rule: str, states: Dict[int, Dict[str, torch.Tensor]], results: Dict[int, dict], partition: dict,
                     scene: SceneData, point_xyz: np.ndarray, point_labels: np.ndarray, band_radius_factor: float
                     ) -> Tuple[Dict[int, torch.Tensor], Dict[int, torch.Tensor], Dict[str, dict]]:
-    """`regions.merge.band_rule_masks` on the (updated) region `states` of a partition: bands and
+    """`merge.ownership.band_rule_masks` on the (updated) region `states` of a partition: bands and
     radii as the refinement has them; for band-render each pair's two models are loaded (with the
     updates) and rendered on the band's co-visible views."""
     regions = {int(r["id"]): r for r in partition["regions"]}

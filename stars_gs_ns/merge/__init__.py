@@ -1,0 +1,1 @@
+"""Merge: which region's Gaussians survive where regions overlap, into one model."""

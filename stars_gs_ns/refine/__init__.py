@@ -1,0 +1,1 @@
+"""Boundary refinement: each pair of neighbouring regions retrains its overlap band together."""
