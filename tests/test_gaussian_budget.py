@@ -62,6 +62,7 @@ def _model(cls="stars-gs", n=80, **overrides):
     from method_configs.stars_gs import stars_gs_optimizers
     from stars_gs_ns.model.stars_gs import StarsGSModelConfig
     from stars_gs_ns.model.two_dgs import Stars2DGSModelConfig
+    from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
 
     g = torch.Generator().manual_seed(0)
     xy = torch.rand(n, 2, generator=g) * 2 - 1
@@ -71,7 +72,8 @@ def _model(cls="stars-gs", n=80, **overrides):
     kw = dict(warmup_length=1, refine_every=3, densify_grad_thresh=1e-12, num_downscales=0, cull_alpha_thresh=0.0,
               sh_degree=1, rasterizer="torch", stop_split_at=10)
     if cls == "stars-gs":
-        kw.update(nbr_start_step=0, nbr_ramp_steps=4, nbr_k=8, nbr_lambda_max=1.0, nbr_rebuild_every=0)
+        mode = overrides.pop("mode", "graph")
+        kw.update(neighbourhood=NeighbourhoodConfig(mode=mode, start=0, ramp=4, k=8, lambda_max=1.0, rebuild_every=0))
         config_cls = StarsGSModelConfig
     else:
         kw.update(dist_start_step=0, normal_start_step=0)
@@ -104,7 +106,7 @@ def _train(model, opts, steps=10, on_prune=None):
         for name in STRUCTURE_ATTRIBUTES:
             assert model.gauss_params[name].shape[0] == model.num_points, name
         assert model.strategy_state["grad2d"].shape[0] == model.num_points
-        e = model.nbr_edges
+        e = getattr(model, "neighbourhood", None) and model.neighbourhood.edges
         assert e is None or e.numel() == 0 or (int(e.min()) >= 0 and int(e.max()) < model.num_points)
         if refine and on_prune is not None:
             on_prune(before, model)
@@ -136,7 +138,7 @@ def recorded(monkeypatch):
 
 def test_budget_caps_every_refine_step_and_keeps_the_most_opaque(recorded):
     torch.manual_seed(0)
-    model, opts = _model(max_gaussians=CAP, neighbourhood="off", surface_reg="none")
+    model, opts = _model(max_gaussians=CAP, mode="off", surface_reg="none")
     checks = []
 
     def check(before, model):
@@ -160,7 +162,8 @@ def test_budget_with_the_graph_keeps_the_graph_and_attributes_on_the_survivors(r
     model, opts = _model(max_gaussians=CAP)
     counts = _train(model, opts)  # asserts, each step, edges within the current Gaussians
     assert max(counts) <= CAP and counts[-1] == CAP and len(recorded) == 2
-    assert model.nbr_edges is not None and model.nbr_edges.numel() > 0 and model._nbr_nodes == CAP
+    edges = model.neighbourhood.edges
+    assert edges is not None and edges.numel() > 0 and model.neighbourhood.nodes == CAP
     # optimizer moments were sliced with the rows: one more Adam step works
     model.step_cb(opts, 10)
     out = model.get_outputs(_nadir_camera())
@@ -172,7 +175,7 @@ def test_budget_with_the_graph_keeps_the_graph_and_attributes_on_the_survivors(r
 
 def test_without_budget_the_same_run_grows_past_it():
     torch.manual_seed(0)
-    model, opts = _model(neighbourhood="off", surface_reg="none")
+    model, opts = _model(mode="off", surface_reg="none")
     counts = _train(model, opts, steps=7)  # through the first refine step
     assert counts[-1] > CAP
 
@@ -254,7 +257,7 @@ def test_benchmark_rows_and_keys_carry_the_budget(tmp_path, monkeypatch):
     from stars_gs_ns.site import command
 
     trains = []
-    monkeypatch.setattr(pipeline.Train, "main", lambda self: trains.append(self) or tmp_path / "config.yml")
+    monkeypatch.setattr(command.Train, "main", lambda self: trains.append(self) or tmp_path / "config.yml")
     singles = []
     monkeypatch.setattr("stars_gs_ns.cli.train_for_demo",
                         lambda *a, **kw: singles.append((a, kw)) or tmp_path / "config.yml")

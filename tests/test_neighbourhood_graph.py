@@ -403,27 +403,3 @@ def test_interpolate_attributes_axial_normals():
     n = torch.tensor([[0.0, 0, 1], [0.0, 0, -1], [0.1, 0, -1], [0.1, 0, 1]])
     got = interpolate_attributes(edges, n, torch.tensor([0]), axial=True)
     np.testing.assert_allclose(got.numpy(), [[0.0, 0.0, 1.0]], atol=1e-6)
-
-
-def test_morton_codes_interleave_the_grid_bits():
-    from stars_gs_ns.neighbourhood.graph import morton_codes, morton_order
-
-    g = torch.Generator().manual_seed(0)
-    pts = torch.rand(300, 3, generator=g) * torch.tensor([5.0, 2.0, 1.0]) - 1
-    bits = 6
-    lo, ext = pts.min(0).values, (pts.max(0).values - pts.min(0).values).max()
-    grid = ((pts - lo) / ext * (2**bits - 1)).round().long().tolist()
-    want = []
-    for x, y, z in grid:  # bit string x_b y_b z_b for b from the top
-        want.append(int("".join(f"{(x >> b) & 1}{(y >> b) & 1}{(z >> b) & 1}" for b in range(bits - 1, -1, -1)), 2))
-    assert morton_codes(pts, bits).tolist() == want
-    order = morton_order(pts, bits)
-    assert sorted(order.tolist()) == list(range(300))
-    codes = morton_codes(pts, bits)[order]
-    assert bool((codes[1:] >= codes[:-1]).all())
-    # locality: consecutive points in Z-order are much closer than consecutive points in random order
-    step_sorted = (pts[order][1:] - pts[order][:-1]).norm(dim=-1).median()
-    step_random = (pts[1:] - pts[:-1]).norm(dim=-1).median()
-    assert step_sorted < 0.3 * step_random
-    with pytest.raises(ValueError, match="1..21"):
-        morton_codes(pts, 22)

@@ -24,7 +24,7 @@ pytest.importorskip("triton")
 _INTERPRETED = r"""
 import json, torch, torch.nn.functional as F
 from stars_gs_ns.neighbourhood import kernels, losses
-from stars_gs_ns.neighbourhood.compiled import KernelEdgeLosses, edge_losses_and_grads
+from stars_gs_ns.neighbourhood.accel import KernelEdgeLosses, edge_losses_and_grads
 from stars_gs_ns.neighbourhood.modulation import ModulatedStep
 
 assert kernels.usable(torch.device("cpu"))
@@ -135,7 +135,7 @@ def test_a_kernel_that_fails_to_build_warns_once_and_falls_back(monkeypatch):
     e = torch.tensor([[0, 1], [1, 2], [3, 5]])
     adj = kernels.adjacency(e, 6)
     ref = losses.graph_losses_and_grads(means, normals, e, torch.tensor(1.0))
-    with pytest.warns(RuntimeWarning, match="nbr_triton=False"):
+    with pytest.warns(RuntimeWarning, match="accel eager"):
         got = kernels.graph_losses_and_grads(means, normals, adj, torch.tensor(1.0))
     assert all(torch.equal(a, b) for a, b in zip(got, ref))
     assert not kernels.usable(torch.device("cpu"))

@@ -14,8 +14,7 @@ from stars_gs_ns.model.gaussian_geometry import gaussian_normals
 from stars_gs_ns.neighbourhood.losses import (
     depth_normal_consistency_loss,
     depth_normals,
-    normal_consistency_loss,
-    tangent_plane_loss,
+    graph_losses,
 )
 from stars_gs_ns.neighbourhood.modulation import (
     ModulatedStep,
@@ -46,6 +45,14 @@ def noisy_plane(n: int, side: float, sigma: float, tilt: float, seed: int, dtype
 
 
 # ----------------------------------------------------------------------------- graph losses
+def _l_nor(normals, edges):
+    """L_nor of the reference form alone (the means do not enter it)."""
+    return graph_losses(torch.zeros_like(normals), normals, edges, 1.0)[0]
+
+
+def _l_tan(means, normals, edges, length_scale=None):
+    return graph_losses(means, normals, edges, length_scale)[1]
+
 
 
 def test_graph_losses_zero_on_coplanar_with_flipped_normals():
@@ -54,24 +61,24 @@ def test_graph_losses_zero_on_coplanar_with_flipped_normals():
     normals = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(300, 3) * signs
     edges = knn_edges(means, 8)
     assert (normals[edges[:, 0], 2] * normals[edges[:, 1], 2] < 0).any()  # flipped pairs exist
-    assert normal_consistency_loss(normals, edges).item() <= 1e-10
-    assert tangent_plane_loss(means, normals, edges).item() <= 1e-10
+    assert _l_nor(normals, edges).item() <= 1e-10
+    assert _l_tan(means, normals, edges).item() <= 1e-10
 
     # Same configuration from quaternions: a 180 deg turn about x flips the shortest axis to -z.
     quats = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64).repeat(300, 1)
     quats[::2] = torch.tensor([0.0, 1.0, 0.0, 0.0], dtype=torch.float64)
     scales = torch.tensor([0.0, -0.5, -4.0], dtype=torch.float64).repeat(300, 1)
     n_q = gaussian_normals(quats, scales)
-    assert normal_consistency_loss(n_q, edges).item() <= 1e-10
-    assert tangent_plane_loss(means, n_q, edges).item() <= 1e-10
+    assert _l_nor(n_q, edges).item() <= 1e-10
+    assert _l_tan(means, n_q, edges).item() <= 1e-10
 
     lifted = means.clone()
     lifted[7, 2] = 0.05  # one Gaussian out of the plane
-    assert tangent_plane_loss(lifted, normals, edges).item() > 1e-6
+    assert _l_tan(lifted, normals, edges).item() > 1e-6
     tilted = normals.clone()
     tilted[7] = torch.tensor([math.sin(0.2), 0.0, math.cos(0.2)], dtype=torch.float64)
-    assert normal_consistency_loss(tilted, edges).item() > 1e-6
-    assert tangent_plane_loss(means, tilted, edges).item() > 1e-6
+    assert _l_nor(tilted, edges).item() > 1e-6
+    assert _l_tan(means, tilted, edges).item() > 1e-6
 
 
 def test_graph_losses_gradcheck():
@@ -79,10 +86,10 @@ def test_graph_losses_gradcheck():
     means = torch.randn(7, 3, generator=g, dtype=torch.float64, requires_grad=True)
     normals = torch.randn(7, 3, generator=g, dtype=torch.float64, requires_grad=True)
     edges = torch.tensor([[0, 1], [0, 2], [1, 2], [1, 3], [2, 4], [3, 5], [4, 6], [5, 6]])
-    assert torch.autograd.gradcheck(lambda n: normal_consistency_loss(n, edges), (normals,))
-    assert torch.autograd.gradcheck(lambda m, n: tangent_plane_loss(m, n, edges, length_scale=0.7), (means, normals))
+    assert torch.autograd.gradcheck(lambda n: _l_nor(n, edges), (normals,))
+    assert torch.autograd.gradcheck(lambda m, n: _l_tan(m, n, edges, length_scale=0.7), (means, normals))
     # Default (median) scale is detached from the means; in the normals it is exact.
-    assert torch.autograd.gradcheck(lambda n: tangent_plane_loss(means.detach(), n, edges), (normals,))
+    assert torch.autograd.gradcheck(lambda n: _l_tan(means.detach(), n, edges), (normals,))
 
 
 def test_tangent_gradient_pulls_lifted_gaussian_into_plane():
@@ -93,7 +100,7 @@ def test_tangent_gradient_pulls_lifted_gaussian_into_plane():
     means[lifted, 2] = 0.03
     edges = knn_edges(means, 8)
     means.requires_grad_(True)
-    loss = tangent_plane_loss(means, normals, edges)
+    loss = _l_tan(means, normals, edges)
     (grad,) = torch.autograd.grad(loss, means)
     # Normals are +-z, so the only force is along z, and it pushes the lifted Gaussian down.
     assert grad[:, :2].abs().max().item() == 0.0
@@ -101,7 +108,7 @@ def test_tangent_gradient_pulls_lifted_gaussian_into_plane():
     with torch.no_grad():
         stepped = means - 0.1 * 0.03 / grad[lifted, 2] * grad
     assert 0 < stepped[lifted, 2].item() < 0.03
-    assert tangent_plane_loss(stepped, normals, edges).item() < loss.item()
+    assert _l_tan(stepped, normals, edges).item() < loss.item()
 
 
 def test_loss_is_independent_of_edge_count_and_unit():
@@ -110,8 +117,8 @@ def test_loss_is_independent_of_edge_count_and_unit():
     large = noisy_plane(10_000, math.sqrt(10.0), 0.005, 0.05, seed=4)
     e_small, e_large = knn_edges(small[0], 8), knn_edges(large[0], 8)
     assert len(e_large) > 9 * len(e_small)
-    nor = [normal_consistency_loss(n, e).item() for (_, n), e in ((small, e_small), (large, e_large))]
-    tan = [tangent_plane_loss(m, n, e).item() for (m, n), e in ((small, e_small), (large, e_large))]
+    nor = [_l_nor(n, e).item() for (_, n), e in ((small, e_small), (large, e_large))]
+    tan = [_l_tan(m, n, e).item() for (m, n), e in ((small, e_small), (large, e_large))]
     assert nor[0] > 0 and tan[0] > 0
     assert abs(nor[1] / nor[0] - 1) < 0.2
     assert abs(tan[1] / tan[0] - 1) < 0.2
@@ -119,14 +126,14 @@ def test_loss_is_independent_of_edge_count_and_unit():
     assert nor[1] * len(e_large) > 8 * nor[0] * len(e_small)
     # Scale-free: the same scene in millimetres instead of metres.
     m, n = small
-    assert tangent_plane_loss(1000 * m, n, e_small).item() == pytest.approx(tan[0], rel=1e-9)
+    assert _l_tan(1000 * m, n, e_small).item() == pytest.approx(tan[0], rel=1e-9)
 
 
 def test_empty_graph_gives_zero_with_gradient():
     means = torch.randn(4, 3, requires_grad=True)
     normals = torch.randn(4, 3, requires_grad=True)
     edges = torch.zeros(0, 2, dtype=torch.long)
-    loss = normal_consistency_loss(normals, edges) + tangent_plane_loss(means, normals, edges)
+    loss = _l_nor(normals, edges) + _l_tan(means, normals, edges)
     loss.backward()
     assert loss.item() == 0.0 and torch.equal(normals.grad, torch.zeros_like(normals))
 
@@ -372,7 +379,7 @@ def test_persistent_snapshot_buffers_train_like_fresh_copies():
 
 
 def test_graph_replay_calls_the_function_off_cuda():
-    from stars_gs_ns.neighbourhood.compiled import GraphReplay
+    from stars_gs_ns.neighbourhood.accel import GraphReplay
 
     calls = []
     replay = GraphReplay(lambda x: calls.append(1) or 2 * x)
@@ -381,26 +388,27 @@ def test_graph_replay_calls_the_function_off_cuda():
     assert len(calls) == 2 and replay.captures == 0 and not replay.failed
 
 
-def test_fused_graph_losses_equal_the_separate_losses_and_their_gradients():
-    from stars_gs_ns.neighbourhood.losses import graph_losses, median_edge_length
-
+def test_reference_graph_losses_equal_a_loop_over_the_edges():
+    """graph_losses against the definitions written edge by edge (median length, sign flip)."""
     g = torch.Generator().manual_seed(3)
-    means = torch.randn(60, 3, generator=g, dtype=torch.float64, requires_grad=True)
-    normals = torch.randn(60, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    means = torch.randn(60, 3, generator=g, dtype=torch.float64)
+    normals = torch.randn(60, 3, generator=g, dtype=torch.float64)
     edges = torch.randint(0, 60, (200, 2), generator=g)
     edges = edges[edges[:, 0] != edges[:, 1]]
-    scale = median_edge_length(means, edges)
-    fused = graph_losses(means, normals, edges, scale)
-    separate = (normal_consistency_loss(normals, edges), tangent_plane_loss(means, normals, edges, scale))
-    for a, b in zip(fused, separate):
-        assert torch.allclose(a, b, rtol=1e-12, atol=0)
-    ga = torch.autograd.grad(fused[0] + 3 * fused[1], (means, normals))
-    gb = torch.autograd.grad(separate[0] + 3 * separate[1], (means, normals))
-    for a, b in zip(ga, gb):
-        assert torch.allclose(a, b, rtol=1e-10, atol=1e-12)
-    empty = graph_losses(means, normals, edges[:0], scale)
+    nor, tan, lengths = [], [], []
+    for i, j in edges.tolist():
+        ni, nj = normals[i] / normals[i].norm(), normals[j] / normals[j].norm()
+        s = 1.0 if float(ni @ nj) >= 0 else -1.0
+        nor.append(1.0 - abs(float(ni @ nj)))
+        tan.append(float((means[j] - means[i]) @ (0.5 * (ni + s * nj))) ** 2)
+        lengths.append(float((means[j] - means[i]).norm()))
+    median = float(torch.tensor(lengths, dtype=torch.float64).median())
+    l_nor, l_tan = graph_losses(means, normals, edges)
+    assert float(l_nor) == pytest.approx(np.mean(nor), rel=1e-12)
+    assert float(l_tan) == pytest.approx(np.mean(tan) / median**2, rel=1e-10)
+    assert float(graph_losses(means, normals, edges, 1.0)[1]) == pytest.approx(np.mean(tan), rel=1e-10)
+    empty = graph_losses(means.requires_grad_(), normals, edges[:0])
     assert float(empty[0]) == 0.0 and float(empty[1]) == 0.0 and empty[0].requires_grad
-
 
 def _edge_loss_inputs():
     """means [80, 3], quats [80, 4] (both requiring grad), log scales [80, 3], kNN edges, length scale."""
@@ -460,7 +468,7 @@ def test_gaussian_normals_vjp_matches_autograd():
 
 
 def test_compiled_edge_losses_are_the_losses_of_the_gaussians_normals():
-    from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses_and_grads
+    from stars_gs_ns.neighbourhood.accel import CompiledOnCuda, edge_losses_and_grads
 
     inputs = _edge_loss_inputs()
     # log scales in, as the model stores them: only their order picks the normal axis
@@ -473,7 +481,7 @@ def test_compiled_edge_losses_are_the_losses_of_the_gaussians_normals():
 
 
 def test_compiled_on_cuda_calls_the_eager_function_off_cuda():
-    from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, edge_losses_and_grads
+    from stars_gs_ns.neighbourhood.accel import CompiledOnCuda, edge_losses_and_grads
 
     inputs = _detached(*_edge_loss_inputs())
     wrapped = CompiledOnCuda(edge_losses_and_grads)
@@ -486,7 +494,7 @@ def test_compiled_on_cuda_falls_back_when_compilation_fails(monkeypatch):
     """Inductor compiles at the first call: an error there warns once and the eager result is returned."""
     import warnings
 
-    from stars_gs_ns.neighbourhood import compiled as compiled_mod
+    from stars_gs_ns.neighbourhood import accel as compiled_mod
 
     def fake_compile(fn, dynamic=True):
         def broken(*args):

@@ -1,4 +1,5 @@
-"""StarsGSModel with issue D switched on: init alignment, graph through densification, losses, modulation."""
+"""StarsGSModel with the neighbourhood strategy on: init alignment, graph through densification, losses,
+modulation, the accel paths."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ def _model(n=80, seed=0, **overrides):
 
     from method_configs.stars_gs import stars_gs_optimizers
     from stars_gs_ns.model.stars_gs import StarsGSModelConfig
+    from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
 
     g = torch.Generator().manual_seed(seed)
     # a gently tilted, slightly noisy plane: seed normals are well defined
@@ -23,10 +25,11 @@ def _model(n=80, seed=0, **overrides):
     xyz = torch.cat([xy, z], 1)
     rgb = (torch.rand(n, 3, generator=g) * 255).to(torch.uint8)
     kw = dict(warmup_length=1, refine_every=3, densify_grad_thresh=1e-12, num_downscales=0, cull_alpha_thresh=0.0,
-              sh_degree=1, rasterizer="torch", nbr_start_step=0, nbr_ramp_steps=4, nbr_k=8, nbr_lambda_max=1.0,
-              nbr_rebuild_every=0, stop_split_at=10)
-    kw.update(overrides)
-    model = StarsGSModelConfig(**kw).setup(scene_box=SceneBox(torch.tensor([[-2.0, -2, -2], [2, 2, 2]])),
+              sh_degree=1, rasterizer="torch", stop_split_at=10)
+    nbr = dict(start=0, ramp=4, k=8, lambda_max=1.0, rebuild_every=0)
+    for key, value in overrides.items():  # the neighbourhood's own options by their field names
+        (nbr if key in NeighbourhoodConfig.__dataclass_fields__ else kw)[key] = value
+    model = StarsGSModelConfig(**kw, neighbourhood=NeighbourhoodConfig(**nbr)).setup(scene_box=SceneBox(torch.tensor([[-2.0, -2, -2], [2, 2, 2]])),
                                            num_train_data=1, seed_points=(xyz, rgb))
     opts = Optimizers(stars_gs_optimizers(100), model.get_param_groups())
     return model, opts
@@ -74,7 +77,7 @@ def _train(model, opts, steps, cam):
         model.step_post_backward(step)
         # L_nor and L_tan are logged unweighted as metrics; the loss is lambda (L_nor + L_tan)
         losses.append({k: float(v) for k, v in {**loss_dict, **metrics}.items() if k != "gaussian_count"})
-        e = model.nbr_edges
+        e = model.neighbourhood.edges
         assert e is not None and (e.numel() == 0 or (int(e.min()) >= 0 and int(e.max()) < model.num_points))
     return losses
 
@@ -97,22 +100,22 @@ def test_graph_follows_densification_and_losses_decrease():
     # after every Gaussian doubled twice, the incremental graph is still local (edges within the
     # radius) and about as connected as a rebuild; its candidate restriction is tested in
     # test_neighbourhood_graph against the documented rule
-    inc = model.nbr_edges
-    r = model._nbr_r
+    inc = model.neighbourhood.edges
+    r = model.neighbourhood.radius_used
     # within the radius when made; the Gaussians have moved a little since the last update
     assert (model.means[inc[:, 0]] - model.means[inc[:, 1]]).norm(dim=-1).max() < 1.5 * r
-    rebuilt = model.rebuild_graph()
+    rebuilt = model.neighbourhood.rebuild(model.gauss_params, model.step)
     assert 0.3 * len(rebuilt) < len(inc) < 3 * len(rebuilt), (len(inc), len(rebuilt))
 
 
 def test_modulation_off_or_constraints_off_train_like_the_skeleton():
-    """neighbourhood='off' and align off: identical parameters to a model with only the flag values
+    """mode='off' and align off: identical parameters to a model with only the flag values
     that do not touch the update (the skeleton path)."""
     cam = _nadir_camera()
     torch.manual_seed(0)
-    a, oa = _model(neighbourhood="off", align_init_to_normals=False)
+    a, oa = _model(mode="off", align_init_to_normals=False)
     torch.manual_seed(0)
-    b, ob = _model(neighbourhood="graph", nbr_lambda_max=0.0, nbr_modulation=False, align_init_to_normals=False)
+    b, ob = _model(mode="graph", lambda_max=0.0, modulation=False, align_init_to_normals=False)
     for m, o in ((a, oa), (b, ob)):
         torch.manual_seed(1)
         _train_plain(m, o, 6, cam)
@@ -132,10 +135,10 @@ def _train_plain(model, opts, steps, cam):
 
 
 def test_modulation_damps_updates_of_disagreeing_gaussians():
-    model, opts = _model(nbr_lambda_max=1e-9)  # losses negligible: isolate the modulation
+    model, opts = _model(lambda_max=1e-9)  # losses negligible: isolate the modulation
     cam = _nadir_camera()
     _train_plain(model, opts, 2, cam)
-    w = model._modulator.last_weights
+    w = model.neighbourhood.modulator.last_weights
     assert w is not None and w.shape == (model.num_points,)
     assert (w <= 1).all() and (w > 0.2).all() and (w < 0.999).any()
 
@@ -174,37 +177,20 @@ def test_partition_normals_initialise_the_seed_gaussians(tiny_scene, tmp_path):
     assert np.allclose(model.curvature.detach().numpy()[s_idx, 0], part["curvature"][p_idx], atol=1e-6)
 
 
-def test_compile_option_matches_eager_through_densification():
-    """nbr_compile runs the losses and the modulation's commit through torch.compile (CUDA only in
-    training; enabled on CPU here): the fused kernels must train like eager, to rounding, across
-    densification (new shapes, no recompile failure)."""
-    cam = _nadir_camera()
-    runs = []
-    for compiled in (False, True):
-        torch.manual_seed(0)
-        model, opts = _model(nbr_compile=compiled)
-        if compiled:
-            model._compiled_losses.devices = ("cpu",)
-            model._modulator._compiled.devices = ("cpu",)
-        model.gauss_params["quats"].data = torch.randn(80, 4, generator=torch.Generator().manual_seed(3))
-        torch.manual_seed(1)
-        runs.append((model, _train(model, opts, 8, cam)))
-    (a, la), (b, lb) = runs
-    assert not b._compiled_losses.failed and not b._modulator._compiled.failed
-    assert b._compiled_losses._compiled is not None and b._modulator._compiled._compiled is not None
-    assert a.num_points == b.num_points > 80 and sum("nbr_normal" in x for x in lb) >= 6
-    for x, y in zip(la, lb):
-        for k in ("nbr_normal", "nbr_tangent"):
-            if k in x:
-                assert abs(x[k] - y[k]) <= 1e-4 * max(1.0, abs(x[k])), k
-    for name in ("means", "scales", "quats", "opacities"):
-        assert torch.allclose(a.gauss_params[name], b.gauss_params[name], atol=1e-4, rtol=1e-4), name
+def _compiled_parts(strategy):
+    """Every CompiledOnCuda inside the strategy's fast paths (losses and modulation commit)."""
+    from stars_gs_ns.neighbourhood.accel import CompiledOnCuda
+
+    parts = list(getattr(strategy._losses, "fn", strategy._losses).__dict__.get("_parts", ()))
+    parts += list(getattr(strategy.modulator, "_parts", ()))
+    return [p for p in parts if isinstance(p, CompiledOnCuda)]
 
 
-def test_triton_option_routes_both_edge_passes_and_trains_identically_off_cuda():
-    """nbr_triton splits the losses and the commit around their edge passes (kernels.*); off CUDA
-    the passes are the torch references, so training through densification is bit-identical, and
-    both passes really went through the kernels' entry points."""
+def test_accel_auto_trains_like_eager_through_densification():
+    """accel auto (on CUDA: kernels for both edge passes, torch.compile for the node-sized parts)
+    against accel eager (plain torch), with compilation enabled on CPU here and the kernels' entry
+    points counted: through densification the two train alike, to rounding, and both edge passes
+    really went through the kernels' entry points (off CUDA, their torch references)."""
     from stars_gs_ns.neighbourhood import kernels
 
     calls = {"losses": 0, "sums": 0}
@@ -219,12 +205,16 @@ def test_triton_option_routes_both_edge_passes_and_trains_identically_off_cuda()
 
     cam = _nadir_camera()
     runs = []
-    for triton in (False, True):
+    for accel in ("eager", "auto"):
         torch.manual_seed(0)
-        model, opts = _model(nbr_triton=triton)
+        model, opts = _model(accel=accel)
+        parts = _compiled_parts(model.neighbourhood)
+        assert (len(parts) == 4) == (accel == "auto")
+        for part in parts:
+            part.devices = ("cpu",)
         model.gauss_params["quats"].data = torch.randn(80, 4, generator=torch.Generator().manual_seed(3))
         torch.manual_seed(1)
-        if triton:
+        if accel == "auto":
             kernels.graph_losses_and_grads = counted("losses", real_losses)
             kernels.neighbour_sums = counted("sums", real_sums)
         try:
@@ -232,87 +222,34 @@ def test_triton_option_routes_both_edge_passes_and_trains_identically_off_cuda()
         finally:
             kernels.graph_losses_and_grads, kernels.neighbour_sums = real_losses, real_sums
     (a, la), (b, lb) = runs
+    assert all(not p.failed and p._compiled is not None for p in _compiled_parts(b.neighbourhood))
     assert a.num_points == b.num_points > 80 and calls["losses"] >= 6 and calls["sums"] >= 6
-    assert la == lb
+    assert sum("nbr_normal" in x for x in lb) >= 6
+    for x, y in zip(la, lb):
+        for k in ("nbr_normal", "nbr_tangent"):
+            if k in x:
+                assert abs(x[k] - y[k]) <= 1e-4 * max(1.0, abs(x[k])), k
     for name in ("means", "scales", "quats", "opacities"):
-        assert torch.equal(a.gauss_params[name], b.gauss_params[name]), name
+        assert torch.allclose(a.gauss_params[name], b.gauss_params[name], atol=1e-4, rtol=1e-4), name
 
 
-def test_triton_option_gives_the_passes_the_adjacency_once_per_graph(monkeypatch):
+def test_accel_auto_gives_the_passes_the_adjacency_once_per_graph(monkeypatch):
     """Where the kernels run (pretended here), the per-step passes read `kernels.adjacency` of the
-    current graph, made once per graph and again after the graph changes."""
+    current graph, made once per graph and again after the graph changes; eager: the edge list."""
     from stars_gs_ns.neighbourhood import kernels
 
-    model, _ = _model(nbr_triton=True)
-    edges = model.rebuild_graph()
-    assert torch.equal(model._step_edges(edges), edges)  # CPU: the edge list
+    model, _ = _model()
+    nbr = model.neighbourhood
+    edges = nbr.rebuild(model.gauss_params, model.step)
+    assert torch.equal(nbr.step_graph(edges), edges)  # CPU: the edge list
     monkeypatch.setattr(kernels, "usable", lambda device: True)
-    adj = model._step_edges(edges)
-    assert torch.equal(adj, kernels.adjacency(edges, model.num_points)) and model._step_edges(edges) is adj
+    adj = nbr.step_graph(edges)
+    assert torch.equal(adj, kernels.adjacency(edges, model.num_points)) and nbr.step_graph(edges) is adj
     other = edges[: len(edges) // 2].clone()
-    assert torch.equal(model._step_edges(other), kernels.adjacency(other, model.num_points))
-    model.config.nbr_triton = False
-    assert model._step_edges(edges) is edges
-
-
-def test_permute_gaussians_moves_parameters_moments_and_statistics_together():
-    from stars_gs_ns.model.order import permute_gaussians
-
-    g = torch.Generator().manual_seed(0)
-    make = lambda: {"means": torch.nn.Parameter(torch.randn(6, 3, generator=g)),  # noqa: E731
-                    "planarity": torch.nn.Parameter(torch.rand(6, 1, generator=g), requires_grad=False)}
-    a = make()
-    b = {k: torch.nn.Parameter(v.detach().clone(), requires_grad=v.requires_grad) for k, v in a.items()}
-    opt_a = {"means": torch.optim.Adam([a["means"]], lr=0.1)}
-    opt_b = {"means": torch.optim.Adam([b["means"]], lr=0.1)}
-    grads = [torch.randn(6, 3, generator=g) for _ in range(3)]
-    for opt, p in ((opt_a, a), (opt_b, b)):
-        p["means"].grad = grads[0].clone()
-        opt["means"].step()
-    perm = torch.tensor([3, 0, 5, 1, 4, 2])
-    state = {"grad2d": torch.arange(6.0), "scene_scale": 1.0, "step": torch.tensor(7)}
-    means_param = b["means"]
-    permute_gaussians(perm, b, opt_b, state)
-    assert b["means"] is means_param  # identity kept: optimizers and hooks stay valid
-    assert torch.equal(state["grad2d"], torch.arange(6.0)[perm]) and state["scene_scale"] == 1.0
-    assert torch.equal(b["planarity"], a["planarity"][perm])
-    for grad in grads[1:]:  # further steps on permuted gradients = permuted steps
-        a["means"].grad = grad.clone()
-        opt_a["means"].step()
-        b["means"].grad = grad[perm].clone()
-        opt_b["means"].step()
-    assert torch.allclose(b["means"], a["means"][perm], atol=1e-7)
-
-
-def test_spatial_order_is_a_pure_permutation_of_training():
-    """nbr_spatial_order keeps the Gaussians in Z-order through graph builds and densification;
-    the run must match the unordered one (losses and the rendered image) to rounding. Splits draw
-    their children's offsets in storage order, so this run densifies by duplication only; and
-    duplicates sit at exactly their parent's position, so from the second densification on the
-    graph breaks those distance ties in storage order. Seven steps: one densification, reordered."""
-    from stars_gs_ns.neighbourhood.graph import morton_codes
-
-    cam = _nadir_camera()
-    runs = []
-    for ordered in (False, True):
-        torch.manual_seed(0)
-        model, opts = _model(nbr_spatial_order=ordered, densify_size_thresh=1e9)
-        model.gauss_params["quats"].data = torch.randn(80, 4, generator=torch.Generator().manual_seed(3))
-        torch.manual_seed(1)
-        runs.append((model, _train(model, opts, 7, cam)))
-    (a, la), (b, lb) = runs
-    assert a.num_points == b.num_points > 80
-    codes = morton_codes(b.means.detach())
-    assert bool((codes[1:] >= codes[:-1]).all())  # stored in Z-order after the last densification
-    assert not bool((morton_codes(a.means.detach()).diff() >= 0).all())
-    for x, y in zip(la, lb):
-        assert x.keys() == y.keys()
-        for k in x:
-            assert abs(x[k] - y[k]) <= 1e-4 * max(1.0, abs(x[k])), k
-    a.eval(), b.eval()
-    with torch.no_grad():
-        ia, ib = a.get_outputs(cam)["rgb"], b.get_outputs(cam)["rgb"]
-    assert torch.allclose(ia, ib, atol=1e-4)
+    assert torch.equal(nbr.step_graph(other), kernels.adjacency(other, model.num_points))
+    eager, _ = _model(accel="eager")
+    edges = eager.neighbourhood.rebuild(eager.gauss_params, eager.step)
+    assert eager.neighbourhood.step_graph(edges) is edges
 
 
 def test_graph_loss_gradient_is_the_autograd_gradient_of_the_edge_losses():
@@ -320,15 +257,15 @@ def test_graph_loss_gradient_is_the_autograd_gradient_of_the_edge_losses():
     autograd); they must equal autograd's through the Gaussians' normals."""
     from stars_gs_ns.neighbourhood.losses import graph_losses
 
-    model, opts = _model(nbr_lambda_max=0.3)
+    model, opts = _model(lambda_max=0.3)
     model.gauss_params["quats"].data = torch.randn(80, 4, generator=torch.Generator().manual_seed(3))
     model.train()
     model.step_cb(opts, 2)
     out = model.get_outputs(_nadir_camera())
     loss = model.get_loss_dict(out, {"image": torch.full((32, 48, 3), 0.5)})["nbr_graph"]
     got = torch.autograd.grad(loss, (model.means, model.quats))
-    lam = model.neighbourhood_weight()
-    l_nor, l_tan = graph_losses(model.means, model.gaussian_normals(), model.nbr_edges, model._nbr_length_scale())
+    lam = model.neighbourhood.weight(model.step)
+    l_nor, l_tan = graph_losses(model.means, model.gaussian_normals(), model.neighbourhood.edges, model.neighbourhood.length_scale(model.gauss_params))
     want = torch.autograd.grad(lam * (l_nor + l_tan), (model.means, model.quats))
     assert 0 < lam < 0.3 and torch.allclose(loss, lam * (l_nor + l_tan))
     for a, b in zip(got, want):
@@ -338,18 +275,18 @@ def test_graph_loss_gradient_is_the_autograd_gradient_of_the_edge_losses():
 def test_graph_terms_computed_ahead_are_dropped_when_the_gaussians_changed():
     """The terms launched at step_cb are keyed by the tensors and their version counters: an
     in-place write (or a new tensor) in between makes get_loss_dict recompute them."""
-    from stars_gs_ns.neighbourhood.compiled import edge_losses_and_grads
+    from stars_gs_ns.neighbourhood.accel import edge_losses_and_grads
 
     model, opts = _model()
     model.train()
     model.step_cb(opts, 2)
-    ahead = model._nbr_terms[1]
-    assert model.graph_terms() is ahead  # unchanged inputs: the launched result is used
+    ahead = model.neighbourhood._terms[1]
+    assert model.neighbourhood.terms(model.gauss_params, model.step) is ahead  # unchanged inputs: the launched result is used
     with torch.no_grad():
         model.means.mul_(1.5)
-    now = model.graph_terms()
-    want = edge_losses_and_grads(model.means.detach(), model.quats.detach(), model.scales.detach(), model.nbr_edges,
-                                 model._nbr_length_scale())
+    now = model.neighbourhood.terms(model.gauss_params, model.step)
+    want = edge_losses_and_grads(model.means.detach(), model.quats.detach(), model.scales.detach(), model.neighbourhood.edges,
+                                 model.neighbourhood.length_scale(model.gauss_params))
     assert now is not ahead and not torch.equal(now[1], ahead[1])
     for a, b in zip(now, want):
         assert torch.equal(a, b)
@@ -422,9 +359,9 @@ def test_graph_scores_edges_by_curvature_not_planarity():
     g = torch.Generator().manual_seed(5)
     model.gauss_params["planarity"].data = torch.rand(150, 1, generator=g)
     model.gauss_params["curvature"].data = torch.rand(150, 1, generator=g) / 3
-    edges = model.rebuild_graph()
+    edges = model.neighbourhood.rebuild(model.gauss_params, model.step)
     args = (model.means.detach(), model.gaussian_normals().detach())
-    kw = dict(k=model.config.nbr_k, r_max=model._nbr_r, keep_fraction=model.config.nbr_keep_fraction)
+    kw = dict(k=model.config.neighbourhood.k, r_max=model.neighbourhood.radius_used, keep_fraction=model.config.neighbourhood.keep_fraction)
     assert torch.equal(edges, build_graph(*args, model.curvature[:, 0], **kw))
     assert not torch.equal(edges, build_graph(*args, model.planarity[:, 0], **kw))
 
@@ -434,7 +371,7 @@ def test_stars_gs_densifies_every_250_steps_with_splatfacto_reset_period():
     at the full schedule (config defaults) and in the scaled one the benchmark and regions use."""
     from nerfstudio.models.splatfacto import SplatfactoModelConfig
 
-    from stars_gs_ns.cli import neighbourhood_schedule, short_schedule
+    from stars_gs_ns.training.schedule import neighbourhood_schedule, short_schedule
     from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 
     cfg, splat = StarsGSModelConfig(), SplatfactoModelConfig()
@@ -453,26 +390,25 @@ def test_stars_gs_densifies_every_250_steps_with_splatfacto_reset_period():
 
 
 def test_paper_forms_of_the_graph_loss_and_radius():
-    """nbr_loss_reduction=sum gives the paper's sums over edges (L_tan unscaled), and
-    nbr_radius_from=diagonal the paper's r_max = 0.005 x the diagonal."""
-    from stars_gs_ns.neighbourhood.losses import normal_consistency_loss, tangent_plane_loss
+    """loss_reduction=sum gives the paper's sums over edges (L_tan unscaled), and
+    radius_from=diagonal the paper's r_max = 0.005 x the diagonal."""
+    from stars_gs_ns.neighbourhood.losses import graph_losses
 
     cam = _nadir_camera()
     for reduction in ("mean", "sum"):
         torch.manual_seed(0)
-        model, opts = _model(nbr_loss_reduction=reduction, refine_every=10**6)
+        model, opts = _model(loss_reduction=reduction, refine_every=10**6)
         model.step_cb(opts, 5)
         out = model.get_outputs(cam)
         loss = model.get_loss_dict(out, {"image": out["rgb"].detach()})
-        edges, means, normals = model.nbr_edges, model.means.detach(), model.gaussian_normals().detach()
-        scale = 1.0 if reduction == "sum" else float(model._nbr_length_scale())
-        l_nor = normal_consistency_loss(normals, edges)
-        l_tan = tangent_plane_loss(means, normals, edges, scale)
+        edges, means, normals = model.neighbourhood.edges, model.means.detach(), model.gaussian_normals().detach()
+        scale = 1.0 if reduction == "sum" else float(model.neighbourhood.length_scale(model.gauss_params))
+        l_nor, l_tan = graph_losses(means, normals, edges, scale)
         n_e = len(edges) if reduction == "sum" else 1
-        want = model.neighbourhood_weight() * n_e * (l_nor + l_tan)
+        want = model.neighbourhood.weight(model.step) * n_e * (l_nor + l_tan)
         assert torch.allclose(loss["nbr_graph"].detach(), want, rtol=1e-3), (reduction, loss["nbr_graph"], want)
         if reduction == "sum":
-            assert float(model._nbr_length_scale()) == 1.0 and len(edges) > 10
-    model.config.nbr_radius_from = "diagonal"
+            assert float(model.neighbourhood.length_scale(model.gauss_params)) == 1.0 and len(edges) > 10
+    model.config.neighbourhood.radius_from = "diagonal"
     means = model.means.detach()
-    assert abs(model.nbr_radius() - 0.005 * float((means.amax(0) - means.amin(0)).norm())) < 1e-9
+    assert abs(model.neighbourhood.radius(model.gauss_params) - 0.005 * float((means.amax(0) - means.amin(0)).norm())) < 1e-9

@@ -13,10 +13,12 @@ from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple, Type, Union
 
 import torch
+import tyro
 from gsplat.strategy import DefaultStrategy
 from gsplat.strategy import ops as strategy_ops
 from pytorch_msssim import SSIM
 from torch.nn import Parameter
+from typing_extensions import Annotated
 
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.models.splatfacto import (
@@ -34,14 +36,8 @@ from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
 from stars_gs_ns.model import budget
 from stars_gs_ns.model.gaussian_geometry import gaussian_normals, orient_towards, quats_from_normals
-from stars_gs_ns.model.order import permute_gaussians
-from stars_gs_ns.neighbourhood import kernels
-from stars_gs_ns.neighbourhood.compiled import edge_losses_fn
-from stars_gs_ns.neighbourhood.graph import (build_graph, interpolate_attributes, morton_order, relabel_edges,
-                                            update_graph_after_densify)
-from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, median_edge_length
-from stars_gs_ns.neighbourhood.modulation import ModulatedStep
-from stars_gs_ns.neighbourhood.overlap import PrecomputedLoss, SideStream
+from stars_gs_ns.neighbourhood.strategy import (LEGACY_OPTIONS, REMOVED_SPEED_OPTIONS, NeighbourhoodConfig,
+                                               legacy_option)
 from stars_gs_ns.training.schedule import ramp_weight
 from stars_gs_ns.regularization.surface import (binarization_loss, depth_variance, depth_variance_loss,
                                                 flatness_loss)
@@ -75,62 +71,17 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     initialise the seed Gaussians they cover (matched by COLMAP point id); others use kNN features."""
     init_flatten: float = 0.2
     """Scale along the normal relative to the in-plane scales at initialisation."""
-    neighbourhood: Literal["graph", "depth-normal", "off"] = "graph"
-    """Neighbourhood constraints: the geometry-aware graph (L_nor + L_tan + update modulation), the
-    conventional per-pixel depth-normal consistency (ablation), or none (ablation)."""
-    nbr_k: int = 20
-    """Nearest Gaussians considered per node."""
-    nbr_r_max: float = 0.0
-    """Neighbour radius (training-frame units); 0: 3 x the median largest Gaussian scale, re-read at
-    each full rebuild."""
-    nbr_radius_from: Literal["scales", "diagonal"] = "scales"
-    """With nbr_r_max = 0: scales = 3 x the median largest Gaussian scale (follows densification);
-    diagonal = the paper's 0.005 x the diagonal of the Gaussians' bounding box."""
-    nbr_loss_reduction: Literal["mean", "sum"] = "mean"
-    """mean: L_nor and L_tan are means over the edges and L_tan is divided by the squared median
-    edge length, so lambda means the same at any scene size and Gaussian count; sum: the paper's
-    sums over the edges, L_tan in training-frame units (scale lambda down by about the edge count)."""
-    nbr_keep_fraction: float = 0.5
-    """Share of each node's best-scoring candidate edges kept (then symmetric union)."""
-    nbr_lambda_max: float = 0.01
-    nbr_start_step: int = 7000
-    nbr_ramp_steps: int = 15000
-    """lambda_nbr ramps linearly from 0.5 to 1 x nbr_lambda_max over this many steps after the start."""
-    nbr_modulation: bool = True
-    """Scale each Gaussian's committed geometric update by w = exp(-|n_hat - n_bar|)."""
-    nbr_rebuild_every: int = 3000
-    """Full graph rebuild every this many steps (safety net for the incremental updates); 0: never."""
-    nbr_backend: Literal["auto", "open3d", "grid", "brute"] = "auto"
-    nbr_compile: bool = True
-    """On CUDA only, run L_nor/L_tan with their (analytic) gradients and the modulation's commit
-    through torch.compile: Inductor fuses their edge-sized passes into a few kernels. Compiles once,
-    at the first step with the graph on (seconds); falls back to eager with a warning if compilation
-    fails. No effect on CPU; set False to debug."""
-    nbr_overlap: bool = True
-    """On CUDA only, queue the graph work on a second CUDA stream: L_nor/L_tan and their gradients at
-    the step's start (overlapping the render) and the modulation's commit after the geometric Adam
-    steps (overlapping the other parameters'). Same arithmetic as serial; False: one stream."""
-    nbr_triton: bool = True
-    """On CUDA only, run the graph's two edge passes per step (L_nor/L_tan with their gradients, the
-    modulation's neighbour sum) as hand-written Triton kernels that walk the graph's adjacency node
-    by node, without atomics (`neighbourhood/kernels.py`); the node-sized parts around them still go
-    through torch.compile. 3.4x and 1.8x faster than Inductor's kernels for the two passes at 1M
-    Gaussians (H100, benchmarks/RESULTS.md, "Step cost"). Same results to float rounding (tested in
-    Triton's interpreter); falls back to torch ops with a warning if a kernel fails to build.
-    False: Inductor's kernels for everything."""
-    nbr_cuda_graphs: bool = True
-    """On CUDA only, replay the losses' and the commit's kernels from CUDA graphs: one launch each
-    instead of one per kernel (the step is host-bound). Captured again whenever the Gaussians or the
-    graph change (densification, rebuilds); falls back with a warning if capture fails."""
-    nbr_spatial_order: bool = False
-    """While the graph is on, store the Gaussians in Z-order of their centres (re-sorted at each full
-    graph build and after each densification), so that the graph's gathers hit the cache. Opt-in:
-    on an H100 at 1M Gaussians it cut the step's device time from 10.0 to 9.3 ms (profile of one
-    step). In wall clock it was faster in five comparisons and slower in four (benchmarks/RESULTS.md,
-    "Step cost"), so it stays off. A pure
-    permutation of every per-Gaussian tensor: results are unchanged up to float rounding, the
-    random offsets of split children (drawn in storage order) and how the graph breaks exact
-    distance ties between duplicated Gaussians."""
+    neighbourhood: NeighbourhoodConfig = field(default_factory=NeighbourhoodConfig)
+    """Neighbourhood constraints: `neighbourhood.mode` graph (L_nor + L_tan + update modulation),
+    depth-normal or off (ablations), and the graph's options."""
+    accel: Literal["auto", "eager"] = "auto"
+    """auto: on CUDA, the neighbourhood's per-step work on its fastest measured path (Triton edge
+    kernels, torch.compile, CUDA-graph replay, a side stream); eager: plain torch ops (debugging).
+    On CPU both are plain torch."""
+    removed_speed_switch: Annotated[Optional[str], tyro.conf.arg(aliases=tuple(
+        "--pipeline.model." + name.replace("_", "-") for name in REMOVED_SPEED_OPTIONS))] = None
+    """Removed: the nbr-backend/compile/overlap/triton/cuda-graphs/spatial-order switches are
+    --pipeline.model.accel now."""
     surface_reg: Literal["adaptive", "uniform", "none"] = "adaptive"
     """Surface regularization L_bin + L_var: curvature/planarity-adaptive weights, uniform weights
     (ablation) or off (ablation)."""
@@ -156,6 +107,25 @@ class StarsGSModelConfig(SplatfactoModelConfig):
 
     def __post_init__(self):
         budget.check_max_gaussians(self.max_gaussians)
+        if self.removed_speed_switch is not None:
+            legacy_option(REMOVED_SPEED_OPTIONS[0])  # raises, naming --pipeline.model.accel
+
+    def __setstate__(self, state: Dict) -> None:
+        """A config.yml written before the neighbourhood options were nested: its flat nbr_* entries
+        go into `neighbourhood` (the removed speed switches are dropped)."""
+        state = dict(state)
+        nbr = state.get("neighbourhood")
+        if not isinstance(nbr, NeighbourhoodConfig):
+            nbr = NeighbourhoodConfig(**({"mode": nbr} if isinstance(nbr, str) else {}))
+        for old in list(state):
+            if old in REMOVED_SPEED_OPTIONS:
+                del state[old]
+            elif old in LEGACY_OPTIONS:
+                setattr(nbr, LEGACY_OPTIONS[old], state.pop(old))
+        state["neighbourhood"] = nbr
+        state.setdefault("accel", "auto")
+        state.setdefault("removed_speed_switch", None)
+        self.__dict__.update(state)
 
 
 class StarsGSModel(SplatfactoModel):
@@ -256,18 +226,7 @@ class StarsGSModel(SplatfactoModel):
             key_for_gradient=self.gradient_key,
         )
         self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
-        self.nbr_edges: Optional[torch.Tensor] = None  # [E, 2] over the current Gaussians
-        self._nbr_nodes = -1  # number of Gaussians nbr_edges indexes
-        self._nbr_built_at = -1
-        cfg = self.config
-        self._side = SideStream(enabled=cfg.nbr_overlap)
-        self._modulator = ModulatedStep(enabled=False, compile=cfg.nbr_compile, cuda_graphs=cfg.nbr_cuda_graphs,
-                                        triton=cfg.nbr_triton, side=self._side)
-        self._edge_losses, self._compiled_losses = edge_losses_fn(cfg.nbr_compile, cfg.nbr_cuda_graphs,
-                                                                  cfg.nbr_triton)
-        self._adjacency: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
-        self._nbr_terms: Optional[Tuple[tuple, tuple]] = None  # (inputs key, losses and gradients)
-        self._modulated_optimizers = None
+        self.neighbourhood = cfg.neighbourhood.setup(accel=cfg.accel)
 
     def _apply_partition_features(self, shape: Dict[str, "np.ndarray"], partition: Path,
                                   seed_rows: Optional[torch.Tensor] = None) -> None:
@@ -356,8 +315,8 @@ class StarsGSModel(SplatfactoModel):
         means, quats, scales = p["means"], p["quats"], torch.exp(p["scales"])
         features = torch.cat((p["features_dc"][:, None, :], p["features_rest"]), dim=1)
 
-        geometry = not self.training or self.config.geometry_channels_in_training or self.surface_weight() > 0 or (
-            self.config.neighbourhood == "depth-normal" and self.neighbourhood_weight() > 0)
+        geometry = (not self.training or self.config.geometry_channels_in_training or self.surface_weight() > 0
+                    or self.neighbourhood.needs_geometry(self.step))
         self.last_K = K[0]
         if geometry:
             # one pass: RGB, z, z^2, camera-space normal, planarity as feature channels
@@ -421,127 +380,21 @@ class StarsGSModel(SplatfactoModel):
             outputs["depth_variance"] = depth_variance(outputs["depth"], outputs["depth_sq"])
         return outputs
 
-    # ---------------------------------------------------------------- neighbourhood (DESIGN step 6)
-    def neighbourhood_weight(self, step: Optional[int] = None) -> float:
-        cfg = self.config
-        return self._ramp(cfg.neighbourhood == "off", cfg.nbr_start_step, cfg.nbr_ramp_steps, cfg.nbr_lambda_max, step)
-
+    # ---------------------------------------------------------------- schedules and hooks
     def surface_weight(self, step: Optional[int] = None) -> float:
         cfg = self.config
-        return self._ramp(cfg.surface_reg == "none", cfg.surf_start_step, cfg.surf_ramp_steps, cfg.surf_lambda_max, step)
-
-    def _ramp(self, off: bool, start: int, ramp: int, lam_max: float, step: Optional[int]) -> float:
-        return 0.0 if off else ramp_weight(self.step if step is None else step, start, ramp, lam_max)
+        if cfg.surface_reg == "none":
+            return 0.0
+        return ramp_weight(self.step if step is None else step, cfg.surf_start_step, cfg.surf_ramp_steps,
+                           cfg.surf_lambda_max)
 
     def gaussian_normals(self) -> torch.Tensor:
         """[N, 3] differentiable normals (shortest axes) of all Gaussians."""
         return gaussian_normals(self.quats, torch.exp(self.scales))
 
-    def nbr_radius(self) -> float:
-        if self.config.nbr_r_max > 0:
-            return float(self.config.nbr_r_max)
-        if self.config.nbr_radius_from == "diagonal":
-            means = self.means.detach()
-            return 0.005 * float((means.amax(0) - means.amin(0)).norm())
-        return 3.0 * float(torch.exp(self.scales.detach()).amax(-1).median())
-
-    def _nbr_length_scale(self) -> torch.Tensor:
-        """L_tan's length scale: the median edge length, re-read whenever the graph changes (a
-        median over millions of edges is a sort; per step it would cost more than the losses)."""
-        if getattr(self, "_nbr_length", None) is None or self._nbr_length[0] is not self.nbr_edges:
-            edges = self.nbr_edges
-            if self.config.nbr_loss_reduction == "sum" or not edges.numel():  # the paper's L_tan: no length scale
-                scale = torch.ones((), device=self.device)
-            else:
-                scale = median_edge_length(self.means.detach(), edges)
-            self._nbr_length = (edges, scale)
-        return self._nbr_length[1]
-
-    @torch.no_grad()
-    def store_in_spatial_order(self) -> bool:
-        """Permute every per-Gaussian tensor (and the graph's node labels) into Z-order of the means.
-        Only while training with optimizers attached (their moments move too). Returns whether it ran."""
-        optimizers = getattr(self, "optimizers", None)
-        if not (self.config.nbr_spatial_order and self.training and optimizers):
-            return False
-        perm = morton_order(self.means.detach())
-        permute_gaussians(perm, self.gauss_params, optimizers, self.strategy_state)
-        if self.nbr_edges is not None and self._nbr_nodes == len(perm):
-            self.nbr_edges = relabel_edges(self.nbr_edges, perm)
-        return True
-
-    @torch.no_grad()
-    def rebuild_graph(self) -> torch.Tensor:
-        cfg = self.config
-        self.nbr_edges = None  # replaced below: not worth relabelling in the reorder
-        self.store_in_spatial_order()
-        self._nbr_r = self.nbr_radius()
-        # sigma of the edge score is the curvature (the paper's "normal and curvature similarity")
-        self.nbr_edges = build_graph(self.means.detach(), self.gaussian_normals().detach(), self.curvature[:, 0],
-                                     k=cfg.nbr_k, r_max=self._nbr_r, keep_fraction=cfg.nbr_keep_fraction,
-                                     backend=cfg.nbr_backend)
-        self._nbr_built_at = self.step
-        self._nbr_nodes = self.num_points
-        return self.nbr_edges
-
-    def current_edges(self) -> Optional[torch.Tensor]:
-        """The graph over the current Gaussians, rebuilt when missing, stale or due."""
-        if self.config.neighbourhood != "graph" or self.neighbourhood_weight() <= 0:
-            return None
-        every = self.config.nbr_rebuild_every
-        # the graph is over the Gaussians it was built/updated for; any other change of count
-        # (e.g. a checkpoint load) makes it stale. Compared on the host: no GPU sync per step.
-        stale = self.nbr_edges is None or self._nbr_nodes != self.num_points
-        if stale or (every > 0 and self.step - self._nbr_built_at >= every):
-            self.rebuild_graph()
-        return self.nbr_edges
-
     def step_cb(self, optimizers, step):
         super().step_cb(optimizers, step)
-        self._side.join()
-        edges = self.current_edges()
-        active = self.config.nbr_modulation and edges is not None
-        if active and self._modulated_optimizers is not optimizers.optimizers:
-            # hooks on the optimizers themselves: nerfstudio's trainer calls optimizer.step()
-            self._modulator.attach(optimizers.optimizers, lambda: self._step_edges(self.nbr_edges))
-            self._modulated_optimizers = optimizers.optimizers
-        self._modulator.enabled = active
-        if edges is not None and self.training and edges.numel():
-            self._launch_graph_terms(edges)  # on the side stream: overlaps the render
-
-    def _graph_inputs(self, edges: torch.Tensor) -> Tuple[tuple, tuple]:
-        """The losses' inputs and a key that changes when any of them does (new tensor or an
-        in-place write: `_version`), so a result computed ahead is used only for these values."""
-        tensors = (self.means, self.quats, self.scales)
-        key = tuple((t.data_ptr(), t._version) for t in tensors) + (id(edges),)
-        return key, tuple(t.detach() for t in tensors) + (self._step_edges(edges), self._nbr_length_scale())
-
-    def _step_edges(self, edges: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
-        """The graph as the per-step passes read it: with nbr_triton where its kernels run, the
-        adjacency they walk (`kernels.adjacency`), made once per graph; else the edge list."""
-        if edges is None or not edges.numel() or not self.config.nbr_triton or not kernels.usable(edges.device):
-            return edges
-        if self.num_points + 1 + 2 * edges.shape[0] >= 2**31:  # beyond int32 offsets: the torch passes
-            return edges
-        if self._adjacency is None or self._adjacency[0] is not edges:
-            self._adjacency = (edges, kernels.adjacency(edges, self.num_points))
-        return self._adjacency[1]
-
-    def _launch_graph_terms(self, edges: torch.Tensor) -> None:
-        key, inputs = self._graph_inputs(edges)
-        self._nbr_terms = (key, self._side.run(self._edge_losses, *inputs))
-
-    def graph_terms(self) -> Optional[tuple]:
-        """(L_nor, L_tan, dL/dmeans [N, 3], dL/dquats [N, 4]) of L = L_nor + L_tan over the current
-        graph, computed at `step_cb` if the inputs are unchanged since, else now; None: graph inactive."""
-        edges = self.current_edges()
-        if edges is None or not edges.numel():
-            return None
-        key, inputs = self._graph_inputs(edges)
-        self._side.join()  # before a recompute too: the launched call writes the same outputs
-        if self._nbr_terms is None or self._nbr_terms[0] != key:
-            self._nbr_terms = (key, self._edge_losses(*inputs))
-        return self._nbr_terms[1]
+        self.neighbourhood.step_begin(self.gauss_params, optimizers.optimizers, self.step, self.training)
 
     def _refines_at(self, step: int) -> bool:
         """Whether gsplat's DefaultStrategy.step_post_backward may add, remove or reorder Gaussians
@@ -561,7 +414,7 @@ class StarsGSModel(SplatfactoModel):
                 self.strategy.step_post_backward(params=self.gauss_params, optimizers=self.optimizers,
                                                  state=self.strategy_state, step=self.step, info=self.info, packed=False)
                 return
-            self._side.join()
+            self.neighbourhood.join()
             # Track each Gaussian's parent through duplicate/split/prune: a temporary column of row
             # indices is carried along like any other attribute (float64: exact to 2^53).
             ids = Parameter(torch.arange(n_old, device=self.device, dtype=torch.float64)[:, None], requires_grad=False)
@@ -575,12 +428,12 @@ class StarsGSModel(SplatfactoModel):
                 parent = self.gauss_params.pop("parent_id").detach()[:, 0].round().long()
         finally:
             # whatever reads the Gaussians next (checkpoint, eval, the next step) runs after the commit
-            self._side.join()
+            self.neighbourhood.join()
             for name, value in structure.items():
                 self.gauss_params[name] = value if parent is None else Parameter(value.detach()[parent],
                                                                                  requires_grad=False)
-        if parent is not None and self.nbr_edges is not None and self.config.neighbourhood == "graph":
-            self._after_densify(parent, n_old=n_old)
+        if parent is not None:
+            self.neighbourhood.after_densify(self.gauss_params, parent, n_old, STRUCTURE_ATTRIBUTES)
 
     @torch.no_grad()
     def _enforce_budget(self, optimizers) -> int:
@@ -599,24 +452,6 @@ class StarsGSModel(SplatfactoModel):
             print(f"Step {self.step}: {excess} GSs pruned to the budget. Now having {self.num_points} GSs.")
         return excess
 
-    @torch.no_grad()
-    def _after_densify(self, parent: torch.Tensor, n_old: int) -> None:
-        """Dynamic graph: children inherit (attributes copied from the parent row), candidates come
-        from the parent's neighbourhood, then fresh Gaussians re-estimate planarity/curvature from it."""
-        cfg = self.config
-        self._nbr_nodes = self.num_points
-        self.nbr_edges = update_graph_after_densify(
-            self.nbr_edges, parent, self.means.detach(), self.gaussian_normals().detach(), self.curvature[:, 0],
-            k=cfg.nbr_k, r_max=getattr(self, "_nbr_r", self.nbr_radius()), keep_fraction=cfg.nbr_keep_fraction,
-        )
-        copies = torch.bincount(parent, minlength=n_old)
-        fresh = torch.nonzero(copies[parent] >= 2).squeeze(-1)
-        if len(fresh):
-            for name in STRUCTURE_ATTRIBUTES:
-                values = self.gauss_params[name].data
-                values[fresh] = interpolate_attributes(self.nbr_edges, values, fresh)
-        self.store_in_spatial_order()  # children were appended at the end
-
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
         if "mask" in batch:
             loss = self._masked_loss_dict(outputs, batch)
@@ -634,30 +469,14 @@ class StarsGSModel(SplatfactoModel):
                                                           self.config.surf_alpha_threshold)
         if self.training and self.config.flat_lambda > 0 and self.step >= self.config.flat_start_step:
             loss["flat"] = self.config.flat_lambda * flatness_loss(torch.exp(self.scales))
-        lam = self.neighbourhood_weight() if self.training else 0.0
-        if lam <= 0:
-            return loss
-        if self.config.neighbourhood == "graph":
-            terms = self.graph_terms()
-            if terms is not None:
-                l_nor, l_tan, grad_means, grad_quats = terms
-                if self.config.nbr_loss_reduction == "sum":  # the paper's sums: mean x edge count
-                    lam = lam * self.nbr_edges.shape[0]
-                # one term, L_nor + L_tan, with the gradients computed alongside (no edge pass in backward)
-                loss["nbr_graph"] = lam * PrecomputedLoss.apply(l_nor + l_tan, self.means, self.quats, grad_means,
-                                                                grad_quats)
-        elif self.config.neighbourhood == "depth-normal" and "normal_cam" in outputs:
-            loss["depth_normal"] = lam * depth_normal_consistency_loss(
-                outputs["depth"], outputs["normal_cam"], self.last_K, outputs["accumulation"])
+        if self.training:
+            loss.update(self.neighbourhood.loss(self.gauss_params, self.step, outputs, self.last_K))
         return loss
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:
         metrics = super().get_metrics_dict(outputs, batch)
-        if self.training and self.config.neighbourhood == "graph" and self.neighbourhood_weight() > 0:
-            terms = self.graph_terms()
-            if terms is not None:  # unweighted; the loss dict has lambda (L_nor + L_tan) as nbr_graph
-                # copies: a CUDA graph's outputs are overwritten at its next replay
-                metrics["nbr_normal"], metrics["nbr_tangent"] = terms[0].detach().clone(), terms[1].detach().clone()
+        if self.training:
+            metrics.update(self.neighbourhood.metrics(self.gauss_params, self.step))
         if "mask" in batch:  # region runs: training PSNR over the region's pixels
             metrics["psnr"] = masked_psnr(outputs["rgb"], self.composite_with_background(
                 self.get_gt_img(batch["image"]), outputs["background"]),

@@ -22,6 +22,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 
 from stars_gs_ns import render
 from stars_gs_ns.model.stars_gs import StarsGSModel, StarsGSModelConfig
+from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
 from stars_gs_ns.regularization.two_dgs import distortion_loss, normal_consistency_loss, start_weight
 
 # Third log-scale relative to the in-plane ones: the rasterizer ignores it; DefaultStrategy's
@@ -43,13 +44,10 @@ class Stars2DGSModelConfig(StarsGSModelConfig):
     depth_mode: Literal["expected", "median"] = "expected"
     """Depth the surface normals are taken from (2DGS: expected for unbounded scenes, median for objects)."""
     # 2DGS's defaults where they differ from stars-gs / splatfacto; the graph's CUDA machinery off
-    neighbourhood: Literal["graph", "depth-normal", "off"] = "off"
+    neighbourhood: NeighbourhoodConfig = field(default_factory=lambda: NeighbourhoodConfig(mode="off"))
     surface_reg: Literal["adaptive", "uniform", "none"] = "none"
     align_init_to_normals: bool = False
-    nbr_compile: bool = False
-    nbr_overlap: bool = False
-    nbr_triton: bool = False
-    nbr_cuda_graphs: bool = False
+    accel: Literal["auto", "eager"] = "eager"
     use_absgrad: bool = False
     """gsplat's `gradient_2dgs` has no absolute-gradient variant (2DGS trainer: absgrad off)."""
     densify_grad_thresh: float = 0.0002
@@ -67,8 +65,8 @@ class Stars2DGSModel(StarsGSModel):
 
     def populate_modules(self):
         cfg = self.config
-        if cfg.neighbourhood != "off" or cfg.surface_reg != "none":
-            raise ValueError("stars-2dgs is the 2DGS baseline: keep --pipeline.model.neighbourhood off and "
+        if cfg.neighbourhood.mode != "off" or cfg.surface_reg != "none":
+            raise ValueError("stars-2dgs is the 2DGS baseline: keep --pipeline.model.neighbourhood.mode off and "
                              "--pipeline.model.surface-reg none")
         if cfg.use_absgrad:
             raise ValueError("stars-2dgs densifies from gradient_2dgs, which has no absgrad: set "

@@ -148,20 +148,6 @@ def remap_after_prune(edges: Tensor, keep_mask: Tensor) -> Tensor:
     return new_index[edges[ok]]
 
 
-def relabel_edges(edges: Tensor, perm: Tensor) -> Tensor:
-    """Edges after the nodes are stored in the order `perm` (new row r holds old node perm[r]).
-
-    Args:
-        edges: [E, 2] int64 over the old order; perm: [N] permutation of range(N).
-    Returns:
-        [E, 2] int64 over the new order, i < j, unique, sorted lexicographically.
-    """
-    new_index = torch.empty_like(perm)
-    new_index[perm] = torch.arange(len(perm), device=perm.device)
-    relabelled = new_index[edges]
-    return canonical_edges(relabelled[:, 0], relabelled[:, 1], len(perm))
-
-
 def _expand(counts: Tensor) -> Tuple[Tensor, Tensor]:
     """For a ragged layout with ``counts`` [L] items per entry: entry id and offset of each item.
 
@@ -330,32 +316,3 @@ def interpolate_attributes(edges: Tensor, values: Tensor, nodes: Tensor, axial: 
         mean = F.normalize(mean, dim=-1, eps=1e-12)
     out = torch.where((deg[nodes] > 0)[:, None], mean, v[nodes])
     return out[:, 0] if squeeze else out
-
-
-def morton_codes(points: Tensor, bits: int = 21) -> Tensor:
-    """Z-order (Morton) code of each point: its grid coordinates on a 2^bits grid over the points'
-    bounding box, bits interleaved x, y, z from the most significant bit down.
-
-    Sorting by this code puts points that are near in space near in memory, so gathers over the
-    neighbourhood graph read few distinct cache lines.
-
-    Args:
-        points: [N, 3] float; bits: per axis, at most 21 (3 x 21 bits fit an int64).
-    Returns:
-        [N] int64 codes.
-    """
-    if not 1 <= bits <= 21:
-        raise ValueError(f"bits={bits}: Morton codes of 3 axes fit an int64 only for 1..21 bits per axis")
-    lo = points.min(0).values
-    extent = (points.max(0).values - lo).max().clamp_min(1e-12)
-    grid = ((points - lo) / extent * (2**bits - 1)).round().long().clamp_(0, 2**bits - 1)  # [N, 3]
-    code = torch.zeros(len(points), dtype=torch.long, device=points.device)
-    for b in range(bits - 1, -1, -1):
-        for axis in range(3):
-            code = (code << 1) | ((grid[:, axis] >> b) & 1)
-    return code
-
-
-def morton_order(points: Tensor, bits: int = 21) -> Tensor:
-    """Permutation [N] that sorts `points` [N, 3] along the Z-order curve (see `morton_codes`)."""
-    return torch.argsort(morton_codes(points, bits))

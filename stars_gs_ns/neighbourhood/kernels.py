@@ -64,7 +64,7 @@ def _give_up(err: Exception) -> None:
     global _failed
     _failed = True
     warnings.warn(f"the graph's Triton kernels failed ({err}); using torch ops from now on. "
-                  "Set nbr_triton=False to skip them.", RuntimeWarning, stacklevel=3)
+                  "Set --pipeline.model.accel eager to skip them.", RuntimeWarning, stacklevel=3)
 
 
 if triton is not None:
@@ -153,7 +153,7 @@ def adjacency(edges: Tensor, n_nodes: int) -> Tensor:
     """
     if n_nodes + 1 + 2 * edges.shape[0] >= 2**31:
         raise ValueError(f"a graph of {n_nodes:,} nodes and {edges.shape[0]:,} edges does not fit the int32 "
-                         "adjacency; set nbr_triton=False")
+                         "adjacency; set --pipeline.model.accel eager")
     src = torch.cat([edges[:, 0], edges[:, 1]]).long()
     dst = torch.cat([edges[:, 1], edges[:, 0]]).long()
     order = torch.argsort(src * n_nodes + dst)

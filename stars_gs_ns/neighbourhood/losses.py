@@ -2,8 +2,16 @@
 
 Graph losses act on a Gaussian graph given as ``edges`` [E, 2] (int64, i < j, unique):
 
-- ``normal_consistency_loss``: L_nor, neighbouring normals should be parallel.
-- ``tangent_plane_loss``: L_tan, a neighbour should lie in the pair's mean tangent plane.
+- L_nor = mean over edges of (1 - |n_i . n_j|): neighbouring normals should be parallel
+  (sign-invariant).
+- L_tan = mean over edges of ((mu_j - mu_i) . n_avg)^2 / L^2, n_avg = (n_i + s n_j) / 2 with
+  s = sign(n_i . n_j): a neighbour should lie in the pair's mean tangent plane. n_j is flipped to
+  agree with n_i first (n and -n are the same plane; the plain average of opposite-signed coplanar
+  normals would vanish); n_avg is not renormalized, as in the paper.
+
+One reference form, ``graph_losses`` (autograd). Training runs ``graph_losses_and_grads`` (the same
+values with analytic gradients, no autograd) or its Triton kernel (`kernels`); both are tested
+against the reference.
 
 Normalization (a decision, not in the paper's notation)
 --------------------------------------------------------
@@ -51,22 +59,6 @@ def align_signs(reference: Tensor, vectors: Tensor) -> Tensor:
     return torch.where(dot < 0, -vectors, vectors)
 
 
-def _aligned_pair_normals(normals: Tensor, edges: Tensor) -> tuple[Tensor, Tensor]:
-    """Unit normals of both edge ends, n_j flipped to agree with n_i.
-
-    n and -n describe the same plane, and Gaussian normals have arbitrary sign; without the flip,
-    (n_i + n_j)/2 of two coplanar Gaussians with opposite signs would vanish.
-
-    Args:
-        normals: [N, 3]; edges: [E, 2].
-    Returns:
-        n_i [E, 3], n_j [E, 3] with n_i . n_j >= 0.
-    """
-    n = F.normalize(normals, dim=-1)
-    n_i, n_j = n[edges[:, 0]], n[edges[:, 1]]
-    return n_i, align_signs(n_i, n_j)
-
-
 def median_edge_length(means: Tensor, edges: Tensor) -> Tensor:
     """Median Euclidean length of the edges, detached, clamped away from zero.
 
@@ -77,55 +69,6 @@ def median_edge_length(means: Tensor, edges: Tensor) -> Tensor:
     """
     lengths = (means[edges[:, 1]] - means[edges[:, 0]]).detach().norm(dim=-1)
     return lengths.median().clamp_min(_EPS)
-
-
-def normal_consistency_loss(normals: Tensor, edges: Tensor) -> Tensor:
-    """L_nor = mean over edges of (1 - |n_i . n_j|).
-
-    Sign-invariant (|.|), zero iff all connected normals are parallel or anti-parallel.
-    Normals are normalized here, so non-unit inputs are fine.
-
-    Args:
-        normals: [N, 3] Gaussian normals (e.g. `model.geometry.gaussian_normals`).
-        edges: [E, 2] int64 node pairs.
-    Returns:
-        scalar tensor (0 when E == 0).
-    """
-    if edges.numel() == 0:
-        return _empty_edge_loss(normals)
-    n = F.normalize(normals, dim=-1)
-    cos = (n[edges[:, 0]] * n[edges[:, 1]]).sum(-1)
-    return (1.0 - cos.abs()).mean()
-
-
-def tangent_plane_loss(
-    means: Tensor,
-    normals: Tensor,
-    edges: Tensor,
-    length_scale: Optional[Union[float, Tensor]] = None,
-) -> Tensor:
-    """L_tan = mean over edges of ((mu_j - mu_i) . n_avg)^2 / length_scale^2.
-
-    n_avg = (n_i + s n_j) / 2 with s = sign(n_i . n_j): n_j is flipped to agree with n_i first,
-    because n and -n are the same plane and the plain average of opposite-signed coplanar normals
-    would be zero (the edge would then escape the loss). n_avg is not renormalized, as in the paper.
-
-    Args:
-        means: [N, 3] Gaussian centres.
-        normals: [N, 3] Gaussian normals (any sign; normalized here).
-        edges: [E, 2] int64 node pairs.
-        length_scale: None -> median edge length (detached, see module docstring); a float or
-            scalar tensor -> that fixed length (1.0 gives raw squared scene units).
-    Returns:
-        scalar tensor (0 when E == 0).
-    """
-    if edges.numel() == 0:
-        return _empty_edge_loss(means, normals)
-    n_i, n_j = _aligned_pair_normals(normals, edges)
-    n_avg = 0.5 * (n_i + n_j)
-    offset = ((means[edges[:, 1]] - means[edges[:, 0]]) * n_avg).sum(-1)
-    scale = median_edge_length(means, edges) if length_scale is None else length_scale
-    return (offset**2).mean() / (scale**2)
 
 
 class _EdgePairs(NamedTuple):
@@ -162,26 +105,24 @@ def _edge_pairs(means: Tensor, normals: Tensor, edges: Tensor) -> _EdgePairs:
     return _EdgePairs(i, j, n_i, n_j, dot, s, a, d, (d * a).sum(-1, keepdim=True))
 
 
-def graph_losses(means: Tensor, normals: Tensor, edges: Tensor, length_scale: Union[float, Tensor]
-                 ) -> tuple[Tensor, Tensor]:
-    """(L_nor, L_tan) in one pass over the edges, through autograd: the two losses share the
-    normalized, gathered and sign-aligned edge normals. Training uses `graph_losses_and_grads`,
-    its gradients computed in the same pass; this is the differentiable form (and its reference).
-
-    Same values as `normal_consistency_loss(normals, edges)` and
-    `tangent_plane_loss(means, normals, edges, length_scale)`.
+def graph_losses(means: Tensor, normals: Tensor, edges: Tensor,
+                 length_scale: Optional[Union[float, Tensor]] = None) -> tuple[Tensor, Tensor]:
+    """(L_nor, L_tan), the reference form: one pass over the edges, through autograd (the two
+    losses share the normalized, gathered and sign-aligned edge normals).
 
     Args:
-        means: [N, 3]; normals: [N, 3] (any sign or length); edges: [E, 2] int64.
-        length_scale: L_tan's length (e.g. the cached median edge length).
+        means: [N, 3]; normals: [N, 3] (any sign or length; normalized here); edges: [E, 2] int64.
+        length_scale: L_tan's length L; None: the median edge length (detached, see the module
+            docstring); 1.0 gives raw squared scene units.
     Returns:
-        two scalar tensors (0 when E == 0).
+        two scalar tensors (0 when E == 0, still attached to the inputs' graph).
     """
     if edges.numel() == 0:
         zero = _empty_edge_loss(means, normals)
         return zero, zero
+    scale = median_edge_length(means, edges) if length_scale is None else length_scale
     e = _edge_pairs(means, F.normalize(normals, dim=-1), edges)
-    return (1.0 - e.dot.abs()).mean(), (e.o**2).mean() / (length_scale**2)
+    return (1.0 - e.dot.abs()).mean(), (e.o**2).mean() / (scale**2)
 
 
 def graph_losses_and_grads(means: Tensor, normals: Tensor, edges: Tensor, length_scale: Tensor

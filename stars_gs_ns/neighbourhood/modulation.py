@@ -31,7 +31,7 @@ from torch.optim import Optimizer
 
 from stars_gs_ns.model.gaussian_geometry import gaussian_normals
 from stars_gs_ns.neighbourhood import kernels
-from stars_gs_ns.neighbourhood.compiled import CompiledOnCuda, GraphReplay, accelerated
+from stars_gs_ns.neighbourhood.accel import CompiledOnCuda, GraphReplay, accelerated
 from stars_gs_ns.neighbourhood.losses import align_signs
 from stars_gs_ns.neighbourhood.overlap import SideStream
 
@@ -126,7 +126,7 @@ class ModulatedStep:
     together is not damped) or their pre-step normals."""
     compile: bool = False
     """On CUDA, run the commit (weights + lerp, ~40 kernels) through torch.compile (a few fused
-    kernels); the model passes its nbr_compile."""
+    kernels); the strategy sets it with accel auto."""
     cuda_graphs: bool = False
     """On CUDA, replay the commit from a CUDA graph (one launch instead of one per kernel); the
     snapshots then go to persistent buffers, so the graph's addresses stay fixed between densifications."""

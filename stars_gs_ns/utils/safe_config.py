@@ -76,7 +76,11 @@ def _object(loader, suffix, node):
         raise UnsafeConfigError(f"!!python/object:{suffix} is not a config dataclass")
     obj = cls.__new__(cls)  # as yaml.Loader: no __init__, fields from the mapping
     yield obj
-    obj.__dict__.update(loader.construct_mapping(node, deep=True))
+    state = loader.construct_mapping(node, deep=True)
+    if hasattr(obj, "__setstate__"):  # as yaml.Loader: a config that maps its older fields
+        obj.__setstate__(state)
+    else:
+        obj.__dict__.update(state)
 
 
 TrustedConfigLoader.add_constructor("tag:yaml.org,2002:python/tuple", _tuple)

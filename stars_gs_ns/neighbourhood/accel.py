@@ -1,4 +1,4 @@
-"""torch.compile of the neighbourhood work that runs every training step (issue D, speed).
+"""The fast CUDA paths of the neighbourhood work that runs every training step (`accel auto`).
 
 Each step with the graph on runs L_nor and L_tan with their gradients over every edge and the
 modulation's commit over every Gaussian: about 30 edge-sized gathers, products and scatter-adds.
@@ -21,9 +21,9 @@ recompile).
   op) it warns once and stays eager from then on: slower, never wrong.
 - `GraphReplay`: a (compiled) function replayed from a CUDA graph while its inputs keep their
   addresses, one launch instead of one per kernel; captured again when they move.
-- `accelerated`: a function through either or both, as the model's switches say.
+- `accelerated`: a function through either or both.
 - `KernelEdgeLosses`, `edge_losses_fn`: the losses with their edge pass in a hand-written Triton
-  kernel (`kernels`) that walks the graph's adjacency without atomics (the model's default).
+  kernel (`kernels`) that walks the graph's adjacency without atomics (accel auto).
 """
 
 from __future__ import annotations
@@ -81,8 +81,9 @@ class KernelEdgeLosses:
         return l_nor, l_tan, grad_means, vjp_fn(quats, scales, grad_normals)
 
 
-def _give_up(what: str, err: Exception, option: str = "nbr_compile=False") -> bool:
-    warnings.warn(f"{what} failed ({err}); running it eagerly from now on. Set {option} to skip the attempt.",
+def _give_up(what: str, err: Exception) -> bool:
+    warnings.warn(f"{what} failed ({err}); running it eagerly from now on. Set --pipeline.model.accel eager "
+                  "to skip the attempt.",
                   RuntimeWarning, stacklevel=3)
     return True
 
@@ -180,8 +181,7 @@ class GraphReplay:
                 finally:
                     graph.capture_end()
         except Exception as err:  # an op that cannot be captured: eager kernels are always valid
-            self.failed = _give_up(f"CUDA graph capture of {getattr(self.fn, '__name__', 'call')}", err,
-                                   "nbr_cuda_graphs=False")
+            self.failed = _give_up(f"CUDA graph capture of {getattr(self.fn, '__name__', 'call')}", err)
             return False
         main.wait_stream(stream)
         self._key, self._graph, self._out = key, graph, out
@@ -190,7 +190,7 @@ class GraphReplay:
 
 
 def accelerated(fn: Callable, compile: bool, cuda_graphs: bool) -> Tuple[Callable, CompiledOnCuda]:
-    """`fn` as training runs it on CUDA: through torch.compile if `compile`, replayed from a CUDA
+    """`fn` through torch.compile if `compile`, replayed from a CUDA
     graph if `cuda_graphs` (either alone, or both). Returns (the callable, its CompiledOnCuda, for
     inspection; unused when `compile` is off)."""
     compiled = CompiledOnCuda(fn)
@@ -199,7 +199,7 @@ def accelerated(fn: Callable, compile: bool, cuda_graphs: bool) -> Tuple[Callabl
 
 
 def edge_losses_fn(compile: bool, cuda_graphs: bool, triton: bool) -> Tuple[Callable, object]:
-    """The losses' function as the model's switches say: with `triton`, `KernelEdgeLosses` (its
+    """The losses' function: with `triton`, `KernelEdgeLosses` (its
     own node-sized parts compiled), else `edge_losses_and_grads` compiled whole. Returns (the
     callable, the object whose `.failed` tells whether compiling fell back)."""
     if not triton:
