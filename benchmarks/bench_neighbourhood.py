@@ -1,4 +1,4 @@
-"""Issues D/E training overhead: stars-gs steps with the neighbourhood constraints and/or the surface
+"""Training overhead of the neighbourhood and surface terms: stars-gs steps with the neighbourhood constraints and/or the surface
 regularizer on vs off, equal Gaussian count.
 
     python benchmarks/bench_neighbourhood.py --gaussians 1000000 --steps 50      # GPU
@@ -11,15 +11,11 @@ so both variants keep exactly N Gaussians. Each step: render, loss (+ L_nor/L_ta
 Adam (+ provisional-update modulation). Prints ms/step for each mode and its ratio to `off` (with
 --rounds, medians over rounds in which the modes take turns, and the range of the ratio), the
 operators launched per step (device-independent), the one-off graph build time and the first
-step's time (which includes torch.compile on CUDA). Modes: off; graph (the default: L_nor/L_tan with
-their gradients and the modulation, their two edge passes in hand-written Triton kernels over the
-graph's adjacency and the rest through torch.compile, replayed from CUDA graphs on a second CUDA
-stream); graph-inductor (nbr_triton=False: the edge passes through torch.compile too);
-graph-serial (nbr_overlap=False: one stream); graph-nocg (nbr_cuda_graphs=False);
-graph-serial-nocg (neither); graph-eager (torch ops only, one stream); depth-normal; surface;
-graph+surface; off-morton (seeds stored in Z-order) and graph-ordered (nbr_spatial_order).
---check trains graph, graph-inductor, graph-serial and graph-serial-nocg against graph-eager and
-compares the results. --phases splits the step into host and device time per phase and lists its syncs.
+step's time (which includes torch.compile on CUDA). Modes: off; graph (accel auto, the default:
+L_nor/L_tan with their gradients and the modulation, their two edge passes in hand-written Triton
+kernels over the graph's adjacency and the rest through torch.compile, replayed from CUDA graphs on
+a second CUDA stream); graph-eager (accel eager: torch ops only, one stream); depth-normal; surface;
+graph+surface. --check trains graph against graph-eager and compares the results. --phases splits the step into host and device time per phase and lists its syncs.
 """
 
 from __future__ import annotations
@@ -41,21 +37,12 @@ def surface(n: int, seed: int = 0) -> torch.Tensor:
 
 
 VARIANTS = {
-    "off": dict(neighbourhood="off", surface_reg="none"),
-    "graph": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True),
-    "graph-serial": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, nbr_overlap=False),
-    "graph-nocg": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, nbr_cuda_graphs=False),
-    "graph-serial-nocg": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, nbr_overlap=False,
-                              nbr_cuda_graphs=False),
-    "graph-inductor": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, nbr_triton=False),
-    "graph-eager": dict(neighbourhood="graph", surface_reg="none", nbr_compile=False, nbr_overlap=False,
-                        nbr_cuda_graphs=False, nbr_triton=False),
-    "depth-normal": dict(neighbourhood="depth-normal", surface_reg="none"),
-    "surface": dict(neighbourhood="off", surface_reg="adaptive"),
-    "graph+surface": dict(neighbourhood="graph", surface_reg="adaptive", nbr_compile=True),
-    # the Gaussians stored in Z-order: off with the seeds sorted; the graph kept sorted by the model
-    "off-morton": dict(neighbourhood="off", surface_reg="none", order="morton"),
-    "graph-ordered": dict(neighbourhood="graph", surface_reg="none", nbr_compile=True, nbr_spatial_order=True),
+    "off": dict(mode="off", surface_reg="none"),
+    "graph": dict(mode="graph", surface_reg="none", accel="auto"),
+    "graph-eager": dict(mode="graph", surface_reg="none", accel="eager"),
+    "depth-normal": dict(mode="depth-normal", surface_reg="none"),
+    "surface": dict(mode="off", surface_reg="adaptive"),
+    "graph+surface": dict(mode="graph", surface_reg="adaptive", accel="auto"),
 }
 
 
@@ -65,18 +52,15 @@ def make_model(n: int, mode: str, device: str, **overrides):
 
     from method_configs.stars_gs import stars_gs_optimizers
     from stars_gs_ns.model.stars_gs import StarsGSModelConfig
+    from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
 
     torch.manual_seed(0)
     xyz = surface(n)
     rgb = (torch.rand(n, 3) * 255).to(torch.uint8)
     variant = dict(VARIANTS[mode])
-    if variant.pop("order", "random") == "morton":
-        from stars_gs_ns.neighbourhood.graph import morton_order
-
-        perm = morton_order(xyz)
-        xyz, rgb = xyz[perm], rgb[perm]
-    settings = dict(nbr_start_step=0, nbr_ramp_steps=1, surf_start_step=0, surf_ramp_steps=1, warmup_length=10**9,
-                    refine_every=10**9, num_downscales=0, sh_degree=3, nbr_rebuild_every=0, **variant)
+    nbr = NeighbourhoodConfig(mode=variant.pop("mode"), start=0, ramp=1, rebuild_every=0)
+    settings = dict(surf_start_step=0, surf_ramp_steps=1, warmup_length=10**9, refine_every=10**9, num_downscales=0,
+                    sh_degree=3, neighbourhood=nbr, **variant)
     cfg = StarsGSModelConfig(**{**settings, **overrides})
     model = cfg.setup(scene_box=SceneBox(torch.tensor([[-2.0, -2, -2], [2, 2, 2]])), num_train_data=1,
                       seed_points=(xyz, rgb)).to(device)
@@ -146,12 +130,14 @@ def finish_mode(st: dict, profile: int = 0, phases: int = 0, trace: str = "") ->
     if "graph" in mode and device == "cuda":  # what actually ran: a failed compile or capture falls back
         from stars_gs_ns.neighbourhood import kernels
 
-        mod = model._modulator
-        triton = ("failed" if kernels._failed else "ok") if model.config.nbr_triton else "off"
-        print(f"-- {mode}: compiled losses {'failed' if model._compiled_losses.failed else 'ok'}, commit "
-              f"{'failed' if mod._compiled.failed else 'ok'}; Triton edge kernels {triton}; CUDA graphs: losses "
-              f"{_captures(model._edge_losses)} captures, commit {_captures(mod._run)}")
-    edges = 0 if model.nbr_edges is None else len(model.nbr_edges)
+        nbr = model.neighbourhood
+        mod = nbr.modulator
+        fast = nbr.accel == "auto"
+        triton = ("failed" if kernels._failed else "ok") if fast else "off"
+        compiled = "off" if not fast else ("failed" if nbr.compiled.failed or mod._compiled.failed else "ok")
+        print(f"-- {mode}: compiled parts {compiled}; Triton edge kernels {triton}; CUDA graphs: losses "
+              f"{_captures(nbr._losses)} captures, commit {_captures(mod._run)}")
+    edges = 0 if model.neighbourhood.edges is None else len(model.neighbourhood.edges)
     return dict(mode=mode, times=list(st["times"]), build_s=st["build_s"] if "graph" in mode else 0.0, edges=edges,
                 ops=ops, first_s=st["first_s"], phases=split)
 
@@ -299,27 +285,26 @@ def _profile(model, opts, cam, image, mode: str, steps: int, first_step: int, tr
 
 
 def check_compile(n: int, steps: int, W: int, H: int, device: str) -> None:
-    """torch.compile on a second stream (graph) and on one (graph-serial) against eager
-    (graph-eager): same start, same steps. Without
+    """accel auto (graph) against accel eager (graph-eager): same start, same steps. Without
     densification the runs must agree to float rounding (index_add's atomics sum in any order, and
     fused kernels round differently); with densification every 10 steps the compiled code is reused
     for the new shapes and training must go on."""
     cam, image = camera(W, H, device), torch.full((H, W, 3), 0.5, device=device)
-    print(f"\n== torch.compile vs eager, {n:,} Gaussians ==")
+    print(f"\n== accel auto vs eager, {n:,} Gaussians ==")
     print(f"  {'run':<30} {'steps':>5} {'Gaussians':>10} {'L_nor':>9} {'L_tan':>9} {'max |d means|':>14} "
           f"{'max |d quats|':>14}")
     for label, extra in (("fixed count", {}),
                          ("densify every 10", dict(warmup_length=5, refine_every=10, stop_split_at=10**9,
                                                    densify_grad_thresh=1e-7))):
         runs = {}
-        for mode in ("graph-eager", "graph-serial-nocg", "graph-serial", "graph-inductor", "graph"):
+        for mode in ("graph-eager", "graph"):
             model, opts = make_model(n, mode, device, **extra)
             model.train()
             torch.manual_seed(1)
             for step in range(1, steps + 1):
                 model.step_cb(opts, step)
                 _render_and_step(model, opts, cam, image, step)
-            runs[mode] = (model, model._nbr_terms[1][:2])  # (L_nor, L_tan) of the last step
+            runs[mode] = (model, model.neighbourhood._terms[1][:2])  # (L_nor, L_tan) of the last step
         ref = runs["graph-eager"][0]
         for mode, (m, l) in runs.items():
             # after densification the counts may differ by a few (rounding decides borderline
@@ -342,7 +327,7 @@ def main() -> None:
     ap.add_argument("--profile", type=int, default=0, help="also profile this many steps per mode")
     ap.add_argument("--phases", type=int, default=0, help="also time the step's phases (host and device) over this many steps")
     ap.add_argument("--trace", default="", help="with --profile: write Chrome traces into this folder")
-    ap.add_argument("--check", action="store_true", help="also compare torch.compile (graph) with eager (graph-eager); compiles only on a GPU")
+    ap.add_argument("--check", action="store_true", help="also compare accel auto (graph) with accel eager (graph-eager); compiles only on a GPU")
     ap.add_argument("--modes", default=",".join(VARIANTS), help=f"comma-separated subset of {', '.join(VARIANTS)} ('off' first)")
     args = ap.parse_args()
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
