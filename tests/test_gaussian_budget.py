@@ -11,7 +11,7 @@ import pytest
 import torch
 from test_model_parts import _nadir_camera
 
-from stars_gs_ns.model import budget
+from stars_gs_ns.model import budget, densify
 from stars_gs_ns.model.budget import budget_prune_mask, seed_keep_rows
 from stars_gs_ns.model.stars_gs import STRUCTURE_ATTRIBUTES
 
@@ -97,7 +97,7 @@ def _train(model, opts, steps=10, on_prune=None):
         sum(model.get_loss_dict(out, {"image": torch.full((32, 48, 3), 0.5)}).values()).backward()
         opts.optimizer_step_all()
         opts.zero_grad_all()
-        refine = model._refines_at(step)
+        refine = densify.refines_at(model.strategy, step)
         if refine:
             before = model.opacities.detach().clone()
             model.gauss_params["planarity"].data = torch.arange(model.num_points, dtype=torch.float32)[:, None]

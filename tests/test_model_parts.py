@@ -180,11 +180,9 @@ def test_structure_attributes_follow_densification_and_reload():
 def test_refines_at_matches_gsplat_default_strategy():
     """Structure attributes follow their parents only at the steps where gsplat may grow or
     prune: the predicate must flag every step at which DefaultStrategy really refines."""
-    from types import SimpleNamespace
-
     from gsplat.strategy import DefaultStrategy
 
-    from stars_gs_ns.model.stars_gs import StarsGSModel
+    from stars_gs_ns.model.densify import refines_at
 
     strategy = DefaultStrategy(refine_start_iter=5, refine_stop_iter=60, refine_every=4, reset_every=20,
                                pause_refine_after_reset=6, verbose=False)
@@ -197,6 +195,5 @@ def test_refines_at_matches_gsplat_default_strategy():
     optimizers = {"opacities": torch.optim.Adam([params["opacities"]], lr=0.0)}
     for step in range(80):
         strategy.step_post_backward(params, optimizers, state, step, info={})
-    fake = SimpleNamespace(strategy=strategy)
-    predicted = [s for s in range(80) if StarsGSModel._refines_at(fake, s)]
+    predicted = [s for s in range(80) if refines_at(strategy, s)]
     assert predicted == calls and len(calls) > 5

@@ -29,8 +29,8 @@ def _model(n=80, seed=0, **overrides):
     nbr = dict(start=0, ramp=4, k=8, lambda_max=1.0, rebuild_every=0)
     for key, value in overrides.items():  # the neighbourhood's own options by their field names
         (nbr if key in NeighbourhoodConfig.__dataclass_fields__ else kw)[key] = value
-    model = StarsGSModelConfig(**kw, neighbourhood=NeighbourhoodConfig(**nbr)).setup(scene_box=SceneBox(torch.tensor([[-2.0, -2, -2], [2, 2, 2]])),
-                                           num_train_data=1, seed_points=(xyz, rgb))
+    model = StarsGSModelConfig(**kw, neighbourhood=NeighbourhoodConfig(**nbr)).setup(
+        scene_box=SceneBox(torch.tensor([[-2.0, -2, -2], [2, 2, 2]])), num_train_data=1, seed_points=(xyz, rgb))
     opts = Optimizers(stars_gs_optimizers(100), model.get_param_groups())
     return model, opts
 

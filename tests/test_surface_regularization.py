@@ -122,7 +122,7 @@ def test_short_training_lowers_opacity_entropy_and_depth_variance():
     stats = {}
     for mode in ("none", "adaptive"):
         torch.manual_seed(0)
-        model, opts = _model(n=120, neighbourhood="off", surface_reg=mode, surf_start_step=0, surf_ramp_steps=1,
+        model, opts = _model(n=120, mode="off", surface_reg=mode, surf_start_step=0, surf_ramp_steps=1,
                              surf_lambda_max=0.1, refine_every=10**6, warmup_length=10**6)
         # a trained-looking state (the regularizer starts at 15k steps): varied opacities, and the
         # model's own rendering as the target, so the photometric term starts at its optimum
@@ -187,7 +187,7 @@ def test_model_weights_l_bin_by_planarity_not_curvature():
     from test_model_parts import _nadir_camera
     from test_neighbourhood_model import _model
 
-    model, opts = _model(n=120, neighbourhood="off", surface_reg="adaptive", surf_start_step=0, surf_ramp_steps=1,
+    model, opts = _model(n=120, mode="off", surface_reg="adaptive", surf_start_step=0, surf_ramp_steps=1,
                          surf_lambda_max=1.0, refine_every=10**6, warmup_length=10**6)
     g = torch.Generator().manual_seed(4)
     a = 0.05 + 0.9 * torch.rand(120, 1, generator=g)
@@ -227,7 +227,7 @@ def test_model_adds_flatness_only_when_asked():
 
     cam = _nadir_camera()
     for lam in (0.0, 0.5):
-        model, opts = _model(neighbourhood="off", surface_reg="none", flat_lambda=lam, refine_every=10**6)
+        model, opts = _model(mode="off", surface_reg="none", flat_lambda=lam, refine_every=10**6)
         model.step_cb(opts, 1)
         out = model.get_outputs(cam)
         loss = model.get_loss_dict(out, {"image": out["rgb"].detach()})

@@ -14,8 +14,6 @@ from typing import Dict, List, Literal, Optional, Tuple, Type, Union
 
 import torch
 import tyro
-from gsplat.strategy import DefaultStrategy
-from gsplat.strategy import ops as strategy_ops
 from pytorch_msssim import SSIM
 from torch.nn import Parameter
 from typing_extensions import Annotated
@@ -33,13 +31,14 @@ from nerfstudio.utils.colors import get_color
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from stars_gs_ns import render
+from stars_gs_ns.render.channels import geometry_features, geometry_maps
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
-from stars_gs_ns.model import budget
-from stars_gs_ns.model.gaussian_geometry import gaussian_normals, orient_towards, quats_from_normals
-from stars_gs_ns.neighbourhood.strategy import (LEGACY_OPTIONS, REMOVED_SPEED_OPTIONS, NeighbourhoodConfig,
-                                               legacy_option)
+from stars_gs_ns.model import budget, densify
+from stars_gs_ns.model.gaussian_geometry import gaussian_normals, quats_from_normals
+from stars_gs_ns.neighbourhood.strategy import (REMOVED_SPEED_MESSAGE, REMOVED_SPEED_OPTIONS, NeighbourhoodConfig,
+                                               upgrade_flat_options)
 from stars_gs_ns.training.schedule import ramp_weight
-from stars_gs_ns.regularization.surface import (binarization_loss, depth_variance, depth_variance_loss,
+from stars_gs_ns.regularization.surface import (binarization_loss, depth_variance_loss,
                                                 flatness_loss)
 from stars_gs_ns.partition.features import covariance_features
 from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
@@ -108,24 +107,11 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     def __post_init__(self):
         budget.check_max_gaussians(self.max_gaussians)
         if self.removed_speed_switch is not None:
-            legacy_option(REMOVED_SPEED_OPTIONS[0])  # raises, naming --pipeline.model.accel
+            raise ValueError(REMOVED_SPEED_MESSAGE)
 
     def __setstate__(self, state: Dict) -> None:
-        """A config.yml written before the neighbourhood options were nested: its flat nbr_* entries
-        go into `neighbourhood` (the removed speed switches are dropped)."""
-        state = dict(state)
-        nbr = state.get("neighbourhood")
-        if not isinstance(nbr, NeighbourhoodConfig):
-            nbr = NeighbourhoodConfig(**({"mode": nbr} if isinstance(nbr, str) else {}))
-        for old in list(state):
-            if old in REMOVED_SPEED_OPTIONS:
-                del state[old]
-            elif old in LEGACY_OPTIONS:
-                setattr(nbr, LEGACY_OPTIONS[old], state.pop(old))
-        state["neighbourhood"] = nbr
-        state.setdefault("accel", "auto")
-        state.setdefault("removed_speed_switch", None)
-        self.__dict__.update(state)
+        # a config.yml from before the neighbourhood options were nested (yaml.Loader calls this)
+        self.__dict__.update(upgrade_flat_options(state))
 
 
 class StarsGSModel(SplatfactoModel):
@@ -207,24 +193,7 @@ class StarsGSModel(SplatfactoModel):
             self.bil_grids = BilateralGrid(
                 num=self.num_train_data, grid_X=cfg.grid_shape[0], grid_Y=cfg.grid_shape[1], grid_W=cfg.grid_shape[2]
             )
-        self.strategy = DefaultStrategy(
-            prune_opa=cfg.cull_alpha_thresh,
-            grow_grad2d=cfg.densify_grad_thresh,
-            grow_scale3d=cfg.densify_size_thresh,
-            grow_scale2d=cfg.split_screen_size,
-            prune_scale3d=cfg.cull_scale_thresh,
-            prune_scale2d=cfg.cull_screen_size,
-            refine_scale2d_stop_iter=cfg.stop_screen_size_at,
-            refine_start_iter=cfg.warmup_length,
-            refine_stop_iter=cfg.stop_split_at,
-            reset_every=cfg.reset_alpha_every * cfg.refine_every,
-            refine_every=cfg.refine_every,
-            pause_refine_after_reset=self.num_train_data + cfg.refine_every,
-            absgrad=cfg.use_absgrad,
-            revised_opacity=False,
-            verbose=True,
-            key_for_gradient=self.gradient_key,
-        )
+        self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key)
         self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
         self.neighbourhood = cfg.neighbourhood.setup(accel=cfg.accel)
 
@@ -321,11 +290,8 @@ class StarsGSModel(SplatfactoModel):
         if geometry:
             # one pass: RGB, z, z^2, camera-space normal, planarity as feature channels
             rgb = self._gaussian_colors(means, features, viewmat, backend)
-            z = (means @ viewmat[0, 2, :3] + viewmat[0, 2, 3])[:, None]
-            cam_center = torch.linalg.inv(viewmat[0])[:3, 3]
-            normals = orient_towards(gaussian_normals(quats, scales), means, cam_center)
-            channels = [rgb, z, z * z, normals @ viewmat[0, :3, :3].T, p["planarity"].detach()]
-            colors, sh_degree, mode = torch.cat(channels, dim=-1), None, "RGB"
+            colors = geometry_features(rgb, means, quats, scales, p["planarity"], viewmat[0])
+            sh_degree, mode = None, "RGB"
         elif self.config.sh_degree > 0:
             # nothing consumes geometry: splatfacto's own path (SH evaluated inside gsplat), same cost
             sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
@@ -362,22 +328,16 @@ class StarsGSModel(SplatfactoModel):
             if camera.metadata is not None and "cam_idx" in camera.metadata:
                 out_rgb = self._apply_bilateral_grid(out_rgb[None], camera.metadata["cam_idx"], H, W)[0]
 
-        safe_alpha = alpha.clamp_min(1e-10)
         outputs: Dict[str, Union[torch.Tensor, List]] = {
             "rgb": out_rgb,
             "accumulation": alpha,
             "background": background.expand(H, W, 3) if not self.training else background,
         }
-        if geometry or mode == "RGB+ED":
-            depth = render_out[..., 3:4] / safe_alpha if geometry else render_out[..., 3:4]
-            outputs["depth"] = torch.where(alpha > 0, depth, depth.detach().max())
         if geometry:
-            outputs["depth_sq"] = render_out[..., 4:5] / safe_alpha
-            normal_cam = torch.nn.functional.normalize(render_out[..., 5:8], dim=-1)
-            outputs["normal_cam"] = normal_cam
-            outputs["normal"] = (normal_cam + 1.0) / 2.0  # nerfstudio's normal shading convention
-            outputs["planarity"] = render_out[..., 8:9] / safe_alpha
-            outputs["depth_variance"] = depth_variance(outputs["depth"], outputs["depth_sq"])
+            outputs.update(geometry_maps(render_out, alpha))
+        elif mode == "RGB+ED":
+            depth = render_out[..., 3:4]
+            outputs["depth"] = torch.where(alpha > 0, depth, depth.detach().max())
         return outputs
 
     # ---------------------------------------------------------------- schedules and hooks
@@ -396,61 +356,18 @@ class StarsGSModel(SplatfactoModel):
         super().step_cb(optimizers, step)
         self.neighbourhood.step_begin(self.gauss_params, optimizers.optimizers, self.step, self.training)
 
-    def _refines_at(self, step: int) -> bool:
-        """Whether gsplat's DefaultStrategy.step_post_backward may add, remove or reorder Gaussians
-        at `step` (its own condition in gsplat 1.4.0); at other steps it only accumulates statistics."""
-        s = self.strategy
-        return (s.refine_start_iter < step < s.refine_stop_iter and step % s.refine_every == 0
-                and step % s.reset_every >= s.pause_refine_after_reset)
-
     def step_post_backward(self, step):
-        # gsplat resizes every entry of params through its optimizer; the structure attributes have
-        # none, so they sit out the strategy call and follow their parent rows afterwards
-        structure = {k: self.gauss_params.pop(k) for k in STRUCTURE_ATTRIBUTES}
-        parent, n_old = None, self.num_points
+        n_old = self.num_points
+        if densify.refines_at(self.strategy, self.step):
+            self.neighbourhood.join()  # densification resizes what side-stream work reads
         try:
-            if not self._refines_at(self.step):
-                # only statistics: the modulation's commit may still run on the side stream
-                self.strategy.step_post_backward(params=self.gauss_params, optimizers=self.optimizers,
-                                                 state=self.strategy_state, step=self.step, info=self.info, packed=False)
-                return
-            self.neighbourhood.join()
-            # Track each Gaussian's parent through duplicate/split/prune: a temporary column of row
-            # indices is carried along like any other attribute (float64: exact to 2^53).
-            ids = Parameter(torch.arange(n_old, device=self.device, dtype=torch.float64)[:, None], requires_grad=False)
-            self.gauss_params["parent_id"] = ids
-            optimizers = dict(self.optimizers, parent_id=torch.optim.Adam([ids], lr=0.0))
-            try:
-                self.strategy.step_post_backward(params=self.gauss_params, optimizers=optimizers,
-                                                 state=self.strategy_state, step=self.step, info=self.info, packed=False)
-                self._enforce_budget(optimizers)  # parent_id still carried: survivors keep their parents
-            finally:
-                parent = self.gauss_params.pop("parent_id").detach()[:, 0].round().long()
+            parent = densify.densify(self.strategy, self.strategy_state, self.gauss_params, self.optimizers, self.step,
+                                     self.info, STRUCTURE_ATTRIBUTES, self.config.max_gaussians)
         finally:
             # whatever reads the Gaussians next (checkpoint, eval, the next step) runs after the commit
             self.neighbourhood.join()
-            for name, value in structure.items():
-                self.gauss_params[name] = value if parent is None else Parameter(value.detach()[parent],
-                                                                                 requires_grad=False)
         if parent is not None:
             self.neighbourhood.after_densify(self.gauss_params, parent, n_old, STRUCTURE_ATTRIBUTES)
-
-    @torch.no_grad()
-    def _enforce_budget(self, optimizers) -> int:
-        """Prune the lowest-opacity Gaussians down to max_gaussians (`budget.budget_prune_mask`)
-        through gsplat's `ops.remove`, which slices the parameters, their Adam moments and the
-        strategy's running statistics alike. Every entry of gauss_params needs an optimizer in
-        `optimizers`. Returns the number removed."""
-        cap = self.config.max_gaussians
-        budget.check_max_gaussians(cap)
-        if cap is None or self.num_points <= cap:
-            return 0
-        excess = self.num_points - cap
-        remove = budget.budget_prune_mask(self.gauss_params["opacities"], cap)
-        strategy_ops.remove(self.gauss_params, optimizers, self.strategy_state, remove)
-        if self.strategy.verbose:
-            print(f"Step {self.step}: {excess} GSs pruned to the budget. Now having {self.num_points} GSs.")
-        return excess
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
         if "mask" in batch:

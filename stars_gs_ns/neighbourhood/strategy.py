@@ -287,15 +287,35 @@ NeighbourhoodConfig (`--pipeline.model.nbr-k` is `--pipeline.model.neighbourhood
 REMOVED_SPEED_OPTIONS = ("nbr_backend", "nbr_compile", "nbr_overlap", "nbr_triton", "nbr_cuda_graphs",
                          "nbr_spatial_order")
 """Speed switches folded into the model's one `accel` option (spatial order removed: no measured gain)."""
+REMOVED_SPEED_MESSAGE = ("the speed switches --pipeline.model.nbr-backend/compile/overlap/triton/cuda-graphs/"
+                         "spatial-order were removed: use --pipeline.model.accel auto (the fastest measured CUDA "
+                         "path) or eager (plain torch)")
 
 
 def legacy_option(name: str) -> Optional[str]:
     """The new dotted name (under the model) of an old flat model option, None if `name` is not one;
     raises for a removed speed switch, naming its replacement."""
     if name in REMOVED_SPEED_OPTIONS:
-        raise ValueError(f"{name} was removed: the speed switches are one option now, "
-                         "--pipeline.model.accel auto (fastest measured CUDA path) or eager (plain torch)")
+        raise ValueError(f"{name}: {REMOVED_SPEED_MESSAGE}")
     if name == "neighbourhood":
         return "neighbourhood.mode"
     return f"neighbourhood.{LEGACY_OPTIONS[name]}" if name in LEGACY_OPTIONS else None
 
+
+def upgrade_flat_options(state: Dict) -> Dict:
+    """A model config's fields as a config.yml from before the move stored them (flat nbr_*
+    entries, `neighbourhood` a mode string) -> the current fields: those entries in a
+    NeighbourhoodConfig, the removed speed switches dropped. Current fields pass unchanged."""
+    state = dict(state)
+    nbr = state.get("neighbourhood")
+    if not isinstance(nbr, NeighbourhoodConfig):
+        nbr = NeighbourhoodConfig(**({"mode": nbr} if isinstance(nbr, str) else {}))
+    for old in list(state):
+        if old in REMOVED_SPEED_OPTIONS:
+            del state[old]
+        elif old in LEGACY_OPTIONS:
+            setattr(nbr, LEGACY_OPTIONS[old], state.pop(old))
+    state["neighbourhood"] = nbr
+    state.setdefault("accel", "auto")
+    state.setdefault("removed_speed_switch", None)
+    return state
