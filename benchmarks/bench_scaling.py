@@ -33,7 +33,8 @@ def main() -> None:
     ap.add_argument("--no-mesh", action="store_true", help="skip mesh + F1 (a GPU machine without open3d)")
     args = ap.parse_args()
 
-    from stars_gs_ns.cli import DEMO_PRESETS, score_mesh
+    from stars_gs_ns.evaluation.geometry_cli import score_mesh
+    from stars_gs_ns.training.schedule import DEMO_PRESETS
     from stars_gs_ns.export.mesh import extract_mesh
     from stars_gs_ns.export.tsdf import TSDFParams
     from stars_gs_ns.site.command import Train

@@ -2,7 +2,7 @@
 
     python benchmarks/bench_views.py --run /tmp/ablc/full --scene /tmp/hb/city-bench_0 --strides 1,2 --downscales 1,2
 
-RUN holds a nerfstudio run (RUN/train/*/*/latest/config.yml, as bench_ablation.py writes it); SCENE is
+RUN holds a nerfstudio run (RUN/train/*/*/latest/config.yml, as `stars-gs benchmark` writes it under its cells); SCENE is
 the synthetic scene with its ground truth. Each downscale renders one view archive (cached in RUN);
 each stride fuses every stride-th view of it with the same TSDF and scores the mesh. Prints a table.
 """
@@ -16,7 +16,7 @@ from pathlib import Path
 
 
 def main() -> None:
-    from stars_gs_ns.cli import score_mesh
+    from stars_gs_ns.evaluation.geometry_cli import score_mesh
     from stars_gs_ns.export.mesh import export_views, extract_mesh
     from stars_gs_ns.export.tsdf import TSDFParams
 
@@ -29,7 +29,7 @@ def main() -> None:
     args = ap.parse_args()
     configs = sorted(args.run.glob("train/*/*/latest/config.yml"))
     if not configs:
-        raise SystemExit(f"--run {args.run}: no train/*/*/latest/config.yml; point it at a bench_ablation.py run folder")
+        raise SystemExit(f"--run {args.run}: no train/*/*/latest/config.yml; point it at a trained run folder (e.g. a `stars-gs demo` output)")
     rows = []
     for ds in (int(x) for x in args.downscales.split(",")):
         views = args.run / f"views_ds{ds}"

@@ -65,11 +65,11 @@ def test_method_is_registered_with_its_own_name():
     # 2DGS / gsplat 2DGS trainer defaults; STARS-GS additions off
     assert (model.dist_lambda, model.dist_start_step, model.normal_lambda, model.normal_start_step) == (
         0.01, 3000, 0.05, 7000)
-    assert model.neighbourhood == "off" and model.surface_reg == "none" and not model.use_absgrad
+    assert model.neighbourhood.mode == "off" and model.surface_reg == "none" and not model.use_absgrad
 
 
 def test_two_dgs_schedule_scales_the_start_steps():
-    from stars_gs_ns.cli import two_dgs_schedule
+    from stars_gs_ns.training.schedule import two_dgs_schedule
 
     assert two_dgs_schedule(30000) == {}
     assert two_dgs_schedule(3000) == {"pipeline.model.dist_start_step": 300, "pipeline.model.normal_start_step": 700}

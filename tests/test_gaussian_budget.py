@@ -227,7 +227,6 @@ def test_budget_set_after_construction_is_checked_at_setup():
 
 # ---------------------------------------------------------------- benchmark
 def test_budget_variant_and_option_reach_the_model_config(tmp_path, monkeypatch):
-    from stars_gs_ns import cli
     from stars_gs_ns.benchmark.methods import get_method
     from stars_gs_ns.training import run
 
@@ -237,32 +236,30 @@ def test_budget_variant_and_option_reach_the_model_config(tmp_path, monkeypatch)
         get_method("stars-gs+max_gaussians=0")
     seen = {}
     monkeypatch.setattr(run, "train_stars_gs", lambda **kw: seen.update(kw) or tmp_path / "config.yml")
-    cli.train_for_demo(tmp_path, tmp_path / "out", 100, m.model, overrides=dict(m.overrides))
+    run.train_for_demo(tmp_path, tmp_path / "out", 100, m.model, overrides=dict(m.overrides))
     config = run.build_config(tmp_path, tmp_path / "out", 100, extra=seen["extra"])
     assert config.pipeline.model.max_gaussians == 4000
-    cli.train_for_demo(tmp_path, tmp_path / "out", 100, "stars-2dgs", max_gaussians=777)
+    run.train_for_demo(tmp_path, tmp_path / "out", 100, "stars-2dgs", max_gaussians=777)
     assert seen["extra"]["pipeline.model.max_gaussians"] == 777
-    cli.train_for_demo(tmp_path, tmp_path / "out", 100, "stars-gs", max_gaussians=5, overrides=dict(m.overrides))
+    run.train_for_demo(tmp_path, tmp_path / "out", 100, "stars-gs", max_gaussians=5, overrides=dict(m.overrides))
     assert seen["extra"]["pipeline.model.max_gaussians"] == 4000  # the variant's own wins
     with pytest.raises(ValueError, match="splatfacto"):
-        cli.train_for_demo(tmp_path, tmp_path / "out", 100, "splatfacto", max_gaussians=5)
+        run.train_for_demo(tmp_path, tmp_path / "out", 100, "splatfacto", max_gaussians=5)
 
 
 def test_benchmark_rows_and_keys_carry_the_budget(tmp_path, monkeypatch):
     from stars_gs_ns.benchmark import run as bench_run
     from stars_gs_ns.benchmark.methods import get_method
     from stars_gs_ns.benchmark.run import Benchmark, Scene, _key, collect
-    from stars_gs_ns.evaluation import images
-    from stars_gs_ns.export import mesh
     from stars_gs_ns.site import command
 
     trains = []
     monkeypatch.setattr(command.Train, "main", lambda self: trains.append(self) or tmp_path / "config.yml")
     singles = []
-    monkeypatch.setattr("stars_gs_ns.cli.train_for_demo",
+    monkeypatch.setattr(bench_run, "train_for_demo",
                         lambda *a, **kw: singles.append((a, kw)) or tmp_path / "config.yml")
-    monkeypatch.setattr(images, "evaluate_images", lambda config: {"psnr": 20.0})
-    monkeypatch.setattr(mesh, "export_views", lambda *a, **kw: {"archive": str(tmp_path / "views")})
+    monkeypatch.setattr(bench_run, "evaluate_images", lambda config: {"psnr": 20.0})
+    monkeypatch.setattr(bench_run, "export_views", lambda *a, **kw: {"archive": str(tmp_path / "views")})
     monkeypatch.setattr(bench_run, "_gaussian_count", lambda config: 7)
     scene = Scene("s", tmp_path / "scene", None)
     out = tmp_path / "bench"

@@ -236,9 +236,7 @@ def test_markdown_has_a_column_per_class():
 
 
 def test_mesh_cell_rescores_a_cell_meshed_before_without_refusing(tiny, tmp_path, monkeypatch):
-    import stars_gs_ns.cli as cli
-    import stars_gs_ns.export.mesh as mesh_mod
-    import stars_gs_ns.export.mesh_preview as preview_mod
+    import stars_gs_ns.benchmark.run as bench_run
     from stars_gs_ns.benchmark.run import Benchmark, Scene, _key
 
     scene_path = tiny[0]
@@ -258,8 +256,8 @@ def test_mesh_cell_rescores_a_cell_meshed_before_without_refusing(tiny, tmp_path
     def no_fusing(*a, **k):
         raise AssertionError("the mesh was re-fused")
 
-    monkeypatch.setattr(mesh_mod, "extract_mesh", no_fusing)
-    monkeypatch.setattr(preview_mod, "write_mesh_preview", lambda mesh, png, **k: png)
+    monkeypatch.setattr(bench_run, "extract_mesh", no_fusing)
+    monkeypatch.setattr(bench_run, "write_mesh_preview", lambda mesh, png, **k: png)
     monkeypatch.setattr(Benchmark, "_preview_frame", lambda self, scene, views: None)
     method = type("M", (), {"name": "stars-gs"})()
     row = bench.mesh_cell(scene, method, cell)
@@ -272,5 +270,5 @@ def test_mesh_cell_rescores_a_cell_meshed_before_without_refusing(tiny, tmp_path
     assert json.loads((cell / "geometry.json").read_text()) == row
 
     # scored with the current protocol: nothing is redone
-    monkeypatch.setattr(cli, "score_mesh", no_fusing)
+    monkeypatch.setattr(bench_run, "score_mesh", no_fusing)
     assert bench.mesh_cell(scene, method, cell) == row

@@ -89,3 +89,14 @@ def test_an_old_config_yml_loads_into_the_nested_options(loader):
     # and a new one round-trips unchanged
     again = yaml.load(yaml.dump(cfg), Loader=yaml.Loader)
     assert again.neighbourhood == cfg.neighbourhood and vars(again).keys() == vars(cfg).keys()
+
+
+def test_study_variants_in_old_and_new_names_reach_the_same_option():
+    from stars_gs_ns.benchmark.methods import get_method
+    from stars_gs_ns.training.run import build_config
+
+    new, old = get_method("stars-gs+neighbourhood.lambda_max=0.2"), get_method("stars-gs+nbr_lambda_max=0.2")
+    assert dict(new.overrides) == {"pipeline.model.neighbourhood.lambda_max": 0.2}
+    for m in (new, old):
+        config = build_config("scene", "out", 100, extra=dict(m.overrides))
+        assert config.pipeline.model.neighbourhood.lambda_max == 0.2, m.name

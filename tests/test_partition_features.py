@@ -379,11 +379,11 @@ def test_load_colmap_matches_pycolmap(tiny_scene, tiny_scene_text, tmp_path):
 @pytest.mark.parametrize("which", ["tiny_scene", "tiny_scene_text"])
 def test_load_colmap_without_pycolmap(which, request, monkeypatch):
     """A machine without pycolmap (the GPU machine) reads the same model through nerfstudio's parser."""
-    import sys
+    from stars_gs_ns.partition import io
 
     scene = request.getfixturevalue(which)
     points, views = load_colmap(scene)
-    monkeypatch.setitem(sys.modules, "pycolmap", None)  # import pycolmap -> ImportError
+    monkeypatch.setattr(io, "pycolmap", None)  # as its guarded import leaves it without pycolmap
     p2, v2 = load_colmap(scene)
     assert v2.names == views.names and np.array_equal(v2.image_ids, views.image_ids)
     assert np.allclose(v2.K, views.K) and np.allclose(v2.w2c, views.w2c, atol=1e-9)

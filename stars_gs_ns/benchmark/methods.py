@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Dict, Optional, Tuple
 
+from stars_gs_ns.model.budget import check_max_gaussians
+
 
 @dataclass(frozen=True)
 class Method:
@@ -48,6 +50,10 @@ TABLE_ORDER = ("splatfacto", "2dgs", "no-neighbourhood", "depth-normal", "no-sur
                "grid", "density", "no-refine", "full")
 
 
+TRAINER_FIELDS = ("pipeline", "machine", "optimizers", "viewer", "logging")
+"""First parts of a variant option that name a path from the trainer config, not from the model."""
+
+
 def _option_value(text: str) -> object:
     """A command-line value as the config field would take it: int, float, bool or string."""
     for cast in (int, float):
@@ -60,7 +66,7 @@ def _option_value(text: str) -> object:
 
 def get_method(name: str) -> Method:
     """A method of the table, or a study variant `BASE+OPTION=VALUE[+...]` of a single-model method:
-    OPTION is a model option (`stars-gs+nbr_lambda_max=0.1+refine_every=100`, a Gaussian budget
+    OPTION is a model option (`stars-gs+neighbourhood.lambda_max=0.1+refine_every=100`, a Gaussian budget
     `stars-gs+max_gaussians=4000`) or a dotted config path. A region method takes `+steps=total`
     (equal total steps with the single model) or `+steps=per-region` (the default)."""
     base, *options = name.split("+")
@@ -80,10 +86,9 @@ def get_method(name: str) -> Method:
         key, eq, value = opt.partition("=")
         if not eq or not key:
             raise ValueError(f"method {name!r}: write each option as OPTION=VALUE, e.g. stars-gs+nbr_lambda_max=0.1")
-        key = key if "." in key else f"pipeline.model.{key}"
+        # a model option (`nbr_lambda_max`, `neighbourhood.lambda_max`) or a path from the trainer's top
+        key = key if key.split(".")[0] in TRAINER_FIELDS else f"pipeline.model.{key}"
         if key == "pipeline.model.max_gaussians":  # a budget variant: say what is wrong before any training
-            from stars_gs_ns.model.budget import check_max_gaussians
-
             try:
                 check_max_gaussians(_option_value(value))
             except ValueError as err:

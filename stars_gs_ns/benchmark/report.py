@@ -1,13 +1,15 @@
-"""The benchmark report: results.json, results.md (the paper's layout), f1.png and maps/."""
+"""The benchmark report's parts: results.md (the paper's layout), f1.png and the class maps
+(`stars_gs_ns.benchmark.run.write_report` collects the cells and writes them with results.json)."""
 
 from __future__ import annotations
 
-import json
+import shutil
 from pathlib import Path
 from typing import Dict, List, Optional
 
 from stars_gs_ns.benchmark.methods import TABLE_ORDER, get_method
-from stars_gs_ns.utils.atomic import atomic_file, atomic_write_text
+from stars_gs_ns.evaluation.geometry import CLASSES
+from stars_gs_ns.utils.atomic import atomic_file
 
 
 def _f(v, fmt="{:.3f}") -> str:
@@ -32,8 +34,6 @@ def _sizes(rows: List[Dict]) -> str:
 
 def _classes(rows: List[Dict]) -> List[str]:
     """The LiDAR classes any row has a per-class F1 for (`f1_roof`, ...), in table order."""
-    from stars_gs_ns.evaluation.geometry import CLASSES
-
     found = {k[3:] for r in rows for k in r if k.startswith("f1_") and r[k] is not None}
     return [c for c in CLASSES if c in found] + sorted(found - set(CLASSES))
 
@@ -132,25 +132,8 @@ def f1_plot(rows: List[Dict], scenes: List[str], methods: List[str], path: Path)
 
 def copy_class_maps(out: Path, rows: List[Dict]) -> None:
     """The worst class's error picture of each scored cell as maps/SCENE__METHOD__CLASS.png."""
-    import shutil
-
     (out / "maps").mkdir(exist_ok=True)
     for r in rows:
         picture, cls = r.get("class_error_map"), r.get("worst_class")
         if picture and cls and Path(picture).exists():
             shutil.copy(picture, out / "maps" / f"{r['scene']}__{r['method']}__{cls}.png")
-
-
-def write_report(out: Path, scenes: List[str], methods: List[str]) -> Path:
-    from stars_gs_ns.benchmark.run import collect, copy_maps
-
-    rows = collect(out, scenes, methods)
-    atomic_write_text(out / "results.json", json.dumps(rows, indent=1))
-    md = markdown(rows, scenes, methods)
-    atomic_write_text(out / "results.md", md)
-    f1_plot(rows, scenes, methods, out / "f1.png")
-    copy_maps(out, rows)
-    copy_class_maps(out, rows)
-    print("\n" + md)
-    print(f"report: {out / 'results.md'}  plots: {out / 'f1.png'}, {out / 'maps'}/")
-    return out / "results.md"

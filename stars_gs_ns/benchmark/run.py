@@ -20,9 +20,29 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple
 
+import torch
+
 from stars_gs_ns.benchmark.methods import Method, get_method, parse_methods
+from stars_gs_ns.benchmark.report import copy_class_maps, f1_plot, markdown
+from stars_gs_ns.evaluation.geometry import SCORING_VERSION
+from stars_gs_ns.evaluation.geometry_cli import score_mesh, worst_class
+from stars_gs_ns.evaluation.images import evaluate_images
+from stars_gs_ns.evaluation.lpips import offline_lpips_for_splatfacto
+from stars_gs_ns.export.mesh import default_voxel, export_views, extract_mesh
+from stars_gs_ns.export.mesh_preview import PreviewFrame, write_mesh_preview
+from stars_gs_ns.export.tsdf import TSDFParams
+from stars_gs_ns.export.view_archive import camera_centres, view_coverage
+from stars_gs_ns.merge.ownership import PREFIX
 from stars_gs_ns.model.budget import check_max_gaussians
+from stars_gs_ns.partition.io import load_colmap
+from stars_gs_ns.partition.run import PartitionConfig
+from stars_gs_ns.refine.boundary import RefineConfig
+from stars_gs_ns.site.command import Train
+from stars_gs_ns.synthetic.aerial import make_aerial_scene
+from stars_gs_ns.training.run import train_for_demo
+from stars_gs_ns.training.schedule import DEMO_PRESETS
 from stars_gs_ns.utils.atomic import atomic_write_text
+from stars_gs_ns.utils.checkpoints import load_checkpoint
 
 
 def _key(obj) -> str:
@@ -50,8 +70,6 @@ def _total_steps(cell: Path, iters: int) -> Optional[int]:
 
 def parse_scene(spec: str, out: Path) -> Scene:
     """`PRESET:SEED` (generated under OUT/scenes) or `NAME=PATH` / `PATH` (a COLMAP folder)."""
-    from stars_gs_ns.cli import DEMO_PRESETS
-
     if ":" in spec and spec.split(":")[0] in DEMO_PRESETS:
         preset, seed = spec.split(":", 1)
         if not seed.isdigit():
@@ -67,8 +85,6 @@ def parse_scene(spec: str, out: Path) -> Scene:
 def ensure_scene(scene: Scene) -> None:
     if scene.preset is None or (scene.path / "gt" / "meta.json").exists():
         return
-    from stars_gs_ns.synthetic.aerial import make_aerial_scene
-
     make_aerial_scene(scene.path, preset=scene.preset, seed=int(scene.name.rsplit("_", 1)[1]))
 
 
@@ -131,16 +147,10 @@ class Benchmark:
                     self.train_cell(scene, method, cell)
                 if self.stage in ("all", "mesh") and (cell / "train.json").exists():
                     self.mesh_cell(scene, method, cell)
-        from stars_gs_ns.benchmark.report import write_report
-
         return write_report(out, [s.name for s in scenes], [m.name for m in methods])
 
     # ------------------------------------------------------------------ cells
     def _iterations(self, scene: Scene, method: Optional[Method] = None) -> int:
-        import torch
-
-        from stars_gs_ns.cli import DEMO_PRESETS
-
         if method is not None and method.kind == "regions":
             if method.steps == "total":  # the single model's steps, shared by the regions
                 return max(1, self._iterations(scene) // (self.grid[0] * self.grid[1]))
@@ -164,11 +174,6 @@ class Benchmark:
                      self.downscale, self.seed, *depth, *budget])
 
     def train_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
-        import torch
-
-        from stars_gs_ns.evaluation.images import evaluate_images
-        from stars_gs_ns.export.mesh import export_views
-
         key = self._train_key(scene, method)
         done = _read(cell / "train.json")
         if done and done.get("key") == key:
@@ -196,17 +201,10 @@ class Benchmark:
 
     def _train(self, scene: Scene, method: Method, cell: Path, iters: int) -> Tuple[Path, Optional[float]]:
         if method.kind == "single":
-            from stars_gs_ns.cli import train_for_demo
-            from stars_gs_ns.evaluation.lpips import offline_lpips_for_splatfacto
-
             offline_lpips_for_splatfacto()
 
             return train_for_demo(scene.path, cell / "train", iters, method.model,
                                   overrides=dict(method.overrides), max_gaussians=self.max_gaussians), None
-        from stars_gs_ns.site.command import Train
-        from stars_gs_ns.partition.run import PartitionConfig
-        from stars_gs_ns.refine.boundary import RefineConfig
-
         n = self.grid[0] * self.grid[1]
         refine = self.refine_iterations or max(1, iters // 10)
         run = Train(data=scene.path, output_dir=cell / "run", iterations=iters, model=method.model,
@@ -222,20 +220,14 @@ class Benchmark:
     def _voxel(self, scene: Scene) -> float:
         """The TSDF voxel of every cell of `scene`: from the scene (preset or SfM points), never
         from one method's output, so that all methods are meshed with identical parameters."""
-        from stars_gs_ns.cli import DEMO_PRESETS
-
         if self.voxel_size > 0:
             return self.voxel_size
         if scene.preset is not None:
             return DEMO_PRESETS[scene.preset][2]
-        from stars_gs_ns.export.mesh import default_voxel
-
         return default_voxel(self._sfm_points(scene))
 
     def _sfm_points(self, scene: Scene):
         """[M, 3] SfM points of `scene`, read once per run (every cell's voxel and picture use them)."""
-        from stars_gs_ns.partition.io import load_colmap
-
         cache = self.__dict__.setdefault("_sfm", {})  # not a field: tyro would make it an option
         if scene.name not in cache:
             cache[scene.name] = load_colmap(scene.path)[0].xyz
@@ -243,9 +235,6 @@ class Benchmark:
 
     def _preview_frame(self, scene: Scene, views: Path):
         """Top-down frame of `scene`'s mesh pictures, from its SfM points and cameras."""
-        from stars_gs_ns.export.mesh_preview import PreviewFrame
-        from stars_gs_ns.export.view_archive import camera_centres
-
         frames = self.__dict__.setdefault("_frames", {})
         if scene.name not in frames:
             frames[scene.name] = PreviewFrame.of_points(self._sfm_points(scene), camera_centres(views))
@@ -255,10 +244,6 @@ class Benchmark:
         """Fuse (when the mesh key -- training key, voxel -- changed) and score (also when only the
         scoring key -- mesh key, scoring version, seed -- changed, e.g. a cell meshed before the
         per-class scores: it is re-scored, not re-fused) one cell; writes geometry.json."""
-        from stars_gs_ns.export.mesh import extract_mesh
-        from stars_gs_ns.export.mesh_preview import write_mesh_preview
-        from stars_gs_ns.export.tsdf import TSDFParams
-
         train = _read(cell / "train.json")
         voxel = self._voxel(scene)
         key = _key([train["key"], voxel])
@@ -294,8 +279,6 @@ def _is_score_key(k: str) -> bool:
 
 def _score_key(mesh_key: str, seed: int) -> str:
     """The scoring key of a cell: its mesh, the scoring protocol's version and the sampling seed."""
-    from stars_gs_ns.evaluation.geometry import SCORING_VERSION
-
     return _key([mesh_key, "score", SCORING_VERSION, seed])
 
 
@@ -303,9 +286,6 @@ def _score_cell(scene: Scene, cell: Path, seed: int) -> dict:
     """Score `cell/mesh.ply` against the scene's LiDAR: the geometry row's score fields, with flat
     per-class keys (`f1_roof`, `precision_roof`, `recall_roof`, ... for each class the LiDAR has)
     and the worst class's error picture."""
-    from stars_gs_ns.cli import score_mesh
-    from stars_gs_ns.evaluation.geometry_cli import worst_class
-
     geo = score_mesh(scene.path, cell / "mesh.ply", cell / "eval", seed, split_by_planarity=True, class_report="worst")
     out = dict(precision=geo.precision, recall=geo.recall, f1=geo.f1, tau=geo.tau, by_planarity=geo.by_planarity,
                error_map=str(cell / "eval" / "geometry.png"))
@@ -317,17 +297,12 @@ def _score_cell(scene: Scene, cell: Path, seed: int) -> dict:
         worst = worst_class(geo.by_class)
         if worst and (cell / "eval" / f"geometry_{worst}.png").exists():
             out.update(worst_class=worst, class_error_map=str(cell / "eval" / f"geometry_{worst}.png"))
-    from stars_gs_ns.evaluation.geometry import SCORING_VERSION
-
     out["scoring_version"] = SCORING_VERSION
     return out
 
 
 def _gaussian_count(config: Path) -> int:
     """Gaussians in a run's latest checkpoint (read from the file; no pipeline is built)."""
-    from stars_gs_ns.merge.ownership import PREFIX
-    from stars_gs_ns.utils.checkpoints import load_checkpoint
-
     ckpt = sorted((Path(config).parent / "nerfstudio_models").glob("step-*.ckpt"))[-1]
     state = load_checkpoint(ckpt, f"delete {Path(config).parent} to retrain that cell")  # weights_only=True
     return int(state["pipeline"][PREFIX + "means"].shape[0])
@@ -362,8 +337,6 @@ def collect(out: Path, scenes: List[str], methods: List[str]) -> List[Dict]:
             index = Path(train.get("views") or "") / "views.json"
             if train.get("views") and index.exists():
                 if "coverage" not in row:
-                    from stars_gs_ns.export.view_archive import view_coverage
-
                     row["coverage"] = round(view_coverage(train["views"]), 4)
                 if "depth_size" not in row:  # the resolution meshed: it changes the ranking (RESULTS.md)
                     row["depth_size"] = json.loads(index.read_text())["views"][0]["size"]
@@ -377,3 +350,17 @@ def copy_maps(out: Path, rows: List[Dict]) -> None:
         picture = r.get("error_map") or r.get("preview")
         if picture and Path(picture).exists():
             shutil.copy(picture, out / "maps" / f"{r['scene']}__{r['method']}.png")
+
+
+def write_report(out: Path, scenes: List[str], methods: List[str]) -> Path:
+    """The report of the cells under `out`: results.json, results.md, f1.png and maps/."""
+    rows = collect(out, scenes, methods)
+    atomic_write_text(out / "results.json", json.dumps(rows, indent=1))
+    md = markdown(rows, scenes, methods)
+    atomic_write_text(out / "results.md", md)
+    f1_plot(rows, scenes, methods, out / "f1.png")
+    copy_maps(out, rows)
+    copy_class_maps(out, rows)
+    print("\n" + md)
+    print(f"report: {out / 'results.md'}  plots: {out / 'f1.png'}, {out / 'maps'}/")
+    return out / "results.md"

@@ -24,6 +24,8 @@ import struct
 from pathlib import Path
 from typing import Dict, Iterable, Optional, Sequence, Tuple
 
+from PIL import Image, UnidentifiedImageError
+
 from stars_gs_ns.data.errors import StarsDataError
 
 # COLMAP camera model id -> (name, number of parameters, number of focal-length parameters at the start)
@@ -187,8 +189,6 @@ def check_images(files: Sequence[Path], sizes: Sequence[Tuple[int, int]]) -> Non
 
     Raises :class:`ColmapModelError` naming the first unreadable or mismatched file.
     """
-    from PIL import Image, UnidentifiedImageError
-
     for f, (w, h) in zip(files, sizes):
         try:
             with Image.open(f) as im:

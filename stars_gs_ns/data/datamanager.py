@@ -16,11 +16,16 @@ from functools import cached_property
 from pathlib import Path, PurePosixPath
 from typing import Dict, List, Literal, Optional, Sequence, Type
 
+import cv2
 import numpy as np
 import torch
 from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager, FullImageDatamanagerConfig
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from nerfstudio.utils.rich_utils import CONSOLE
+from PIL import Image, UnidentifiedImageError
+
+from stars_gs_ns.data.errors import StarsDataError
+from stars_gs_ns.partition.io import load_partition
 
 
 @dataclass
@@ -98,8 +103,6 @@ class StarsGSDataManager(FullImageDatamanager):
             raise ValueError("give both --pipeline.datamanager.partition-file and --pipeline.datamanager.region-id "
                              "(or neither, to train the whole scene)")
         if config.partition_file is not None:
-            from stars_gs_ns.partition.io import load_partition
-
             self.partition_dir = Path(config.partition_file)
             self.partition_dir = self.partition_dir if self.partition_dir.is_dir() else self.partition_dir.parent
             doc = load_partition(self.partition_dir)
@@ -170,8 +173,6 @@ class StarsGSDataManager(FullImageDatamanager):
 
 def first_unreadable_image(files: Sequence[Path]) -> Optional[tuple]:
     """(path, reason) of the first image in ``files`` that does not decode fully, or None."""
-    from PIL import Image
-
     for f in files:
         try:
             with Image.open(f) as im:
@@ -185,10 +186,6 @@ def first_unreadable_image(files: Sequence[Path]) -> Optional[tuple]:
 def _name_unreadable_image(files: Sequence[Path]):
     """Turn an image decoding error of nerfstudio's cache (which does not say which file) into a
     one-line StarsDataError naming the file; the files are only re-read when loading failed."""
-    from PIL import UnidentifiedImageError
-
-    from stars_gs_ns.data.errors import StarsDataError
-
     try:
         yield
     except (OSError, UnidentifiedImageError, SyntaxError) as exc:
@@ -201,8 +198,6 @@ def _name_unreadable_image(files: Sequence[Path]):
 
 def region_mask(path: Path, width: int, height: int) -> torch.Tensor:
     """A hull mask PNG as bool [H, W, 1] at (width, height) (nearest-neighbour resize)."""
-    import cv2
-
     img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if img is None:
         raise ValueError(f"cannot read region mask {path}; re-run `stars-gs partition`")

@@ -15,6 +15,7 @@ Pure numpy; no nerfstudio import. open3d / trimesh are only touched through the 
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 from typing import Any, Tuple, Union
@@ -115,8 +116,6 @@ def transform_geometry(geometry: Any, transform: Any, scale: float, *, to_colmap
 
     if module.startswith("open3d"):
         # open3d legacy geometry: Vector3dVector views are writable through np.asarray.
-        import copy
-
         g = geometry if inplace else copy.deepcopy(geometry)
         if hasattr(g, "vertices"):
             pts = np.asarray(g.vertices)

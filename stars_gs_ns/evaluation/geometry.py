@@ -70,7 +70,20 @@ from pathlib import Path
 from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import LinearSegmentedColormap, Normalize
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.path import Path as MplPath
+from scipy import ndimage
 from scipy.spatial import cKDTree
+
+from stars_gs_ns.partition.features import covariance_features
+
+try:  # optional: exact polygon crops; matplotlib's point-in-polygon test otherwise
+    import shapely
+except ImportError:
+    shapely = None
 
 __all__ = [
     "CLASSES",
@@ -446,8 +459,6 @@ def reference_footprint(
     Returns:
         a :class:`Footprint`; see the module docstring for the rule.
     """
-    from scipy import ndimage
-
     pts = np.asarray(reference, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] < 2 or len(pts) == 0:
         raise ValueError("the reference is empty; a footprint needs reference points")
@@ -514,17 +525,13 @@ def crop_points(
     if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 3 or not np.isfinite(poly).all():
         raise ValueError(f"crop polygon must be [K, 2] finite XY vertices with K >= 3, got shape {poly.shape}")
     sub = pts[mask]
-    try:
-        import shapely
-
+    if shapely is not None:
         geom = shapely.Polygon(poly)
         if not geom.is_valid:
             geom = shapely.make_valid(geom)
         shapely.prepare(geom)
         inside = shapely.intersects_xy(geom, sub[:, 0], sub[:, 1])
-    except ImportError:
-        from matplotlib.path import Path as MplPath
-
+    else:
         # a tiny positive radius makes boundary points count as inside for CCW polygons
         path = MplPath(poly, closed=False)
         scale = float(np.abs(poly).max()) or 1.0
@@ -823,8 +830,6 @@ def evaluate_geometry(
             n = int(math.ceil(float(sample_density) * area / tau**2))
             capped = n > int(max_samples)
             if capped:
-                import warnings
-
                 warnings.warn(
                     f"mesh sampling capped at {int(max_samples):,} samples ({n:,} for {sample_density:g} per tau^2 "
                     f"over {area:.4g} area units); the scores may depend on the sample count, pass n_samples "
@@ -1000,8 +1005,6 @@ def split_by_planarity(result: GeometryResult, k: int = 16) -> Dict[str, Dict[st
     Returns:
         {"low": {...}, "high": {...}} with precision, recall, f1, planarity_median, n_reference, n_mesh.
     """
-    from stars_gs_ns.partition.features import covariance_features
-
     ref = result.reference_points
     planarity = covariance_features(ref, k=min(k, len(ref)))["planarity"]
     median = float(np.median(planarity))
@@ -1073,11 +1076,6 @@ def write_report_png(
     (recall errors). The crop region is outlined; P / R / F1 / tau are in the title. At most
     ``max_points`` points per panel are drawn (seeded random subset).
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.colors import LinearSegmentedColormap, Normalize
-    from matplotlib.figure import Figure
-    from matplotlib.lines import Line2D
-
     tau = float(result.tau)
     rng = np.random.default_rng(result.seed)
     mp, md = np.asarray(result.mesh_points), np.asarray(result.mesh_dist)

@@ -35,8 +35,18 @@ from pathlib import Path
 from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
+import trimesh
 
 from stars_gs_ns.data.errors import StarsDataError
+from stars_gs_ns.evaluation.geometry import (
+    CLASSES,
+    evaluate_geometry,
+    save_result_json,
+    split_by_class,
+    split_by_planarity,
+    write_report_png,
+)
+from stars_gs_ns.synthetic.aerial import MATERIALS
 
 MESH_SUFFIXES = {".ply", ".obj", ".off", ".stl", ".gltf", ".glb"}
 POINT_SUFFIXES = {".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts", ".npy", ".txt", ".csv"}
@@ -130,8 +140,6 @@ def material_names(crop: Optional[Path], reference: Path) -> Dict[int, str]:
                 return {int(k): str(v) for k, v in names.items()}
         except (OSError, ValueError, AttributeError, TypeError):
             continue
-    from stars_gs_ns.synthetic.aerial import MATERIALS
-
     return dict(MATERIALS)
 
 
@@ -160,8 +168,6 @@ def load_mesh_or_points(path: Path) -> Tuple[Any, str]:
             pass
         if len(verts) == 0:
             try:
-                import trimesh
-
                 loaded = trimesh.load(str(path), force="mesh", process=False)
                 verts = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))))
                 faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))))
@@ -256,15 +262,6 @@ class EvalGeometry:
 
     def main(self):
         """Run the evaluation; returns the :class:`~stars_gs_ns.evaluation.geometry.GeometryResult`."""
-        from stars_gs_ns.evaluation.geometry import (
-            CLASSES,
-            evaluate_geometry,
-            save_result_json,
-            split_by_class,
-            split_by_planarity,
-            write_report_png,
-        )
-
         if self.tau is not None and not (float(self.tau) > 0 and np.isfinite(self.tau)):
             raise StarsDataError(f"--tau must be a positive distance, got {self.tau}; omit it to estimate tau")
         if self.samples is not None and int(self.samples) <= 0:
@@ -355,3 +352,19 @@ def class_table(by_class: Dict[str, Any]) -> str:
         lines.append(f"  {name:<9} {f(c['precision'])}  {f(c['recall'])}  {f(c['f1'])}  {c['n_reference']:>9,}  "
                      f"{c['n_mesh']:>7,}  {', '.join(grouping.get(name, []))}")
     return "\n".join(lines)
+
+
+def score_mesh(scene: Path, mesh: Path, output_dir: Path, seed: int = 0, split_by_planarity: bool = False,
+               class_report: Optional[str] = None):
+    """P/R/F1 of `mesh` against a generated scene's LiDAR (writes geometry.json/png to output_dir),
+    also per class (roof, facade, ground, tree, other: `result.by_class`); `class_report` ("worst" or a
+    class) also draws that class's errors (geometry_CLASS.png)."""
+
+    meta = json.loads((scene / "gt" / "meta.json").read_text())
+    # tau from the LiDAR thinned to the images' ground sample distance: a surface cannot be
+    # resolved finer than a pixel on the ground, however dense the reference is
+    return EvalGeometry(
+        mesh=mesh, reference=scene / "gt" / "lidar.ply", crop=scene / "gt" / "meta.json",
+        output_dir=output_dir, seed=seed, reference_voxel=float(meta["gsd_m"]), split_by_planarity=split_by_planarity,
+        class_report=class_report,
+    ).main()

@@ -2,19 +2,20 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Dict
 
 
+from stars_gs_ns.evaluation.lpips import offline_lpips_for_splatfacto
+
+
 def evaluate_images(config_path: Path) -> Dict[str, float]:
     """Mean PSNR / SSIM (and LPIPS when its weights are on disk) over the eval images."""
-    import math
-
+    offline_lpips_for_splatfacto()  # a splatfacto run must load without network
+    # nerfstudio's method registry (loaded by this module) imports every installed method: seconds, so only here
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from stars_gs_ns.evaluation.lpips import offline_lpips_for_splatfacto
-
-    offline_lpips_for_splatfacto()  # a splatfacto run must load without network
     _, pipeline, _, _ = eval_setup(Path(config_path), test_mode="test")
     metrics = pipeline.get_average_eval_image_metrics(output_path=None, get_std=False)
     keep = ("psnr", "ssim", "lpips", "num_rays_per_sec", "fps")

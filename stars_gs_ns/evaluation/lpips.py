@@ -12,12 +12,13 @@ from pathlib import Path
 from typing import Optional
 
 import torch
+import torchmetrics.image.lpip as lpip_module
+from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
+from torchvision.models import AlexNet_Weights
 
 
 def alexnet_weights_path() -> Path:
     """Where torchvision keeps the AlexNet weights that LPIPS(alex) needs."""
-    from torchvision.models import AlexNet_Weights
-
     name = Path(AlexNet_Weights.IMAGENET1K_V1.url).name
     return Path(torch.hub.get_dir()) / "checkpoints" / name
 
@@ -48,8 +49,6 @@ class LazyLPIPS:
         if not self.available:
             return None
         if self._metric is None:
-            from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
-
             self._metric = LearnedPerceptualImagePatchSimilarity(normalize=True)
         self._metric = self._metric.to(pred.device)
         return self._metric(gt.clamp(0, 1), pred.clamp(0, 1))
@@ -75,7 +74,5 @@ def offline_lpips_for_splatfacto() -> bool:
     """
     if alexnet_weights_path().exists():
         return False
-    import torchmetrics.image.lpip as lpip_module
-
     lpip_module.LearnedPerceptualImagePatchSimilarity = _LPIPSUnavailable
     return True

@@ -62,9 +62,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Literal, Optional, Sequence, Tuple, Union
 
+import matplotlib
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import TwoSlopeNorm
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from scipy.spatial import cKDTree
 
+from stars_gs_ns.data.errors import StarsDataError
 from stars_gs_ns.evaluation.geometry import (
     SAMPLES_PER_TAU2,
     GeometryResult,
@@ -74,7 +80,11 @@ from stars_gs_ns.evaluation.geometry import (
     evaluate_geometry,
     sample_mesh,
 )
+from stars_gs_ns.evaluation.geometry_cli import load_crop, load_mesh_or_points, load_points
 from stars_gs_ns.partition.frame import SiteFrame
+from stars_gs_ns.partition.io import load_colmap, load_partition
+from stars_gs_ns.partition.run import partition_frame
+from stars_gs_ns.utils.atomic import atomic_file
 
 __all__ = [
     "AWAY",
@@ -562,13 +572,6 @@ def seam_picture(
     Colours: diverging (blue: predicted below GT, a pit; red: above, a raised band), centred at 0;
     cells without both a predicted and a reference sample are grey.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.colors import TwoSlopeNorm
-    from matplotlib.figure import Figure
-    from matplotlib.lines import Line2D
-
-    from stars_gs_ns.utils.atomic import atomic_file
-
     err = dsm.error
     finite = np.abs(err[np.isfinite(err)])
     if vmax is None:
@@ -582,8 +585,6 @@ def seam_picture(
     fig = Figure(figsize=(10, float(np.clip(8.2 * aspect + 1.6, 4.0, 11.0))), dpi=dpi, layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    import matplotlib
-
     cmap = matplotlib.colormaps["RdBu_r"].with_extremes(bad="#b0b0b0")
     im = ax.imshow(np.ma.masked_invalid(err.T), origin="lower", extent=dsm.extent, cmap=cmap,
                    norm=TwoSlopeNorm(vcenter=0.0, vmin=-vmax, vmax=vmax), interpolation="nearest")
@@ -653,8 +654,6 @@ def load_bands(partition_dir: Union[str, Path], scene_dir: Optional[Union[str, P
         FileNotFoundError: no partitions.json. ValueError: another schema, no bands, band point ids
         whose coordinates cannot be found.
     """
-    from stars_gs_ns.partition.io import load_partition
-
     path = _partition_file(partition_dir)
     try:
         doc = load_partition(path)
@@ -679,8 +678,6 @@ def load_bands(partition_dir: Union[str, Path], scene_dir: Optional[Union[str, P
         if scene_dir is None:
             raise ValueError(f"the regions/*.npz of {path.parent} lack some band points; pass the scene folder "
                              "(its COLMAP model gives them) or re-run `stars-gs partition`")
-        from stars_gs_ns.partition.io import load_colmap
-
         points, _ = load_colmap(Path(scene_dir))
         ids, xyz = points.ids, points.xyz
         if not np.isin(wanted, ids).all():
@@ -778,10 +775,6 @@ def seam_report(
         FileNotFoundError: mesh, partitions.json or ground truth missing. ValueError: no bands,
         an unreadable input, bad numbers (one line each).
     """
-    from stars_gs_ns.data.errors import StarsDataError
-    from stars_gs_ns.evaluation.geometry_cli import load_crop, load_mesh_or_points, load_points
-    from stars_gs_ns.partition.run import partition_frame
-
     mesh_path = Path(mesh_path).expanduser()
     if not mesh_path.is_file():
         raise FileNotFoundError(f"mesh file not found: {mesh_path}; pass the mesh.ply of the run (`stars-gs train` "

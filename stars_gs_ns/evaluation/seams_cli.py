@@ -23,6 +23,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Literal, Optional
 
+from stars_gs_ns.evaluation.seams import seam_report
+from stars_gs_ns.utils.atomic import atomic_write_text
+
 
 @dataclass
 class EvalSeams:
@@ -53,9 +56,6 @@ class EvalSeams:
 
     def main(self) -> Dict[str, Any]:
         """Run it; returns the report dict (as written to seams.json)."""
-        from stars_gs_ns.evaluation.seams import seam_report
-        from stars_gs_ns.utils.atomic import atomic_write_text
-
         if self.tau is not None and not (float(self.tau) > 0 and math.isfinite(float(self.tau))):
             raise ValueError(f"--tau must be a positive distance, got {self.tau}; omit it for the default")
         for flag, value in (("--radius", self.radius), ("--dsm-cell", self.dsm_cell)):

@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 
 from stars_gs_ns.data.transforms import to_colmap_frame
+from stars_gs_ns.export.mesh import load_run
 from stars_gs_ns.render.sh import num_sh_bases, sh_bases
 from stars_gs_ns.utils.atomic import atomic_file
 
@@ -143,9 +144,7 @@ def keep_renderable(cols: "OrderedDict[str, np.ndarray]") -> np.ndarray:
 
 def export_gaussians(config_path: Path, output_path: Path) -> dict:
     """Write the run's Gaussians to `output_path` in the COLMAP frame; returns counts."""
-    from nerfstudio.scripts.exporter import ExportGaussianSplat
-
-    from stars_gs_ns.export.mesh import load_run
+    from nerfstudio.scripts.exporter import ExportGaussianSplat  # optional: imports open3d (a GPU machine lacks it)
 
     pipeline, transform, scale = load_run(config_path)
     model = pipeline.model

@@ -28,10 +28,11 @@ def write_mesh_atomic(mesh, path: Path) -> None:
 
 def load_run(config_path: Path):
     """(pipeline, dataparser transform [3, 4], dataparser scale) of a trained run, for rendering."""
-    from nerfstudio.utils.eval_utils import eval_setup
-
     if not Path(config_path).exists():
         raise FileNotFoundError(f"{config_path} does not exist; pass the config.yml that ns-train wrote")
+    # nerfstudio's method registry (loaded by this module) imports every installed method: seconds, so only here
+    from nerfstudio.utils.eval_utils import eval_setup
+
     _, pipeline, _, _ = eval_setup(Path(config_path), test_mode="inference")
     outputs = pipeline.datamanager.train_dataparser_outputs
     return pipeline, outputs.dataparser_transform.cpu().numpy(), float(outputs.dataparser_scale)

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Optional, Tuple, Union
 
 import numpy as np
+import trimesh
 
 from stars_gs_ns.partition.frame import site_frame  # noqa: F401  (one estimate of "up", shared with the partition)
 from stars_gs_ns.utils.atomic import atomic_file
@@ -97,8 +98,6 @@ class PreviewFrame:
 def write_mesh_preview(mesh_path: Union[str, Path], png: Union[str, Path], cameras: Optional[np.ndarray] = None,
                        title: Optional[str] = None, frame: Optional[PreviewFrame] = None) -> Path:
     """`draw_mesh_preview` of a mesh file (any format trimesh reads)."""
-    import trimesh
-
     mesh = trimesh.load(str(mesh_path), process=False, force="mesh")
     return draw_mesh_preview(np.asarray(mesh.vertices), np.asarray(mesh.faces), png, cameras,
                              title, frame=frame, source=str(mesh_path))

@@ -12,24 +12,23 @@ from pathlib import Path
 from typing import Dict, Tuple
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from stars_gs_ns.partition.io import load_region_points
+from stars_gs_ns.data.transforms import to_colmap_frame
+from stars_gs_ns.export.mesh import load_run
+from stars_gs_ns.partition.io import load_partition, load_region_points
+from stars_gs_ns.partition.preview import write_preview, write_regions_ply
+from stars_gs_ns.partition.run import partition_frame
 
 
 def label_by_nearest(points: np.ndarray, ref_xyz: np.ndarray, ref_labels: np.ndarray) -> np.ndarray:
     """Region id [M] of each of `points` [M, 3]: that of its nearest reference point."""
-    from scipy.spatial import cKDTree
-
     _, idx = cKDTree(ref_xyz).query(points, k=1, workers=-1)
     return ref_labels[idx]
 
 
 def export_regions(config_path: Path, partition: Path, output_dir: Path) -> dict:
     """Write regions.ply (Gaussian centres coloured by region) and regions.png into `output_dir`."""
-    from stars_gs_ns.data.transforms import to_colmap_frame
-    from stars_gs_ns.export.mesh import load_run
-    from stars_gs_ns.partition.preview import write_preview, write_regions_ply
-
     ref_xyz, ref_labels = load_region_points(partition)
     pipeline, transform, scale = load_run(config_path)
     means = to_colmap_frame(pipeline.model.means.detach().cpu().numpy(), transform, scale)
@@ -37,8 +36,6 @@ def export_regions(config_path: Path, partition: Path, output_dir: Path) -> dict
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     write_regions_ply(output_dir / "regions.ply", means.astype(np.float32), labels)
-    from stars_gs_ns.partition.run import load_partition, partition_frame
-
     frame = partition_frame(load_partition(Path(partition) if Path(partition).is_dir() else Path(partition).parent))
     # top-down in the partition's site frame (COLMAP's z need not be up); the PLY stays in COLMAP's frame
     write_preview(output_dir / "regions.png", frame.to_site(means), labels, None, [], title="Gaussians by region",

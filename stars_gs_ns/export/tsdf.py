@@ -10,10 +10,17 @@ p_ns = s (R p + t), so we map the cameras back and divide depths by s; voxel siz
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Iterable, Optional, Tuple
 
 import numpy as np
+import psutil
 import torch
+from scipy.spatial import cKDTree
+from tqdm import tqdm
+
+from stars_gs_ns.model.stars_gs import splat_median_depth
+from stars_gs_ns.partition.io import load_partition
 
 # OpenGL (nerfstudio) camera axes -> OpenCV (open3d / COLMAP) camera axes
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -100,10 +107,6 @@ def parse_crop(spec: str) -> Tuple[np.ndarray, np.ndarray]:
             if not (hi > lo).all():
                 raise ValueError(f"--crop {spec}: need xmin<xmax, ymin<ymax, zmin<zmax")
             return lo, hi
-    from pathlib import Path
-
-    from stars_gs_ns.partition.io import load_partition
-
     path, _, rid = spec.partition(":") if not Path(spec).exists() else (spec, "", "")
     if not Path(path).exists():
         raise ValueError(f"--crop {spec!r} is neither 'xmin,ymin,zmin,xmax,ymax,zmax' nor an existing partition "
@@ -149,8 +152,6 @@ def estimate_surface_blocks(points: np.ndarray, voxel: float, trunc: float) -> i
     (at least 4x their median spacing, so sparse samples do not undercount), then converted
     to blocks: area / edge^2 columns, each (1 + 2 trunc / edge) blocks thick (the truncation band).
     """
-    from scipy.spatial import cKDTree
-
     pts = np.asarray(points, np.float64)
     if len(pts) == 0:
         return 0
@@ -165,8 +166,6 @@ def estimate_surface_blocks(points: np.ndarray, voxel: float, trunc: float) -> i
 
 def plan_grid(points: np.ndarray, params: TSDFParams, available_bytes: Optional[int] = None) -> GridPlan:
     """Size the grid from surface samples [N, 3] (COLMAP frame) and refuse what would not fit in RAM."""
-    import psutil
-
     if params.voxel_size <= 0:
         raise ValueError(f"--voxel-size must be > 0, got {params.voxel_size}")
     trunc = truncation(params)
@@ -328,10 +327,6 @@ def model_views(pipeline, params: TSDFParams, transform: np.ndarray, scale: floa
     """
     if depth_kind not in ("median", "expected"):
         raise ValueError(f"depth {depth_kind!r}: choose median or expected")
-    from tqdm import tqdm
-
-    from stars_gs_ns.model.stars_gs import splat_median_depth
-
     model = pipeline.model
     dataset = pipeline.datamanager.train_dataset if split == "train" else pipeline.datamanager.eval_dataset
     cameras = dataset.cameras

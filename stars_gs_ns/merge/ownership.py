@@ -52,11 +52,19 @@ the decision measures about the same, so photometric error tells little about ge
 from __future__ import annotations
 
 import copy
+import time
 from pathlib import Path
 from typing import Callable, Dict, List, Literal, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
+import yaml
+from nerfstudio.models.splatfacto import get_viewmat
+from scipy.spatial import cKDTree
+
+from stars_gs_ns.refine.boundary import BandParams, _backend, band_pixels, render_band
+from stars_gs_ns.utils.atomic import atomic_output_dir
+from stars_gs_ns.utils.safe_config import load_config
 
 PREFIX = "_model.gauss_params."
 MergeRule = Literal["nearest-point", "band-render", "renormalise"]
@@ -69,7 +77,6 @@ def owned_mask(means: torch.Tensor, region_id: int, point_xyz: np.ndarray, point
     Args:
         means: [N, 3] Gaussian centres; point_xyz: [P, 3]; point_labels: [P] region ids.
     """
-    from scipy.spatial import cKDTree
 
     _, nearest = cKDTree(np.asarray(point_xyz, np.float64)).query(means.detach().cpu().numpy().astype(np.float64))
     return torch.from_numpy(np.asarray(point_labels)[nearest] == region_id)
@@ -92,11 +99,6 @@ def write_merged_run(template_config: Path, state: Dict[str, torch.Tensor], step
     """Write `run_dir/merged/stars-gs/final/{config.yml, nerfstudio_models/step-N.ckpt}` atomically
     from a region run's config (its partition/region cleared) and the merged state; returns the
     config path."""
-    import yaml
-
-    from stars_gs_ns.utils.atomic import atomic_output_dir
-    from stars_gs_ns.utils.safe_config import load_config
-
     config = load_config(template_config)  # a config we wrote: read without running code
     config = copy.deepcopy(config)
     config.pipeline.datamanager.partition_file = None
@@ -159,7 +161,6 @@ def band_membership(means: torch.Tensor, bands_xyz: Sequence[np.ndarray], radius
         means: [N, 3] Gaussian centres; bands_xyz: one [B_p, 3] array of band SfM points per pair
             of this region, same frame; radius: the region's band radius.
     """
-    from scipy.spatial import cKDTree
 
     x = means.detach().cpu().numpy().astype(np.float64)
     best = np.full(len(x), np.inf)
@@ -198,7 +199,6 @@ def pixel_cells(uv: torch.Tensor, z: torch.Tensor, depth: torch.Tensor, pixels: 
         pixels: [H, W] bool pixels to attribute; radius_px: None -> 1.5 x the median distance
         between the visible projections (at least 1 px).
     """
-    from scipy.spatial import cKDTree
 
     H, W = pixels.shape
     out = torch.full((H, W), -1, dtype=torch.long)
@@ -290,10 +290,6 @@ def score_band(model_a, model_b, band_a: torch.Tensor, band_b: torch.Tensor, ban
     Returns:
         {"a": [B] float64, "b": [B] mean L1 error per cell (NaN: no pixel), "pixels": [B] long}.
     """
-    from nerfstudio.models.splatfacto import get_viewmat
-
-    from stars_gs_ns.refine.boundary import BandParams, _backend, band_pixels, render_band
-
     B = len(band_xyz)
     pa, pb = BandParams(model_a.gauss_params, band_a), BandParams(model_b.gauss_params, band_b)
     backend = _backend(model_a)
@@ -367,8 +363,6 @@ def band_rule_masks(rule: str, means: Dict[int, torch.Tensor], opacities: Dict[i
                                   "band_gaussians": [len(ia), len(ib)],
                                   "nearest_point_kept": [int(nearest[a][ia].sum()), int(nearest[b][ib].sum())]}
         if rule == "band-render":
-            import time
-
             t0 = time.time()
             scores = scorer(a, b, ia, ib)
             win = decide_cells(scores["a"], scores["b"], has_a, has_b)

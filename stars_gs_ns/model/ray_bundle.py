@@ -10,6 +10,7 @@ read R, fx, fy, cx, cy back from its columns.
 from __future__ import annotations
 
 import torch
+from nerfstudio.cameras.cameras import Cameras, CameraType
 from torch import Tensor
 
 
@@ -51,8 +52,6 @@ def fit_pinhole(origins: Tensor, directions: Tensor):
 
 def camera_from_ray_bundle(bundle):
     """A one-camera nerfstudio `Cameras` reproducing a full-image pinhole `RayBundle` [H, W]."""
-    from nerfstudio.cameras.cameras import Cameras, CameraType
-
     if bundle.origins.dim() != 3:
         raise ValueError("need a full-image ray bundle [H, W, 3] (as ns-export renders), got "
                          f"{tuple(bundle.origins.shape)}")

@@ -12,13 +12,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple, Type, Union
 
+import numpy as np
 import torch
 import tyro
 from pytorch_msssim import SSIM
 from torch.nn import Parameter
+from torchmetrics.image import PeakSignalNoiseRatio
 from typing_extensions import Annotated
 
 from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.model_components.lib_bilagrid import BilateralGrid
 from nerfstudio.models.splatfacto import (
     RGB2SH,
     SplatfactoModel,
@@ -31,16 +34,17 @@ from nerfstudio.utils.colors import get_color
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from stars_gs_ns import render
-from stars_gs_ns.render.channels import geometry_features, geometry_maps
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
 from stars_gs_ns.model import budget, densify
 from stars_gs_ns.model.gaussian_geometry import gaussian_normals, quats_from_normals
+from stars_gs_ns.model.ray_bundle import camera_from_ray_bundle
 from stars_gs_ns.neighbourhood.strategy import (REMOVED_SPEED_MESSAGE, REMOVED_SPEED_OPTIONS, NeighbourhoodConfig,
                                                upgrade_flat_options)
-from stars_gs_ns.training.schedule import ramp_weight
-from stars_gs_ns.regularization.surface import (binarization_loss, depth_variance_loss,
-                                                flatness_loss)
 from stars_gs_ns.partition.features import covariance_features
+from stars_gs_ns.partition.io import load_partition_points
+from stars_gs_ns.regularization.surface import binarization_loss, depth_variance_loss, flatness_loss
+from stars_gs_ns.render.channels import geometry_features, geometry_maps
+from stars_gs_ns.training.schedule import ramp_weight
 from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
 
 # Loading a stars-gs config.yml imports this module, before any checkpoint is read.
@@ -176,8 +180,6 @@ class StarsGSModel(SplatfactoModel):
         )
         self.camera_optimizer = cfg.camera_optimizer.setup(num_cameras=self.num_train_data, device="cpu")
 
-        from torchmetrics.image import PeakSignalNoiseRatio
-
         self.psnr = PeakSignalNoiseRatio(data_range=1.0)
         self.ssim = SSIM(data_range=1.0, size_average=True, channel=3)
         self.lpips = LazyLPIPS()
@@ -188,8 +190,6 @@ class StarsGSModel(SplatfactoModel):
         else:
             self.background_color = get_color(cfg.background_color)
         if cfg.use_bilateral_grid:
-            from nerfstudio.model_components.lib_bilagrid import BilateralGrid
-
             self.bil_grids = BilateralGrid(
                 num=self.num_train_data, grid_X=cfg.grid_shape[0], grid_Y=cfg.grid_shape[1], grid_W=cfg.grid_shape[2]
             )
@@ -197,14 +197,10 @@ class StarsGSModel(SplatfactoModel):
         self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
         self.neighbourhood = cfg.neighbourhood.setup(accel=cfg.accel)
 
-    def _apply_partition_features(self, shape: Dict[str, "np.ndarray"], partition: Path,
+    def _apply_partition_features(self, shape: Dict[str, np.ndarray], partition: Path,
                                   seed_rows: Optional[torch.Tensor] = None) -> None:
         """Overwrite kNN features of seed points with the partition's (robust normals rotated into
         the training frame). `seed_rows`: the seed points kept under the budget (None: all)."""
-        import numpy as np
-
-        from stars_gs_ns.partition.io import load_partition_points
-
         meta = self.kwargs.get("metadata") or {}
         if "points3D_ids" not in meta or "colmap_to_ns_rotation" not in meta:
             raise ValueError("--pipeline.model.partition needs the stars-colmap dataparser (COLMAP point ids)")
@@ -426,8 +422,6 @@ class StarsGSModel(SplatfactoModel):
     def get_outputs_for_camera_ray_bundle(self, camera_ray_bundle) -> Dict[str, torch.Tensor]:
         """Render a full-image pinhole ray bundle with the rasterizer (what `ns-export tsdf` and
         `poisson` call; splatfacto leaves this empty). `stars-gs export mesh` is the scalable path."""
-        from stars_gs_ns.model.ray_bundle import camera_from_ray_bundle
-
         camera = camera_from_ray_bundle(camera_ray_bundle).to(self.device)
         return self.get_outputs_for_camera(camera)
 

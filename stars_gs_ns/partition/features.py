@@ -54,6 +54,8 @@ from typing import Dict, Optional, Tuple, Union
 import numpy as np
 from scipy.spatial import cKDTree
 
+from stars_gs_ns.partition.io import scene_diagonal
+from stars_gs_ns.partition.normals import fuse_normals, view_direction_normals, view_normals
 from stars_gs_ns.partition.types import Features, PointSet, Views
 
 FALLBACKS = ("knn", "isotropic")
@@ -290,9 +292,6 @@ def joint_features(
         an observation, replaced by the view direction) and ``n_no_view`` (points without any observation:
         N_view = 0, N_P = e3).
     """
-    from stars_gs_ns.partition.io import scene_diagonal
-    from stars_gs_ns.partition.normals import fuse_normals, view_direction_normals, view_normals
-
     xyz = np.asarray(points.xyz, dtype=np.float64)
     diagonal = scene_diagonal(xyz)
     if r_max is None:

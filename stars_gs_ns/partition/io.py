@@ -29,8 +29,15 @@ from pathlib import Path
 from typing import Dict, Optional, Tuple
 
 import numpy as np
+from nerfstudio.data.utils import colmap_parsing_utils as colmap
 
+from stars_gs_ns.data.colmap_check import check_cameras, check_images, check_min_images, check_model_files
 from stars_gs_ns.partition.types import PointSet, Views
+
+try:
+    import pycolmap
+except ImportError:  # e.g. a GPU machine without it: nerfstudio's reader gives the same model
+    pycolmap = None
 
 SCHEMA = "stars-gs-partitions"
 SCHEMA_VERSION = 1
@@ -86,13 +93,9 @@ def load_colmap(data_dir: Path, model_dir: Optional[Path] = None) -> Tuple[Point
         ValueError: no model, a truncated / corrupt / unreadable model, a camera with focal length or
             size <= 0, fewer than two registered images, or no (finite) 3D point.
     """
-    from stars_gs_ns.data.colmap_check import check_min_images, check_model_files
-
     folder = find_model_dir(data_dir, model_dir)
     check_model_files(folder)
-    try:
-        import pycolmap  # noqa: F401
-    except ImportError:  # e.g. a GPU machine without it: nerfstudio's reader gives the same model
+    if pycolmap is None:
         cams, images, pts = _read_nerfstudio(folder)
     else:
         cams, images, pts = _read_pycolmap(folder)
@@ -149,8 +152,6 @@ def load_colmap(data_dir: Path, model_dir: Optional[Path] = None) -> Tuple[Point
 def _check_used_cameras(cams: dict, images: list, folder: Path) -> None:
     """Focal lengths and sizes > 0 for the cameras of the registered images (cams: id -> (fx, fy, cx, cy,
     width, height); text models are not checked by `check_model_files`)."""
-    from stars_gs_ns.data.colmap_check import check_cameras
-
     ext = "bin" if (folder / "cameras.bin").is_file() else "txt"
     check_cameras({cid: ("PINHOLE", c[4], c[5], (c[0], c[1])) for cid, c in cams.items()}, folder / f"cameras.{ext}",
                   used={im["camera_id"] for im in images})
@@ -173,8 +174,6 @@ def drop_nonfinite_points(ids: np.ndarray, xyz: np.ndarray, rgb: np.ndarray, sou
 def _read_pycolmap(folder: Path):
     """(cameras: id -> (fx, fy, cx, cy, width, height), registered images sorted by name as dicts
     with name, image_id, camera_id, w2c [3, 4], obs_pid [n], obs_xy [n, 2], points (ids ascending, xyz, rgb))."""
-    import pycolmap
-
     try:
         rec = pycolmap.Reconstruction(str(folder))
     except Exception as exc:  # pycolmap raises its own error types
@@ -202,8 +201,6 @@ _ONE_FOCAL = {"SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "SIMPLE_RADIAL_FISHEY
 def _read_nerfstudio(folder: Path):
     """Same as `_read_pycolmap` through nerfstudio's COLMAP parser (every image in a model file
     is registered)."""
-    from nerfstudio.data.utils import colmap_parsing_utils as colmap
-
     try:
         ext = ".bin" if _has_model_ext(folder, "bin") else ".txt"  # explicit: read_model would print its guess
         cameras, images_by_id, points = colmap.read_model(str(folder), ext)
@@ -265,8 +262,6 @@ def check_view_images(images_dir: Path, views: Views) -> None:
     """Each registered image in ``images_dir`` opens and has its camera's size (header only), so the
     masks the partition writes fit the images training will read. Skipped when the folder is absent
     (the partition itself reads no image)."""
-    from stars_gs_ns.data.colmap_check import check_images
-
     images_dir = Path(images_dir)
     if not images_dir.is_dir():
         return

@@ -40,7 +40,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable, Optional, Tuple, Union
 
+import cv2
 import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
 
 from stars_gs_ns.partition.types import PointSet, Views
 from stars_gs_ns.utils.atomic import atomic_file
@@ -142,8 +146,6 @@ def load_normal_map(path: Union[str, Path]) -> Tuple[np.ndarray, np.ndarray]:
     if path.suffix.lower() == ".npy":
         n = np.load(path).astype(np.float32)
     else:
-        import cv2
-
         raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if raw is None:
             raise PriorError(f"could not read normal map {path}")
@@ -303,8 +305,6 @@ class DepthAnythingV2:
         self.checkpoint = Path(checkpoint).expanduser()
         self.max_side = int(max_side)
         check_checkpoint(self.checkpoint)
-        import torch
-
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         if self.checkpoint.is_dir():
             try:
@@ -347,15 +347,10 @@ class DepthAnythingV2:
 
     def predict(self, rgb: np.ndarray) -> Tuple[np.ndarray, str]:
         """Prediction [h, w] float32 over the whole image (longest side <= max_side) and its kind."""
-        import torch
-        import torch.nn.functional as F
-
         H, W = rgb.shape[:2]
         h, w = self._work_size(H, W)
         with torch.no_grad():
             if self.backend == "transformers":
-                from PIL import Image
-
                 inputs = self.processor(images=Image.fromarray(rgb), return_tensors="pt").to(self.device)
                 outputs = self.model(**inputs)
                 post = getattr(self.processor, "post_process_depth_estimation", None)
@@ -365,8 +360,6 @@ class DepthAnythingV2:
                     pred = F.interpolate(outputs.predicted_depth[:, None], size=(h, w), mode="bilinear", align_corners=False)[0, 0]
                 pred = pred.float().cpu().numpy()
             else:
-                import cv2
-
                 full = self.model.infer_image(np.ascontiguousarray(rgb[:, :, ::-1]))  # BGR in, [H, W] out
                 pred = cv2.resize(np.asarray(full, np.float32), (w, h), interpolation=cv2.INTER_AREA)
         return np.asarray(pred, np.float32).reshape(h, w), self.kind
@@ -431,8 +424,6 @@ def depth_anything_normals(
             img_path = images_dir / views.names[v]
             if not img_path.is_file():
                 raise PriorError(f"image {img_path} not found (images_dir must hold the registered images)")
-            import cv2
-
             bgr = cv2.imread(str(img_path), cv2.IMREAD_COLOR)
             if bgr is None:
                 raise PriorError(f"could not read image {img_path}")

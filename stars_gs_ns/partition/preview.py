@@ -2,18 +2,18 @@
 
 from __future__ import annotations
 
+import colorsys
 from pathlib import Path
 from typing import List, Optional, Tuple
 
 import numpy as np
+from plyfile import PlyData, PlyElement
 
 from stars_gs_ns.utils.atomic import atomic_file
 
 
 def region_colors(labels: np.ndarray) -> np.ndarray:
     """Distinct colours [P, 3] uint8 per region id (golden-ratio hues, deterministic)."""
-    import colorsys
-
     ids = np.unique(labels)
     table = {}
     for i, r in enumerate(ids):
@@ -24,8 +24,6 @@ def region_colors(labels: np.ndarray) -> np.ndarray:
 
 def write_regions_ply(path: Path, xyz: np.ndarray, labels: np.ndarray) -> None:
     """Points coloured by region, with the region id as an extra vertex property."""
-    from plyfile import PlyData, PlyElement
-
     rgb = region_colors(labels)
     data = np.empty(len(xyz), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"),
                                      ("blue", "u1"), ("region", "i4")])

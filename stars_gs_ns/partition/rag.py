@@ -38,6 +38,8 @@ import math
 from typing import Dict, List, Optional, Set, Tuple
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from stars_gs_ns.partition.types import Region
@@ -348,9 +350,6 @@ def surface_segments(xyz: np.ndarray, normals: np.ndarray, eps: Optional[float] 
     Returns:
         segment id [P] int64 (components in first-point order).
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     xyz = _as_points(xyz)
     n = len(xyz)
     eps = default_eps(xyz) if eps is None else float(eps)

@@ -22,15 +22,22 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
+from stars_gs_ns.partition import baselines, features, io, rag, supervoxel, view_assignment as views_mod
 from stars_gs_ns.partition.frame import SiteFrame
 from stars_gs_ns.partition.io import SCHEMA, SCHEMA_VERSION, load_partition  # noqa: F401 (re-exported)
+from stars_gs_ns.partition.normals import parse_source
+from stars_gs_ns.partition.preview import write_preview, write_regions_ply
 from stars_gs_ns.partition.types import Features, PointSet, Views
+from stars_gs_ns.partition.view_assignment import band_neighbours, hull_mask, project_region
+from stars_gs_ns.utils.atomic import atomic_output_dir
 
 
 
@@ -76,7 +83,6 @@ class PartitionConfig:
 def config_errors(c: PartitionConfig) -> List[str]:
     """One-line messages for the parameters of ``c`` that are out of range (flag names as on the
     command line); empty when all are valid."""
-    from stars_gs_ns.partition.normals import parse_source
 
     def num(v) -> bool:
         return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
@@ -140,10 +146,6 @@ def compute_partition(data_dir: Path, config: PartitionConfig, progress: bool = 
 
     `loaded` skips reading the COLMAP model (benchmarks pass synthetic points and views).
     """
-    from tqdm import tqdm
-
-    from stars_gs_ns.partition import baselines, features, io, rag, supervoxel, views as views_mod
-
     stages = ["load", "features", "regions", "views", "bands"]
     bar = tqdm(total=len(stages), desc="partition", unit="stage", disable=not progress)
     timings: Dict[str, float] = {}
@@ -229,8 +231,6 @@ def estimate_frame(points: PointSet, views: Views, how: str = "auto") -> SiteFra
 def features_to_colmap(feats: Features, frame: SiteFrame) -> Features:
     """Features with their direction fields (e3, normal, view_normal [P, 3]) rotated from the site
     frame back to COLMAP's."""
-    from dataclasses import replace
-
     return replace(feats, e3=frame.directions_to_colmap(feats.e3), normal=frame.directions_to_colmap(feats.normal),
                    view_normal=frame.directions_to_colmap(feats.view_normal))
 
@@ -243,14 +243,6 @@ def partition_frame(doc: dict) -> SiteFrame:
 def write_partition(result: PartitionResult, data_dir: Path, config: PartitionConfig,
                     out_dir: Optional[Path] = None, progress: bool = True) -> Path:
     """Write partitions.json, masks/, regions/*.npz, regions.ply and preview.png atomically."""
-    import cv2
-    from tqdm import tqdm
-
-    from stars_gs_ns.partition import io
-    from stars_gs_ns.partition.preview import write_preview, write_regions_ply
-    from stars_gs_ns.partition.view_assignment import band_neighbours, hull_mask, project_region
-    from stars_gs_ns.utils.atomic import atomic_output_dir
-
     data_dir = Path(data_dir)
     out_dir = Path(out_dir) if out_dir is not None else data_dir / "partitions"
     with atomic_output_dir(out_dir, lambda d: (d / "partitions.json").exists()) as tmp:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Dict, List, Tuple
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -45,8 +46,6 @@ def assign_views(points: PointSet, views: Views, labels: np.ndarray, threshold: 
 
 def hull_mask(uv: np.ndarray, width: int, height: int, dilate_px: int = 0) -> np.ndarray:
     """Filled convex hull [H, W] uint8 (255 inside) of pixel points `uv` [N, 2] (N >= 1)."""
-    import cv2
-
     mask = np.zeros((height, width), np.uint8)
     if len(uv) == 0:
         return mask

@@ -50,7 +50,9 @@ from typing import Dict, List, Literal, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
+from nerfstudio.models.splatfacto import get_viewmat
 from pytorch_msssim import SSIM
+from scipy.spatial import cKDTree
 
 from stars_gs_ns import render
 from stars_gs_ns.model.stars_gs import masked_photometric_loss
@@ -105,8 +107,6 @@ def band_gaussians(means: torch.Tensor, band_xyz: np.ndarray, radius: float) -> 
         means: [N, 3] Gaussian centres.
         band_xyz: [B, 3] band SfM points in the same frame.
     """
-    from scipy.spatial import cKDTree
-
     if len(band_xyz) == 0:
         return torch.zeros(0, dtype=torch.long)
     dist, _ = cKDTree(np.asarray(band_xyz, np.float64)).query(means.detach().cpu().numpy().astype(np.float64),
@@ -116,8 +116,6 @@ def band_gaussians(means: torch.Tensor, band_xyz: np.ndarray, radius: float) -> 
 
 def median_spacing(xyz: np.ndarray) -> float:
     """Median distance [scalar] from each point of xyz [P, 3] to its nearest other point."""
-    from scipy.spatial import cKDTree
-
     if len(xyz) < 2:
         return 1.0
     d, _ = cKDTree(xyz).query(xyz, k=2)
@@ -190,8 +188,6 @@ def apply_update(tensors, update: Dict[str, torch.Tensor], model: Optional[str] 
 def _rasterize(model, tensors: Dict[str, torch.Tensor], colors: torch.Tensor, camera, backend: render.Backend):
     """(image [H, W, C], alpha [H, W, 1]) of Gaussians `tensors` (name -> [N, ...], raw: log scales,
     logit opacities) with per-Gaussian `colors` [N, C], as the refinement renders them."""
-    from nerfstudio.models.splatfacto import get_viewmat
-
     viewmat = get_viewmat(camera.camera_to_worlds)
     K = camera.get_intrinsics_matrices().to(model.device)
     W, H = int(camera.width.item()), int(camera.height.item())
@@ -206,8 +202,6 @@ def _rasterize(model, tensors: Dict[str, torch.Tensor], colors: torch.Tensor, ca
 def render_band(model, params: BandParams, camera, backend: render.Backend) -> Dict[str, torch.Tensor]:
     """RGB [H, W, 3], alpha-normalized depth [H, W, 1], alpha [H, W, 1] and band share [H, W, 1]
     of one camera, in one rasterizer pass (RGB, z and the band indicator as channels)."""
-    from nerfstudio.models.splatfacto import get_viewmat
-
     viewmat = get_viewmat(camera.camera_to_worlds)
     full = {k: params.full(k) for k in GEOMETRIC}
     features = torch.cat((full["features_dc"][:, None, :], full["features_rest"]), dim=1)

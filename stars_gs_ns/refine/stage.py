@@ -28,10 +28,14 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
+from nerfstudio.data.datasets.base_dataset import InputDataset
+from tqdm import tqdm
 
+from stars_gs_ns.data.datamanager import match_views
 from stars_gs_ns.merge.ownership import (MERGE_RULES, PREFIX, band_rule_masks, merge_region_gaussians, partition_labels,
                                        score_band, write_merged_run)
 from stars_gs_ns.refine.boundary import GEOMETRIC, RefineConfig, apply_update, mean_l_ov, median_spacing, refine_pair
+from stars_gs_ns.partition.io import load_partition
 from stars_gs_ns.training.regions import RegionJob
 from stars_gs_ns.utils.atomic import atomic_file
 from stars_gs_ns.utils.checkpoints import load_checkpoint, load_safely
@@ -48,8 +52,6 @@ class SceneData:
     SfM points with their COLMAP ids."""
 
     def __init__(self, region_config: Path, device: torch.device):
-        from nerfstudio.data.datasets.base_dataset import InputDataset
-
         config = load_config(region_config)
         dp = config.pipeline.datamanager.dataparser
         dp.data = config.pipeline.datamanager.data
@@ -64,8 +66,6 @@ class SceneData:
         return self.xyz[np.isin(self.ids, np.asarray(point_ids))]
 
     def views(self, names: List[str]) -> Tuple[list, list]:
-        from stars_gs_ns.data.datamanager import match_views
-
         idx = match_views(self.outputs.image_filenames, names)
         cams = [self.outputs.cameras[i:i + 1].to(self.device) for i in idx]
         imgs = [self.dataset.get_data(i, image_type="float32")["image"][..., :3].to(self.device) for i in idx]
@@ -124,10 +124,6 @@ def refine_all(out: Path, part_dir: Path, jobs: List[RegionJob], config: RefineC
                ) -> List[Path]:
     """Refine every adjacent pair (skipping pairs already refined from the same inputs); returns
     the update files in order."""
-    from tqdm import tqdm
-
-    from stars_gs_ns.partition.io import load_partition
-
     partition = load_partition(part_dir)
     results = region_results(jobs)
     fps = {rid: res["checkpoint_sha256"] for rid, res in results.items()}
@@ -225,8 +221,6 @@ def merge_all(out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Pa
     spacing, as the refinement), write the merged run; returns {"config", "gaussians", "owned"
     (kept per region), "rule", "pairs" ("A-B" -> band Gaussians and kept band Gaussians per
     region), "checkpoint", ...}."""
-    from stars_gs_ns.partition.io import load_partition
-
     if rule not in MERGE_RULES:
         raise ValueError(f"--merge {rule!r}: choose one of {', '.join(MERGE_RULES)}")
     t0 = time.time()

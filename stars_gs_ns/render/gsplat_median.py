@@ -9,6 +9,8 @@ so the kernel skips them in later batches.
 from __future__ import annotations
 
 import torch
+from gsplat import rasterize_to_indices_in_range
+from gsplat.rendering import rasterization
 from torch import Tensor
 
 
@@ -37,9 +39,6 @@ def median_depth(
         batches_per_call: how many 256-Gaussian batches per tile one kernel call walks; small
             values let finished pixels drop out early.
     """
-    from gsplat import rasterize_to_indices_in_range
-    from gsplat.rendering import rasterization
-
     N = means.shape[0]
     C = viewmats.shape[0]
     _, _, meta = rasterization(

@@ -32,7 +32,9 @@ Layout of OUTPUT_DIR:
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import importlib.util
 import json
 import math
 import os
@@ -46,16 +48,33 @@ from pathlib import Path
 from typing import Dict, List, Literal, Optional
 
 import tyro
+from PIL import Image
 from typing_extensions import Annotated
 
+from stars_gs_ns.export.mesh import default_voxel, extract_mesh, load_run, sfm_points_colmap
 from stars_gs_ns.export.tsdf import TSDFParams
-from stars_gs_ns.partition.run import PartitionConfig
+from stars_gs_ns.model.stars_gs import StarsGSModelConfig
+from stars_gs_ns.partition import io
+from stars_gs_ns.partition.io import load_partition
+from stars_gs_ns.partition.run import PartitionConfig, compute_partition, fingerprint, write_partition
 from stars_gs_ns.refine.boundary import RefineConfig
+from stars_gs_ns.refine.stage import merge_all, refine_all, region_results
+from stars_gs_ns.site import plan as planning
+from stars_gs_ns.site.executors import make_executor, visible_gpus
+from stars_gs_ns.site.progress import RegionTable
+from stars_gs_ns.site.size import fit_partition, region_cap
+from stars_gs_ns.training.ablations import method_overrides
 from stars_gs_ns.training.regions import RegionJob
+from stars_gs_ns.training.schedule import neighbourhood_schedule, short_schedule
 from stars_gs_ns.utils.atomic import atomic_write_text
 from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
 from stars_gs_ns.utils.lock import RunLock
 from stars_gs_ns.utils.processes import cmdline, hostname, pid_alive, stop
+
+try:  # pycolmap's glog installs its SIGTERM failure handler at import: before `_sigterm_as_interrupt` replaces it
+    import pycolmap  # noqa: F401
+except ImportError:  # e.g. a GPU machine without it
+    pass
 
 SCHEMA = "stars-gs-run"
 
@@ -214,8 +233,6 @@ class Train:
 
     def _fitted_partition(self, manifest: Manifest) -> PartitionConfig:
         """The partition options after the small-site rule (`site_size`), printed when they change."""
-        from stars_gs_ns.site.size import fit_partition
-
         if self.force_regions:
             return self.partition
         points, views = self._site_size(manifest)
@@ -227,9 +244,6 @@ class Train:
 
     def _site_size(self, manifest: Manifest):
         """(SfM points after the track filter, registered views), cached in run.json by model hash."""
-        from stars_gs_ns.partition import io
-        from stars_gs_ns.partition.run import fingerprint
-
         model_sha = fingerprint(io.find_model_dir(self.data), self.partition)["model_sha256"]
         site = manifest.doc.get("site") or {}
         if site.get("model_sha256") != model_sha or site.get("tau_track") != self.partition.tau_track:
@@ -241,9 +255,6 @@ class Train:
         return site["points"], site["views"]
 
     def _partition(self, out: Path, manifest: Manifest) -> Path:
-        from stars_gs_ns.partition import io
-        from stars_gs_ns.partition.run import compute_partition, fingerprint, load_partition, write_partition
-
         config = self._fitted_partition(manifest)
         self._used_partition = config  # the plan's refusal names the flag that changes it
         part_dir = out / "partitions"
@@ -266,9 +277,6 @@ class Train:
         return part_dir
 
     def _region_extra(self) -> Dict[str, object]:
-        from stars_gs_ns.cli import neighbourhood_schedule, short_schedule
-        from stars_gs_ns.training.ablations import method_overrides
-
         extra: Dict[str, object] = {**short_schedule(self.iterations), **neighbourhood_schedule(self.iterations),
                                     **method_overrides(self.model)}
         extra["pipeline.datamanager.dataparser.tau_track"] = self.partition.tau_track
@@ -278,8 +286,6 @@ class Train:
         return extra
 
     def _region_jobs(self, out: Path, part_dir: Path) -> List[RegionJob]:
-        from stars_gs_ns.partition.io import load_partition
-
         doc = load_partition(part_dir)
         extra = self._region_extra()
         tag = _hash(doc["fingerprint"])  # a changed partition retrains every region
@@ -290,11 +296,6 @@ class Train:
     def _plan(self, out: Path, part_dir: Path, jobs: List[RegionJob], manifest: Manifest) -> dict:
         """Print (unless quiet) and write plan.json; refuse (SystemExit, one line) a plan whose regions
         still to train do not fit the GPU. Regions already trained (resumed) count as done."""
-        from stars_gs_ns.site import plan as planning
-        from stars_gs_ns.site.executors import visible_gpus
-        from stars_gs_ns.site.size import region_cap
-        from stars_gs_ns.partition.io import load_partition
-
         doc = load_partition(part_dir)
         extra = jobs[0].extra if jobs else self._region_extra()
         model = _model_defaults()
@@ -366,21 +367,16 @@ class Train:
 
     def _gpu_memory(self, cuda: bool, local: bool):
         """(bytes the plan checks a region against, where they come from) -- or (None, why not)."""
-        from stars_gs_ns.site.plan import query_gpu_memory
-
         if self.gpu_memory_gib is not None:
             return float(self.gpu_memory_gib) * 2**30, "--gpu-memory-gib"
         if not cuda:
             return None, "no CUDA GPU here"
         if not local:
             return None, "the Ray cluster's GPUs are not visible here"
-        info = query_gpu_memory()
+        info = planning.query_gpu_memory()
         return (float(info[0]), "torch.cuda.mem_get_info, free") if info else (None, "the GPU's memory could not be read")
 
     def _train_regions(self, jobs: List[RegionJob], manifest: Manifest) -> None:
-        from stars_gs_ns.site.executors import make_executor
-        from stars_gs_ns.site.progress import RegionTable
-
         todo = []
         for job in jobs:
             rec = manifest.doc["regions"].setdefault(str(job.region_id), {})
@@ -438,14 +434,10 @@ class Train:
                              " -- fix the cause and rerun the same command (finished regions are kept)")
 
     def _refine(self, out: Path, part_dir: Path, jobs: List[RegionJob], manifest: Manifest) -> List[Path]:
-        from stars_gs_ns.refine.stage import refine_all
-
         return refine_all(out, part_dir, jobs, self.refine_config, manifest, quiet=self.quiet)
 
     def _merge(self, out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Path],
                manifest: Manifest) -> Path:
-        from stars_gs_ns.refine.stage import merge_all, region_results
-
         results = region_results(jobs)
         parts = ["merge-v2", [results[r]["checkpoint_sha256"] for r in sorted(results)],
                  [[u.name, file_sha256(u)] for u in updates]]
@@ -460,14 +452,11 @@ class Train:
         return Path(merged["config"])
 
     def _mesh(self, out: Path, merged: Path, manifest: Manifest) -> None:
-        import importlib.util
-
         if importlib.util.find_spec("open3d") is None:
             manifest.stage("mesh").update(state="skipped", reason="open3d is not installed")
             manifest.save()
             print("mesh skipped: open3d is not installed (pip install open3d, then rerun to add mesh.ply)")
             return
-        from stars_gs_ns.export.mesh import default_voxel, extract_mesh, load_run, sfm_points_colmap
 
         def run():
             params = TSDFParams(**vars(self.tsdf))
@@ -499,10 +488,6 @@ class _sigterm_as_interrupt:
     def __enter__(self):
         self.previous = None
         if threading.current_thread() is threading.main_thread():
-            try:
-                import pycolmap  # noqa: F401  (its glog failure handler, installed now, is then replaced)
-            except ImportError:
-                pass
             self.previous = signal.signal(signal.SIGTERM, self._raise)
             type(self).active = True
         return self
@@ -583,10 +568,6 @@ def _record_done(rec: dict, done: dict) -> None:
 
 def _model_defaults() -> Dict[str, object]:
     """The region model config's field defaults (the densification schedule the plan counts)."""
-    import dataclasses
-
-    from stars_gs_ns.model.stars_gs import StarsGSModelConfig
-
     return {f.name: f.default for f in dataclasses.fields(StarsGSModelConfig)
             if f.default is not dataclasses.MISSING}
 
@@ -594,8 +575,6 @@ def _model_defaults() -> Dict[str, object]:
 def _view_sizes(part_dir: Path, doc: dict, data: Path) -> Dict[str, tuple]:
     """View name -> (width, height) at full resolution for every region view: read from the header of
     its hull mask (written at the camera's size), else from the COLMAP model."""
-    from PIL import Image
-
     sizes: Dict[str, tuple] = {}
     missing = False
     for region in doc["regions"]:
@@ -610,8 +589,6 @@ def _view_sizes(part_dir: Path, doc: dict, data: Path) -> Dict[str, tuple]:
             with Image.open(path) as im:
                 sizes[name] = tuple(int(v) for v in im.size)
     if missing:
-        from stars_gs_ns.partition import io
-
         _, views = io.load_colmap(data)
         for name, w, h in zip(views.names, views.width.tolist(), views.height.tolist()):
             sizes.setdefault(name, (int(w), int(h)))
@@ -622,8 +599,6 @@ def _downscale(data: Path, extra: Dict[str, object], max_side: int) -> int:
     """The training images' downscale factor, as the dataparser picks it: the configured
     downscale_factor, else the finest images_N copy when the images folder is missing, else
     nerfstudio's automatic power of 2 (longest side <= 1600)."""
-    from stars_gs_ns.site.plan import downscale_factor
-
     configured = extra.get("pipeline.datamanager.dataparser.downscale_factor")
     if configured is None:
         img_dir = data / str(extra.get("pipeline.datamanager.dataparser.images_path", "images"))
@@ -631,7 +606,7 @@ def _downscale(data: Path, extra: Dict[str, object], max_side: int) -> int:
             suffixes = (p.name[len(img_dir.name) + 1:] for p in img_dir.parent.glob(f"{img_dir.name}_*") if p.is_dir())
             factors = sorted(int(v) for v in suffixes if v.isdigit() and int(v) > 1)
             configured = factors[0] if factors else None
-    return downscale_factor(max_side, None if configured is None else int(configured))
+    return planning.downscale_factor(max_side, None if configured is None else int(configured))
 
 
 def _parse_value(text: str):

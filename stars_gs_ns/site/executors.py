@@ -11,14 +11,19 @@ output folder trains regions on all its machines.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Callable, Dict, List, Optional
 
+import torch
+
 from stars_gs_ns.training.regions import RegionJob
+from stars_gs_ns.utils.processes import PARENT_ENV
 
 Poll = Callable[[], None]
 OnStart = Optional[Callable[[RegionJob, Optional[int]], None]]
@@ -42,8 +47,6 @@ def job_error(job: RegionJob, rc: int) -> Optional[str]:
 def _launch(job: RegionJob, env: Dict[str, str]) -> subprocess.Popen:
     """Start the job's process (in this process group, so a signal to the group reaches it too),
     watching this process: it exits when we die."""
-    from stars_gs_ns.utils.processes import PARENT_ENV
-
     job.folder.mkdir(parents=True, exist_ok=True)
     env = {**env, PARENT_ENV: str(os.getpid())}
     log = open(job.log_path, "ab")
@@ -56,8 +59,6 @@ def _launch(job: RegionJob, env: Dict[str, str]) -> subprocess.Popen:
 def visible_gpus() -> List[str]:
     """CUDA device ids this process may hand out (respects CUDA_VISIBLE_DEVICES)."""
     try:
-        import torch
-
         n = torch.cuda.device_count() if torch.cuda.is_available() else 0
     except Exception:  # torch without CUDA support
         n = 0
@@ -114,8 +115,6 @@ class LocalExecutor:
 
 def _ray_job(job_json: str) -> int:
     """Ray task body: the same subprocess as the local executor, log on the shared storage."""
-    import json
-
     job = RegionJob(**json.loads(job_json))
     env = dict(os.environ)
     proc = _launch(job, env)
@@ -138,9 +137,6 @@ class RayExecutor:
 
     def run(self, jobs: List[RegionJob], on_poll: Poll = lambda: None, on_start: OnStart = None,
             on_finish: OnFinish = None) -> Dict[int, Optional[str]]:
-        import json
-        from dataclasses import asdict
-
         import ray
 
         started = not ray.is_initialized()

@@ -66,6 +66,8 @@ import time
 from pathlib import Path
 from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
+import torch
+
 from stars_gs_ns.utils.atomic import atomic_write_text
 
 SCHEMA = "stars-gs-plan"
@@ -350,8 +352,6 @@ def query_gpu_memory(timeout_s: float = 60.0) -> Optional[Tuple[int, int]]:
     """(free, total) bytes of the visible GPU with the least free memory (torch.cuda.mem_get_info),
     or None without CUDA. Asked in a short child process, so that this process (the orchestrator)
     creates no CUDA context that would hold GPU memory while the regions train."""
-    import torch
-
     if not torch.cuda.is_available():
         return None
     code = ("import json, torch; print(json.dumps([torch.cuda.mem_get_info(i) "

@@ -87,6 +87,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
+from tqdm import tqdm
 
 from stars_gs_ns.synthetic.common import (
     SKY_RGB,
@@ -1408,8 +1409,6 @@ def build_scene(p: AerialParams, seed: int) -> AerialScene:
 
 def sparse_model(sc: AerialScene, names: Sequence[str], progress: bool = False):
     """The synthetic SfM model (see the module docstring): ``(pycolmap.Reconstruction, info dict)``."""
-    from tqdm import tqdm
-
     p, plan = sc.params, sc.cameras
     rng = np.random.default_rng([sc.seed, 4])
     region = p.site_size / 2 + 0.15 * p.site_size
@@ -1478,8 +1477,6 @@ def make_aerial_scene(
     field (``num_views``, ``width``, ``height``, ``altitude``, ...; ``None`` values are ignored).
     ``progress``: tqdm progress bars on stderr. Same arguments -> byte-identical files.
     """
-    from tqdm import tqdm
-
     p = preset_params(preset, **overrides)
     if int(seed) != seed or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")

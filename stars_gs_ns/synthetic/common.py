@@ -25,8 +25,14 @@ from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
+from PIL import Image
 
 from stars_gs_ns.utils.atomic import atomic_output_dir  # noqa: F401  (re-exported for the generators)
+
+try:
+    import pycolmap
+except ImportError:  # e.g. a GPU machine without it: only writing a scene's COLMAP model needs it
+    pycolmap = None
 
 SKY_RGB = np.array([0.62, 0.76, 0.92])
 
@@ -238,8 +244,6 @@ def render_view(
 
 def save_image(path: Path, image: np.ndarray, jpeg_quality: int = 95) -> None:
     """PNG or JPEG (by suffix) from a uint8 ``[H, W, 3]`` array; byte-identical for identical input."""
-    from PIL import Image
-
     im = Image.fromarray(image)
     if Path(path).suffix.lower() in (".jpg", ".jpeg"):
         im.save(path, quality=jpeg_quality, subsampling=0)
@@ -322,8 +326,8 @@ def build_reconstruction(
     observed by at least ``min_track`` views, added in index order (ids 1, 2, ...), tracks in view order.
     Observations of dropped points are left out of the images. Returns ``(reconstruction, kept [N] bool)``.
     """
-    import pycolmap
-
+    if pycolmap is None:
+        raise ModuleNotFoundError("writing the scene's COLMAP model needs pycolmap: pip install pycolmap")
     n = len(xyz)
     valid = track_lengths(observations, n) >= min_track
     rec = pycolmap.Reconstruction()

@@ -14,6 +14,13 @@ from typing import Any, Dict, Literal, Optional
 
 import numpy as np
 
+from stars_gs_ns.synthetic.aerial import make_aerial_scene
+
+try:
+    import pycolmap
+except ImportError:  # e.g. a GPU machine without it: only reading a scene's COLMAP model needs it
+    pycolmap = None
+
 
 @dataclass
 class Synth:
@@ -37,8 +44,6 @@ class Synth:
     """Show progress bars."""
 
     def main(self) -> None:
-        from stars_gs_ns.synthetic.aerial import make_aerial_scene
-
         t0 = time.time()
         path = make_aerial_scene(
             self.output_dir,
@@ -74,8 +79,8 @@ class Synth:
 
 def summarize_scene(path: Path) -> Dict[str, Any]:
     """Counts of a generated scene folder (images, sparse points and tracks, GT) as a dict."""
-    import pycolmap
-
+    if pycolmap is None:
+        raise ModuleNotFoundError("reading the scene's COLMAP model needs pycolmap: pip install pycolmap")
     path = Path(path)
     meta = json.loads((path / "gt" / "meta.json").read_text())
     rec = pycolmap.Reconstruction(str(path / "sparse" / "0"))

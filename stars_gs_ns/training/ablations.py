@@ -11,16 +11,16 @@ from typing import Dict
 
 ABLATIONS: Dict[str, Dict[str, object]] = {
     # issue D off: random rotations at init, no graph, no modulation
-    "no-neighbourhood": {"pipeline.model.neighbourhood": "off", "pipeline.model.align_init_to_normals": False},
+    "no-neighbourhood": {"pipeline.model.neighbourhood.mode": "off", "pipeline.model.align_init_to_normals": False},
     # issue D's graph and modulation, but random rotations at init (isolates the normal-aligned init)
     "random-init": {"pipeline.model.align_init_to_normals": False},
     # issue D's graph replaced by 2DGS/PGSR-style rendered depth-normal consistency
-    "depth-normal": {"pipeline.model.neighbourhood": "depth-normal"},
+    "depth-normal": {"pipeline.model.neighbourhood.mode": "depth-normal"},
     # issue E off / with weights 1
     "no-surface": {"pipeline.model.surface_reg": "none"},
     "uniform-surface": {"pipeline.model.surface_reg": "uniform"},
     # issue A's skeleton: both off
-    "skeleton": {"pipeline.model.neighbourhood": "off", "pipeline.model.align_init_to_normals": False,
+    "skeleton": {"pipeline.model.neighbourhood.mode": "off", "pipeline.model.align_init_to_normals": False,
                  "pipeline.model.surface_reg": "none"},
 }
 

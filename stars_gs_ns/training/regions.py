@@ -22,8 +22,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Optional
 
+import torch
+
+from stars_gs_ns.training.run import build_config
 from stars_gs_ns.utils.atomic import atomic_write_text
+from stars_gs_ns.utils.checkpoints import load_checkpoint
 from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
+from stars_gs_ns.utils.processes import die_with_parent
 
 
 @dataclass
@@ -98,8 +103,6 @@ class RegionJob:
             return done
         sha = file_sha256(ckpt)
         if done.get("checkpoint_sha256") not in (None, sha):
-            from stars_gs_ns.utils.checkpoints import load_checkpoint
-
             state = load_checkpoint(ckpt, self.retrain_hint(ckpt))
             means = state["pipeline"].get("_model.gauss_params.means")
             if means is None:
@@ -114,8 +117,6 @@ class RegionJob:
 
 def region_config(job: RegionJob):
     """The TrainerConfig of a region job (the stars-gs method with the partition's region)."""
-    from stars_gs_ns.training.run import build_config
-
     extra = {"pipeline.datamanager.partition_file": Path(job.partition_dir),
              "pipeline.datamanager.region_id": int(job.region_id), **job.extra}
     config = build_config(Path(job.data), job.folder / "train", job.iterations, job.rasterizer,
@@ -127,13 +128,13 @@ def region_config(job: RegionJob):
 def train_region(job: RegionJob) -> Dict[str, Any]:
     """Train the region (from scratch: a half-finished earlier attempt is discarded) and write
     done.json; returns its content."""
-    import torch
-    from nerfstudio.scripts.train import _set_random_seed
-
     job.done_path.unlink(missing_ok=True)
     shutil.rmtree(job.folder / "train", ignore_errors=True)
     config = region_config(job)
     config.save_config()
+    # nerfstudio's method registry (loaded by this module) imports every installed method: seconds, so only here
+    from nerfstudio.scripts.train import _set_random_seed
+
     _set_random_seed(config.machine.seed)
     t0 = time.time()
     trainer = config.setup(local_rank=0, world_size=1)
@@ -188,8 +189,6 @@ def main(argv=None) -> int:
     if len(argv) != 1:
         print("usage: python -m stars_gs_ns.training.regions JOB.json", file=sys.stderr)
         return 2
-    from stars_gs_ns.utils.processes import die_with_parent
-
     die_with_parent()
     done = train_region(RegionJob.read(Path(argv[0])))
     print(json.dumps(done))

@@ -6,13 +6,31 @@ import os
 from pathlib import Path
 from typing import Any, Dict, Optional
 
+import torch
+
+from method_configs.stars_2dgs import stars_2dgs_trainer_config
+from method_configs.stars_gs import stars_gs_trainer_config
+from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
+from stars_gs_ns.model.budget import check_max_gaussians
+from stars_gs_ns.model.stars_gs import StarsGSModelConfig
+from stars_gs_ns.neighbourhood.strategy import legacy_option
+from stars_gs_ns.training.ablations import method_overrides
+from stars_gs_ns.training.schedule import neighbourhood_schedule, short_schedule, two_dgs_schedule
+
 
 def set_dotted(config: Any, key: str, value: Any) -> None:
-    """Set `a.b.c` on nested dataclasses, as ns-train's `--a.b.c` flags do (dashes allowed)."""
+    """Set `a.b.c` on nested dataclasses, as ns-train's `--a.b.c` flags do (dashes allowed). The
+    model's flat names from before the neighbourhood had its own config (`nbr_k`, `neighbourhood`
+    given a mode) still land on the nested options, as their flags do; a removed speed switch raises."""
     *parents, leaf = key.replace("-", "_").split(".")
     obj = config
     for name in parents:
         obj = getattr(obj, name)
+    if isinstance(obj, StarsGSModelConfig) and (not hasattr(obj, leaf) or (leaf == "neighbourhood"
+                                                                             and isinstance(value, str))):
+        new = legacy_option(leaf)
+        if new is not None:
+            return set_dotted(obj, new, value)
     if not hasattr(obj, leaf):
         raise AttributeError(f"{type(obj).__name__} has no option {leaf!r} (from {key!r})")
     setattr(obj, leaf, value)
@@ -21,11 +39,35 @@ def set_dotted(config: Any, key: str, value: Any) -> None:
 def train_stars_gs(data: Path, output_dir: Path, iterations: int, **options) -> Path:
     """Train `stars-gs` (or, with `baseline=True`, nerfstudio's own splatfacto through our
     dataparser) on a COLMAP folder; returns the run's config.yml. Options as `build_config`."""
+    config = build_config(data, output_dir, iterations, **options)
+    # nerfstudio's method registry (loaded by this module) imports every installed method: seconds, so only here
     from nerfstudio.scripts.train import main as ns_train_main
 
-    config = build_config(data, output_dir, iterations, **options)
     ns_train_main(config)
     return config.get_base_dir() / "config.yml"
+
+
+def train_for_demo(scene: Path, output_dir: Path, iterations: int, method: str, rasterizer: str = "auto",
+                   overrides: Optional[Dict[str, object]] = None, max_gaussians: Optional[int] = None) -> Path:
+    """Train `method` (splatfacto, stars-2dgs, stars-gs or stars-gs-<ablation>) on a generated scene
+    with the demo schedule. `max_gaussians`: the model's Gaussian budget (None: none); a variant's
+    own `pipeline.model.max_gaussians` in `overrides` wins over it."""
+    check_max_gaussians(max_gaussians)
+    if max_gaussians is not None and method == "splatfacto":
+        raise ValueError("max_gaussians: the splatfacto baseline is nerfstudio's own model and has no Gaussian "
+                         "budget; leave splatfacto out or drop the budget")
+    extra = short_schedule(iterations)
+    if method == "stars-2dgs":
+        extra.update(two_dgs_schedule(iterations))
+    elif method != "splatfacto":
+        extra.update(neighbourhood_schedule(iterations))
+        extra.update(method_overrides(method))
+    if max_gaussians is not None:
+        extra["pipeline.model.max_gaussians"] = max_gaussians
+    extra.update(overrides or {})  # study variants: on top of the schedule
+    return train_stars_gs(data=scene, output_dir=output_dir, iterations=iterations, rasterizer=rasterizer,
+                          experiment_name=method, extra=extra, baseline=method == "splatfacto",
+                          trainer="stars-2dgs" if method == "stars-2dgs" else "stars-gs")
 
 
 def build_config(
@@ -41,22 +83,15 @@ def build_config(
     """The TrainerConfig `train_stars_gs` runs: the `trainer` method (stars-gs or stars-2dgs; or
     splatfacto with `baseline`) on `data`, `iterations` steps, outputs under
     `output_dir/experiment_name`; `extra` holds dotted overrides (`pipeline.model.sh_degree`: 1)."""
-    import torch
-
-    from method_configs.stars_gs import stars_gs_trainer_config
-
     if baseline:
-        from nerfstudio.configs.method_configs import method_configs
-
-        from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
-
         if not torch.cuda.is_available():
             raise ValueError("the splatfacto baseline needs a CUDA GPU (nerfstudio's splatfacto has no CPU path)")
+        # nerfstudio's method registry (loaded by this module) imports every installed method: seconds, so only here
+        from nerfstudio.configs.method_configs import method_configs
+
         config = method_configs["splatfacto"]
         config.pipeline.datamanager.dataparser = StarsColmapDataParserConfig(load_3D_points=True)
     elif trainer == "stars-2dgs":
-        from method_configs.stars_2dgs import stars_2dgs_trainer_config
-
         config = stars_2dgs_trainer_config()
     elif trainer == "stars-gs":
         config = stars_gs_trainer_config()
@@ -85,7 +120,7 @@ def build_config(
 
 def export_gaussians(config_path: Path, ply_path: Path) -> Path:
     """Write the Gaussians as nerfstudio's `ns-export gaussian-splat` does, to `ply_path`."""
-    from nerfstudio.scripts.exporter import ExportGaussianSplat
+    from nerfstudio.scripts.exporter import ExportGaussianSplat  # optional: imports open3d (a GPU machine lacks it)
 
     ply_path = Path(ply_path)
     tmp_dir = ply_path.parent / f".{ply_path.name}.tmp"

@@ -1,6 +1,9 @@
-"""When and how strongly a scheduled loss acts (paper: neighbourhood on at 7k over 15k steps, surface at 15k over 7k)."""
+"""When and how strongly a scheduled loss acts (paper: neighbourhood on at 7k over 15k steps, surface at 15k over 7k),
+and the demo / benchmark training schedules scaled to a run's iterations."""
 
 from __future__ import annotations
+
+from typing import Dict
 
 
 def ramp_weight(step: int, start: int, ramp: int, lam_max: float, start_fraction: float = 0.5) -> float:
@@ -12,3 +15,66 @@ def ramp_weight(step: int, start: int, ramp: int, lam_max: float, start_fraction
         return float(lam_max)
     t = min(1.0, (step - start) / ramp)
     return float(lam_max * (start_fraction + (1.0 - start_fraction) * t))
+
+
+# Demo schedule per preset: (iterations on CPU, iterations on GPU, TSDF voxel in metres).
+DEMO_PRESETS: Dict[str, tuple] = {
+    "tiny": (150, 3000, 0.25),
+    "small": (1000, 7000, 0.3),
+    "city": (1000, 30000, 1.0),
+    "city-bench": (500, 6000, 0.6),
+}
+
+STARS_REFINE_EVERY = 250
+"""The paper's densification interval (section 4; the graph is updated after each)."""
+
+
+def short_schedule(iterations: int) -> Dict[str, object]:
+    """Splatfacto's 30k-step schedule squeezed into `iterations`.
+
+    Densification keeps splatfacto's rhythm where it can (every 100 steps, at most 20 rounds):
+    refining every few steps would double the Gaussians each time and a CPU run would drown.
+    """
+    if iterations >= 30000:
+        return {}
+    clamp = lambda v, lo, hi: int(max(lo, min(hi, v)))  # noqa: E731
+    return {
+        "pipeline.model.warmup_length": clamp(iterations // 15, 10, 500),
+        "pipeline.model.refine_every": clamp(iterations // 20, 10, 100),
+        "pipeline.model.stop_split_at": iterations // 2,
+        "pipeline.model.sh_degree_interval": clamp(iterations // 6, 10, 1000),
+        "pipeline.model.resolution_schedule": clamp(iterations // 6, 10, 3000),
+        "pipeline.model.stop_screen_size_at": clamp(iterations // 8, 10, 4000),
+    }
+
+
+def neighbourhood_schedule(iterations: int) -> Dict[str, object]:
+    """The paper's schedules (neighbourhood on at 7k, ramp over 15k; surface on at 15k, ramp over
+    7k; of 30k steps) scaled to `iterations`, and its densification every 250 steps (fewer on
+    schedules too short for it, as `short_schedule`), with splatfacto's opacity-reset period in steps."""
+    if iterations >= 30000:
+        return {}
+    at = lambda v: int(iterations * v / 30000)  # noqa: E731
+    splat_every = short_schedule(iterations)["pipeline.model.refine_every"]
+    every = int(max(10, min(STARS_REFINE_EVERY, iterations // 20)))
+    return {
+        "pipeline.model.neighbourhood.start": at(7000),
+        "pipeline.model.neighbourhood.ramp": max(1, at(15000)),
+        "pipeline.model.neighbourhood.rebuild_every": max(10, at(3000)),
+        "pipeline.model.surf_start_step": at(15000),
+        "pipeline.model.surf_ramp_steps": max(1, at(7000)),
+        "pipeline.model.refine_every": every,
+        # gsplat resets opacities every reset_alpha_every x refine_every steps: keep splatfacto's period
+        "pipeline.model.reset_alpha_every": max(1, round(30 * splat_every / every)),
+    }
+
+
+def two_dgs_schedule(iterations: int) -> Dict[str, object]:
+    """2DGS's loss schedule (distortion on at 3k, normal consistency at 7k, of 30k steps) scaled to
+    `iterations`."""
+    if iterations >= 30000:
+        return {}
+    return {
+        "pipeline.model.dist_start_step": int(iterations * 3000 / 30000),
+        "pipeline.model.normal_start_step": int(iterations * 7000 / 30000),
+    }

@@ -18,12 +18,13 @@ from typing import Any, Union
 import numpy as np
 import torch
 
+try:  # numpy 1.x keeps the pickle reconstructor here; numpy 2 renames the module
+    from numpy.core.multiarray import scalar
+except ImportError:  # pragma: no cover - numpy 2
+    from numpy._core.multiarray import scalar
+
 
 def _numpy_scalar_globals() -> list:
-    try:  # numpy 1.x keeps the pickle reconstructor here; numpy 2 renames the module
-        from numpy.core.multiarray import scalar
-    except ImportError:  # pragma: no cover - numpy 2
-        from numpy._core.multiarray import scalar
     dtypes = [type(np.dtype(t)) for t in (np.float64, np.float32, np.int64, np.int32, np.bool_)]
     return [scalar, np.dtype, *dtypes]
 

@@ -3,6 +3,7 @@ with the parent (region processes must not train on after their orchestrator was
 
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import socket
@@ -72,8 +73,6 @@ def die_with_parent(parent: Optional[int] = None, poll_s: float = 1.0) -> None:
         parent = int(value)
     if sys.platform.startswith("linux"):
         try:
-            import ctypes
-
             PR_SET_PDEATHSIG = 1
             ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
         except (OSError, AttributeError):  # no libc prctl: the thread below still watches
