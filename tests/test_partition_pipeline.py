@@ -13,7 +13,8 @@ import cv2
 import numpy as np
 import pytest
 
-from stars_gs_ns.partition.run import PartitionConfig, compute_partition, load_partition, write_partition
+from stars_gs_ns.partition.io import load_partition
+from stars_gs_ns.partition.run import PartitionConfig, compute_partition, write_partition
 
 
 @pytest.fixture(scope="module")

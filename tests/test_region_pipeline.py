@@ -17,7 +17,8 @@ import pytest
 import torch
 
 from stars_gs_ns.site.command import Train
-from stars_gs_ns.partition.run import PartitionConfig, load_partition
+from stars_gs_ns.partition.io import load_partition
+from stars_gs_ns.partition.run import PartitionConfig
 from stars_gs_ns.refine.boundary import GEOMETRIC, RefineConfig
 
 ITERS, REFINE_ITERS = 30, 10
@@ -129,7 +130,7 @@ def test_refinement_freezes_everything_outside_the_band_and_lowers_l_ov(run):
 
 
 def test_merge_keeps_owned_gaussians_and_renders_regions_as_well(run):
-    from stars_gs_ns.model.stars_gs import masked_psnr
+    from stars_gs_ns.regularization.photometric import masked_psnr
     from stars_gs_ns.refine.stage import SceneData, merge_all
     from stars_gs_ns.merge.ownership import PREFIX, partition_labels
     from stars_gs_ns.training.regions import RegionJob

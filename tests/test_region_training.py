@@ -19,8 +19,9 @@ import pytest
 import torch
 from pytorch_msssim import SSIM
 
-from stars_gs_ns.model.stars_gs import masked_photometric_loss
-from stars_gs_ns.partition.run import PartitionConfig, compute_partition, load_partition, write_partition
+from stars_gs_ns.regularization.photometric import masked_photometric_loss
+from stars_gs_ns.partition.io import load_partition
+from stars_gs_ns.partition.run import PartitionConfig, compute_partition, write_partition
 from stars_gs_ns.training.run import build_config
 
 PARTITION_TAU = 5  # PartitionConfig's and the dataparser's default track filter

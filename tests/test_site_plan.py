@@ -16,7 +16,8 @@ import pytest
 from stars_gs_ns.site import plan as planning
 from stars_gs_ns.site.command import Train
 from stars_gs_ns.partition import io
-from stars_gs_ns.partition.run import PartitionConfig, load_partition
+from stars_gs_ns.partition.io import load_partition
+from stars_gs_ns.partition.run import PartitionConfig
 from stars_gs_ns.refine.boundary import RefineConfig
 
 ITERS, REFINE_ITERS = 600, 40

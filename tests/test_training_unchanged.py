@@ -8,12 +8,10 @@ each densification and rebuilt), its losses, the update modulation and the surfa
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 
 FIXTURE = Path(__file__).parent / "fixtures" / "tiny_training_before_move.json"

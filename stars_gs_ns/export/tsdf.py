@@ -19,7 +19,7 @@ import torch
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from stars_gs_ns.model.stars_gs import splat_median_depth
+from stars_gs_ns.render import splat_median_depth
 from stars_gs_ns.partition.io import load_partition
 
 # OpenGL (nerfstudio) camera axes -> OpenCV (open3d / COLMAP) camera axes

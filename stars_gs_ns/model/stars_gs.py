@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple, Type, Union
 
-import numpy as np
 import torch
 import tyro
 from pytorch_msssim import SSIM
@@ -41,7 +40,8 @@ from stars_gs_ns.model.ray_bundle import camera_from_ray_bundle
 from stars_gs_ns.neighbourhood.strategy import (REMOVED_SPEED_MESSAGE, REMOVED_SPEED_OPTIONS, NeighbourhoodConfig,
                                                upgrade_flat_options)
 from stars_gs_ns.partition.features import covariance_features
-from stars_gs_ns.partition.io import load_partition_points
+from stars_gs_ns.partition.io import apply_partition_features
+from stars_gs_ns.regularization.photometric import masked_photometric_loss, masked_psnr
 from stars_gs_ns.regularization.surface import binarization_loss, depth_variance_loss, flatness_loss
 from stars_gs_ns.render.channels import geometry_features, geometry_maps
 from stars_gs_ns.training.schedule import ramp_weight
@@ -159,7 +159,9 @@ class StarsGSModel(SplatfactoModel):
         # region training (StarsGSDataManager) names its partition in the metadata
         partition = cfg.partition or (self.kwargs.get("metadata") or {}).get("partition_dir")
         if partition is not None and self.seed_points is not None and not cfg.random_init:
-            self._apply_partition_features(shape, Path(partition), seed_rows)
+            meta = self.kwargs.get("metadata") or {}
+            hit = apply_partition_features(shape, Path(partition), meta, None if seed_rows is None else seed_rows.numpy())
+            CONSOLE.log(f"Partition features for {hit} of {len(means)} seed Gaussians from {partition}")
         scales = torch.log(avg_dist.repeat(1, 3))
         quats = random_quat_tensor(n)
         if cfg.align_init_to_normals and self.seed_points is not None and not cfg.random_init:
@@ -196,27 +198,6 @@ class StarsGSModel(SplatfactoModel):
         self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key)
         self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
         self.neighbourhood = cfg.neighbourhood.setup(accel=cfg.accel)
-
-    def _apply_partition_features(self, shape: Dict[str, np.ndarray], partition: Path,
-                                  seed_rows: Optional[torch.Tensor] = None) -> None:
-        """Overwrite kNN features of seed points with the partition's (robust normals rotated into
-        the training frame). `seed_rows`: the seed points kept under the budget (None: all)."""
-        meta = self.kwargs.get("metadata") or {}
-        if "points3D_ids" not in meta or "colmap_to_ns_rotation" not in meta:
-            raise ValueError("--pipeline.model.partition needs the stars-colmap dataparser (COLMAP point ids)")
-        seed_ids = np.asarray(meta["points3D_ids"])
-        if seed_rows is not None:
-            seed_ids = seed_ids[seed_rows.numpy()]
-        part = load_partition_points(partition)
-        order = np.argsort(part["point_ids"])
-        pos = np.clip(np.searchsorted(part["point_ids"], seed_ids, sorter=order), 0, len(order) - 1)
-        rows = order[pos]
-        hit = part["point_ids"][rows] == seed_ids
-        R = np.asarray(meta["colmap_to_ns_rotation"], np.float64)
-        shape["normal"][hit] = part["normal"][rows[hit]] @ R.T
-        shape["planarity"][hit] = part["planarity"][rows[hit]]
-        shape["curvature"][hit] = part["curvature"][rows[hit]]
-        CONSOLE.log(f"Partition features for {int(hit.sum())} of {len(seed_ids)} seed Gaussians from {partition}")
 
     def load_state_dict(self, state_dict, **kwargs):
         super().load_state_dict(state_dict, **kwargs)  # splatfacto re-creates every Gaussian tensor
@@ -416,7 +397,7 @@ class StarsGSModel(SplatfactoModel):
     @torch.no_grad()
     def get_median_depth(self, camera: Cameras) -> torch.Tensor:
         """Median depth [H, W, 1] of one camera at full resolution (0 where no surface)."""
-        return splat_median_depth(self, camera, self.backend)
+        return render.splat_median_depth(self, camera, self.backend)
 
     @torch.no_grad()
     def get_outputs_for_camera_ray_bundle(self, camera_ray_bundle) -> Dict[str, torch.Tensor]:
@@ -446,55 +427,3 @@ class StarsGSModel(SplatfactoModel):
         if lpips is not None:  # unavailable offline: reported by omission, never as 0
             metrics["lpips"] = float(lpips)
         return metrics, {"img": combined_rgb}
-
-
-def masked_psnr(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """PSNR (data range 1) over the pixels of `mask`. pred, gt: [H, W, 3]; mask: [H, W, 1] bool."""
-    m = mask[..., 0]
-    mse = ((pred - gt)[m] ** 2).mean() if m.any() else ((pred - gt) ** 2).mean()
-    return -10.0 * torch.log10(mse.clamp_min(1e-10))
-
-
-def masked_photometric_loss(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, ssim, ssim_lambda: float
-                            ) -> torch.Tensor:
-    """(1 - l) L1 + l (1 - SSIM) over the pixels of `mask`, as a mean over those pixels.
-
-    Args:
-        pred, gt: [H, W, 3] images.
-        mask: [H, W, 1] bool.
-        ssim: an SSIM module (pytorch_msssim, size_average=True).
-    Outside pixels are zeroed in both images, so they cannot change the loss; SSIM's windows that
-    straddle the mask edge see zeros there. Both terms are divided by the mask's share of pixels,
-    so a small region is not down-weighted against a large one.
-    """
-    m = mask.to(pred.dtype)
-    area = m.sum().clamp_min(1.0)
-    l1 = ((pred - gt).abs() * m).sum() / (3.0 * area)
-    share = area / m.numel()
-    pm, gm = (pred * m).permute(2, 0, 1)[None], (gt * m).permute(2, 0, 1)[None]
-    sim = (1.0 - ssim(gm, pm)) / share
-    return (1.0 - ssim_lambda) * l1 + ssim_lambda * sim
-
-
-@torch.no_grad()
-def splat_median_depth(model: SplatfactoModel, camera: Cameras, backend: Optional[render.Backend] = None) -> torch.Tensor:
-    """Median depth [H, W, 1] of one camera for any splatfacto-family model (0 where no surface).
-
-    Works on nerfstudio's own SplatfactoModel too, so baselines go through the same mesh extraction.
-    """
-    assert camera.shape[0] == 1, "one camera at a time"
-    camera = camera.to(model.device)
-    backend = backend or render.resolve_backend("auto", model.device)
-    K = camera.get_intrinsics_matrices().to(model.device)
-    return render.median_depth(
-        backend,
-        means=model.means,
-        quats=model.quats,
-        scales=torch.exp(model.scales),
-        opacities=torch.sigmoid(model.opacities).squeeze(-1),
-        viewmats=get_viewmat(camera.camera_to_worlds),
-        Ks=K,
-        width=int(camera.width.item()),
-        height=int(camera.height.item()),
-        rasterize_mode=model.config.rasterize_mode,
-    )[0]

@@ -311,3 +311,32 @@ def load_region_points(partition_dir: Path) -> Tuple[np.ndarray, np.ndarray]:
     """(xyz [N, 3] COLMAP frame, region id [N]) of the points of a partition folder."""
     p = load_partition_points(partition_dir)
     return p["xyz"], p["region"]
+
+
+def apply_partition_features(shape: Dict[str, np.ndarray], partition_dir: Path, metadata: dict,
+                             seed_rows: Optional[np.ndarray] = None) -> int:
+    """Overwrite the kNN features of seed points, in place, with a partition's (its robust normals
+    rotated into the training frame, its planarity and curvature), matched by COLMAP point id.
+
+    Args:
+        shape: "normal" [M, 3], "planarity" [M], "curvature" [M] of the M seed points.
+        metadata: the stars-colmap dataparser's (points3D_ids [N], colmap_to_ns_rotation [3, 3]).
+        seed_rows: [M] rows of the N seed points kept (a Gaussian budget), None: all.
+    Returns:
+        the number of seed points the partition covered.
+    """
+    if "points3D_ids" not in metadata or "colmap_to_ns_rotation" not in metadata:
+        raise ValueError("--pipeline.model.partition needs the stars-colmap dataparser (COLMAP point ids)")
+    seed_ids = np.asarray(metadata["points3D_ids"])
+    if seed_rows is not None:
+        seed_ids = seed_ids[seed_rows]
+    part = load_partition_points(partition_dir)
+    order = np.argsort(part["point_ids"])
+    pos = np.clip(np.searchsorted(part["point_ids"], seed_ids, sorter=order), 0, len(order) - 1)
+    rows = order[pos]
+    hit = part["point_ids"][rows] == seed_ids
+    R = np.asarray(metadata["colmap_to_ns_rotation"], np.float64)
+    shape["normal"][hit] = part["normal"][rows[hit]] @ R.T
+    shape["planarity"][hit] = part["planarity"][rows[hit]]
+    shape["curvature"][hit] = part["curvature"][rows[hit]]
+    return int(hit.sum())

@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from stars_gs_ns.partition import baselines, features, io, rag, supervoxel, view_assignment as views_mod
 from stars_gs_ns.partition.frame import SiteFrame
-from stars_gs_ns.partition.io import SCHEMA, SCHEMA_VERSION, load_partition  # noqa: F401 (re-exported)
+from stars_gs_ns.partition.io import SCHEMA, SCHEMA_VERSION
 from stars_gs_ns.partition.normals import parse_source
 from stars_gs_ns.partition.preview import write_preview, write_regions_ply
 from stars_gs_ns.partition.types import Features, PointSet, Views

@@ -55,7 +55,7 @@ from pytorch_msssim import SSIM
 from scipy.spatial import cKDTree
 
 from stars_gs_ns import render
-from stars_gs_ns.model.stars_gs import masked_photometric_loss
+from stars_gs_ns.regularization.photometric import masked_photometric_loss
 
 GEOMETRIC = ("means", "scales", "quats", "features_dc", "features_rest", "opacities")
 LEARNING_RATES = {"means": 1.6e-5, "scales": 0.005, "quats": 0.001, "features_dc": 0.0025,

@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Literal, Optional
 
 import torch
+from nerfstudio.models.splatfacto import get_viewmat
 from torch import Tensor
 
 Backend = Literal["gsplat", "torch"]
@@ -93,3 +94,28 @@ def median_depth(backend: Backend, **kwargs) -> Tensor:
     from stars_gs_ns.render.torch_rasterizer import median_depth as torch_median_depth
 
     return torch_median_depth(**kwargs)
+
+
+@torch.no_grad()
+def splat_median_depth(model, camera, backend: Optional[Backend] = None) -> Tensor:
+    """Median depth [H, W, 1] of one camera (nerfstudio Cameras, one) for any splatfacto-family
+    model (0 where no surface).
+
+    Works on nerfstudio's own SplatfactoModel too, so baselines go through the same mesh extraction.
+    """
+    assert camera.shape[0] == 1, "one camera at a time"
+    camera = camera.to(model.device)
+    backend = backend or resolve_backend("auto", model.device)
+    K = camera.get_intrinsics_matrices().to(model.device)
+    return median_depth(
+        backend,
+        means=model.means,
+        quats=model.quats,
+        scales=torch.exp(model.scales),
+        opacities=torch.sigmoid(model.opacities).squeeze(-1),
+        viewmats=get_viewmat(camera.camera_to_worlds),
+        Ks=K,
+        width=int(camera.width.item()),
+        height=int(camera.height.item()),
+        rasterize_mode=model.config.rasterize_mode,
+    )[0]
