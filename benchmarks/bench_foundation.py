@@ -252,7 +252,7 @@ def configs(data: Path, iterations: int):
 
     from method_configs.stars_gs import stars_gs_trainer_config
     from stars_gs_ns.training.ablations import ABLATIONS
-    from stars_gs_ns.training.run import set_dotted
+    from stars_gs_ns.training.launch import set_dotted
 
     def common(cfg):
         cfg.max_num_iterations = iterations

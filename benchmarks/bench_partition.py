@@ -61,7 +61,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from stars_gs_ns.partition import io
-    from stars_gs_ns.partition.run import PartitionConfig, compute_partition
+    from stars_gs_ns.partition.compute import PartitionConfig, compute_partition
     from stars_gs_ns.synthetic.aerial import make_aerial_scene
 
     scene = make_aerial_scene(Path(tempfile.mkdtemp()) / "small", preset="small", progress=False)

@@ -38,7 +38,7 @@ def main() -> None:
     from stars_gs_ns.export.mesh import extract_mesh
     from stars_gs_ns.export.tsdf import TSDFParams
     from stars_gs_ns.site.command import Train
-    from stars_gs_ns.partition.run import PartitionConfig
+    from stars_gs_ns.partition.compute import PartitionConfig
     from stars_gs_ns.refine.boundary import RefineConfig
 
     args.out.mkdir(parents=True, exist_ok=True)

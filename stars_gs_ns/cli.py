@@ -21,13 +21,13 @@ from stars_gs_ns.export.gaussians import ExportGaussians
 from stars_gs_ns.export.mesh import ExportMesh, ExportViews, extract_mesh
 from stars_gs_ns.export.regions import ExportRegions
 from stars_gs_ns.export.tsdf import TSDFParams
-from stars_gs_ns.partition.run import PartitionConfig, compute_partition, write_partition
+from stars_gs_ns.partition.compute import PartitionConfig, compute_partition, write_partition
 from stars_gs_ns.partition.view_assignment import band_neighbours
 from stars_gs_ns.site.command import Train
 from stars_gs_ns.synthetic.aerial import make_aerial_scene
 from stars_gs_ns.synthetic.synth_cli import Synth
 from stars_gs_ns.synthetic.tiny import make_tiny_scene
-from stars_gs_ns.training.run import train_for_demo
+from stars_gs_ns.training.launch import train_for_demo
 from stars_gs_ns.training.schedule import DEMO_PRESETS
 from stars_gs_ns.utils.atomic import atomic_write_text
 

@@ -16,7 +16,7 @@ ITERS = 100
 
 @pytest.fixture(scope="module")
 def trained(tiny_scene, tmp_path_factory):
-    from stars_gs_ns.training.run import build_config
+    from stars_gs_ns.training.launch import build_config
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny tensors: one thread is faster, and much faster on a busy machine

@@ -23,7 +23,7 @@ from stars_gs_ns.data.colmap_check import ColmapModelError
 from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
 from stars_gs_ns.data.errors import StarsDataError
 from stars_gs_ns.partition import io
-from stars_gs_ns.partition.run import PartitionConfig, compute_partition
+from stars_gs_ns.partition.compute import PartitionConfig, compute_partition
 
 STARS_GS = str(Path(sys.executable).parent / "stars-gs")
 

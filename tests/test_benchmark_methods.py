@@ -30,13 +30,13 @@ def test_bad_method_names_say_what_to_write(name, message):
 
 def test_variant_overrides_reach_the_trainer_config(tmp_path, monkeypatch):
     """train_for_demo applies a variant's overrides on top of the method's schedule."""
-    from stars_gs_ns.training import run
+    from stars_gs_ns.training import launch
     from stars_gs_ns.training.schedule import neighbourhood_schedule
 
     seen = {}
-    monkeypatch.setattr(run, "train_stars_gs", lambda **kw: seen.update(kw) or tmp_path / "config.yml")
+    monkeypatch.setattr(launch, "train_stars_gs", lambda **kw: seen.update(kw) or tmp_path / "config.yml")
     m = get_method("stars-gs+refine_every=77+flat_lambda=0.5")
-    run.train_for_demo(tmp_path, tmp_path / "out", 10000, m.model, overrides=dict(m.overrides))
+    launch.train_for_demo(tmp_path, tmp_path / "out", 10000, m.model, overrides=dict(m.overrides))
     extra = seen["extra"]
     assert extra["pipeline.model.refine_every"] == 77 and extra["pipeline.model.flat_lambda"] == 0.5
     start = "pipeline.model.neighbourhood.start"

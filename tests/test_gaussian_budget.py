@@ -228,23 +228,23 @@ def test_budget_set_after_construction_is_checked_at_setup():
 # ---------------------------------------------------------------- benchmark
 def test_budget_variant_and_option_reach_the_model_config(tmp_path, monkeypatch):
     from stars_gs_ns.benchmark.methods import get_method
-    from stars_gs_ns.training import run
+    from stars_gs_ns.training import launch
 
     m = get_method("stars-gs+max_gaussians=4000")
     assert dict(m.overrides) == {"pipeline.model.max_gaussians": 4000}
     with pytest.raises(ValueError, match="stars-gs\\+max_gaussians=0.*>= 1"):
         get_method("stars-gs+max_gaussians=0")
     seen = {}
-    monkeypatch.setattr(run, "train_stars_gs", lambda **kw: seen.update(kw) or tmp_path / "config.yml")
-    run.train_for_demo(tmp_path, tmp_path / "out", 100, m.model, overrides=dict(m.overrides))
-    config = run.build_config(tmp_path, tmp_path / "out", 100, extra=seen["extra"])
+    monkeypatch.setattr(launch, "train_stars_gs", lambda **kw: seen.update(kw) or tmp_path / "config.yml")
+    launch.train_for_demo(tmp_path, tmp_path / "out", 100, m.model, overrides=dict(m.overrides))
+    config = launch.build_config(tmp_path, tmp_path / "out", 100, extra=seen["extra"])
     assert config.pipeline.model.max_gaussians == 4000
-    run.train_for_demo(tmp_path, tmp_path / "out", 100, "stars-2dgs", max_gaussians=777)
+    launch.train_for_demo(tmp_path, tmp_path / "out", 100, "stars-2dgs", max_gaussians=777)
     assert seen["extra"]["pipeline.model.max_gaussians"] == 777
-    run.train_for_demo(tmp_path, tmp_path / "out", 100, "stars-gs", max_gaussians=5, overrides=dict(m.overrides))
+    launch.train_for_demo(tmp_path, tmp_path / "out", 100, "stars-gs", max_gaussians=5, overrides=dict(m.overrides))
     assert seen["extra"]["pipeline.model.max_gaussians"] == 4000  # the variant's own wins
     with pytest.raises(ValueError, match="splatfacto"):
-        run.train_for_demo(tmp_path, tmp_path / "out", 100, "splatfacto", max_gaussians=5)
+        launch.train_for_demo(tmp_path, tmp_path / "out", 100, "splatfacto", max_gaussians=5)
 
 
 def test_benchmark_rows_and_keys_carry_the_budget(tmp_path, monkeypatch):

@@ -249,7 +249,7 @@ def aerial(tmp_path_factory) -> Path:
 
 def test_changing_merge_redoes_the_merge_but_not_the_regions(aerial, tmp_path):
     from stars_gs_ns.site.command import Train
-    from stars_gs_ns.partition.run import PartitionConfig
+    from stars_gs_ns.partition.compute import PartitionConfig
 
     out = tmp_path / "out"
 

@@ -152,7 +152,7 @@ def test_partition_normals_initialise_the_seed_gaussians(tiny_scene, tmp_path):
     from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
     from stars_gs_ns.partition.io import load_partition_points
     from stars_gs_ns.model.stars_gs import StarsGSModelConfig
-    from stars_gs_ns.partition.run import PartitionConfig, compute_partition, write_partition
+    from stars_gs_ns.partition.compute import PartitionConfig, compute_partition, write_partition
 
     parts = tmp_path / "partitions"
     write_partition(compute_partition(tiny_scene, PartitionConfig(k_total=2)), tiny_scene, PartitionConfig(k_total=2),

@@ -14,7 +14,7 @@ from nerfstudio.configs.method_configs import AnnotatedBaseConfigUnion
 from method_configs.stars_gs import stars_gs_trainer_config
 from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 from stars_gs_ns.neighbourhood.strategy import LEGACY_OPTIONS, REMOVED_SPEED_OPTIONS, NeighbourhoodConfig
-from stars_gs_ns.training.run import set_dotted
+from stars_gs_ns.training.launch import set_dotted
 from stars_gs_ns.utils import safe_config
 
 
@@ -93,7 +93,7 @@ def test_an_old_config_yml_loads_into_the_nested_options(loader):
 
 def test_study_variants_in_old_and_new_names_reach_the_same_option():
     from stars_gs_ns.benchmark.methods import get_method
-    from stars_gs_ns.training.run import build_config
+    from stars_gs_ns.training.launch import build_config
 
     new, old = get_method("stars-gs+neighbourhood.lambda_max=0.2"), get_method("stars-gs+nbr_lambda_max=0.2")
     assert dict(new.overrides) == {"pipeline.model.neighbourhood.lambda_max": 0.2}

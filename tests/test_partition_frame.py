@@ -13,7 +13,7 @@ import pytest
 
 from stars_gs_ns.partition.frame import SiteFrame, site_frame
 from stars_gs_ns.partition.io import load_partition
-from stars_gs_ns.partition.run import PartitionConfig, compute_partition, partition_frame, write_partition
+from stars_gs_ns.partition.compute import PartitionConfig, compute_partition, partition_frame, write_partition
 
 SHIFT = np.array([3.0, -7.0, 11.0])
 

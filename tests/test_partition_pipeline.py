@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from stars_gs_ns.partition.io import load_partition
-from stars_gs_ns.partition.run import PartitionConfig, compute_partition, write_partition
+from stars_gs_ns.partition.compute import PartitionConfig, compute_partition, write_partition
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,7 @@ import torch
 
 from stars_gs_ns.site.command import Train
 from stars_gs_ns.partition.io import load_partition
-from stars_gs_ns.partition.run import PartitionConfig
+from stars_gs_ns.partition.compute import PartitionConfig
 from stars_gs_ns.refine.boundary import GEOMETRIC, RefineConfig
 
 ITERS, REFINE_ITERS = 30, 10
@@ -133,7 +133,7 @@ def test_merge_keeps_owned_gaussians_and_renders_regions_as_well(run):
     from stars_gs_ns.regularization.photometric import masked_psnr
     from stars_gs_ns.refine.stage import SceneData, merge_all
     from stars_gs_ns.merge.ownership import PREFIX, partition_labels
-    from stars_gs_ns.training.regions import RegionJob
+    from stars_gs_ns.training.region_job import RegionJob
 
     doc = _manifest(run)
     jobs = [RegionJob.read(p) for p in sorted((run / "regions").glob("region_*/job.json"))]
@@ -184,7 +184,7 @@ def test_failed_region_is_reported_others_finish_and_rerun_resumes(aerial, tmp_p
     shutil.copytree(aerial, scene)
     out = tmp_path / "out"
     t = _train(scene, out)
-    from stars_gs_ns.partition.run import compute_partition, write_partition
+    from stars_gs_ns.partition.compute import compute_partition, write_partition
 
     write_partition(compute_partition(scene, t.partition, progress=False), scene, t.partition, out / "partitions",
                     progress=False)
@@ -235,7 +235,7 @@ def test_local_executor_shares_gpus_round_robin_when_asked_for_more_slots(tmp_pa
     """max_parallel above the GPU count runs that many regions at once, pinned to the GPUs in
     turn (the GPU's memory is ample for small regions; their steps are launch-bound)."""
     from stars_gs_ns.site import executors
-    from stars_gs_ns.training.regions import RegionJob
+    from stars_gs_ns.training.region_job import RegionJob
 
     launched, live = [], set()
 

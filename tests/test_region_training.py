@@ -21,8 +21,8 @@ from pytorch_msssim import SSIM
 
 from stars_gs_ns.regularization.photometric import masked_photometric_loss
 from stars_gs_ns.partition.io import load_partition
-from stars_gs_ns.partition.run import PartitionConfig, compute_partition, write_partition
-from stars_gs_ns.training.run import build_config
+from stars_gs_ns.partition.compute import PartitionConfig, compute_partition, write_partition
+from stars_gs_ns.training.launch import build_config
 
 PARTITION_TAU = 5  # PartitionConfig's and the dataparser's default track filter
 STRICT_TAU = 8  # a stricter dataparser filter: some of a region's points must then be dropped
@@ -335,7 +335,7 @@ def test_model_loss_ignores_outside_pixels_at_downscaled_resolution(region_train
 
 # ---------------------------------------------------------------- 6. a short region job
 def test_region_job_writes_done_with_checkpoint(aerial, partition, tmp_path):
-    from stars_gs_ns.training.regions import RegionJob, train_region
+    from stars_gs_ns.training.region_job import RegionJob, train_region
 
     part_dir, doc = partition
     rid, iters = 1, 20

@@ -64,7 +64,7 @@ def _write_ply(path: Path, verts, faces) -> Path:
 
 def _write_partition(scene: Path, out: Path) -> Path:
     """A 3-region, 2-band partition of SfM points on a 0.5 m grid, through the real writer."""
-    from stars_gs_ns.partition.run import PartitionConfig, PartitionResult, write_partition
+    from stars_gs_ns.partition.compute import PartitionConfig, PartitionResult, write_partition
     from stars_gs_ns.partition.types import Features, PointSet, Views
     from stars_gs_ns.partition.view_assignment import Band
 

@@ -17,7 +17,7 @@ from stars_gs_ns.site import plan as planning
 from stars_gs_ns.site.command import Train
 from stars_gs_ns.partition import io
 from stars_gs_ns.partition.io import load_partition
-from stars_gs_ns.partition.run import PartitionConfig
+from stars_gs_ns.partition.compute import PartitionConfig
 from stars_gs_ns.refine.boundary import RefineConfig
 
 ITERS, REFINE_ITERS = 600, 40
@@ -142,7 +142,7 @@ def test_estimate_respects_max_gaussians(planned, tiny_scene, tmp_path, monkeypa
         assert row["source"] == ("budget" if row["gaussians"] == 1000 else "growth")
     assert any(r["source"] == "budget" for r in plan["regions"])
     # the budget reaches every region's model config through the jobs' dotted overrides (as --extra)
-    from stars_gs_ns.training.regions import region_config
+    from stars_gs_ns.training.region_job import region_config
 
     assert [j.extra["pipeline.model.max_gaussians"] for j in jobs] == [1000, 1000]
     assert region_config(jobs[0]).pipeline.model.max_gaussians == 1000

@@ -23,7 +23,7 @@ import pytest
 import torch
 
 from stars_gs_ns.site.command import Train
-from stars_gs_ns.partition.run import PartitionConfig
+from stars_gs_ns.partition.compute import PartitionConfig
 from stars_gs_ns.refine.boundary import RefineConfig
 
 ITERS, REFINE_ITERS = 30, 10
@@ -96,7 +96,7 @@ def test_replaced_checkpoint_redoes_refinement_merge_and_mesh(site, aerial, tmp_
     """A different checkpoint at the same path: the pair, merge and mesh are recomputed from it.
     Before: the old model's band updates were applied to it and the old merge/mesh kept (exit 0)."""
     from stars_gs_ns.refine.stage import merge_all
-    from stars_gs_ns.training.regions import RegionJob
+    from stars_gs_ns.training.region_job import RegionJob
     from stars_gs_ns.utils.fingerprint import file_sha256
 
     stale_pair = tmp_path / PAIR.name
@@ -237,7 +237,7 @@ def test_orphan_region_process_is_reported_and_stopped(site, aerial, capsys):
     from stars_gs_ns.utils.processes import hostname, pid_alive
 
     job = str(site / "regions" / "region_000" / "job.json")
-    fake = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)", "stars_gs_ns.training.regions", job])
+    fake = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)", "stars_gs_ns.training.region_job", job])
     try:
         doc = _manifest(site)
         doc["regions"]["0"].update(state="running", pid=fake.pid, host=hostname(), job=job)

@@ -38,7 +38,7 @@ ROWS = 6  # leading rows stored verbatim besides the per-parameter sums
 
 def train_and_summarise(scene: Path, out: Path, overrides=OVERRIDES) -> dict:
     """Train, load the final checkpoint and reduce its Gaussians to a few numbers."""
-    from stars_gs_ns.training.run import train_stars_gs
+    from stars_gs_ns.training.launch import train_stars_gs
 
     torch.manual_seed(0)
     config = train_stars_gs(data=scene, output_dir=out, iterations=ITERATIONS, rasterizer="torch",

@@ -18,7 +18,7 @@ from stars_gs_ns.export.tsdf import (
     parse_crop,
     plan_grid,
 )
-from stars_gs_ns.partition.run import SCHEMA, SCHEMA_VERSION
+from stars_gs_ns.partition.compute import SCHEMA, SCHEMA_VERSION
 
 W, H = 160, 120
 

@@ -35,11 +35,11 @@ from stars_gs_ns.export.view_archive import camera_centres, view_coverage
 from stars_gs_ns.merge.ownership import PREFIX
 from stars_gs_ns.model.budget import check_max_gaussians
 from stars_gs_ns.partition.io import load_colmap
-from stars_gs_ns.partition.run import PartitionConfig
+from stars_gs_ns.partition.compute import PartitionConfig
 from stars_gs_ns.refine.boundary import RefineConfig
 from stars_gs_ns.site.command import Train
 from stars_gs_ns.synthetic.aerial import make_aerial_scene
-from stars_gs_ns.training.run import train_for_demo
+from stars_gs_ns.training.launch import train_for_demo
 from stars_gs_ns.training.schedule import DEMO_PRESETS
 from stars_gs_ns.utils.atomic import atomic_write_text
 from stars_gs_ns.utils.checkpoints import load_checkpoint

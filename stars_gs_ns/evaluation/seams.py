@@ -83,7 +83,7 @@ from stars_gs_ns.evaluation.geometry import (
 from stars_gs_ns.evaluation.geometry_cli import load_crop, load_mesh_or_points, load_points
 from stars_gs_ns.partition.frame import SiteFrame
 from stars_gs_ns.partition.io import load_colmap, load_partition
-from stars_gs_ns.partition.run import partition_frame
+from stars_gs_ns.partition.compute import partition_frame
 from stars_gs_ns.utils.atomic import atomic_file
 
 __all__ = [

@@ -17,7 +17,7 @@ from stars_gs_ns.data.transforms import to_colmap_frame
 from stars_gs_ns.export.mesh import load_run
 from stars_gs_ns.partition.io import load_partition, load_region_points
 from stars_gs_ns.partition.preview import write_preview, write_regions_ply
-from stars_gs_ns.partition.run import partition_frame
+from stars_gs_ns.partition.compute import partition_frame
 
 
 def label_by_nearest(points: np.ndarray, ref_xyz: np.ndarray, ref_labels: np.ndarray) -> np.ndarray:

@@ -36,7 +36,7 @@ from stars_gs_ns.merge.ownership import (MERGE_RULES, PREFIX, band_rule_masks, m
                                        score_band, write_merged_run)
 from stars_gs_ns.refine.boundary import GEOMETRIC, RefineConfig, apply_update, mean_l_ov, median_spacing, refine_pair
 from stars_gs_ns.partition.io import load_partition
-from stars_gs_ns.training.regions import RegionJob
+from stars_gs_ns.training.region_job import RegionJob
 from stars_gs_ns.utils.atomic import atomic_file
 from stars_gs_ns.utils.checkpoints import load_checkpoint, load_safely
 from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp

@@ -56,7 +56,7 @@ from stars_gs_ns.export.tsdf import TSDFParams
 from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 from stars_gs_ns.partition import io
 from stars_gs_ns.partition.io import load_partition
-from stars_gs_ns.partition.run import PartitionConfig, compute_partition, fingerprint, write_partition
+from stars_gs_ns.partition.compute import PartitionConfig, compute_partition, fingerprint, write_partition
 from stars_gs_ns.refine.boundary import RefineConfig
 from stars_gs_ns.refine.stage import merge_all, refine_all, region_results
 from stars_gs_ns.site import plan as planning
@@ -64,7 +64,7 @@ from stars_gs_ns.site.executors import make_executor, visible_gpus
 from stars_gs_ns.site.progress import RegionTable
 from stars_gs_ns.site.size import fit_partition, region_cap
 from stars_gs_ns.training.ablations import method_overrides
-from stars_gs_ns.training.regions import RegionJob
+from stars_gs_ns.training.region_job import RegionJob
 from stars_gs_ns.training.schedule import neighbourhood_schedule, short_schedule
 from stars_gs_ns.utils.atomic import atomic_write_text
 from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp

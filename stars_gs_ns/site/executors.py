@@ -1,6 +1,6 @@
-"""Executors run region jobs (`stars_gs_ns.training.regions.RegionJob`) and report per-region errors.
+"""Executors run region jobs (`stars_gs_ns.training.region_job.RegionJob`) and report per-region errors.
 
-Every job runs as `python -m stars_gs_ns.training.regions JOB.json` with its output in the job's log,
+Every job runs as `python -m stars_gs_ns.training.region_job JOB.json` with its output in the job's log,
 so a crash (even a segfault or an out-of-memory kill) fails that region only. A region process
 exits when the process that launched it dies ($STARS_GS_PARENT_PID, `utils.processes`), and an
 interrupted executor kills the region processes it started. The local executor
@@ -22,7 +22,7 @@ from typing import Callable, Dict, List, Optional
 
 import torch
 
-from stars_gs_ns.training.regions import RegionJob
+from stars_gs_ns.training.region_job import RegionJob
 from stars_gs_ns.utils.processes import PARENT_ENV
 
 Poll = Callable[[], None]
@@ -33,7 +33,7 @@ OnFinish = Optional[Callable[[RegionJob, Optional[str]], None]]
 
 
 def job_command(job: RegionJob) -> List[str]:
-    return [sys.executable, "-m", "stars_gs_ns.training.regions", str(job.write())]
+    return [sys.executable, "-m", "stars_gs_ns.training.region_job", str(job.write())]
 
 
 def job_error(job: RegionJob, rc: int) -> Optional[str]:

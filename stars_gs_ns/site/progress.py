@@ -8,7 +8,7 @@ from typing import List
 from rich.live import Live
 from rich.table import Table
 
-from stars_gs_ns.training.regions import RegionJob
+from stars_gs_ns.training.region_job import RegionJob
 from nerfstudio.utils.rich_utils import CONSOLE
 
 

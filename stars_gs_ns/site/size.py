@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Optional, Tuple
 
-from stars_gs_ns.partition.run import PartitionConfig
+from stars_gs_ns.partition.compute import PartitionConfig
 
 
 def requested_regions(config: PartitionConfig) -> int:

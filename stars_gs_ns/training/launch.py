@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any, Dict, Optional
 
@@ -116,15 +115,3 @@ def build_config(
         if sched is not None and hasattr(sched, "max_steps"):
             sched.max_steps = iterations
     return config
-
-
-def export_gaussians(config_path: Path, ply_path: Path) -> Path:
-    """Write the Gaussians as nerfstudio's `ns-export gaussian-splat` does, to `ply_path`."""
-    from nerfstudio.scripts.exporter import ExportGaussianSplat  # optional: imports open3d (a GPU machine lacks it)
-
-    ply_path = Path(ply_path)
-    tmp_dir = ply_path.parent / f".{ply_path.name}.tmp"
-    ExportGaussianSplat(load_config=Path(config_path), output_dir=tmp_dir).main()
-    os.replace(tmp_dir / "splat.ply", ply_path)
-    tmp_dir.rmdir()
-    return ply_path

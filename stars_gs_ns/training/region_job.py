@@ -1,4 +1,4 @@
-"""Train one partition region in its own process: `python -m stars_gs_ns.training.regions JOB.json`.
+"""Train one partition region in its own process: `python -m stars_gs_ns.training.region_job JOB.json`.
 
 A job is a small JSON document (:class:`RegionJob`), so that any executor (a local subprocess, a
 Ray task on another machine with the same shared storage) can run it. The job folder receives
@@ -24,7 +24,7 @@ from typing import Any, Dict, Optional
 
 import torch
 
-from stars_gs_ns.training.run import build_config
+from stars_gs_ns.training.launch import build_config
 from stars_gs_ns.utils.atomic import atomic_write_text
 from stars_gs_ns.utils.checkpoints import load_checkpoint
 from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
@@ -187,7 +187,7 @@ def _report_progress(trainer, job: RegionJob, t0: float) -> None:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1:
-        print("usage: python -m stars_gs_ns.training.regions JOB.json", file=sys.stderr)
+        print("usage: python -m stars_gs_ns.training.region_job JOB.json", file=sys.stderr)
         return 2
     die_with_parent()
     done = train_region(RegionJob.read(Path(argv[0])))
