@@ -329,19 +329,17 @@ def _gone(pid: int, timeout: float = 10) -> bool:
     return False
 
 
-def test_second_run_on_the_same_folder_is_refused_then_ctrl_c_stops_cleanly(aerial, tmp_path):
-    """Before: both trained every region and broke each other; Ctrl-C printed a traceback and no
-    hint, and run.json said "running" for queued regions and after the interrupt."""
+def test_ctrl_c_stops_cleanly_then_a_second_run_on_the_same_folder_is_refused(aerial, tmp_path):
+    """Before: Ctrl-C printed a traceback and no hint, and run.json said "running" for queued
+    regions and after the interrupt; two runs on one folder both trained every region and broke
+    each other. The interrupt comes as soon as region 0 runs (a 30-step region must not finish
+    first); the second run is started while the resumed first one still has both regions, the
+    refinement and the merge ahead of it."""
     out = tmp_path / "out"
     first = _start(aerial, out)
     try:
         region_pid = _wait_region_running(first, out)
         assert _manifest(out)["regions"]["1"]["state"] == "queued"
-        t0 = time.time()
-        second = subprocess.run(_cli_args(aerial, out), capture_output=True, text=True, timeout=120)
-        assert second.returncode == 2 and time.time() - t0 < 60
-        lines = [ln for ln in second.stderr.splitlines() if ln.startswith("error:")]
-        assert len(lines) == 1 and "in use by another stars-gs train" in lines[0] and f"pid {first.pid}" in lines[0]
         os.killpg(first.pid, signal.SIGINT)  # what Ctrl-C in the terminal does
         _, err = first.communicate(timeout=60)
     finally:
@@ -354,6 +352,19 @@ def test_second_run_on_the_same_folder_is_refused_then_ctrl_c_stops_cleanly(aeri
     assert doc["regions"]["0"]["state"] == "interrupted" and doc["regions"]["1"]["state"] == "queued"
     assert doc["stages"]["regions"]["state"] == "interrupted"
     assert _gone(region_pid)
+
+    resumed = _start(aerial, out)
+    try:
+        _wait_region_running(resumed, out)
+        t0 = time.time()
+        second = subprocess.run(_cli_args(aerial, out), capture_output=True, text=True, timeout=120)
+        assert second.returncode == 2 and time.time() - t0 < 60, second.stderr[-2000:]
+        lines = [ln for ln in second.stderr.splitlines() if ln.startswith("error:")]
+        assert len(lines) == 1 and "in use by another stars-gs train" in lines[0] and f"pid {resumed.pid}" in lines[0]
+    finally:
+        if resumed.poll() is None:
+            os.killpg(resumed.pid, signal.SIGKILL)
+        resumed.communicate(timeout=60)
 
 
 def test_sigterm_of_the_orchestrator_stops_its_regions(aerial, tmp_path):
