@@ -297,11 +297,17 @@ def test_small_site_rule_lowers_the_region_count():
 
 
 # ---------------------------------------------------------------- 2. lock, 4. interrupts
+def _as_from_a_terminal() -> None:
+    """SIGINT at its default, as in a terminal: a test run started in the background (`nohup ... &`,
+    a CI runner) ignores it, the child inherits that, and Python then never raises KeyboardInterrupt."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(scene: Path, out: Path) -> subprocess.Popen:
     """A `stars-gs train` in its own session (a terminal's process group), output captured."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     return subprocess.Popen(_cli_args(scene, out), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True, env=env)
+                            start_new_session=True, env=env, preexec_fn=_as_from_a_terminal)
 
 
 def _wait_region_running(proc: subprocess.Popen, out: Path, timeout: float = 120) -> int:
