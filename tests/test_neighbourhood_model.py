@@ -361,7 +361,8 @@ def test_graph_scores_edges_by_curvature_not_planarity():
     model.gauss_params["curvature"].data = torch.rand(150, 1, generator=g) / 3
     edges = model.neighbourhood.rebuild(model.gauss_params, model.step)
     args = (model.means.detach(), model.gaussian_normals().detach())
-    kw = dict(k=model.config.neighbourhood.k, r_max=model.neighbourhood.radius_used, keep_fraction=model.config.neighbourhood.keep_fraction)
+    nbr = model.config.neighbourhood
+    kw = dict(k=nbr.k, r_max=model.neighbourhood.radius_used, keep_fraction=nbr.keep_fraction)
     assert torch.equal(edges, build_graph(*args, model.curvature[:, 0], **kw))
     assert not torch.equal(edges, build_graph(*args, model.planarity[:, 0], **kw))
 

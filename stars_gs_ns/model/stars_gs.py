@@ -157,9 +157,9 @@ class StarsGSModel(SplatfactoModel):
             features_dc, features_rest = torch.rand(n, 3), torch.zeros((n, dim_sh - 1, 3))
         shape = covariance_features(means.numpy(), k=cfg.feature_knn)
         # region training (StarsGSDataManager) names its partition in the metadata
-        partition = cfg.partition or (self.kwargs.get("metadata") or {}).get("partition_dir")
+        meta = self.kwargs.get("metadata") or {}
+        partition = cfg.partition or meta.get("partition_dir")
         if partition is not None and self.seed_points is not None and not cfg.random_init:
-            meta = self.kwargs.get("metadata") or {}
             hit = apply_partition_features(shape, Path(partition), meta, None if seed_rows is None else seed_rows.numpy())
             CONSOLE.log(f"Partition features for {hit} of {len(means)} seed Gaussians from {partition}")
         scales = torch.log(avg_dist.repeat(1, 3))

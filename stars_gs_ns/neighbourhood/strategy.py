@@ -43,9 +43,19 @@ from stars_gs_ns.training.schedule import ramp_weight
 Accel = Literal["auto", "eager"]
 
 
-def _was(old: str):
-    """The flag an option had before the neighbourhood had its own config (kept for one release)."""
-    return tyro.conf.arg(aliases=("--pipeline.model." + old.replace("_", "-"),))
+LEGACY_OPTIONS: Dict[str, str] = {
+    "nbr_k": "k", "nbr_r_max": "r_max", "nbr_radius_from": "radius_from", "nbr_loss_reduction": "loss_reduction",
+    "nbr_keep_fraction": "keep_fraction", "nbr_lambda_max": "lambda_max", "nbr_start_step": "start",
+    "nbr_ramp_steps": "ramp", "nbr_modulation": "modulation", "nbr_rebuild_every": "rebuild_every",
+}
+"""The model's flat options before the neighbourhood had its own config: old name -> field of
+NeighbourhoodConfig (`--pipeline.model.nbr-k` is `--pipeline.model.neighbourhood.k`)."""
+_FLAT_NAME = {new: old for old, new in LEGACY_OPTIONS.items()} | {"mode": "neighbourhood"}
+
+
+def _was(field_name: str):
+    """The field's flag from before the neighbourhood had its own config, as an alias (one release)."""
+    return tyro.conf.arg(aliases=("--pipeline.model." + _FLAT_NAME[field_name].replace("_", "-"),))
 
 
 @dataclass
@@ -53,30 +63,30 @@ class NeighbourhoodConfig(InstantiateConfig):
     """The neighbourhood constraints (`--pipeline.model.neighbourhood.*`)."""
 
     _target: Type = field(default_factory=lambda: NeighbourhoodStrategy)
-    mode: Annotated[Literal["graph", "depth-normal", "off"], _was("neighbourhood")] = "graph"
+    mode: Annotated[Literal["graph", "depth-normal", "off"], _was("mode")] = "graph"
     """graph: the geometry-aware graph (L_nor + L_tan + update modulation); depth-normal: the
     conventional per-pixel depth-normal consistency (ablation); off: none (ablation)."""
-    k: Annotated[int, _was("nbr_k")] = 20
+    k: Annotated[int, _was("k")] = 20
     """Nearest Gaussians considered per node."""
-    r_max: Annotated[float, _was("nbr_r_max")] = 0.0
+    r_max: Annotated[float, _was("r_max")] = 0.0
     """Neighbour radius (training-frame units); 0: from `radius_from`, re-read at each full rebuild."""
-    radius_from: Annotated[Literal["scales", "diagonal"], _was("nbr_radius_from")] = "scales"
+    radius_from: Annotated[Literal["scales", "diagonal"], _was("radius_from")] = "scales"
     """With r_max = 0: scales = 3 x the median largest Gaussian scale (follows densification);
     diagonal = the paper's 0.005 x the diagonal of the Gaussians' bounding box."""
-    loss_reduction: Annotated[Literal["mean", "sum"], _was("nbr_loss_reduction")] = "mean"
+    loss_reduction: Annotated[Literal["mean", "sum"], _was("loss_reduction")] = "mean"
     """mean: L_nor and L_tan are means over the edges and L_tan is divided by the squared median
     edge length, so lambda means the same at any scene size and Gaussian count; sum: the paper's
     sums over the edges, L_tan in training-frame units (scale lambda down by about the edge count)."""
-    keep_fraction: Annotated[float, _was("nbr_keep_fraction")] = 0.5
+    keep_fraction: Annotated[float, _was("keep_fraction")] = 0.5
     """Share of each node's best-scoring candidate edges kept (then symmetric union)."""
-    lambda_max: Annotated[float, _was("nbr_lambda_max")] = 0.01
-    start: Annotated[int, _was("nbr_start_step")] = 7000
+    lambda_max: Annotated[float, _was("lambda_max")] = 0.01
+    start: Annotated[int, _was("start")] = 7000
     """First step with the constraints on (the paper's 7k of 30k)."""
-    ramp: Annotated[int, _was("nbr_ramp_steps")] = 15000
+    ramp: Annotated[int, _was("ramp")] = 15000
     """lambda ramps linearly from 0.5 to 1 x lambda_max over this many steps after the start."""
-    modulation: Annotated[bool, _was("nbr_modulation")] = True
+    modulation: Annotated[bool, _was("modulation")] = True
     """Scale each Gaussian's committed geometric update by w = exp(-|n_hat - n_bar|)."""
-    rebuild_every: Annotated[int, _was("nbr_rebuild_every")] = 3000
+    rebuild_every: Annotated[int, _was("rebuild_every")] = 3000
     """Full graph rebuild every this many steps (safety net for the incremental updates); 0: never."""
 
 
@@ -266,7 +276,7 @@ class NeighbourhoodStrategy:
         self.nodes = params["means"].shape[0]
         self.edges = update_graph_after_densify(
             self.edges, parent, params["means"].detach(), self.normals(params).detach(), params["curvature"][:, 0],
-            k=cfg.k, r_max=self.radius(params) if self.radius_used is None else self.radius_used,
+            k=cfg.k, r_max=self.radius_used,  # set by the build that made self.edges
             keep_fraction=cfg.keep_fraction,
         )
         copies = torch.bincount(parent, minlength=n_old)
@@ -277,13 +287,6 @@ class NeighbourhoodStrategy:
                 values[fresh] = interpolate_attributes(self.edges, values, fresh)
 
 
-LEGACY_OPTIONS: Dict[str, str] = {
-    "nbr_k": "k", "nbr_r_max": "r_max", "nbr_radius_from": "radius_from", "nbr_loss_reduction": "loss_reduction",
-    "nbr_keep_fraction": "keep_fraction", "nbr_lambda_max": "lambda_max", "nbr_start_step": "start",
-    "nbr_ramp_steps": "ramp", "nbr_modulation": "modulation", "nbr_rebuild_every": "rebuild_every",
-}
-"""The model's flat options before the neighbourhood had its own config: old name -> field of
-NeighbourhoodConfig (`--pipeline.model.nbr-k` is `--pipeline.model.neighbourhood.k`)."""
 REMOVED_SPEED_OPTIONS = ("nbr_backend", "nbr_compile", "nbr_overlap", "nbr_triton", "nbr_cuda_graphs",
                          "nbr_spatial_order")
 """Speed switches folded into the model's one `accel` option (spatial order removed: no measured gain)."""
