@@ -128,3 +128,17 @@ def test_markdown_shows_image_metrics_for_scenes_without_ground_truth():
     only = markdown([site], ["site"], ["full"])
     assert "## Image metrics per scene" in only and "Planarity" not in only and "mean F1" not in only
     assert "| full | 29.50 | 0.900 | 29.50 |" in only
+
+
+def test_help_names_every_method_and_preset(capsys):
+    import tyro
+
+    from stars_gs_ns.synthetic.aerial import PRESETS
+
+    with pytest.raises(SystemExit):
+        tyro.cli(Benchmark, args=["--help"])
+    text = " ".join(capsys.readouterr().out.replace("│", " ").split())
+    listed = text.split("Comma-separated (default all):", 1)[1].split(". A study variant", 1)[0]
+    assert set(listed.replace(",", " ").split()) == set(METHODS)
+    for preset in PRESETS:
+        assert preset in text.split("PRESET:SEED", 1)[1].split("[NAME=]PATH", 1)[0], preset

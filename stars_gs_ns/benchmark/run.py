@@ -93,10 +93,12 @@ class Benchmark:
     """Train, mesh and score every (scene, method) cell; write results.json, results.md and plots."""
 
     scenes: Tuple[str, ...] = ("city:0", "city:1", "city:2")
-    """PRESET:SEED (synthetic with ground truth: tiny, small, city) or [NAME=]PATH (COLMAP folder, images only)."""
+    """PRESET:SEED (synthetic with ground truth: tiny, small, city, city-bench) or [NAME=]PATH (COLMAP folder,
+    images only)."""
     methods: Optional[str] = None
-    """Comma-separated (default all): splatfacto, stars-gs, grid, density, no-refine, no-neighbourhood,
-    depth-normal, no-surface, uniform-surface, full."""
+    """Comma-separated (default all): splatfacto, 2dgs, stars-gs, no-neighbourhood, depth-normal, no-surface,
+    uniform-surface, grid, density, no-refine, full. A study variant of a single-model method is
+    METHOD+OPTION=VALUE (a model option or a dotted config path), e.g. stars-gs+neighbourhood.lambda_max=0.1."""
     out: Path = Path("runs/benchmark")
     iterations: Optional[int] = None
     """Steps per model (and per region unless --region-iterations); default: the preset's demo schedule."""
