@@ -285,3 +285,30 @@ def test_changing_merge_redoes_the_merge_but_not_the_regions(aerial, tmp_path):
     started = doc["stages"]["merge"]["started"]
     train("nearest-point")  # same rule again: nothing is redone
     assert manifest()["stages"]["merge"]["started"] == started
+
+
+def test_band_lookups_match_a_brute_force_distance_table_at_the_radius():
+    """Refinement's band Gaussians and the merge's (pair, cell) come from one lookup: a centre is in a
+    band when its nearest band point is strictly closer than the radius (points exactly at the radius
+    are out, on integer coordinates so the distances are exact), in the band of its nearest point."""
+    from stars_gs_ns.refine.boundary import band_gaussians, band_membership
+
+    gen = torch.Generator().manual_seed(3)
+    means = torch.randint(-6, 7, (400, 3), generator=gen).double()
+    bands = [torch.randint(-6, 7, (n, 3), generator=gen).double().numpy() for n in (9, 0, 14)]
+    radius = 2.0  # integer lattice: many centres at exactly 2 from a band point
+    dist = [torch.cdist(means, torch.from_numpy(b)) if len(b) else torch.full((len(means), 0), math.inf)
+            for b in bands]
+    nearest = torch.stack([d.min(1).values if d.shape[1] else torch.full((len(means),), math.inf) for d in dist], 1)
+    assert (nearest == radius).any(), "the case at the radius must occur"
+    pair, cell = band_membership(means, bands, radius)
+    for n in range(len(means)):
+        d_best, p_best = nearest[n].min(0)
+        if d_best < radius:
+            assert pair[n] == p_best  # the lowest band index wins a tie, like min
+            assert dist[p_best][n, cell[n]] == d_best
+        else:
+            assert pair[n] == -1 and cell[n] == -1
+    for p, b in enumerate(bands):
+        want = torch.nonzero(nearest[:, p] < radius).flatten()
+        assert torch.equal(band_gaussians(means, b, radius), want)

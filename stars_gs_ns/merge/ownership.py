@@ -14,7 +14,7 @@ refinement trains (:func:`stars_gs_ns.refine.boundary.band_gaussians`: centre wi
 band_radius_factor x the region's median SfM spacing of a band point); a Gaussian in the bands of
 several pairs belongs to the pair with the nearest band point. The band is cut into *cells*, one
 per band SfM point, and each band Gaussian lies in the cell of its nearest band point
-(:func:`band_membership`).
+(:func:`stars_gs_ns.refine.boundary.band_membership`).
 
 * ``nearest-point`` (default): the ownership rule everywhere.
 * ``band-render``: per cell, the region whose (refined) model explains the band's images better
@@ -62,7 +62,7 @@ import yaml
 from nerfstudio.models.splatfacto import get_viewmat
 from scipy.spatial import cKDTree
 
-from stars_gs_ns.refine.boundary import BandParams, _backend, band_pixels, render_band
+from stars_gs_ns.refine.boundary import BandParams, _backend, band_membership, band_pixels, render_band
 from stars_gs_ns.utils.atomic import atomic_output_dir
 from stars_gs_ns.utils.safe_config import load_config
 
@@ -150,31 +150,6 @@ def merge_region_gaussians(region_states: Dict[int, Dict[str, torch.Tensor]], po
 
 
 # ---------------------------------------------------------------------------------- band rules
-def band_membership(means: torch.Tensor, bands_xyz: Sequence[np.ndarray], radius: float
-                    ) -> Tuple[torch.Tensor, torch.Tensor]:
-    """(pair [N] long, cell [N] long) of each Gaussian: the index into `bands_xyz` of the band whose
-    nearest point is closest (-1: within `radius` of no band point, i.e. not a band Gaussian of any
-    pair, as :func:`~stars_gs_ns.refine.boundary.band_gaussians` decides), and the row of that
-    nearest point in its band (-1 likewise).
-
-    Args:
-        means: [N, 3] Gaussian centres; bands_xyz: one [B_p, 3] array of band SfM points per pair
-            of this region, same frame; radius: the region's band radius.
-    """
-
-    x = means.detach().cpu().numpy().astype(np.float64)
-    best = np.full(len(x), np.inf)
-    pair = np.full(len(x), -1, np.int64)
-    cell = np.full(len(x), -1, np.int64)
-    for p, xyz in enumerate(bands_xyz):
-        if len(xyz) == 0:
-            continue
-        d, i = cKDTree(np.asarray(xyz, np.float64)).query(x, distance_upper_bound=radius)
-        better = np.isfinite(d) & (d < best)
-        best[better], pair[better], cell[better] = d[better], p, i[better]
-    return torch.from_numpy(pair), torch.from_numpy(cell)
-
-
 def project_points(xyz: torch.Tensor, viewmat: torch.Tensor, K: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     """(uv [B, 2] pixel coordinates, z [B] camera depth) of points xyz [B, 3] in a camera with
     world-to-camera `viewmat` [4, 4] (OpenCV axes, as gsplat's) and intrinsics K [3, 3]; a pixel

@@ -100,18 +100,38 @@ class RefineConfig:
                 raise ValueError(f"{flag} {value}: must be {need}")
 
 
+def band_membership(means: torch.Tensor, bands_xyz: Sequence[np.ndarray], radius: float
+                    ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(pair [N] long, cell [N] long) of each Gaussian: the index into `bands_xyz` of the band whose
+    nearest point is closest (-1: within `radius` of no band point, strictly, i.e. not a band
+    Gaussian of any pair), and the row of that nearest point in its band (-1 likewise).
+
+    Args:
+        means: [N, 3] Gaussian centres; bands_xyz: one [B_p, 3] array of band SfM points per pair
+            of this region, same frame; radius: the region's band radius.
+    """
+    x = means.detach().cpu().numpy().astype(np.float64)
+    best = np.full(len(x), np.inf)
+    pair = np.full(len(x), -1, np.int64)
+    cell = np.full(len(x), -1, np.int64)
+    for p, xyz in enumerate(bands_xyz):
+        if len(xyz) == 0:
+            continue
+        d, i = cKDTree(np.asarray(xyz, np.float64)).query(x, distance_upper_bound=radius)
+        better = np.isfinite(d) & (d < best)
+        best[better], pair[better], cell[better] = d[better], p, i[better]
+    return torch.from_numpy(pair), torch.from_numpy(cell)
+
+
 def band_gaussians(means: torch.Tensor, band_xyz: np.ndarray, radius: float) -> torch.Tensor:
-    """Indices [M] (long) of the Gaussians whose centre lies within `radius` of a band point.
+    """Indices [M] (long) of the Gaussians whose centre lies within `radius` (strictly) of a band point.
 
     Args:
         means: [N, 3] Gaussian centres.
         band_xyz: [B, 3] band SfM points in the same frame.
     """
-    if len(band_xyz) == 0:
-        return torch.zeros(0, dtype=torch.long)
-    dist, _ = cKDTree(np.asarray(band_xyz, np.float64)).query(means.detach().cpu().numpy().astype(np.float64),
-                                                                distance_upper_bound=radius)
-    return torch.from_numpy(np.flatnonzero(np.isfinite(dist))).long()
+    pair, _ = band_membership(means, [band_xyz], radius)
+    return torch.nonzero(pair >= 0).flatten()
 
 
 def median_spacing(xyz: np.ndarray) -> float:
