@@ -388,6 +388,38 @@ def test_sigterm_of_the_orchestrator_stops_its_regions(aerial, tmp_path):
     assert _gone(region_pid) and _manifest(out)["regions"]["0"]["state"] == "interrupted"
 
 
+_PARENT = """
+import os, subprocess, sys, time
+env = {**os.environ, sys.argv[1]: str(os.getpid())}
+child = subprocess.Popen([sys.executable, "-m", "stars_gs_ns.training.region_job", sys.argv[2]], env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+print(child.pid, flush=True)
+time.sleep(120)
+"""
+
+
+def test_region_process_ends_with_its_parent_while_it_still_imports(tmp_path):
+    """Was: the parent watch was armed after torch and nerfstudio were imported (~10 s here, 20 s
+    under load), so a region process outlived a killed orchestrator by that long; the 10-s wait of
+    the test below then failed on a loaded machine. A parent of a few lines (it imports nothing of
+    ours) starts a region process the way the executors do and is SIGKILLed half a second later."""
+    from stars_gs_ns.utils.processes import PARENT_ENV
+
+    parent = subprocess.Popen([sys.executable, "-c", _PARENT, PARENT_ENV, str(tmp_path / "job.json")],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(parent.stdout.readline())
+        time.sleep(0.5)
+        parent.kill()
+        parent.wait()
+        t0 = time.time()
+        assert _gone(child, timeout=3.0), "the region process lived on through its imports"
+        print(f"region process gone {time.time() - t0:.2f} s after its parent")
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+
+
 def test_sigkill_of_the_orchestrator_alone_ends_its_regions_and_the_stale_lock_is_taken_over(
         aerial, tmp_path, capsys):
     """Before: the region process trained on with no parent (and wrote into the folder while the

@@ -9,10 +9,17 @@ fingerprint (sha256, with the size and mtime it had), the key of every later sta
 checkpoint: a checkpoint replaced after training is re-hashed and its refinement and merge redone.
 
 Started by an executor (which sets $STARS_GS_PARENT_PID), the process exits when its parent dies,
-so a killed orchestrator leaves no region training on.
+so a killed orchestrator leaves no region training on. The watch is armed before torch and
+nerfstudio are imported (~10 s on a 2-core machine, more under load): armed after them, a process
+whose orchestrator died meanwhile lived on for that long.
 """
 
 from __future__ import annotations
+
+from stars_gs_ns.utils.processes import die_with_parent
+
+if __name__ == "__main__":
+    die_with_parent()
 
 import json
 import shutil
@@ -28,7 +35,6 @@ from stars_gs_ns.training.launch import build_config
 from stars_gs_ns.utils.atomic import atomic_write_text
 from stars_gs_ns.utils.checkpoints import load_checkpoint
 from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
-from stars_gs_ns.utils.processes import die_with_parent
 
 
 @dataclass
@@ -189,7 +195,6 @@ def main(argv=None) -> int:
     if len(argv) != 1:
         print("usage: python -m stars_gs_ns.training.region_job JOB.json", file=sys.stderr)
         return 2
-    die_with_parent()
     done = train_region(RegionJob.read(Path(argv[0])))
     print(json.dumps(done))
     return 0
