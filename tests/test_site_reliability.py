@@ -391,8 +391,7 @@ def test_sigterm_of_the_orchestrator_stops_its_regions(aerial, tmp_path):
 _PARENT = """
 import os, subprocess, sys, time
 env = {**os.environ, sys.argv[1]: str(os.getpid())}
-child = subprocess.Popen([sys.executable, "-m", "stars_gs_ns.training.region_job", sys.argv[2]], env=env,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+child = subprocess.Popen(sys.argv[2:], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 print(child.pid, flush=True)
 time.sleep(120)
 """
@@ -402,10 +401,15 @@ def test_region_process_ends_with_its_parent_while_it_still_imports(tmp_path):
     """Was: the parent watch was armed after torch and nerfstudio were imported (~10 s here, 20 s
     under load), so a region process outlived a killed orchestrator by that long; the 10-s wait of
     the test below then failed on a loaded machine. A parent of a few lines (it imports nothing of
-    ours) starts a region process the way the executors do and is SIGKILLed half a second later."""
+    ours, so the kill falls inside the child's imports) runs the executors' job command with
+    $STARS_GS_PARENT_PID set to itself, and is SIGKILLed half a second later."""
+    from stars_gs_ns.site.executors import job_command
+    from stars_gs_ns.training.region_job import RegionJob
     from stars_gs_ns.utils.processes import PARENT_ENV
 
-    parent = subprocess.Popen([sys.executable, "-c", _PARENT, PARENT_ENV, str(tmp_path / "job.json")],
+    job = RegionJob(data=str(tmp_path), partition_dir=str(tmp_path), region_id=0, out_dir=str(tmp_path),
+                    iterations=1)
+    parent = subprocess.Popen([sys.executable, "-c", _PARENT, PARENT_ENV, *job_command(job)],
                               stdout=subprocess.PIPE, text=True)
     try:
         child = int(parent.stdout.readline())
