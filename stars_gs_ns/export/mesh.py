@@ -59,11 +59,12 @@ def default_voxel(points: np.ndarray) -> float:
 
 def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Path, params: TSDFParams,
                  split: str = "train", downscale: int = 1, views: Sequence[Path] = (), stride: int = 1,
-                 preview: bool = True) -> dict:
+                 preview: bool = True, depth: str = "median") -> dict:
     """Fuse the median depths of one or more runs' views (or of view archives) into one TSDF and write
     `output_path` (+ `.json` sidecar, + with `preview` a top-down `.png` picture of the mesh). Several
     runs (e.g. one model per region) are stitched by the shared TSDF. With `views`, the archives
-    written by :func:`export_views` are fused, no model loaded.
+    written by :func:`export_views` are fused, no model loaded; `depth` (rendered runs only) as
+    :func:`model_views`'s depth_kind.
     """
     _check_positive_int(downscale, "--downscale", "1 renders at full resolution")
     _check_positive_int(stride, "--view-stride", "1 uses every view")
@@ -80,7 +81,7 @@ def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Pa
         def source_fn():
             for pipeline, transform, scale in runs:
                 yield from model_views(pipeline, params, transform, scale, split=split, downscale=downscale,
-                                       stride=stride)
+                                       stride=stride, depth_kind=depth)
 
         source = source_fn()
     else:
@@ -126,7 +127,7 @@ def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Pa
 
 def export_views(config_path: Path, out_dir: Path, split: str = "train", downscale: int = 1, alpha_min: float = 0.5,
                  with_rgb: bool = True, depth: str = "median") -> dict:
-    """Render every view's median (or expected) depth and colour of a run into a view archive;
+    """Render every view's median (centre or ray) or expected depth and colour of a run into a view archive;
     returns timing info."""
     pipeline, transform, scale = load_run(config_path)
     t0 = time.time()
@@ -159,6 +160,8 @@ class ExportMesh:
     """Render each view at 1/downscale resolution (ignored with --views)."""
     view_stride: int = 1
     """Use every N-th training view (ignored with --views)."""
+    depth: Literal["median", "ray", "expected"] = "median"
+    """The depth fused (ignored with --views, whose archives chose theirs): as `stars-gs export views --depth`."""
     params: TSDFParams = field(default_factory=TSDFParams)
 
     def __post_init__(self) -> None:
@@ -176,7 +179,7 @@ class ExportMesh:
 
     def main(self) -> None:
         info = extract_mesh(self.load_config or None, self.output_dir / "mesh.ply", self.params,
-                            downscale=self.downscale, views=self.views, stride=self.view_stride)
+                            downscale=self.downscale, views=self.views, stride=self.view_stride, depth=self.depth)
         print(f"mesh: {info['mesh']}  ({info['vertices']} vertices, {info['triangles']} triangles, "
               f"{info['seconds']} s)  picture: {info['preview']}")
 
@@ -192,8 +195,9 @@ class ExportViews:
     """Pixels with less accumulated opacity get no depth."""
     rgb: bool = True
     """Store colour too (for vertex colours)."""
-    depth: Literal["median", "expected"] = "median"
-    """The depth fused: median (T = 0.5 crossing) or expected (alpha-normalized mean)."""
+    depth: Literal["median", "ray", "expected"] = "median"
+    """The depth fused: median (centre depth of the Gaussian at the T = 0.5 crossing), ray (where the
+    pixel's ray meets that Gaussian: its plane when it is flat) or expected (alpha-normalized mean)."""
 
     def __post_init__(self) -> None:
         _check_positive_int(self.downscale, "--downscale", "1 renders at full resolution")

@@ -315,6 +315,9 @@ def remove_small_clusters(mesh, min_triangles: int, keep_largest: int = 0):
     return mesh
 
 
+DEPTH_KINDS = ("median", "ray", "expected")
+
+
 @torch.no_grad()
 def model_views(pipeline, params: TSDFParams, transform: np.ndarray, scale: float, split: str = "train",
                 downscale: int = 1, stride: int = 1, depth_kind: str = "median"):
@@ -322,11 +325,13 @@ def model_views(pipeline, params: TSDFParams, transform: np.ndarray, scale: floa
 
     `downscale` renders every view at 1/downscale of its resolution (a TSDF voxel usually spans
     several pixels on the ground, so full resolution mostly costs time); `stride` uses every
-    stride-th view only. `depth_kind`: "median" (the T = 0.5 crossing, the default) or "expected"
-    (the alpha-normalized mean depth of the model's own render), to compare the two for any method.
+    stride-th view only. `depth_kind`: "median" (the centre depth of the Gaussian at the T = 0.5
+    crossing, the default), "ray" (where the pixel's ray meets that Gaussian: its plane when it is
+    flat; models with their own median, stars-2dgs's surfels, already intersect rays and use it for
+    both) or "expected" (the alpha-normalized mean depth of the model's own render).
     """
-    if depth_kind not in ("median", "expected"):
-        raise ValueError(f"depth {depth_kind!r}: choose median or expected")
+    if depth_kind not in DEPTH_KINDS:
+        raise ValueError(f"depth {depth_kind!r}: choose one of {', '.join(DEPTH_KINDS)}")
     model = pipeline.model
     dataset = pipeline.datamanager.train_dataset if split == "train" else pipeline.datamanager.eval_dataset
     cameras = dataset.cameras
@@ -340,8 +345,10 @@ def model_views(pipeline, params: TSDFParams, transform: np.ndarray, scale: floa
             median = torch.where(outputs["accumulation"] > 0, outputs["depth"], torch.zeros_like(outputs["depth"]))[..., 0]
         else:
             # a model with its own median (stars-2dgs: the surfels' render_median) uses it
+            surface = "ray" if depth_kind == "ray" else "centre"
             get_median = getattr(model, "get_median_depth", None)
-            median = (get_median(cam) if get_median is not None else splat_median_depth(model, cam))[..., 0]
+            median = (get_median(cam, surface) if get_median is not None
+                      else splat_median_depth(model, cam, surface=surface))[..., 0]
         ok = (outputs["accumulation"][..., 0] >= params.alpha_min) & (median > 0)
         depth = torch.where(ok, median / scale, torch.zeros_like(median)).cpu().numpy()
         rgb = outputs["rgb"].clamp(0, 1).cpu().numpy()

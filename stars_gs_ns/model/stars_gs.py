@@ -94,6 +94,11 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """lambda_surf ramps linearly from 0.5 to 1 x surf_lambda_max over this many steps after the start."""
     surf_alpha_threshold: float = 0.5
     """Pixels with more accumulated opacity are surface pixels for the depth-variance term."""
+    surf_bin_weight: float = 1.0
+    """Weight of L_bin inside L_surf (0: L_var alone)."""
+    surf_var_weight: float = 1.0
+    """Weight of L_var inside L_surf (0: L_bin alone). L_var counts the depth spread in pixel
+    footprints (Var(d) / (d / f)^2), so it does not depend on the scene's scale."""
     flat_lambda: float = 0.0
     """Weight of L_flat = mean(s_min / s_max), our addition (PGSR/GOF flatten Gaussians the same
     way): 0 = off (the paper). Applies from flat_start_step."""
@@ -356,11 +361,15 @@ class StarsGSModel(SplatfactoModel):
             radii = self.info["radii"]
             visible = radii.reshape(radii.shape[0], radii.shape[1], -1).amax(-1)[0] > 0
             mode = self.config.surface_reg
-            loss["surf_bin"] = surf * binarization_loss(torch.sigmoid(self.opacities)[:, 0], visible,
-                                                        self.planarity[:, 0], mode)
-            loss["surf_var"] = surf * depth_variance_loss(outputs["depth"], outputs["depth_sq"], outputs["planarity"],
-                                                          outputs["accumulation"], mode,
-                                                          self.config.surf_alpha_threshold)
+            cfg = self.config
+            if cfg.surf_bin_weight > 0:
+                loss["surf_bin"] = surf * cfg.surf_bin_weight * binarization_loss(
+                    torch.sigmoid(self.opacities)[:, 0], visible, self.planarity[:, 0], mode)
+            if cfg.surf_var_weight > 0:
+                # depth spread in pixel footprints: the same in every scene scale and frame
+                loss["surf_var"] = surf * cfg.surf_var_weight * depth_variance_loss(
+                    outputs["depth"], outputs["depth_sq"], outputs["planarity"], outputs["accumulation"], mode,
+                    cfg.surf_alpha_threshold, pixel_angle=1.0 / self.last_K[0, 0])  # a tensor: no host sync
         if self.training and self.config.flat_lambda > 0 and self.step >= self.config.flat_start_step:
             loss["flat"] = self.config.flat_lambda * flatness_loss(torch.exp(self.scales))
         if self.training:
@@ -395,9 +404,10 @@ class StarsGSModel(SplatfactoModel):
         return loss
 
     @torch.no_grad()
-    def get_median_depth(self, camera: Cameras) -> torch.Tensor:
-        """Median depth [H, W, 1] of one camera at full resolution (0 where no surface)."""
-        return render.splat_median_depth(self, camera, self.backend)
+    def get_median_depth(self, camera: Cameras, surface: render.MedianSurface = "centre") -> torch.Tensor:
+        """Median depth [H, W, 1] of one camera at full resolution (0 where no surface); `surface`
+        as in `render.median_depth`."""
+        return render.splat_median_depth(self, camera, self.backend, surface)
 
     @torch.no_grad()
     def get_outputs_for_camera_ray_bundle(self, camera_ray_bundle) -> Dict[str, torch.Tensor]:

@@ -151,8 +151,10 @@ class Stars2DGSModel(StarsGSModel):
         return outputs
 
     @torch.no_grad()
-    def get_median_depth(self, camera: Cameras) -> torch.Tensor:
-        """2DGS median depth [H, W, 1] of one camera at full resolution (0 where no surfel contributes)."""
+    def get_median_depth(self, camera: Cameras, surface: str = "ray") -> torch.Tensor:
+        """2DGS median depth [H, W, 1] of one camera at full resolution (0 where no surfel contributes).
+
+        Surfels are intersected with the pixel's ray already, so `surface` changes nothing."""
         assert camera.shape[0] == 1, "one camera at a time"
         camera = camera.to(self.device)
         viewmat = get_viewmat(camera.camera_to_worlds)

@@ -15,7 +15,7 @@ regularize, they are not themselves optimized.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, Union
 
 import torch
 from torch import Tensor
@@ -78,20 +78,33 @@ def depth_variance(depth: Tensor, depth_sq: Tensor) -> Tensor:
 
 
 def depth_variance_loss(depth: Tensor, depth_sq: Tensor, planarity: Tensor, accumulation: Tensor,
-                        mode: Mode = "adaptive", alpha_threshold: float = 0.5) -> Tensor:
-    """L_var = mean over U of W_adapt(u) Var(d)_u, U = pixels with accumulation > alpha_threshold.
+                        mode: Mode = "adaptive", alpha_threshold: float = 0.5,
+                        pixel_angle: Union[None, float, Tensor] = None) -> Tensor:
+    """L_var = mean over U of W_adapt(u) Var(d)_u / f_u^2, U = pixels with accumulation > alpha_threshold.
+
+    f_u = pixel_angle * E[d]_u (detached) is the pixel's footprint at its depth, so L_var is the
+    depth spread counted in pixel footprints: the same number for a scene in metres, in the
+    training frame that `auto_scale_poses` shrinks a few hundred-fold, or scaled by any factor. In
+    raw units (pixel_angle None) a 3 m spread on a city-sized site is ~1e-4 in the training frame
+    and the term does nothing.
 
     Args:
         depth, depth_sq: [H, W, 1] alpha-normalized E[d] and E[d^2] (one rasterizer pass).
         planarity: [H, W, 1] alpha-normalized composited planarity R_u.
         accumulation: [H, W, 1] accumulated opacity.
+        pixel_angle: 1 / focal length in pixels of the rendered resolution (a float or a scalar
+            tensor); None: Var in the depth's own squared units.
     Returns:
         scalar (0 for mode 'none' or no surface pixel).
     """
     if mode == "none":
         return depth.sum() * 0.0
     surface = accumulation.detach().reshape(-1) > alpha_threshold
-    return _weighted_set_mean(depth_variance(depth, depth_sq).reshape(-1), planarity.reshape(-1), surface, mode)
+    var = depth_variance(depth, depth_sq)
+    if pixel_angle is not None:
+        footprint = pixel_angle * depth.detach().clamp_min(1e-12)
+        var = var / (footprint * footprint)
+    return _weighted_set_mean(var.reshape(-1), planarity.reshape(-1), surface, mode)
 
 
 def flatness_loss(scales: Tensor) -> Tensor:

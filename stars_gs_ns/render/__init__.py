@@ -12,6 +12,8 @@ import torch
 from nerfstudio.models.splatfacto import get_viewmat
 from torch import Tensor
 
+from stars_gs_ns.render.surface_depth import ray_peak_depth
+
 Backend = Literal["gsplat", "torch"]
 BackendChoice = Literal["auto", "gsplat", "torch"]
 
@@ -80,26 +82,34 @@ def eval_sh(backend: Backend, degree: int, dirs: Tensor, coeffs: Tensor, masks: 
     return out
 
 
-def median_depth(backend: Backend, **kwargs) -> Tensor:
-    """Median depth [C, H, W, 1]: camera-space z where the transmittance first reaches 0.5.
+MedianSurface = Literal["centre", "ray"]
 
-    Pixels whose transmittance never falls to 0.5 get 0. Keyword arguments: means, quats, scales,
-    opacities, viewmats, Ks, width, height and optionally near_plane, far_plane, eps2d,
-    rasterize_mode, tile_size.
+
+def median_depth(backend: Backend, surface: MedianSurface = "centre", **kwargs) -> Tensor:
+    """Median depth [C, H, W, 1] of the Gaussian that first brings a pixel's transmittance to 0.5.
+
+    surface "centre": that Gaussian's centre depth (camera-space z); "ray": the depth where the
+    pixel's ray meets it (its density peak along the ray, its plane when it is flat; see
+    `render/surface_depth.py`). Pixels whose transmittance never falls to 0.5 get 0. Keyword
+    arguments: means, quats, scales, opacities, viewmats, Ks, width, height and optionally
+    near_plane, far_plane, eps2d, rasterize_mode, tile_size.
     """
+    if surface not in ("centre", "ray"):
+        raise ValueError(f"median surface {surface!r}: choose centre or ray")
     if backend == "gsplat":
-        from stars_gs_ns.render.gsplat_median import median_depth as gsplat_median_depth
-
-        return gsplat_median_depth(**kwargs)
-    from stars_gs_ns.render.torch_rasterizer import median_depth as torch_median_depth
-
-    return torch_median_depth(**kwargs)
+        from stars_gs_ns.render.gsplat_median import median_depth as backend_median_depth
+    else:
+        from stars_gs_ns.render.torch_rasterizer import median_depth as backend_median_depth
+    if surface == "centre":
+        return backend_median_depth(**kwargs)
+    _, ids = backend_median_depth(**kwargs, return_ids=True)
+    return ray_peak_depth(ids, kwargs["means"], kwargs["quats"], kwargs["scales"], kwargs["viewmats"], kwargs["Ks"])
 
 
 @torch.no_grad()
-def splat_median_depth(model, camera, backend: Optional[Backend] = None) -> Tensor:
+def splat_median_depth(model, camera, backend: Optional[Backend] = None, surface: MedianSurface = "centre") -> Tensor:
     """Median depth [H, W, 1] of one camera (nerfstudio Cameras, one) for any splatfacto-family
-    model (0 where no surface).
+    model (0 where no surface); `surface` as in :func:`median_depth`.
 
     Works on nerfstudio's own SplatfactoModel too, so baselines go through the same mesh extraction.
     """
@@ -109,6 +119,7 @@ def splat_median_depth(model, camera, backend: Optional[Backend] = None) -> Tens
     K = camera.get_intrinsics_matrices().to(model.device)
     return median_depth(
         backend,
+        surface,
         means=model.means,
         quats=model.quats,
         scales=torch.exp(model.scales),

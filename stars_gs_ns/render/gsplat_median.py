@@ -30,8 +30,10 @@ def median_depth(
     rasterize_mode: str = "classic",
     tile_size: int = 16,
     batches_per_call: int = 1,
-) -> Tensor:
-    """Median depth [C, H, W, 1] (0 where the transmittance never reaches 0.5).
+    return_ids: bool = False,
+):
+    """Median depth [C, H, W, 1] (0 where the transmittance never reaches 0.5); with return_ids,
+    also that Gaussian's index per pixel [C, H, W] int64 (-1 there).
 
     Args:
         means [N, 3], quats [N, 4], scales [N, 3] (activated), opacities [N] (activated),
@@ -64,8 +66,14 @@ def median_depth(
     n_isects = flatten_ids.shape[0]
     out = torch.zeros(C * height * width, device=means.device)
     trans = torch.ones(C * height * width, device=means.device)
+    ids = torch.full((C * height * width,), -1, dtype=torch.long, device=means.device)
+
+    def result():
+        depth = out.view(C, height, width, 1)
+        return (depth, ids.view(C, height, width)) if return_ids else depth
+
     if n_isects == 0:
-        return out.view(C, height, width, 1)
+        return result()
     block = tile_size * tile_size
     offsets = torch.cat([isect_offsets.flatten(), torch.tensor([n_isects], device=means.device)])
     num_batches = int(((offsets[1:] - offsets[:-1]).max().item() + block - 1) // block)
@@ -110,9 +118,10 @@ def median_depth(
         pix_found = torch.nonzero(first < n_pairs).squeeze(-1)
         pair = first[pix_found]
         out[pix_found] = depths[cam[pair], g[pair]]
+        ids[pix_found] = g[pair]
         seg_end = seg_start + counts - 1
         trans[uniq] = trans[uniq] * torch.exp(csum[seg_end] - (csum[seg_start] - log_keep[seg_start]))
         trans[pix_found] = 0.0
         if bool((trans > 0).logical_not().all()):
             break
-    return out.view(C, height, width, 1)
+    return result()

@@ -608,16 +608,19 @@ def median_depth(
     eps2d: float = 0.3,
     rasterize_mode: Literal["classic", "antialiased"] = "classic",
     tile_size: int = 16,
-) -> Tensor:
+    return_ids: bool = False,
+):
     """Per-pixel median depth: camera z of the first Gaussian (front to back, same
     alpha / skip / stop rules as :func:`rasterization`) after which T <= 0.5.
 
     Args:
         means [N, 3], quats [N, 4], scales [N, 3], opacities [N], viewmats [C, 4, 4],
         Ks [C, 3, 3]: as in :func:`rasterization`.
+        return_ids: also return that Gaussian's index per pixel.
 
     Returns:
-        [C, H, W, 1]; 0 where the transmittance never reaches 0.5.
+        [C, H, W, 1]; 0 where the transmittance never reaches 0.5. With return_ids, also
+        [C, H, W] int64 Gaussian indices into N (-1 there).
     """
     _check_supported(False, False, "pinhole", rasterize_mode)
     C, N = viewmats.shape[0], means.shape[0]
@@ -635,12 +638,20 @@ def median_depth(
     bins = _bin_tiles(proj.means2d, proj.radii, proj.depths, tile_size, tile_width, tile_height)
 
     out = torch.zeros(C * height * width + 1, dtype=dtype, device=means.device)
+    ids = torch.full((C * height * width + 1,), -1, dtype=torch.long, device=means.device)
     depth_flat = proj.depths.reshape(-1)
     for block in _iter_blocks(bins, C, width, height, tile_size, tile_width, tile_height):
         _, _, _, trans = _block_weights(block, proj.means2d.reshape(-1, 2), proj.conics.reshape(-1, 3), opac.reshape(-1))
         crossed = trans <= 0.5  # [B, P, K]; monotone in K, so argmax finds the first True
         first = torch.argmax(crossed.to(torch.uint8), dim=-1)  # [B, P]
+        hit = crossed.any(dim=-1)
         z = torch.gather(depth_flat[block.gauss_ids], 1, first)  # [B, P]
-        z = torch.where(crossed.any(dim=-1), z, torch.zeros_like(z))
+        z = torch.where(hit, z, torch.zeros_like(z))
         out.index_copy_(0, block.pix_ids.reshape(-1), z.reshape(-1))
-    return out[:-1].reshape(C, height, width, 1)
+        if return_ids:
+            gid = torch.gather(block.gauss_ids, 1, first) % N  # index into C*N -> into N
+            ids.index_copy_(0, block.pix_ids.reshape(-1), torch.where(hit, gid, -1).reshape(-1))
+    depth = out[:-1].reshape(C, height, width, 1)
+    if return_ids:
+        return depth, ids[:-1].reshape(C, height, width)
+    return depth
