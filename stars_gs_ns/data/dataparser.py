@@ -273,6 +273,7 @@ class StarsColmapDataParser(ColmapDataParser):
         out["points3D_track_length"] = torch.from_numpy(track[keep])
         # COLMAP -> training-frame rotation: directions (e.g. a partition's robust normals) map with it
         out["colmap_to_ns_rotation"] = transform_matrix[:3, :3].detach().clone().float()
+        out["colmap_model_dir"] = Path(colmap_path)  # the model computes the seeds' features from it
         CONSOLE.log(f"Kept {kept} of {n} SfM points with track length >= {tau} from {colmap_path}")
         return out
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple, Type, Union
 
+import numpy as np
 import torch
 import tyro
 from pytorch_msssim import SSIM
@@ -39,8 +40,9 @@ from stars_gs_ns.model.gaussian_geometry import gaussian_normals, quats_from_nor
 from stars_gs_ns.model.ray_bundle import camera_from_ray_bundle
 from stars_gs_ns.neighbourhood.strategy import (REMOVED_SPEED_MESSAGE, REMOVED_SPEED_OPTIONS, NeighbourhoodConfig,
                                                upgrade_flat_options)
-from stars_gs_ns.partition.features import covariance_features
-from stars_gs_ns.partition.io import apply_partition_features
+from stars_gs_ns.partition.compute import seed_point_features
+from stars_gs_ns.partition.features import DENSITY_QUANTILE, covariance_features
+from stars_gs_ns.partition.io import apply_partition_features, scene_diagonal
 from stars_gs_ns.regularization.photometric import masked_photometric_loss, masked_psnr
 from stars_gs_ns.regularization.surface import binarization_loss, depth_variance_loss, flatness_loss
 from stars_gs_ns.render.channels import geometry_features, geometry_maps
@@ -64,8 +66,12 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     geometry_channels_in_training: bool = False
     """Render depth^2, normal and planarity during training even when no loss uses them
     (evaluation and the viewer always get them). Later losses switch them on as they need them."""
-    feature_knn: int = 16
-    """Neighbours used to derive planarity, curvature and normals of the seed points."""
+    feature_knn: int = 20
+    """Neighbours (within feature_r_max_fraction x the scene diagonal, widened where the points are
+    sparse) from which the seed points' planarity, curvature and robust normals are derived: the
+    same features `stars-gs partition` computes with its --knn and --r-max-fraction."""
+    feature_r_max_fraction: float = 0.005
+    """The seed features' neighbourhood radius as a share of the scene diagonal (the paper's 0.005)."""
     align_init_to_normals: bool = True
     """Seed Gaussians get their shortest axis along the seed points' normal (scales flattened
     along it by init_flatten); off: splatfacto's random rotations and isotropic scales."""
@@ -155,11 +161,12 @@ class StarsGSModel(SplatfactoModel):
             features_dc, features_rest = shs[:, 0, :], shs[:, 1:, :]
         else:
             features_dc, features_rest = torch.rand(n, 3), torch.zeros((n, dim_sh - 1, 3))
-        shape = covariance_features(means.numpy(), k=cfg.feature_knn)
         # region training (StarsGSDataManager) names its partition in the metadata
         meta = self.kwargs.get("metadata") or {}
         partition = cfg.partition or meta.get("partition_dir")
-        if partition is not None and self.seed_points is not None and not cfg.random_init:
+        seeded = self.seed_points is not None and not cfg.random_init
+        shape = self._seed_features(means, meta, seed_rows, partition is None and seeded)
+        if partition is not None and seeded:
             hit = apply_partition_features(shape, Path(partition), meta, None if seed_rows is None else seed_rows.numpy())
             CONSOLE.log(f"Partition features for {hit} of {len(means)} seed Gaussians from {partition}")
         scales = torch.log(avg_dist.repeat(1, 3))
@@ -198,6 +205,25 @@ class StarsGSModel(SplatfactoModel):
         self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key)
         self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
         self.neighbourhood = cfg.neighbourhood.setup(accel=cfg.accel)
+
+    def _seed_features(self, means: torch.Tensor, meta: Dict, seed_rows: Optional[torch.Tensor],
+                       from_colmap: bool) -> Dict:
+        """Planarity, curvature and normals [M] of the seed Gaussians: with `from_colmap` and the
+        stars-colmap dataparser's metadata, the partition's features of the same SfM points (one
+        function for both paths); otherwise (random seeds, other dataparsers, or points a partition
+        will overwrite) covariance features of the seeds with the same k and radius rule."""
+        cfg = self.config
+        if from_colmap and all(k in meta for k in ("colmap_model_dir", "points3D_ids", "colmap_to_ns_rotation")):
+            ids = np.asarray(meta["points3D_ids"])
+            shape = seed_point_features(Path(meta["colmap_model_dir"]), ids, knn=cfg.feature_knn,
+                                        r_max_fraction=cfg.feature_r_max_fraction)
+            rows = slice(None) if seed_rows is None else seed_rows.numpy()
+            R = np.asarray(meta["colmap_to_ns_rotation"], np.float64)
+            return {"normal": shape["normal"][rows] @ R.T, "planarity": shape["planarity"][rows],
+                    "curvature": shape["curvature"][rows]}
+        xyz = means.double().numpy()
+        return covariance_features(xyz, k=cfg.feature_knn, r_max=cfg.feature_r_max_fraction * scene_diagonal(xyz),
+                                   density_quantile=DENSITY_QUANTILE)
 
     def load_state_dict(self, state_dict, **kwargs):
         super().load_state_dict(state_dict, **kwargs)  # splatfacto re-creates every Gaussian tensor

@@ -168,15 +168,15 @@ def compute_partition(data_dir: Path, config: PartitionConfig, progress: bool = 
                 f"only {len(points)} points have track length >= {config.tau_track}; "
                 f"lower --tau-track or --k-total (needs >= {max(3 * config.k_total, 20)})"
             )
-        frame = estimate_frame(points, views, config.frame)
         colmap_points, colmap_views = points, views
-        points, views = frame.points_to_site(points), frame.views_to_site(views)  # from here on: site frame
         tick("load", t0)
 
         t0 = time.perf_counter()
-        diag = io.scene_diagonal(points.xyz)
-        feats = features.joint_features(points, views, k=config.knn, r_max=config.r_max_fraction * diag,
-                                        normal_source=config.normal_source, images_dir=Path(data_dir) / "images")
+        # from here on: the site frame
+        feats, frame, points, views = site_features(points, views, knn=config.knn,
+                                                    r_max_fraction=config.r_max_fraction,
+                                                    normal_source=config.normal_source,
+                                                    images_dir=Path(data_dir) / "images", frame=config.frame)
         tick("features", t0)
 
         t0 = time.perf_counter()
@@ -218,6 +218,45 @@ def compute_partition(data_dir: Path, config: PartitionConfig, progress: bool = 
         bar.close()
     return PartitionResult(colmap_points, colmap_views, features_to_colmap(feats, frame), labels, region_views, bands,
                            seeds, timings, frame)
+
+
+def site_features(points: PointSet, views: Views, knn: int = 20, r_max_fraction: float = 0.005,
+                  normal_source: str = "view-direction", images_dir: Optional[Path] = None,
+                  frame: str = "auto") -> Tuple[Features, SiteFrame, PointSet, Views]:
+    """The paper's per-point features (k = ``knn`` within ``r_max_fraction`` x the scene diagonal,
+    widened where sparse; robust normals) of track-filtered COLMAP points and views.
+
+    They are computed in the site frame (:func:`estimate_frame` with ``frame``), so they do not
+    depend on how the COLMAP model is rotated. Returns (features in the site frame, the frame, the
+    points and views in the site frame); :func:`features_to_colmap` turns the features' directions
+    back into COLMAP's frame."""
+    site = estimate_frame(points, views, frame)
+    points, views = site.points_to_site(points), site.views_to_site(views)
+    diag = io.scene_diagonal(points.xyz)
+    feats = features.joint_features(points, views, k=knn, r_max=r_max_fraction * diag, normal_source=normal_source,
+                                    images_dir=images_dir)
+    return feats, site, points, views
+
+
+def seed_point_features(model_dir: Path, point_ids: np.ndarray, knn: int = 20, r_max_fraction: float = 0.005,
+                        frame: str = "auto") -> Dict[str, np.ndarray]:
+    """The partition's features of the SfM points ``point_ids`` [M] (the seeds of a run, i.e. the
+    track-filtered points) in the COLMAP model folder ``model_dir``, computed over exactly those
+    points as `stars-gs partition` does with its default view-direction normal prior.
+
+    Returns "normal" [M, 3] (robust normals, COLMAP frame), "planarity" [M] and "curvature" [M], in
+    the order of ``point_ids``; ``ValueError`` when an id is not in the model."""
+    points, views = io.load_colmap(Path(model_dir), Path(model_dir))
+    point_ids = np.asarray(point_ids, np.int64)
+    keep = np.isin(points.ids, point_ids)
+    if int(keep.sum()) != len(np.unique(point_ids)):
+        raise ValueError(f"{len(np.unique(point_ids)) - int(keep.sum())} seed point ids are not in the COLMAP model "
+                         f"in {model_dir}; train on the model the seeds came from")
+    points = io.subset_points(points, keep)
+    feats, site, _, _ = site_features(points, views, knn=knn, r_max_fraction=r_max_fraction, frame=frame)
+    feats = features_to_colmap(feats, site)
+    rows = np.searchsorted(points.ids, point_ids)  # ids are ascending
+    return {"normal": feats.normal[rows], "planarity": feats.planarity[rows], "curvature": feats.curvature[rows]}
 
 
 def estimate_frame(points: PointSet, views: Views, how: str = "auto") -> SiteFrame:

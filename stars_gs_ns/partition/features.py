@@ -60,6 +60,8 @@ from stars_gs_ns.partition.types import Features, PointSet, Views
 
 FALLBACKS = ("knn", "isotropic")
 _CHUNK = 65536  # points per covariance / eigh batch (memory ~ chunk * k * 3 * 8 bytes per array)
+DENSITY_QUANTILE = 0.75
+"""The density floor's default quantile (module docstring)."""
 _DENSITY_SAMPLE = 65536  # points whose k-th neighbour distance sets the density floor (all below this)
 
 
@@ -191,7 +193,8 @@ def local_shape(
 
 
 def covariance_features(
-    points: np.ndarray, k: int = 20, eps: float = 1e-12, r_max: Optional[float] = None, min_neighbours: int = 5
+    points: np.ndarray, k: int = 20, eps: float = 1e-12, r_max: Optional[float] = None, min_neighbours: int = 5,
+    density_quantile: Optional[float] = None,
 ) -> Dict[str, np.ndarray]:
     """Eigen-features of each point's k-neighbourhood (optionally limited to ``r_max``, with the ``knn``
     fallback of the module docstring).
@@ -200,6 +203,7 @@ def covariance_features(
         points: [P, 3] float array.
         k: neighbours per point (the point itself included), clipped to P.
         r_max: radius limit; None (default) for plain kNN.
+        density_quantile: the density floor of the radius (module docstring); None: the bare r_max.
     Returns:
         dict of [P] arrays `planarity` (l2 - l3) / l1, `curvature` l3 / (l1 + l2 + l3),
         `linearity` (l1 - l2) / l1, `sphericity` l3 / l1, and `normal` [P, 3] (the eigenvector of
@@ -212,7 +216,8 @@ def covariance_features(
         zeros = np.zeros(n)
         normal = np.tile([0.0, 0.0, 1.0], (n, 1))
         return dict(planarity=zeros, curvature=zeros, linearity=zeros, sphericity=zeros, normal=normal)
-    f = local_shape(points, k=k, r_max=r_max, min_neighbours=min_neighbours, fallback="knn", eps=eps)
+    f = local_shape(points, k=k, r_max=r_max, min_neighbours=min_neighbours, fallback="knn", eps=eps,
+                    density_quantile=density_quantile)
     return dict(
         planarity=f["planarity"],
         curvature=f["curvature"],
@@ -270,7 +275,7 @@ def joint_features(
     min_neighbours: int = 5,
     fallback: str = "knn",
     r_max_factor: float = 0.005,
-    density_quantile: Optional[float] = 0.75,
+    density_quantile: Optional[float] = DENSITY_QUANTILE,
     device: Optional[str] = None,
 ) -> Features:
     """Joint features of every point (shape, robust normal, Lab colour).
