@@ -17,7 +17,8 @@ allow_nerfstudio_checkpoints()
 
 
 def stars_2dgs_trainer_config():
-    return stars_gs_trainer_config(method_name="stars-2dgs", model=Stars2DGSModelConfig())
+    # the 2DGS baseline keeps its own schedule (`two_dgs_schedule` where it is scaled)
+    return stars_gs_trainer_config(method_name="stars-2dgs", model=Stars2DGSModelConfig(schedule="fixed"))
 
 
 stars_2dgs = MethodSpecification(

@@ -32,6 +32,7 @@ OVERRIDES = {
     "pipeline.model.surf_ramp_steps": 30,
     "pipeline.model.surf_lambda_max": 0.1,
     "machine.seed": 7,
+    "pipeline.model.schedule": "fixed",  # the steps above as given, the rest at their defaults
 }
 ROWS = 6  # leading rows stored verbatim besides the per-parameter sums
 

@@ -46,7 +46,7 @@ from stars_gs_ns.partition.io import apply_partition_features, scene_diagonal
 from stars_gs_ns.regularization.photometric import masked_photometric_loss, masked_psnr
 from stars_gs_ns.regularization.surface import binarization_loss, depth_variance_loss, flatness_loss
 from stars_gs_ns.render.channels import geometry_features, geometry_maps
-from stars_gs_ns.training.schedule import ramp_weight
+from stars_gs_ns.training.schedule import follow_run_length, ramp_weight, schedule_line
 from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
 
 # Loading a stars-gs config.yml imports this module, before any checkpoint is read.
@@ -108,6 +108,11 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """Densify every this many steps (the paper's 250; splatfacto: 100); the graph is updated after each."""
     reset_alpha_every: int = 12
     """Reset opacities every this many densifications: 12 x 250 keeps splatfacto's 3,000 steps."""
+    schedule: Literal["run-length", "fixed"] = "run-length"
+    """run-length: the step options still at their 30,000-step defaults (neighbourhood and surface
+    starts and ramps, graph rebuilds, densification and warm-ups) are scaled to the trainer's
+    --max-num-iterations when training starts (`training.schedule.run_schedule`, the benchmark's
+    and `stars-gs train`'s schedule); fixed: every step option is used as given."""
     max_gaussians: Optional[int] = None
     """Gaussian budget: the model never holds more than this many Gaussians after a densification
     (refine) step; when densification grows past it, the lowest-opacity Gaussians are pruned down to
@@ -205,6 +210,27 @@ class StarsGSModel(SplatfactoModel):
         self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key)
         self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
         self.neighbourhood = cfg.neighbourhood.setup(accel=cfg.accel)
+
+    def get_training_callbacks(self, training_callback_attributes):
+        trainer = getattr(training_callback_attributes, "trainer", None)
+        total = getattr(getattr(trainer, "config", None), "max_num_iterations", None)
+        if total is not None:
+            self.follow_run_length(int(total), trainer.config)
+        return super().get_training_callbacks(training_callback_attributes)
+
+    def follow_run_length(self, iterations: int, trainer_config=None) -> Dict[str, object]:
+        """Scale the schedule to a run of `iterations` steps (with `schedule` run-length), rebuild the
+        densification strategy from it and print it; the trainer config's config.yml is rewritten
+        when anything changed, so evaluation and reloads read the schedule that ran."""
+        cfg = self.config
+        changed = follow_run_length(cfg, iterations) if cfg.schedule == "run-length" else {}
+        if changed:
+            self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key)
+            self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
+            if trainer_config is not None and hasattr(trainer_config, "save_config"):
+                trainer_config.save_config()
+        CONSOLE.log(schedule_line(cfg, iterations))
+        return changed
 
     def _seed_features(self, means: torch.Tensor, meta: Dict, seed_rows: Optional[torch.Tensor],
                        from_colmap: bool) -> Dict:

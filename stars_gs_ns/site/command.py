@@ -65,7 +65,7 @@ from stars_gs_ns.site.progress import RegionTable
 from stars_gs_ns.site.size import fit_partition, region_cap
 from stars_gs_ns.training.ablations import method_overrides
 from stars_gs_ns.training.region_job import RegionJob
-from stars_gs_ns.training.schedule import neighbourhood_schedule, short_schedule
+from stars_gs_ns.training.schedule import neighbourhood_schedule, refine_steps, short_schedule
 from stars_gs_ns.utils.atomic import atomic_write_text
 from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
 from stars_gs_ns.utils.lock import RunLock
@@ -173,6 +173,10 @@ class Train:
         for flag, value, ok, need in checks:
             if not ok:
                 raise ValueError(f"{flag} {value}: must be {need}")
+        if self.refine_config.refine_iterations == RefineConfig().refine_iterations:
+            # at its default the refinement follows the run length, as the regions' schedule does
+            self.refine_config = dataclasses.replace(self.refine_config,
+                                                     refine_iterations=refine_steps(self.iterations))
 
     # ------------------------------------------------------------------ entry
     def main(self) -> Path:

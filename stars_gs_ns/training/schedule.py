@@ -3,7 +3,8 @@ and the demo / benchmark training schedules scaled to a run's iterations."""
 
 from __future__ import annotations
 
-from typing import Dict
+import dataclasses
+from typing import Any, Dict
 
 
 def ramp_weight(step: int, start: int, ramp: int, lam_max: float, start_fraction: float = 0.5) -> float:
@@ -78,3 +79,61 @@ def two_dgs_schedule(iterations: int) -> Dict[str, object]:
         "pipeline.model.dist_start_step": int(iterations * 3000 / 30000),
         "pipeline.model.normal_start_step": int(iterations * 7000 / 30000),
     }
+
+
+PAPER_ITERATIONS = 30000
+"""The run length the paper's (and the model defaults') step counts are given for."""
+
+
+def run_schedule(iterations: int) -> Dict[str, object]:
+    """The stars-gs schedule of a run of `iterations` steps, as dotted overrides: splatfacto's
+    (`short_schedule`) and the paper's (`neighbourhood_schedule`) step counts scaled to it. Empty
+    from 30,000 steps on (the defaults are the paper's). The rule: loss starts, ramps and graph
+    rebuilds scale with the run, densification stops at half of it, and densification keeps its
+    rhythm in steps (every 250, fewer on short runs; opacity resets every 3,000 steps)."""
+    return {**short_schedule(iterations), **neighbourhood_schedule(iterations)}
+
+
+def refine_steps(iterations: int) -> int:
+    """Boundary-refinement steps per region pair: a tenth of the regions' iterations (the paper's
+    3,000 of 30,000), as the benchmark does."""
+    return max(1, int(iterations) // 10)
+
+
+def _field_default(obj: Any, name: str) -> Any:
+    for f in dataclasses.fields(obj):
+        if f.name == name:
+            if f.default is not dataclasses.MISSING:
+                return f.default
+            return f.default_factory() if f.default_factory is not dataclasses.MISSING else None
+    raise AttributeError(f"{type(obj).__name__} has no option {name!r}")
+
+
+def follow_run_length(model_config: Any, iterations: int) -> Dict[str, object]:
+    """Scale the step options of a model config (`pipeline.model.*` of `run_schedule`) that are
+    still at their defaults to a run of `iterations` steps, in place; options set to anything else
+    are kept. Returns the options changed (dotted names relative to the model config)."""
+    changed: Dict[str, object] = {}
+    for key, value in run_schedule(iterations).items():
+        *parents, leaf = key[len("pipeline.model."):].split(".")
+        obj = model_config
+        for name in parents:
+            obj = getattr(obj, name)
+        current = getattr(obj, leaf)
+        if current == _field_default(obj, leaf) and current != value:
+            setattr(obj, leaf, value)
+            changed[".".join(parents + [leaf])] = value
+    return changed
+
+
+def schedule_line(model_config: Any, iterations: int) -> str:
+    """One line of the schedule a stars-gs model config runs for `iterations` steps."""
+    c, n = model_config, model_config.neighbourhood
+    on = lambda start: "" if start < iterations else " (past the end: never on)"  # noqa: E731
+    nbr = "off" if n.mode == "off" else (f"{n.mode} from step {n.start:,}{on(n.start)}, ramp {n.ramp:,}, "
+                                          f"rebuild every {n.rebuild_every:,}")
+    surf = "off" if c.surface_reg == "none" else (f"from step {c.surf_start_step:,}{on(c.surf_start_step)}, "
+                                                  f"ramp {c.surf_ramp_steps:,}")
+    return (f"schedule for {iterations:,} steps: neighbourhood {nbr}; surface {surf}; densify every "
+            f"{c.refine_every:,} from {c.warmup_length:,} to {c.stop_split_at:,}, opacity reset every "
+            f"{c.reset_alpha_every * c.refine_every:,} steps")
