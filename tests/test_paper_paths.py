@@ -127,3 +127,67 @@ def test_stars_gs_train_refines_for_a_tenth_of_the_iterations(tmp_path):
     assert Train(data=tmp_path, iterations=1000).refine_config.refine_iterations == 100
     kept = Train(data=tmp_path, iterations=1000, refine_config=RefineConfig(refine_iterations=50))
     assert kept.refine_config.refine_iterations == 50
+
+
+def _nadir_site(altitude: float, focal: float, heights=(0.0,)):
+    """Nadir cameras at `altitude` over a ground plane (and roofs at `heights`), focal length `focal`
+    pixels, each observing every point below it."""
+    from stars_gs_ns.partition.types import PointSet, Views
+
+    rng = np.random.default_rng(0)
+    xyz = np.concatenate([np.c_[rng.uniform(-40, 40, (200, 2)), np.full(200, h)] for h in heights])
+    centres = np.array([[x, y, altitude] for x in (-20.0, 0.0, 20.0) for y in (-10.0, 10.0)])
+    V = len(centres)
+    w2c = np.tile(np.eye(4), (V, 1, 1))
+    R = np.diag([1.0, -1.0, -1.0])  # looking straight down
+    w2c[:, :3, :3] = R
+    w2c[:, :3, 3] = -centres @ R.T
+    K = np.tile(np.array([[focal, 0, 400.0], [0, focal, 300.0], [0, 0, 1]]), (V, 1, 1))
+    views = Views(names=[f"v{i}.png" for i in range(V)], image_ids=np.arange(1, V + 1), K=K, w2c=w2c,
+                  width=np.full(V, 800), height=np.full(V, 600))
+    track_views = np.tile(np.arange(V), len(xyz))
+    points = PointSet(xyz=xyz, rgb=np.zeros((len(xyz), 3), np.uint8), ids=np.arange(1, len(xyz) + 1),
+                      track_offsets=np.arange(len(xyz) + 1) * V, track_views=track_views,
+                      track_xy=np.zeros((len(track_views), 2)))
+    return points, views
+
+
+def test_default_voxel_follows_the_ground_sample_distance():
+    """Cameras 120 m above the ground at f = 600 px: GSD 0.2 m, default voxel 4 x 0.2 = 0.8 m, whatever the site's extent."""
+    from stars_gs_ns.data.gsd import ground_sample_distance
+    from stars_gs_ns.export.mesh import gsd_voxel
+
+    points, views = _nadir_site(120.0, 600.0)
+    assert ground_sample_distance(points, views) == pytest.approx(0.2)
+    assert gsd_voxel(ground_sample_distance(points, views)) == pytest.approx(0.8)
+    wide, wide_views = _nadir_site(120.0, 600.0)
+    wide.xyz[:, :2] *= 25  # a 2 km site seen at the same GSD
+    assert gsd_voxel(ground_sample_distance(wide, wide_views)) == pytest.approx(0.8)
+    # median depth: mostly ground at 120 m, some roofs at 20 m
+    mixed = ground_sample_distance(*_nadir_site(120.0, 600.0, heights=(0.0, 0.0, 20.0)))
+    assert mixed == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="voxel-size"):
+        gsd_voxel(float("nan"))
+
+
+def test_stars_gs_train_meshes_at_the_gsd_voxel(tiny_scene, tmp_path, monkeypatch, capsys):
+    """The mesh stage of `stars-gs train` picks 4 x GSD (from the scene's COLMAP model) and prints it."""
+    from stars_gs_ns.data.gsd import ground_sample_distance
+    from stars_gs_ns.partition import io
+    from stars_gs_ns.site import command
+
+    seen = {}
+
+    def fake_extract(merged, path, params):
+        seen["voxel"] = params.voxel_size
+        path.write_text("mesh")
+        return {"triangles": 1, "preview": None}
+
+    monkeypatch.setattr(command, "extract_mesh", fake_extract)
+    train = command.Train(data=tiny_scene, output_dir=tmp_path / "run")
+    manifest = command.Manifest(tmp_path / "run.json", tiny_scene)
+    train._mesh(tmp_path, tmp_path / "merged.yml", manifest)
+    points, views = io.load_colmap(tiny_scene)
+    gsd = ground_sample_distance(io.filter_by_track(points, 5), views)
+    assert seen["voxel"] == pytest.approx(4 * gsd)
+    assert "ground sample distance" in capsys.readouterr().out

@@ -51,10 +51,24 @@ def _archive_samples(views: Sequence[Path], stride: int = 4) -> np.ndarray:
                           [np.zeros((0, 3))])
 
 
+VOXEL_GSD = 4.0
+"""The default TSDF voxel in ground sample distances: a voxel fuses about 4 x 4 depth pixels of
+each nadir view, fine enough for what the images resolve and smooth against per-pixel depth noise
+(on the synthetic city preset, GSD 0.19 m, it gives 0.78 m, near the paper's 1 m)."""
+
+
 def default_voxel(points: np.ndarray) -> float:
-    """TSDF voxel for a site without a given one: 1/400 of the 5th-95th percentile diagonal of its
-    SfM points [M, 3] (robust to outliers; about 0.3 m on a 100 m square site)."""
+    """The benchmark's voxel for a scene without a preset one: 1/400 of the 5th-95th percentile
+    diagonal of its SfM points [M, 3] (robust to outliers; about 0.3 m on a 100 m square site)."""
     return float(np.linalg.norm(np.percentile(points, 95, 0) - np.percentile(points, 5, 0))) / 400
+
+
+def gsd_voxel(gsd: float) -> float:
+    """TSDF voxel for a site without a given one: `VOXEL_GSD` x its images' ground sample distance
+    (`stars_gs_ns.data.gsd.ground_sample_distance`, COLMAP units)."""
+    if not (np.isfinite(gsd) and gsd > 0):
+        raise ValueError(f"ground sample distance {gsd}: must be a positive length; pass --voxel-size")
+    return VOXEL_GSD * float(gsd)
 
 
 def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Path, params: TSDFParams,

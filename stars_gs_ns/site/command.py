@@ -51,7 +51,8 @@ import tyro
 from PIL import Image
 from typing_extensions import Annotated
 
-from stars_gs_ns.export.mesh import default_voxel, extract_mesh, load_run, sfm_points_colmap
+from stars_gs_ns.data.gsd import ground_sample_distance
+from stars_gs_ns.export.mesh import VOXEL_GSD, extract_mesh, gsd_voxel
 from stars_gs_ns.export.tsdf import TSDFParams
 from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 from stars_gs_ns.partition import io
@@ -135,7 +136,7 @@ class Train:
     mesh: bool = True
     """Extract mesh.ply from the merged model (needs open3d)."""
     tsdf: Annotated[TSDFParams, tyro.conf.arg(name="")] = field(default_factory=lambda: TSDFParams(voxel_size=0.0))
-    """voxel-size 0: 1/400 of the SfM points' extent."""
+    """voxel-size 0: 4 x the images' ground sample distance (median SfM depth / focal length in pixels)."""
     executor: Literal["local", "ray"] = "local"
     ray_address: Optional[str] = None
     """Ray cluster to join ("auto": the running one); default starts a local Ray instance."""
@@ -369,6 +370,12 @@ class Train:
         manifest.save()
         return plan
 
+    def _ground_sample_distance(self) -> float:
+        """The site images' ground sample distance (COLMAP units per pixel), from the cameras and the
+        track-filtered SfM points."""
+        points, views = io.load_colmap(Path(self.data))
+        return ground_sample_distance(io.filter_by_track(points, self.partition.tau_track), views)
+
     def _gpu_memory(self, cuda: bool, local: bool):
         """(bytes the plan checks a region against, where they come from) -- or (None, why not)."""
         if self.gpu_memory_gib is not None:
@@ -465,14 +472,17 @@ class Train:
         def run():
             params = TSDFParams(**vars(self.tsdf))
             if params.voxel_size <= 0:
-                params.voxel_size = default_voxel(sfm_points_colmap(*load_run(merged)))
+                gsd = self._ground_sample_distance()
+                params.voxel_size = gsd_voxel(gsd)
+                print(f"mesh: voxel {params.voxel_size:.3g} = {VOXEL_GSD:g} x the images' ground sample distance "
+                      f"({gsd:.3g} per pixel); --voxel-size overrides it")
             info = extract_mesh(merged, out / "mesh.ply", params)
             print(f"mesh: {out / 'mesh.ply'}  ({info['triangles']:,} triangles)  picture: {info['preview']}")
             return {"path": str(out / "mesh.ply"), "triangles": info["triangles"], "voxel": params.voxel_size,
                     "picture": info["preview"]}
 
         merge = manifest.stage("merge").get("result") or {}
-        key = _hash(["mesh-v2", merge.get("checkpoint_sha256"), asdict(self.tsdf)])
+        key = _hash(["mesh-v3", merge.get("checkpoint_sha256"), asdict(self.tsdf)])
         self._run_stage(manifest, "mesh", key, run, ok=lambda res: bool(res) and Path(res["path"]).exists())
 
 
