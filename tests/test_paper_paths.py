@@ -191,3 +191,66 @@ def test_stars_gs_train_meshes_at_the_gsd_voxel(tiny_scene, tmp_path, monkeypatc
     gsd = ground_sample_distance(io.filter_by_track(points, 5), views)
     assert seen["voxel"] == pytest.approx(4 * gsd)
     assert "ground sample distance" in capsys.readouterr().out
+
+
+def _gaussians(n=40, seed=0, spread=1.0):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.rand(n, 3, generator=g) * spread
+    means[:, 2] *= 0.1
+    return {"means": means, "quats": torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1),
+            "scales": torch.log(torch.rand(n, 3, generator=g) * 0.05 + 0.01),
+            "curvature": torch.rand(n, 1, generator=g) * 0.1}
+
+
+def test_sum_reduction_is_the_papers_double_sum_over_i_and_j_in_n_i():
+    from stars_gs_ns.model.gaussian_geometry import gaussian_normals
+    from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
+
+    params = _gaussians()
+    strategy = NeighbourhoodConfig(loss_reduction="sum", start=0, ramp=0, lambda_max=1.0, rebuild_every=0,
+                                   r_max=0.5).setup(accel="eager")
+    got = float(strategy.loss(params, 1, {})["nbr_graph"])
+    edges = strategy.edges
+    assert edges.shape[0] > 10
+    neighbours = {i: set() for i in range(params["means"].shape[0])}
+    for i, j in edges.tolist():
+        neighbours[i].add(j)
+        neighbours[j].add(i)
+    n = torch.nn.functional.normalize(gaussian_normals(params["quats"], torch.exp(params["scales"])), dim=-1).double()
+    mu = params["means"].double()
+    want = 0.0
+    for i, nbrs in neighbours.items():
+        for j in nbrs:
+            dot = float(n[i] @ n[j])
+            avg = 0.5 * (n[i] + (1.0 if dot >= 0 else -1.0) * n[j])
+            want += (1.0 - abs(dot)) + float((mu[j] - mu[i]) @ avg) ** 2
+    assert got == pytest.approx(want, rel=1e-5)
+
+
+def test_diagonal_radius_is_the_scenes_not_the_regions():
+    """radius_from diagonal: 0.005 x the scene diagonal the model gives, not the Gaussians' own box."""
+    from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
+
+    params = _gaussians(spread=1.0)  # a region about 1 unit wide of a scene 100 units across
+    strategy = NeighbourhoodConfig(radius_from="diagonal").setup(accel="eager")
+    strategy.scene_diagonal = 100.0
+    assert strategy.radius(params) == pytest.approx(0.5)
+
+
+def test_region_model_reads_the_whole_sites_diagonal(tiny_scene, tmp_path):
+    """A region's seeds are part of the site; the model's scene diagonal is the whole site's, in the
+    training frame (the same as a model of the whole scene)."""
+    from stars_gs_ns.data.datamanager import subset_points
+    from stars_gs_ns.partition.compute import PartitionConfig, compute_partition, write_partition
+    from stars_gs_ns.partition.io import load_partition, partition_diagonal, scene_diagonal
+
+    parts = tmp_path / "partitions"
+    cfg = PartitionConfig(k_total=2)
+    write_partition(compute_partition(tiny_scene, cfg, progress=False), tiny_scene, cfg, parts, progress=False)
+    whole, meta = _seeded_model(tiny_scene)
+    site = scene_diagonal(meta["points3D_xyz"].double().numpy())
+    assert whole.neighbourhood.scene_diagonal == pytest.approx(site)
+    region = load_partition(parts)["regions"][0]
+    region_meta = subset_points(meta, np.asarray(region["point_ids"]))
+    assert scene_diagonal(region_meta["points3D_xyz"].double().numpy()) < 0.95 * site
+    assert partition_diagonal(parts, region_meta) == pytest.approx(site, rel=1e-4)

@@ -42,7 +42,7 @@ from stars_gs_ns.neighbourhood.strategy import (REMOVED_SPEED_MESSAGE, REMOVED_S
                                                upgrade_flat_options)
 from stars_gs_ns.partition.compute import seed_point_features
 from stars_gs_ns.partition.features import DENSITY_QUANTILE, covariance_features
-from stars_gs_ns.partition.io import apply_partition_features, scene_diagonal
+from stars_gs_ns.partition.io import apply_partition_features, partition_diagonal, scene_diagonal
 from stars_gs_ns.regularization.photometric import masked_photometric_loss, masked_psnr
 from stars_gs_ns.regularization.surface import binarization_loss, depth_variance_loss, flatness_loss
 from stars_gs_ns.render.channels import geometry_features, geometry_maps
@@ -147,6 +147,11 @@ class StarsGSModel(SplatfactoModel):
         else:
             means = (torch.rand((cfg.num_random, 3)) - 0.5) * cfg.random_scale
             seed_rgb = None
+        all_means = means
+        # region training (StarsGSDataManager) names its partition in the metadata
+        meta = self.kwargs.get("metadata") or {}
+        partition = cfg.partition or meta.get("partition_dir")
+        seeded = self.seed_points is not None and not cfg.random_init
         # the budget from the start: seed Gaussians share one opacity, so a fixed random subset
         # (checked here too: dotted overrides set the field after __post_init__)
         seed_rows = budget.seed_keep_rows(means.shape[0], cfg.max_gaussians)
@@ -155,6 +160,8 @@ class StarsGSModel(SplatfactoModel):
                         "seed points")
             means = means[seed_rows]
             seed_rgb = None if seed_rgb is None else seed_rgb[seed_rows]
+        scene_diag = (partition_diagonal(Path(partition), meta) if partition is not None and seeded
+                      else scene_diagonal(all_means.double().numpy()))
         n = means.shape[0]
         distances, _ = self.k_nearest_sklearn(means, 3)
         avg_dist = torch.from_numpy(distances).mean(dim=-1, keepdim=True).clamp_min(1e-7)
@@ -166,10 +173,6 @@ class StarsGSModel(SplatfactoModel):
             features_dc, features_rest = shs[:, 0, :], shs[:, 1:, :]
         else:
             features_dc, features_rest = torch.rand(n, 3), torch.zeros((n, dim_sh - 1, 3))
-        # region training (StarsGSDataManager) names its partition in the metadata
-        meta = self.kwargs.get("metadata") or {}
-        partition = cfg.partition or meta.get("partition_dir")
-        seeded = self.seed_points is not None and not cfg.random_init
         shape = self._seed_features(means, meta, seed_rows, partition is None and seeded)
         if partition is not None and seeded:
             hit = apply_partition_features(shape, Path(partition), meta, None if seed_rows is None else seed_rows.numpy())
@@ -210,6 +213,7 @@ class StarsGSModel(SplatfactoModel):
         self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key)
         self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
         self.neighbourhood = cfg.neighbourhood.setup(accel=cfg.accel)
+        self.neighbourhood.scene_diagonal = scene_diag
 
     def get_training_callbacks(self, training_callback_attributes):
         trainer = getattr(training_callback_attributes, "trainer", None)

@@ -59,6 +59,13 @@ def align_signs(reference: Tensor, vectors: Tensor) -> Tensor:
     return torch.where(dot < 0, -vectors, vectors)
 
 
+def paper_sum_factor(n_edges: int) -> int:
+    """The factor from the mean over unique edges to the paper's sum over i and j in N(i): every
+    edge {i, j} of the symmetric graph appears as j in N(i) and as i in N(j), and both terms are
+    symmetric in i and j (n_avg only changes sign), so the double sum is 2 E x the mean."""
+    return 2 * int(n_edges)
+
+
 def median_edge_length(means: Tensor, edges: Tensor) -> Tensor:
     """Median Euclidean length of the edges, detached, clamped away from zero.
 

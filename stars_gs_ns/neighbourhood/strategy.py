@@ -35,7 +35,7 @@ from stars_gs_ns.model.gaussian_geometry import gaussian_normals
 from stars_gs_ns.neighbourhood import kernels
 from stars_gs_ns.neighbourhood.accel import edge_losses_fn
 from stars_gs_ns.neighbourhood.graph import build_graph, interpolate_attributes, update_graph_after_densify
-from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, median_edge_length
+from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, median_edge_length, paper_sum_factor
 from stars_gs_ns.neighbourhood.modulation import ModulatedStep
 from stars_gs_ns.neighbourhood.overlap import PrecomputedLoss, SideStream
 from stars_gs_ns.training.schedule import ramp_weight
@@ -72,11 +72,13 @@ class NeighbourhoodConfig(InstantiateConfig):
     """Neighbour radius (training-frame units); 0: from `radius_from`, re-read at each full rebuild."""
     radius_from: Annotated[Literal["scales", "diagonal"], _was("radius_from")] = "scales"
     """With r_max = 0: scales = 3 x the median largest Gaussian scale (follows densification);
-    diagonal = the paper's 0.005 x the diagonal of the Gaussians' bounding box."""
+    diagonal = the paper's 0.005 x the scene diagonal (the bounding box of the whole site's SfM
+    points, also when training one region of it)."""
     loss_reduction: Annotated[Literal["mean", "sum"], _was("loss_reduction")] = "mean"
     """mean: L_nor and L_tan are means over the edges and L_tan is divided by the squared median
     edge length, so lambda means the same at any scene size and Gaussian count; sum: the paper's
-    sums over the edges, L_tan in training-frame units (scale lambda down by about the edge count)."""
+    sums over i and j in N(i) (each edge twice), L_tan in training-frame units (scale lambda down by
+    about twice the edge count)."""
     keep_fraction: Annotated[float, _was("keep_fraction")] = 0.5
     """Share of each node's best-scoring candidate edges kept (then symmetric union)."""
     lambda_max: Annotated[float, _was("lambda_max")] = 0.01
@@ -111,6 +113,9 @@ class NeighbourhoodStrategy:
         self.built_at = -1
         self.radius_used: Optional[float] = None
         """The neighbour radius of the last full build (kept by the incremental updates)."""
+        self.scene_diagonal: Optional[float] = None
+        """The scene's bounding-box diagonal (training frame) for `radius_from` diagonal, set by the
+        model; None: the diagonal of the Gaussians' own bounding box."""
         self._length: Optional[Tuple[Tensor, Tensor]] = None  # (edges, L_tan's length scale)
         self._adjacency: Optional[Tuple[Tensor, Tensor]] = None  # (edges, kernels.adjacency)
         self._terms: Optional[Tuple[tuple, tuple]] = None  # (inputs key, losses and gradients)
@@ -143,6 +148,8 @@ class NeighbourhoodStrategy:
         if cfg.r_max > 0:
             return float(cfg.r_max)
         if cfg.radius_from == "diagonal":
+            if self.scene_diagonal is not None:
+                return 0.005 * float(self.scene_diagonal)
             means = params["means"].detach()
             return 0.005 * float((means.amax(0) - means.amin(0)).norm())
         return 3.0 * float(torch.exp(params["scales"].detach()).amax(-1).median())
@@ -239,8 +246,8 @@ class NeighbourhoodStrategy:
             if terms is None:
                 return {}
             l_nor, l_tan, grad_means, grad_quats = terms
-            if self.config.loss_reduction == "sum":  # the paper's sums: mean x edge count
-                lam = lam * self.edges.shape[0]
+            if self.config.loss_reduction == "sum":
+                lam = lam * paper_sum_factor(self.edges.shape[0])
             # one term, L_nor + L_tan, with the gradients computed alongside (no edge pass in backward)
             return {"nbr_graph": lam * PrecomputedLoss.apply(l_nor + l_tan, params["means"], params["quats"],
                                                              grad_means, grad_quats)}

@@ -331,12 +331,36 @@ def apply_partition_features(shape: Dict[str, np.ndarray], partition_dir: Path, 
     if seed_rows is not None:
         seed_ids = seed_ids[seed_rows]
     part = load_partition_points(partition_dir)
-    order = np.argsort(part["point_ids"])
-    pos = np.clip(np.searchsorted(part["point_ids"], seed_ids, sorter=order), 0, len(order) - 1)
-    rows = order[pos]
-    hit = part["point_ids"][rows] == seed_ids
+    rows, hit = _match_ids(part["point_ids"], seed_ids)
     R = np.asarray(metadata["colmap_to_ns_rotation"], np.float64)
     shape["normal"][hit] = part["normal"][rows[hit]] @ R.T
     shape["planarity"][hit] = part["planarity"][rows[hit]]
     shape["curvature"][hit] = part["curvature"][rows[hit]]
     return int(hit.sum())
+
+
+def _match_ids(ids: np.ndarray, wanted: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """(rows [M] into ``ids`` [N], hit [M] bool): ids[rows[m]] == wanted[m] where hit[m]."""
+    order = np.argsort(ids)
+    pos = np.clip(np.searchsorted(ids, wanted, sorter=order), 0, len(order) - 1)
+    rows = order[pos]
+    return rows, ids[rows] == wanted
+
+
+def partition_diagonal(partition_dir: Path, metadata: dict) -> float:
+    """The bounding-box diagonal of all of a partition's points (the whole site, also when training
+    one region of it) in the training frame p' = s (R p + t): R from the stars-colmap metadata, s
+    fitted on the seed points (metadata points3D_xyz, points3D_ids) the partition also holds."""
+    if "points3D_ids" not in metadata or "colmap_to_ns_rotation" not in metadata:
+        raise ValueError("the scene diagonal of a partition needs the stars-colmap dataparser (COLMAP point ids)")
+    part = load_partition_points(partition_dir)
+    seed_ids = np.asarray(metadata["points3D_ids"])
+    rows, hit = _match_ids(part["point_ids"], seed_ids)
+    if hit.sum() < 2:
+        raise ValueError(f"the seed points share fewer than 2 points with the partition {partition_dir}; "
+                         "re-run `stars-gs partition` on this scene")
+    R = np.asarray(metadata["colmap_to_ns_rotation"], np.float64)
+    rotated = part["xyz"] @ R.T
+    a, b = rotated[rows[hit]], np.asarray(metadata["points3D_xyz"], np.float64)[hit]
+    scale = np.sqrt(((b - b.mean(0)) ** 2).sum() / max(((a - a.mean(0)) ** 2).sum(), 1e-300))
+    return float(scale * scene_diagonal(rotated))
