@@ -254,3 +254,14 @@ def test_region_model_reads_the_whole_sites_diagonal(tiny_scene, tmp_path):
     region_meta = subset_points(meta, np.asarray(region["point_ids"]))
     assert scene_diagonal(region_meta["points3D_xyz"].double().numpy()) < 0.95 * site
     assert partition_diagonal(parts, region_meta) == pytest.approx(site, rel=1e-4)
+
+
+def test_vanilla_variant_has_the_3dgs_densification():
+    """`stars-gs-vanilla` (a region model or benchmark variant): 3DGS's cull alpha, gradient
+    threshold on the plain gradient and no resolution warm-up, in place of splatfacto's."""
+    from stars_gs_ns.training.ablations import method_overrides
+    from stars_gs_ns.training.launch import build_config
+
+    model = build_config("scene", "out", 1000, extra=method_overrides("stars-gs-vanilla")).pipeline.model
+    assert (model.cull_alpha_thresh, model.densify_grad_thresh, model.use_absgrad, model.num_downscales) == \
+        (0.005, 0.0002, False, 0)

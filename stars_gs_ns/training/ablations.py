@@ -19,6 +19,11 @@ ABLATIONS: Dict[str, Dict[str, object]] = {
     # issue E off / with weights 1
     "no-surface": {"pipeline.model.surface_reg": "none"},
     "uniform-surface": {"pipeline.model.surface_reg": "uniform"},
+    # vanilla 3DGS's densification in place of splatfacto's defaults: cull alpha 0.005 (splatfacto 0.1),
+    # the plain view-space gradient over 0.0002 (splatfacto: its absolute value over 0.0008), full
+    # resolution from the first step (no warm-up)
+    "vanilla": {"pipeline.model.cull_alpha_thresh": 0.005, "pipeline.model.densify_grad_thresh": 0.0002,
+                "pipeline.model.use_absgrad": False, "pipeline.model.num_downscales": 0},
     # issue A's skeleton: both off
     "skeleton": {"pipeline.model.neighbourhood.mode": "off", "pipeline.model.align_init_to_normals": False,
                  "pipeline.model.surface_reg": "none"},
