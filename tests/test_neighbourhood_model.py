@@ -391,8 +391,9 @@ def test_stars_gs_densifies_every_250_steps_with_splatfacto_reset_period():
 
 
 def test_paper_forms_of_the_graph_loss_and_radius():
-    """loss_reduction=sum gives the paper's sums over edges (L_tan unscaled), and
-    radius_from=diagonal the paper's r_max = 0.005 x the diagonal."""
+    """loss_reduction=sum gives the paper's sums over i and j in N(i), each edge twice (L_tan
+    unscaled), and radius_from=diagonal the paper's r_max = 0.005 x the scene diagonal (here the
+    seeds' box, which the Gaussians have not left)."""
     from stars_gs_ns.neighbourhood.losses import graph_losses
 
     cam = _nadir_camera()
@@ -405,7 +406,7 @@ def test_paper_forms_of_the_graph_loss_and_radius():
         edges, means, normals = model.neighbourhood.edges, model.means.detach(), model.gaussian_normals().detach()
         scale = 1.0 if reduction == "sum" else float(model.neighbourhood.length_scale(model.gauss_params))
         l_nor, l_tan = graph_losses(means, normals, edges, scale)
-        n_e = len(edges) if reduction == "sum" else 1
+        n_e = 2 * len(edges) if reduction == "sum" else 1
         want = model.neighbourhood.weight(model.step) * n_e * (l_nor + l_tan)
         assert torch.allclose(loss["nbr_graph"].detach(), want, rtol=1e-3), (reduction, loss["nbr_graph"], want)
         if reduction == "sum":
