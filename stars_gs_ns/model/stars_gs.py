@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple, Type, Union
 
+import numpy as np
 import torch
 import tyro
 from pytorch_msssim import SSIM
@@ -39,12 +40,13 @@ from stars_gs_ns.model.gaussian_geometry import gaussian_normals, quats_from_nor
 from stars_gs_ns.model.ray_bundle import camera_from_ray_bundle
 from stars_gs_ns.neighbourhood.strategy import (REMOVED_SPEED_MESSAGE, REMOVED_SPEED_OPTIONS, NeighbourhoodConfig,
                                                upgrade_flat_options)
-from stars_gs_ns.partition.features import covariance_features
-from stars_gs_ns.partition.io import apply_partition_features
+from stars_gs_ns.partition.compute import seed_point_features
+from stars_gs_ns.partition.features import DENSITY_QUANTILE, covariance_features
+from stars_gs_ns.partition.io import apply_partition_features, partition_diagonal, scene_diagonal
 from stars_gs_ns.regularization.photometric import masked_photometric_loss, masked_psnr
 from stars_gs_ns.regularization.surface import binarization_loss, depth_variance_loss, flatness_loss
 from stars_gs_ns.render.channels import geometry_features, geometry_maps
-from stars_gs_ns.training.schedule import ramp_weight
+from stars_gs_ns.training.schedule import follow_run_length, ramp_weight, schedule_line
 from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
 
 # Loading a stars-gs config.yml imports this module, before any checkpoint is read.
@@ -64,8 +66,12 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     geometry_channels_in_training: bool = False
     """Render depth^2, normal and planarity during training even when no loss uses them
     (evaluation and the viewer always get them). Later losses switch them on as they need them."""
-    feature_knn: int = 16
-    """Neighbours used to derive planarity, curvature and normals of the seed points."""
+    feature_knn: int = 20
+    """Neighbours (within feature_r_max_fraction x the scene diagonal, widened where the points are
+    sparse) from which the seed points' planarity, curvature and robust normals are derived: the
+    same features `stars-gs partition` computes with its --knn and --r-max-fraction."""
+    feature_r_max_fraction: float = 0.005
+    """The seed features' neighbourhood radius as a share of the scene diagonal (the paper's 0.005)."""
     align_init_to_normals: bool = True
     """Seed Gaussians get their shortest axis along the seed points' normal (scales flattened
     along it by init_flatten); off: splatfacto's random rotations and isotropic scales."""
@@ -107,6 +113,11 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """Densify every this many steps (the paper's 250; splatfacto: 100); the graph is updated after each."""
     reset_alpha_every: int = 12
     """Reset opacities every this many densifications: 12 x 250 keeps splatfacto's 3,000 steps."""
+    schedule: Literal["run-length", "fixed"] = "run-length"
+    """run-length: the step options still at their 30,000-step defaults (neighbourhood and surface
+    starts and ramps, graph rebuilds, densification and warm-ups) are scaled to the trainer's
+    --max-num-iterations when training starts (`training.schedule.run_schedule`, the benchmark's
+    and `stars-gs train`'s schedule); fixed: every step option is used as given."""
     max_gaussians: Optional[int] = None
     """Gaussian budget: the model never holds more than this many Gaussians after a densification
     (refine) step; when densification grows past it, the lowest-opacity Gaussians are pruned down to
@@ -141,6 +152,11 @@ class StarsGSModel(SplatfactoModel):
         else:
             means = (torch.rand((cfg.num_random, 3)) - 0.5) * cfg.random_scale
             seed_rgb = None
+        all_means = means
+        # region training (StarsGSDataManager) names its partition in the metadata
+        meta = self.kwargs.get("metadata") or {}
+        partition = cfg.partition or meta.get("partition_dir")
+        seeded = self.seed_points is not None and not cfg.random_init
         # the budget from the start: seed Gaussians share one opacity, so a fixed random subset
         # (checked here too: dotted overrides set the field after __post_init__)
         seed_rows = budget.seed_keep_rows(means.shape[0], cfg.max_gaussians)
@@ -149,6 +165,8 @@ class StarsGSModel(SplatfactoModel):
                         "seed points")
             means = means[seed_rows]
             seed_rgb = None if seed_rgb is None else seed_rgb[seed_rows]
+        scene_diag = (partition_diagonal(Path(partition), meta) if partition is not None and seeded
+                      else scene_diagonal(all_means.double().numpy()))
         n = means.shape[0]
         distances, _ = self.k_nearest_sklearn(means, 3)
         avg_dist = torch.from_numpy(distances).mean(dim=-1, keepdim=True).clamp_min(1e-7)
@@ -160,11 +178,8 @@ class StarsGSModel(SplatfactoModel):
             features_dc, features_rest = shs[:, 0, :], shs[:, 1:, :]
         else:
             features_dc, features_rest = torch.rand(n, 3), torch.zeros((n, dim_sh - 1, 3))
-        shape = covariance_features(means.numpy(), k=cfg.feature_knn)
-        # region training (StarsGSDataManager) names its partition in the metadata
-        meta = self.kwargs.get("metadata") or {}
-        partition = cfg.partition or meta.get("partition_dir")
-        if partition is not None and self.seed_points is not None and not cfg.random_init:
+        shape = self._seed_features(means, meta, seed_rows, partition is None and seeded)
+        if partition is not None and seeded:
             hit = apply_partition_features(shape, Path(partition), meta, None if seed_rows is None else seed_rows.numpy())
             CONSOLE.log(f"Partition features for {hit} of {len(means)} seed Gaussians from {partition}")
         scales = torch.log(avg_dist.repeat(1, 3))
@@ -203,6 +218,47 @@ class StarsGSModel(SplatfactoModel):
         self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key)
         self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
         self.neighbourhood = cfg.neighbourhood.setup(accel=cfg.accel)
+        self.neighbourhood.scene_diagonal = scene_diag
+
+    def get_training_callbacks(self, training_callback_attributes):
+        trainer = getattr(training_callback_attributes, "trainer", None)
+        total = getattr(getattr(trainer, "config", None), "max_num_iterations", None)
+        if total is not None:
+            self.follow_run_length(int(total), trainer.config)
+        return super().get_training_callbacks(training_callback_attributes)
+
+    def follow_run_length(self, iterations: int, trainer_config=None) -> Dict[str, object]:
+        """Scale the schedule to a run of `iterations` steps (with `schedule` run-length), rebuild the
+        densification strategy from it and print it; the trainer config's config.yml is rewritten
+        when anything changed, so evaluation and reloads read the schedule that ran."""
+        cfg = self.config
+        changed = follow_run_length(cfg, iterations) if cfg.schedule == "run-length" else {}
+        if changed:
+            self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key)
+            self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
+            if trainer_config is not None and hasattr(trainer_config, "save_config"):
+                trainer_config.save_config()
+        CONSOLE.log(schedule_line(cfg, iterations))
+        return changed
+
+    def _seed_features(self, means: torch.Tensor, meta: Dict, seed_rows: Optional[torch.Tensor],
+                       from_colmap: bool) -> Dict:
+        """Planarity, curvature and normals [M] of the seed Gaussians: with `from_colmap` and the
+        stars-colmap dataparser's metadata, the partition's features of the same SfM points (one
+        function for both paths); otherwise (random seeds, other dataparsers, or points a partition
+        will overwrite) covariance features of the seeds with the same k and radius rule."""
+        cfg = self.config
+        if from_colmap and all(k in meta for k in ("colmap_model_dir", "points3D_ids", "colmap_to_ns_rotation")):
+            ids = np.asarray(meta["points3D_ids"])
+            shape = seed_point_features(Path(meta["colmap_model_dir"]), ids, knn=cfg.feature_knn,
+                                        r_max_fraction=cfg.feature_r_max_fraction)
+            rows = slice(None) if seed_rows is None else seed_rows.numpy()
+            R = np.asarray(meta["colmap_to_ns_rotation"], np.float64)
+            return {"normal": shape["normal"][rows] @ R.T, "planarity": shape["planarity"][rows],
+                    "curvature": shape["curvature"][rows]}
+        xyz = means.double().numpy()
+        return covariance_features(xyz, k=cfg.feature_knn, r_max=cfg.feature_r_max_fraction * scene_diagonal(xyz),
+                                   density_quantile=DENSITY_QUANTILE)
 
     def load_state_dict(self, state_dict, **kwargs):
         super().load_state_dict(state_dict, **kwargs)  # splatfacto re-creates every Gaussian tensor
