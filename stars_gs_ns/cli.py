@@ -55,6 +55,7 @@ class TinyScene:
     """Write the built-in tiny COLMAP scene (textured box on a plane; used by the tests)."""
 
     output_dir: Path = Path("runs/tiny-scene")
+    """Scene folder; as for synth, regenerating replaces only the previous scene's files (.stars_gs_scene.json)."""
     seed: int = 0
 
     def main(self) -> None:

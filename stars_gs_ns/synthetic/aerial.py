@@ -72,9 +72,10 @@ Ground truth (``gt/``)
 * ``meta.json``: seed, preset, parameters, units "m", frame "colmap", ``crop_polygon`` (the site),
   ``z_range``, scene statistics, buildings / overpass descriptions, cameras.
 
-The scene is written to a temporary folder next to ``out_dir`` and renamed when complete: a failed
-run leaves neither a half-written scene nor damage to an earlier scene in ``out_dir``. An existing
-``out_dir`` is only replaced if it is empty or holds a scene written by this module.
+The scene is written to a temporary folder next to ``out_dir`` and moved in when complete: a failed
+run leaves neither a half-written scene nor damage to an earlier scene in ``out_dir``. Only what the
+previous generator wrote (its manifest, ``.stars_gs_scene.json``) is replaced; anything else in
+``out_dir`` (a training run, notes) is kept (:mod:`stars_gs_ns.synthetic.scene_dir`).
 """
 
 from __future__ import annotations
@@ -93,7 +94,6 @@ from stars_gs_ns.synthetic.common import (
     SKY_RGB,
     HitBatch,
     RayScene,
-    atomic_output_dir,
     build_reconstruction,
     camera_center,
     intrinsics,
@@ -105,6 +105,7 @@ from stars_gs_ns.synthetic.common import (
     write_point_cloud_ply,
     write_reconstruction,
 )
+from stars_gs_ns.synthetic.scene_dir import scene_output_dir
 
 GENERATOR = "stars_gs_ns.synthetic.aerial"
 FORMAT_VERSION = 1
@@ -1332,14 +1333,6 @@ def _lidar(scene: RayScene, p: AerialParams, rng: np.random.Generator) -> Tuple[
 
 
 # ---------------------------------------------------------------------------- main entry point
-def _is_generated_scene(path: Path) -> bool:
-    meta = path / "gt" / "meta.json"
-    try:
-        return json.loads(meta.read_text()).get("generator") == GENERATOR
-    except (OSError, ValueError):
-        return False
-
-
 def _r(x, nd: int = 4):
     """JSON-friendly rounding of floats / arrays (keeps meta.json small and stable)."""
     if isinstance(x, dict):
@@ -1482,7 +1475,7 @@ def make_aerial_scene(
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     seed = int(seed)
     out = Path(out_dir)
-    with atomic_output_dir(out, _is_generated_scene) as tmp:
+    with scene_output_dir(out, GENERATOR, ("images", "sparse", "gt")) as tmp:
         sc = build_scene(p, seed)
         plan, V, T, L = sc.cameras, sc.vertices, sc.triangles, sc.labels
         lay, extent = sc.layout, sc.terrain_extent

@@ -12,7 +12,8 @@
   the visibility-based "feature tracks" of the synthetic SfM models.
 * :func:`build_reconstruction` / :func:`write_reconstruction`: a ``pycolmap.Reconstruction`` with one
   shared PINHOLE camera, images with their 2D observations and 3D points with tracks.
-* :func:`write_mesh_ply`, :func:`save_image`, :func:`atomic_output_dir`: file output helpers.
+* :func:`write_mesh_ply`, :func:`save_image`: file output helpers (the scene folder itself:
+  :mod:`stars_gs_ns.synthetic.scene_dir`).
 
 Everything is deterministic for given inputs (random numbers only come from the ``rng`` passed in).
 """
@@ -26,8 +27,6 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from PIL import Image
-
-from stars_gs_ns.utils.atomic import atomic_output_dir  # noqa: F401  (re-exported for the generators)
 
 try:
     import pycolmap

@@ -27,7 +27,9 @@ class Synth:
     """Generate a procedural aerial survey (images, COLMAP model, true mesh, airborne-LiDAR cloud)."""
 
     output_dir: Path = Path("runs/scene")
-    """Scene folder (replaced if it holds an earlier generated scene)."""
+    """Scene folder. Regenerating replaces only the files the previous scene's manifest
+    (.stars_gs_scene.json) lists; anything else (stars_gs_run/, notes) is kept, and a folder the
+    generator writes (images/, sparse/, gt/) holding other files is refused."""
     preset: Literal["tiny", "small", "city", "city-bench"] = "small"
     """tiny: CI (seconds); small: CPU demo (~10 s); city: GPU benchmark (a few minutes to render)."""
     seed: int = 0

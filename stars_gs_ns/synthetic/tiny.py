@@ -20,6 +20,7 @@ Output layout in ``out_dir``::
                           ``model_dir`` changes this sub-path, e.g. "colmap/sparse/0"
     gt/mesh.ply           the true mesh (ground + box) in the COLMAP/world frame
     gt/scene.json         scene parameters (box / ground extents, camera centres, units)
+    .stars_gs_scene.json  the files written (:mod:`stars_gs_ns.synthetic.scene_dir`)
 
 Sparse points are sampled on the true surface (a third on the box, the rest on the ground within
 4.5 m of the box centre; exact positions, no 3D noise). A point is observed by a view when it projects
@@ -53,6 +54,9 @@ from stars_gs_ns.synthetic.common import (
     write_mesh_ply,
     write_reconstruction,
 )
+from stars_gs_ns.synthetic.scene_dir import scene_output_dir
+
+GENERATOR = "stars_gs_ns.synthetic.tiny"
 
 # ---- scene constants (metres) ----
 GROUND_HALF = 14.0  # wide enough that no view sees past it (no sky in aerial views)
@@ -200,10 +204,23 @@ def make_tiny_scene(
 
     Deterministic for a given set of arguments. ``model_dir`` is the model sub-path relative to
     ``out_dir`` ("sparse/0" is COLMAP's layout, "colmap/sparse/0" is what ns-process-data writes).
+    An earlier scene in ``out_dir`` is replaced, but only what its generator wrote (the manifest rule
+    of :mod:`stars_gs_ns.synthetic.scene_dir`); a failed run leaves it as it was.
     """
     if num_views < 3:
         raise ValueError("make_tiny_scene needs num_views >= 3")
     out = Path(out_dir)
+    if not model_dir or Path(model_dir).is_absolute() or ".." in Path(model_dir).parts:
+        raise ValueError(f"model_dir must be a relative path inside the scene, got {model_dir!r}")
+    entries = ("images", Path(model_dir).parts[0], "gt")
+    with scene_output_dir(out, GENERATOR, entries) as tmp:
+        _write_tiny_scene(tmp, seed, num_views, width, height, num_points, text_model, model_dir)
+    return out
+
+
+def _write_tiny_scene(out_dir: Path, seed: int, num_views: int, width: int, height: int, num_points: int,
+                      text_model: bool, model_dir: str) -> None:
+    """Render the images and write the COLMAP model and ground truth into the empty folder ``out_dir``."""
     rng = np.random.default_rng(seed)
 
     # ---- geometry and ray-casting scene (one geometry per surface, labelled with the surface id) ----
@@ -216,8 +233,8 @@ def make_tiny_scene(
     centers = [camera_center(P) for P in w2cs]
 
     # ---- render images (2x2 supersampling; COLMAP pixel convention: pixel centres at +0.5) ----
-    img_dir = out / "images"
-    img_dir.mkdir(parents=True, exist_ok=True)
+    img_dir = out_dir / "images"
+    img_dir.mkdir()
     names = []
     for k, P in enumerate(w2cs):
         img, _ = render_view(scene, K, P, width, height, _shade, ss=2, background=SKY_RGB)
@@ -241,11 +258,11 @@ def make_tiny_scene(
     # ---- COLMAP model (points seen by >= 2 views) ----
     colors = np.round(_texture(pts, sid) * 255).astype(np.uint8)
     rec, valid = build_reconstruction(K, width, height, w2cs, names, observations, pts, colors, min_track=2)
-    write_reconstruction(rec, out / model_dir, text=text_model)
+    write_reconstruction(rec, out_dir / model_dir, text=text_model)
 
     # ---- ground truth ----
-    gt = out / "gt"
-    gt.mkdir(parents=True, exist_ok=True)
+    gt = out_dir / "gt"
+    gt.mkdir()
     all_v, all_t, _ = scene.merged()
     write_mesh_ply(gt / "mesh.ply", all_v, all_t)
     info = {
@@ -259,4 +276,3 @@ def make_tiny_scene(
         "seed": seed,
     }
     (gt / "scene.json").write_text(json.dumps(info, indent=2))
-    return out
