@@ -184,6 +184,20 @@ def check_min_images(n_images: int, folder: Path) -> None:
         )
 
 
+def check_unique_names(names: Sequence[str], folder: Path) -> None:
+    """Each registered image name occurs once: two views of one file would share its pixels and mask."""
+    seen: Dict[str, int] = {}
+    for name in names:
+        seen[name] = seen.get(name, 0) + 1
+    dup = sorted(n for n, c in seen.items() if c > 1)
+    if dup:
+        raise ColmapModelError(
+            f"the COLMAP model in {folder} registers image {dup[0]!r} {seen[dup[0]]} times"
+            f"{f' ({len(dup)} names repeat)' if len(dup) > 1 else ''}; each image must appear once: "
+            "rename the copies (and their files) or delete the duplicate images from the model"
+        )
+
+
 def check_images(files: Sequence[Path], sizes: Sequence[Tuple[int, int]]) -> None:
     """Each image file opens (header only, no decoding) and is ``sizes[i]`` = (width, height) pixels.
 

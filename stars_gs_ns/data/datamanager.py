@@ -14,7 +14,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path, PurePosixPath
-from typing import Dict, List, Literal, Optional, Sequence, Type
+from typing import Dict, Iterable, List, Literal, Optional, Sequence, Type
 
 import cv2
 import numpy as np
@@ -39,20 +39,32 @@ class StarsGSDataManagerConfig(FullImageDatamanagerConfig):
     """Region of partition_file to train (its views, hull masks and seed points)."""
 
 
-def match_views(image_filenames: Sequence[Path], view_names: Sequence[str]) -> List[int]:
-    """Indices of `image_filenames` whose path ends with one of the COLMAP image names.
+def image_key(image_filename: Path, names: Iterable[str]) -> Optional[str]:
+    """The COLMAP image name among ``names`` that is the longest path tail of ``image_filename``, or None.
 
     COLMAP names are relative to the image folder (e.g. `a/img.jpg`); the dataparser's paths point
-    into `images/` or a downscaled copy such as `images_2/`, so names are compared as path tails.
+    into `images/` or a downscaled copy such as `images_2/`, so names are compared as path tails,
+    and the longest wins: `images/cam1/x.png` is `cam1/x.png`, not `x.png`, when both are registered.
     """
-    names = {PurePosixPath(n).parts: n for n in view_names}
-    depth = max((len(k) for k in names), default=0)
-    out = []
-    for i, f in enumerate(image_filenames):
-        parts = PurePosixPath(Path(f).as_posix()).parts
-        if any(parts[-d:] in names for d in range(1, min(depth, len(parts)) + 1)):
-            out.append(i)
-    return out
+    parts = PurePosixPath(Path(image_filename).as_posix()).parts
+    best = None
+    for n in names:
+        tail = PurePosixPath(n).parts
+        if tail and len(tail) <= len(parts) and parts[-len(tail):] == tail and (best is None or len(tail) > best[0]):
+            best = (len(tail), n)
+    return None if best is None else best[1]
+
+
+def match_views(image_filenames: Sequence[Path], view_names: Sequence[str],
+                known_names: Sequence[str] = ()) -> List[int]:
+    """Indices of `image_filenames` that are one of the COLMAP images `view_names` (:func:`image_key`).
+
+    `known_names`: every registered image name; an image whose longest matching name is one of them
+    but not in `view_names` (e.g. `cam1/x.png` while the view is `x.png`) is not matched.
+    """
+    wanted = set(view_names)
+    names = wanted | set(known_names)
+    return [i for i, f in enumerate(image_filenames) if image_key(f, names) in wanted]
 
 
 def subset_outputs(outputs: DataparserOutputs, index: Sequence[int]) -> DataparserOutputs:
@@ -99,6 +111,7 @@ class StarsGSDataManager(FullImageDatamanager):
     def __init__(self, config: StarsGSDataManagerConfig, device="cpu", test_mode: Literal["test", "val", "inference"] = "val",
                  world_size: int = 1, local_rank: int = 0, **kwargs):
         self.region = None
+        self.known_names: List[str] = []
         if (config.partition_file is None) != (config.region_id is None):
             raise ValueError("give both --pipeline.datamanager.partition-file and --pipeline.datamanager.region-id "
                              "(or neither, to train the whole scene)")
@@ -111,17 +124,20 @@ class StarsGSDataManager(FullImageDatamanager):
                 raise ValueError(f"region {config.region_id} is not in {self.partition_dir}; "
                                  f"it has regions {sorted(regions)}")
             self.region = regions[config.region_id]
+            # every registered image (older partitions: those of some region), so a name never
+            # matches an image that is registered under a longer name
+            self.known_names = doc.get("images") or sorted({n for r in doc["regions"] for n in r["views"]})
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
                          **kwargs)
 
     def _region_outputs(self, outputs: DataparserOutputs, split: str) -> DataparserOutputs:
-        index = match_views(outputs.image_filenames, self.region["views"])
+        index = match_views(outputs.image_filenames, self.region["views"], self.known_names)
         if not index and split == "train":
             raise ValueError(f"no training image matches region {self.region['id']}'s views; was the partition "
                              f"made from this scene ({self.config.data})?")
         if not index:  # a region without an eval image: evaluate on one of its training images
             train = self.train_dataparser_outputs
-            index = match_views(train.image_filenames, self.region["views"])[:1]
+            index = match_views(train.image_filenames, self.region["views"], self.known_names)[:1]
             outputs = train
         return subset_outputs(outputs, index)
 
@@ -162,8 +178,8 @@ class StarsGSDataManager(FullImageDatamanager):
             return cache
         masks = self.region["masks"]
         for data, path in zip(cache, dataset.image_filenames):
-            name = next((n for n in masks if match_views([path], [n])), None)
-            if name is None:
+            name = image_key(path, set(masks) | set(self.known_names))
+            if name not in masks:
                 continue
             H, W = data["image"].shape[:2]
             mask = region_mask(self.partition_dir / masks[name], W, H).to(data["image"].device)

@@ -45,7 +45,13 @@ from nerfstudio.data.dataparsers.colmap_dataparser import (
 from nerfstudio.data.utils import colmap_parsing_utils as colmap_utils
 from nerfstudio.utils.rich_utils import CONSOLE
 
-from stars_gs_ns.data.colmap_check import check_cameras, check_images, check_min_images, check_model_files
+from stars_gs_ns.data.colmap_check import (
+    check_cameras,
+    check_images,
+    check_min_images,
+    check_model_files,
+    check_unique_names,
+)
 from stars_gs_ns.data.errors import StarsDataError
 
 # Model folders tried (relative to --data) when colmap_path is left at its default.
@@ -199,6 +205,7 @@ class StarsColmapDataParser(ColmapDataParser):
                 "or point --colmap-path at a model with registered images."
             )
         check_min_images(len(frames), recon_dir)
+        check_unique_names([Path(f["file_path"]).as_posix() for f in frames], recon_dir)
         ext = "bin" if (recon_dir / "cameras.bin").is_file() else "txt"
         check_cameras({i: ("PINHOLE", f["w"], f["h"], (f["fl_x"], f["fl_y"])) for i, f in enumerate(frames)},
                       recon_dir / f"cameras.{ext}")

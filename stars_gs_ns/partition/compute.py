@@ -36,7 +36,7 @@ from stars_gs_ns.partition.io import SCHEMA, SCHEMA_VERSION
 from stars_gs_ns.partition.normals import parse_source
 from stars_gs_ns.partition.preview import write_preview, write_regions_ply
 from stars_gs_ns.partition.types import Features, PointSet, Views
-from stars_gs_ns.partition.view_assignment import band_neighbours, hull_mask, project_region
+from stars_gs_ns.partition.view_assignment import band_neighbours, hull_mask, mask_filename, project_region
 from stars_gs_ns.utils.atomic import atomic_output_dir
 
 
@@ -271,7 +271,7 @@ def write_partition(result: PartitionResult, data_dir: Path, config: PartitionCo
             masks = {}
             for v in result.region_views[rid]:
                 uv, _ = project_region(views, v, xyz)
-                name = f"r{rid:03d}_{Path(views.names[v]).stem}.png"
+                name = mask_filename(rid, views.names[v])
                 mask = hull_mask(uv, int(views.width[v]), int(views.height[v]))
                 if config.offsite_in_every_region:
                     mask = np.maximum(mask, 255 - site_mask(v))
@@ -305,6 +305,7 @@ def write_partition(result: PartitionResult, data_dir: Path, config: PartitionCo
             "params": asdict(config),
             "fingerprint": fingerprint(io.find_model_dir(data_dir), config),
             "n_points": int(len(pts)),
+            "images": list(views.names),
             "regions": regions,
             "bands": [
                 {"regions": [b.a, b.b], "n_points": int(len(b.point_index)), "point_ids": pts.ids[b.point_index].tolist(),

@@ -11,10 +11,10 @@
 * Points are sorted by COLMAP ``point3D_id``; the observations of a point (its track, CSR layout) are
   ordered by view index. Observations in unregistered images are dropped.
 * The model is validated before it is read (:mod:`stars_gs_ns.data.colmap_check`): truncated or
-  zero-byte ``.bin`` files, cameras with focal length or size <= 0 and models with fewer than two
-  registered images fail at once with one line naming the file. Points with NaN / inf coordinates are
-  dropped with a warning that counts them (the rest of the model is usable; their observations go
-  with them).
+  zero-byte ``.bin`` files, cameras with focal length or size <= 0, models with fewer than two
+  registered images and an image name registered twice fail at once with one line naming the file.
+  Points with NaN / inf coordinates are dropped with a warning that counts them (the rest of the
+  model is usable; their observations go with them).
 * :func:`filter_by_track` keeps points seen in at least ``tau_track`` views.
 * :func:`scene_diagonal` is the length of the axis-aligned bounding-box diagonal.
 * :func:`load_partition`, :func:`load_partition_points`: a written partition folder back
@@ -31,7 +31,13 @@ from typing import Dict, Optional, Tuple
 import numpy as np
 from nerfstudio.data.utils import colmap_parsing_utils as colmap
 
-from stars_gs_ns.data.colmap_check import check_cameras, check_images, check_min_images, check_model_files
+from stars_gs_ns.data.colmap_check import (
+    check_cameras,
+    check_images,
+    check_min_images,
+    check_model_files,
+    check_unique_names,
+)
 from stars_gs_ns.partition.types import PointSet, Views
 
 try:
@@ -102,6 +108,7 @@ def load_colmap(data_dir: Path, model_dir: Optional[Path] = None) -> Tuple[Point
     if not images:
         raise ValueError(f"the COLMAP model in {folder} has no registered image")
     check_min_images(len(images), folder)
+    check_unique_names([im["name"] for im in images], folder)
     _check_used_cameras(cams, images, folder)
     if len(pts[0]) == 0:
         raise ValueError(f"the COLMAP model in {folder} has no 3D points")

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from typing import Dict, List, Tuple
+from urllib.parse import quote
 
 import cv2
 import numpy as np
@@ -42,6 +44,18 @@ def assign_views(points: PointSet, views: Views, labels: np.ndarray, threshold: 
                 keep.append(v)
         out[int(rid)] = keep
     return out
+
+
+def mask_filename(region_id: int, image_name: str, max_len: int = 200) -> str:
+    """File name of region ``region_id``'s mask of the image ``image_name`` (its COLMAP name, relative to
+    the images folder): the whole name, percent-encoded (``cam1/x.png`` -> ``r000_cam1%2Fx.png.png``),
+    so distinct images never share a mask, whatever their folders or extensions. Names too long for
+    a file system keep their first characters and a hash of the whole name."""
+    encoded = quote(image_name, safe="")
+    if len(encoded) > max_len:
+        digest = hashlib.sha256(image_name.encode()).hexdigest()[:16]
+        encoded = f"{encoded[:max_len - 17]}~{digest}"
+    return f"r{int(region_id):03d}_{encoded}.png"
 
 
 def hull_mask(uv: np.ndarray, width: int, height: int, dilate_px: int = 0) -> np.ndarray:
