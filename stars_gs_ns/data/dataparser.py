@@ -10,6 +10,8 @@ Differences from nerfstudio's ``colmap`` dataparser:
 * the model folder is auto-detected (``colmap/sparse/0``, ``sparse/0``, ``sparse``), binary or text;
 * downscaled image folders (``images_N``) are created without prompting (atomically: written to a
   temporary folder, then renamed);
+* 16-bit PNG images (which nerfstudio reads as black or noise) are read from an 8-bit copy,
+  ``images_8bit/``, written the same way (:mod:`stars_gs_ns.data.bit_depth`);
 * dataset problems raise :class:`~stars_gs_ns.data.errors.StarsDataError` with a one-line fix; the
   model is validated before it is read (:mod:`stars_gs_ns.data.colmap_check`: truncated / zero-byte
   ``.bin`` files, focal length or image size <= 0, fewer than 2 registered images, image files that do
@@ -45,6 +47,7 @@ from nerfstudio.data.dataparsers.colmap_dataparser import (
 from nerfstudio.data.utils import colmap_parsing_utils as colmap_utils
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from stars_gs_ns.data.bit_depth import SUFFIX, ensure_8bit_copy, sixteen_bit_pngs
 from stars_gs_ns.data.colmap_check import (
     check_cameras,
     check_images,
@@ -160,6 +163,21 @@ class StarsColmapDataParser(ColmapDataParser):
             f"or pass --images-path (relative to --data {self.config.data})."
         )
 
+    def _use_8bit_copy(self) -> None:
+        """Read the images from an 8-bit copy of the folder when it holds 16-bit PNGs, which nerfstudio
+        would decode as black or noise (:mod:`stars_gs_ns.data.bit_depth`)."""
+        img_dir = self.config.data / self.config.images_path
+        if not img_dir.is_dir():
+            return
+        sixteen = sixteen_bit_pngs(img_dir)
+        if not sixteen:
+            return
+        dst = ensure_8bit_copy(img_dir)
+        CONSOLE.log(f"{len(sixteen)} image(s) in {img_dir} are 16-bit PNGs (e.g. {sixteen[0]}); "
+                    f"reading the 8-bit copies in {dst}")
+        images_path = Path(self.config.images_path)
+        self.config = dataclasses.replace(self.config, images_path=images_path.with_name(images_path.name + SUFFIX))
+
     # ------------------------------------------------------------------ overrides
     def _generate_dataparser_outputs(self, split: str = "train", **kwargs):
         data = self.config.data
@@ -174,6 +192,7 @@ class StarsColmapDataParser(ColmapDataParser):
         self._model_dir = model_dir
         check_model_files(model_dir)
         self._check_images_folder()
+        self._use_8bit_copy()
         # Work on a copy so the caller's config object keeps what the user wrote.
         self.config = dataclasses.replace(self.config, colmap_path=colmap_path)
         return super()._generate_dataparser_outputs(split, **kwargs)
