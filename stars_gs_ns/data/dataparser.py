@@ -224,7 +224,8 @@ class StarsColmapDataParser(ColmapDataParser):
                 "or point --colmap-path at a model with registered images."
             )
         check_min_images(len(frames), recon_dir)
-        check_unique_names([Path(f["file_path"]).as_posix() for f in frames], recon_dir)
+        img_dir = Path((self.config.data / self.config.images_path).as_posix())
+        check_unique_names([Path(f["file_path"]).relative_to(img_dir).as_posix() for f in frames], recon_dir)
         ext = "bin" if (recon_dir / "cameras.bin").is_file() else "txt"
         check_cameras({i: ("PINHOLE", f["w"], f["h"], (f["fl_x"], f["fl_y"])) for i, f in enumerate(frames)},
                       recon_dir / f"cameras.{ext}")

@@ -82,7 +82,7 @@ from stars_gs_ns.evaluation.geometry import (
 )
 from stars_gs_ns.evaluation.geometry_cli import load_crop, load_mesh_or_points, load_points
 from stars_gs_ns.partition.frame import SiteFrame
-from stars_gs_ns.partition.io import load_colmap, load_partition
+from stars_gs_ns.partition.io import check_partition_scene, load_colmap, load_partition, scene_model_dir
 from stars_gs_ns.partition.compute import partition_frame
 from stars_gs_ns.utils.atomic import atomic_file
 
@@ -773,7 +773,8 @@ def seam_report(
 
     Raises:
         FileNotFoundError: mesh, partitions.json or ground truth missing. ValueError: no bands,
-        an unreadable input, bad numbers (one line each).
+        an unreadable input, bad numbers, a partition made from another scene's COLMAP model than
+        ``scene_dir``'s (one line each).
     """
     mesh_path = Path(mesh_path).expanduser()
     if not mesh_path.is_file():
@@ -785,6 +786,8 @@ def seam_report(
         raise ValueError(f"up must be 'scene' or 'partition', got {up!r}")
     ref_path, ref_kind, meta = _reference(Path(scene_dir), reference)
     doc, pairs, band_xyz, site_xyz = load_bands(partition_dir, scene_dir)
+    scene_path = Path(scene_dir).expanduser()
+    check_partition_scene(doc, Path(partition_dir), scene_model_dir(scene_path), scene_path)
     polygon = z_range = None
     if meta is not None and (meta.get("crop_polygon") is not None or meta.get("z_range") is not None):
         polygon, z_range = load_crop(Path(scene_dir).expanduser() / "gt" / "meta.json")

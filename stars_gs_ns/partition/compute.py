@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -38,6 +37,7 @@ from stars_gs_ns.partition.preview import write_preview, write_regions_ply
 from stars_gs_ns.partition.types import Features, PointSet, Views
 from stars_gs_ns.partition.view_assignment import band_neighbours, hull_mask, mask_filename, project_region
 from stars_gs_ns.utils.atomic import atomic_output_dir
+from stars_gs_ns.utils.fingerprint import colmap_model_sha256
 
 
 
@@ -131,13 +131,8 @@ class PartitionResult:
 
 def fingerprint(model_dir: Path, config: PartitionConfig) -> Dict[str, str]:
     """Hashes of the COLMAP model files and of the parameters (stale-partition detection)."""
-    h = hashlib.sha256()
-    for name in sorted(os.listdir(model_dir)):
-        if name.split(".")[0] in ("cameras", "images", "points3D"):
-            h.update(name.encode())
-            h.update((model_dir / name).read_bytes())
     params = hashlib.sha256(json.dumps(asdict(config), sort_keys=True, default=str).encode()).hexdigest()
-    return {"model_sha256": h.hexdigest(), "params_sha256": params}
+    return {"model_sha256": colmap_model_sha256(model_dir), "params_sha256": params}
 
 
 def compute_partition(data_dir: Path, config: PartitionConfig, progress: bool = True,
@@ -304,6 +299,7 @@ def write_partition(result: PartitionResult, data_dir: Path, config: PartitionCo
             "method": config.method,
             "params": asdict(config),
             "fingerprint": fingerprint(io.find_model_dir(data_dir), config),
+            "data_dir": str(data_dir.resolve()),
             "n_points": int(len(pts)),
             "images": list(views.names),
             "regions": regions,

@@ -18,7 +18,8 @@
 * :func:`filter_by_track` keeps points seen in at least ``tau_track`` views.
 * :func:`scene_diagonal` is the length of the axis-aligned bounding-box diagonal.
 * :func:`load_partition`, :func:`load_partition_points`: a written partition folder back
-  (partitions.json and the per-point arrays of regions/*.npz), for training, export and evaluation.
+  (partitions.json and the per-point arrays of regions/*.npz), for training, export and evaluation;
+  :func:`check_partition_scene` refuses a partition made from another scene's COLMAP model.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from stars_gs_ns.data.colmap_check import (
     check_unique_names,
 )
 from stars_gs_ns.partition.types import PointSet, Views
+from stars_gs_ns.utils.fingerprint import colmap_model_sha256
 
 try:
     import pycolmap
@@ -56,7 +58,8 @@ def _has_model_ext(folder: Path, ext: str) -> bool:
     return all((folder / f"{name}.{ext}").is_file() for name in _MODEL_FILES)
 
 
-def _has_model(folder: Path) -> bool:
+def has_model(folder: Path) -> bool:
+    """Does ``folder`` hold a COLMAP model (cameras, images, points3D; .bin or .txt)?"""
     return _has_model_ext(folder, "bin") or _has_model_ext(folder, "txt")
 
 
@@ -71,13 +74,13 @@ def find_model_dir(data_dir: Path, model_dir: Optional[Path] = None) -> Path:
     if model_dir is not None:
         folder = Path(model_dir)
         folder = folder if folder.is_absolute() else data_dir / folder
-        if not _has_model(folder):
+        if not has_model(folder):
             raise ValueError(
                 f"no COLMAP model in {folder}: expected cameras, images and points3D (.bin or .txt) there"
             )
         return folder
     for rel in MODEL_CANDIDATES:
-        if _has_model(data_dir / rel):
+        if has_model(data_dir / rel):
             return data_dir / rel
     raise ValueError(
         f"no COLMAP model found under {data_dir} (tried {', '.join(MODEL_CANDIDATES)}): "
@@ -292,6 +295,30 @@ def load_partition(path: Path) -> dict:
             "re-run `stars-gs partition` to regenerate it"
         )
     return doc
+
+
+def check_partition_scene(doc: dict, partition: Path, model_dir: Optional[Path], scene: Optional[Path] = None) -> None:
+    """One-line ``ValueError`` when the partition ``doc`` (read from ``partition``) was computed from
+    another COLMAP model than the one in ``model_dir`` (its fingerprint's ``model_sha256``); nothing to
+    check for a partition without a fingerprint or a scene without a model (``model_dir`` None)."""
+    want = (doc.get("fingerprint") or {}).get("model_sha256")
+    if not want or model_dir is None:
+        return
+    got = colmap_model_sha256(model_dir)
+    if got != want:
+        made = f" ({doc['data_dir']})" if doc.get("data_dir") else ""
+        raise ValueError(
+            f"partition {partition} was made from another scene{made} than the COLMAP model in {model_dir} "
+            f"(model sha256 {want[:12]} vs {got[:12]}); pass this scene's partition "
+            f"(`stars-gs partition --data {scene or 'SCENE'}`) or the scene the partition was made from")
+
+
+def scene_model_dir(data_dir: Path) -> Optional[Path]:
+    """The COLMAP model folder of a scene (:func:`find_model_dir`), or None when it has none."""
+    try:
+        return find_model_dir(data_dir)
+    except ValueError:
+        return None
 
 
 def load_partition_points(partition_dir: Path) -> Dict[str, np.ndarray]:
