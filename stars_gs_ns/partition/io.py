@@ -11,14 +11,15 @@
 * Points are sorted by COLMAP ``point3D_id``; the observations of a point (its track, CSR layout) are
   ordered by view index. Observations in unregistered images are dropped.
 * The model is validated before it is read (:mod:`stars_gs_ns.data.colmap_check`): truncated or
-  zero-byte ``.bin`` files, cameras with focal length or size <= 0 and models with fewer than two
-  registered images fail at once with one line naming the file. Points with NaN / inf coordinates are
-  dropped with a warning that counts them (the rest of the model is usable; their observations go
-  with them).
+  zero-byte ``.bin`` files, cameras with focal length or size <= 0, models with fewer than two
+  registered images and an image name registered twice fail at once with one line naming the file.
+  Points with NaN / inf coordinates are dropped with a warning that counts them (the rest of the
+  model is usable; their observations go with them).
 * :func:`filter_by_track` keeps points seen in at least ``tau_track`` views.
 * :func:`scene_diagonal` is the length of the axis-aligned bounding-box diagonal.
 * :func:`load_partition`, :func:`load_partition_points`: a written partition folder back
-  (partitions.json and the per-point arrays of regions/*.npz), for training, export and evaluation.
+  (partitions.json and the per-point arrays of regions/*.npz), for training, export and evaluation;
+  :func:`check_partition_scene` refuses a partition made from another scene's COLMAP model.
 """
 
 from __future__ import annotations
@@ -31,8 +32,15 @@ from typing import Dict, Optional, Tuple
 import numpy as np
 from nerfstudio.data.utils import colmap_parsing_utils as colmap
 
-from stars_gs_ns.data.colmap_check import check_cameras, check_images, check_min_images, check_model_files
+from stars_gs_ns.data.colmap_check import (
+    check_cameras,
+    check_images,
+    check_min_images,
+    check_model_files,
+    check_unique_names,
+)
 from stars_gs_ns.partition.types import PointSet, Views
+from stars_gs_ns.utils.fingerprint import colmap_model_sha256
 
 try:
     import pycolmap
@@ -50,7 +58,8 @@ def _has_model_ext(folder: Path, ext: str) -> bool:
     return all((folder / f"{name}.{ext}").is_file() for name in _MODEL_FILES)
 
 
-def _has_model(folder: Path) -> bool:
+def has_model(folder: Path) -> bool:
+    """Does ``folder`` hold a COLMAP model (cameras, images, points3D; .bin or .txt)?"""
     return _has_model_ext(folder, "bin") or _has_model_ext(folder, "txt")
 
 
@@ -65,13 +74,13 @@ def find_model_dir(data_dir: Path, model_dir: Optional[Path] = None) -> Path:
     if model_dir is not None:
         folder = Path(model_dir)
         folder = folder if folder.is_absolute() else data_dir / folder
-        if not _has_model(folder):
+        if not has_model(folder):
             raise ValueError(
                 f"no COLMAP model in {folder}: expected cameras, images and points3D (.bin or .txt) there"
             )
         return folder
     for rel in MODEL_CANDIDATES:
-        if _has_model(data_dir / rel):
+        if has_model(data_dir / rel):
             return data_dir / rel
     raise ValueError(
         f"no COLMAP model found under {data_dir} (tried {', '.join(MODEL_CANDIDATES)}): "
@@ -102,6 +111,7 @@ def load_colmap(data_dir: Path, model_dir: Optional[Path] = None) -> Tuple[Point
     if not images:
         raise ValueError(f"the COLMAP model in {folder} has no registered image")
     check_min_images(len(images), folder)
+    check_unique_names([im["name"] for im in images], folder)
     _check_used_cameras(cams, images, folder)
     if len(pts[0]) == 0:
         raise ValueError(f"the COLMAP model in {folder} has no 3D points")
@@ -285,6 +295,30 @@ def load_partition(path: Path) -> dict:
             "re-run `stars-gs partition` to regenerate it"
         )
     return doc
+
+
+def check_partition_scene(doc: dict, partition: Path, model_dir: Optional[Path], scene: Optional[Path] = None) -> None:
+    """One-line ``ValueError`` when the partition ``doc`` (read from ``partition``) was computed from
+    another COLMAP model than the one in ``model_dir`` (its fingerprint's ``model_sha256``); nothing to
+    check for a partition without a fingerprint or a scene without a model (``model_dir`` None)."""
+    want = (doc.get("fingerprint") or {}).get("model_sha256")
+    if not want or model_dir is None:
+        return
+    got = colmap_model_sha256(model_dir)
+    if got != want:
+        made = f" ({doc['data_dir']})" if doc.get("data_dir") else ""
+        raise ValueError(
+            f"partition {partition} was made from another scene{made} than the COLMAP model in {model_dir} "
+            f"(model sha256 {want[:12]} vs {got[:12]}); pass this scene's partition "
+            f"(`stars-gs partition --data {scene or 'SCENE'}`) or the scene the partition was made from")
+
+
+def scene_model_dir(data_dir: Path) -> Optional[Path]:
+    """The COLMAP model folder of a scene (:func:`find_model_dir`), or None when it has none."""
+    try:
+        return find_model_dir(data_dir)
+    except ValueError:
+        return None
 
 
 def load_partition_points(partition_dir: Path) -> Dict[str, np.ndarray]:
