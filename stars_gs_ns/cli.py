@@ -39,9 +39,12 @@ class EvalImages:
     load_config: Path
     output_path: Optional[Path] = None
     """Write the metrics as JSON here (default: print only)."""
+    trust_config: bool = False
+    """Load --load-config with nerfstudio's own YAML loader, which runs any code the file names (see
+    `stars-gs export mesh --help`)."""
 
     def main(self) -> None:
-        metrics = evaluate_images(self.load_config)
+        metrics = evaluate_images(self.load_config, self.trust_config)
         if "lpips" not in metrics:
             metrics["lpips"] = "unavailable (no local AlexNet weights)"
         for k, v in metrics.items():

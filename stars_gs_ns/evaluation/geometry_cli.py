@@ -40,6 +40,7 @@ import trimesh
 from stars_gs_ns.data.errors import StarsDataError
 from stars_gs_ns.evaluation.geometry import (
     CLASSES,
+    MAX_SAMPLES,
     evaluate_geometry,
     save_result_json,
     split_by_class,
@@ -49,6 +50,10 @@ from stars_gs_ns.evaluation.geometry import (
 from stars_gs_ns.synthetic.aerial import MATERIALS
 
 MESH_SUFFIXES = {".ply", ".obj", ".off", ".stl", ".gltf", ".glb"}
+MAX_EXTENT_RATIO = 10.0
+"""Mesh and reference whose sizes (box diagonals) differ by more than this are not in one unit."""
+UNIT_FACTORS = {1000.0: "millimetres", 100.0: "centimetres", 3.28084: "feet"}
+"""Mesh/reference size ratios of common unit mix-ups with a reference in metres."""
 POINT_SUFFIXES = {".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts", ".npy", ".txt", ".csv"}
 
 
@@ -187,6 +192,44 @@ def load_mesh_or_points(path: Path) -> Tuple[Any, str]:
     return load_points(path, "mesh", "--mesh"), "points"
 
 
+def _robust_box(points: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """(lo [3], hi [3]) of the 1st-99th percentiles of `points` [N, 3]: a few floaters do not stretch it."""
+    return np.percentile(points, 1, axis=0), np.percentile(points, 99, axis=0)
+
+
+def _unit_hint(ratio: float) -> str:
+    """What a mesh/reference size ratio most likely means, as a fix."""
+    for factor, unit in UNIT_FACTORS.items():
+        for r, (mesh_unit, ref_unit), scale in ((factor, (unit, "metres"), 1 / factor),
+                                                (1 / factor, ("metres", unit), factor)):
+            if abs(np.log(ratio / r)) < np.log(1.25):
+                return f"the mesh looks like {mesh_unit} and the reference {ref_unit}: scale the mesh by {scale:g}"
+    return "bring both into one unit and coordinate frame"
+
+
+def check_extents(mesh_xyz: np.ndarray, reference: np.ndarray) -> None:
+    """One-line :class:`StarsDataError` when the mesh's vertices (or points) `mesh_xyz` [M, 3] and
+    the reference [N, 3] cannot be in one unit and frame: robust box diagonals differing by more
+    than :data:`MAX_EXTENT_RATIO` (e.g. millimetres against metres), or boxes that do not overlap
+    at all. Cheap (vertices only), so it runs before the sampling that such a pair would blow up."""
+    (m_lo, m_hi), (r_lo, r_hi) = _robust_box(mesh_xyz), _robust_box(reference)
+    m_diag, r_diag = float(np.linalg.norm(m_hi - m_lo)), float(np.linalg.norm(r_hi - r_lo))
+    if m_diag > 0 and r_diag > 0:
+        ratio = m_diag / r_diag
+        if not 1 / MAX_EXTENT_RATIO <= ratio <= MAX_EXTENT_RATIO:
+            raise StarsDataError(
+                f"the mesh is {ratio:.4g}x the size of the reference (box diagonals {m_diag:.4g} vs {r_diag:.4g}, "
+                f"more than {MAX_EXTENT_RATIO:g}x apart); {_unit_hint(ratio)}, or crop the mesh to the reference's area")
+    pad = 0.05 * max(m_diag, r_diag)
+    lo, hi = np.maximum(mesh_xyz.min(0), reference.min(0)), np.minimum(mesh_xyz.max(0), reference.max(0))
+    if (lo > hi + pad).any():
+        fmt = lambda a, b: "[" + ", ".join(f"{x:.4g}..{y:.4g}" for x, y in zip(a, b)) + "]"  # noqa: E731
+        raise StarsDataError(
+            f"the mesh's box {fmt(mesh_xyz.min(0), mesh_xyz.max(0))} and the reference's "
+            f"{fmt(reference.min(0), reference.max(0))} do not overlap; bring the mesh into the reference's "
+            "coordinate frame (a stars-gs mesh is in the COLMAP frame of its scene)")
+
+
 def load_crop(path: Path) -> Tuple[Optional[np.ndarray], Optional[Tuple[float, float]]]:
     """``(crop_polygon [K, 2] or None, z_range (zmin, zmax) or None)`` from a ``meta.json`` (see module doc)."""
     path = _require_file(path, "crop", "--crop")
@@ -243,8 +286,8 @@ class EvalGeometry:
     seed: int = 0
     """Seed of the mesh surface sampling."""
     samples: Optional[int] = None
-    """Points sampled on the whole mesh. Default: by area, --sample-density per tau^2 of the
-    surface near the crop region (independent of the tessellation)."""
+    """Points sampled on the whole mesh, at most 200,000,000. Default: by area, --sample-density per
+    tau^2 of the surface near the crop region (independent of the tessellation)."""
     sample_density: float = 64.0
     """Default mesh samples per tau^2 of surface area (64: 16 per tau/2 downsampling voxel)."""
     reference_voxel: Optional[float] = None
@@ -266,12 +309,18 @@ class EvalGeometry:
             raise StarsDataError(f"--tau must be a positive distance, got {self.tau}; omit it to estimate tau")
         if self.samples is not None and int(self.samples) <= 0:
             raise StarsDataError(f"--samples must be a positive count, got {self.samples}; omit it for the default")
+        if self.samples is not None and int(self.samples) > MAX_SAMPLES:
+            # measured on a CPU: ~2 us per sample, and up to ~90 B per sample held at once on a mesh of large
+            # faces (samples are drawn whole faces at a time): the cap is minutes and under ~20 GB
+            raise StarsDataError(f"--samples {self.samples:,} is over the cap of {MAX_SAMPLES:,} (each sample costs "
+                                 "~2 us and up to ~90 bytes); omit it for the area-density default or pass fewer")
         if not (float(self.sample_density) > 0 and np.isfinite(self.sample_density)):
             raise StarsDataError(f"--sample-density must be a positive number, got {self.sample_density}")
         if self.class_report is not None and self.class_report not in (*CLASSES, "worst"):
             raise StarsDataError(f"--class-report must be one of {', '.join(CLASSES)} or worst, got {self.class_report!r}")
         mesh_input, kind = load_mesh_or_points(self.mesh)
         reference, materials = load_reference(self.reference)
+        check_extents(mesh_input[0] if kind == "mesh" else mesh_input, reference)
         if not self.by_class:
             materials = None
         polygon, z_range = (None, None) if self.crop is None else load_crop(self.crop)

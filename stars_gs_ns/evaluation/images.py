@@ -6,17 +6,15 @@ import math
 from pathlib import Path
 from typing import Dict
 
-
 from stars_gs_ns.evaluation.lpips import offline_lpips_for_splatfacto
+from stars_gs_ns.utils.checkpoints import load_trained_pipeline
 
 
-def evaluate_images(config_path: Path) -> Dict[str, float]:
-    """Mean PSNR / SSIM (and LPIPS when its weights are on disk) over the eval images."""
+def evaluate_images(config_path: Path, trust: bool = False) -> Dict[str, float]:
+    """Mean PSNR / SSIM (and LPIPS when its weights are on disk) over the eval images. The config is
+    read without running code unless `trust` (see :func:`load_trained_pipeline`)."""
     offline_lpips_for_splatfacto()  # a splatfacto run must load without network
-    # nerfstudio's method registry (loaded by this module) imports every installed method: seconds, so only here
-    from nerfstudio.utils.eval_utils import eval_setup
-
-    _, pipeline, _, _ = eval_setup(Path(config_path), test_mode="test")
+    pipeline = load_trained_pipeline(config_path, test_mode="test", trust=trust)
     metrics = pipeline.get_average_eval_image_metrics(output_path=None, get_std=False)
     keep = ("psnr", "ssim", "lpips", "num_rays_per_sec", "fps")
     # NaN = not measured (LPIPS offline): left out rather than reported

@@ -142,11 +142,12 @@ def keep_renderable(cols: "OrderedDict[str, np.ndarray]") -> np.ndarray:
     return keep & (cols["opacity"].reshape(-1) >= math.log((1 / 255) / (1 - 1 / 255)))
 
 
-def export_gaussians(config_path: Path, output_path: Path) -> dict:
-    """Write the run's Gaussians to `output_path` in the COLMAP frame; returns counts."""
+def export_gaussians(config_path: Path, output_path: Path, trust: bool = False) -> dict:
+    """Write the run's Gaussians to `output_path` in the COLMAP frame; returns counts. `trust`: as
+    :func:`stars_gs_ns.export.mesh.load_run`."""
     from nerfstudio.scripts.exporter import ExportGaussianSplat  # optional: imports open3d (a GPU machine lacks it)
 
-    pipeline, transform, scale = load_run(config_path)
+    pipeline, transform, scale = load_run(config_path, trust)
     model = pipeline.model
     names = ("means", "scales", "quats", "features_dc", "features_rest", "opacities")
     with torch.no_grad():
@@ -167,8 +168,11 @@ class ExportGaussians:
     load_config: Path
     output_dir: Path = Path("exports")
     output_filename: str = "splat.ply"
+    trust_config: bool = False
+    """Load --load-config with nerfstudio's own YAML loader, which runs any code the file names (see
+    `stars-gs export mesh --help`)."""
 
     def main(self) -> None:
-        info = export_gaussians(self.load_config, self.output_dir / self.output_filename)
+        info = export_gaussians(self.load_config, self.output_dir / self.output_filename, self.trust_config)
         print(f"gaussians: {info['ply']}  ({info['gaussians']} written, {info['dropped']} dropped as "
               f"non-finite or below opacity 1/255; COLMAP frame)")

@@ -15,6 +15,7 @@ from stars_gs_ns.export.tsdf import TSDFParams, backproject, fuse_views, model_v
 from stars_gs_ns.export.mesh_preview import draw_mesh_preview
 from stars_gs_ns.export.view_archive import camera_centre, read_view_archive, write_view_archive
 from stars_gs_ns.utils.atomic import atomic_file, atomic_write_text
+from stars_gs_ns.utils.checkpoints import load_trained_pipeline
 
 
 def write_mesh_atomic(mesh, path: Path) -> None:
@@ -26,14 +27,12 @@ def write_mesh_atomic(mesh, path: Path) -> None:
             raise OSError(f"open3d could not write {tmp}")
 
 
-def load_run(config_path: Path):
-    """(pipeline, dataparser transform [3, 4], dataparser scale) of a trained run, for rendering."""
-    if not Path(config_path).exists():
+def load_run(config_path: Path, trust: bool = False):
+    """(pipeline, dataparser transform [3, 4], dataparser scale) of a trained run, for rendering; the
+    config is read without running code unless `trust` (see :func:`load_trained_pipeline`)."""
+    if not Path(config_path).is_file():
         raise FileNotFoundError(f"{config_path} does not exist; pass the config.yml that ns-train wrote")
-    # nerfstudio's method registry (loaded by this module) imports every installed method: seconds, so only here
-    from nerfstudio.utils.eval_utils import eval_setup
-
-    _, pipeline, _, _ = eval_setup(Path(config_path), test_mode="inference")
+    pipeline = load_trained_pipeline(config_path, test_mode="inference", trust=trust)
     outputs = pipeline.datamanager.train_dataparser_outputs
     return pipeline, outputs.dataparser_transform.cpu().numpy(), float(outputs.dataparser_scale)
 
@@ -59,11 +58,12 @@ def default_voxel(points: np.ndarray) -> float:
 
 def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Path, params: TSDFParams,
                  split: str = "train", downscale: int = 1, views: Sequence[Path] = (), stride: int = 1,
-                 preview: bool = True) -> dict:
+                 preview: bool = True, trust: bool = False) -> dict:
     """Fuse the median depths of one or more runs' views (or of view archives) into one TSDF and write
     `output_path` (+ `.json` sidecar, + with `preview` a top-down `.png` picture of the mesh). Several
     runs (e.g. one model per region) are stitched by the shared TSDF. With `views`, the archives
-    written by :func:`export_views` are fused, no model loaded.
+    written by :func:`export_views` are fused, no model loaded. `trust` lets the configs run code
+    (nerfstudio's own YAML loader), for foreign configs one trusts.
     """
     _check_positive_int(downscale, "--downscale", "1 renders at full resolution")
     _check_positive_int(stride, "--view-stride", "1 uses every view")
@@ -74,7 +74,7 @@ def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Pa
         plan = plan_grid(_archive_samples(views), params)
         source = read_view_archive(list(views))
     elif configs:
-        runs = [load_run(c) for c in configs]
+        runs = [load_run(c, trust) for c in configs]
         plan = plan_grid(np.concatenate([sfm_points_colmap(*r) for r in runs]), params)
 
         def source_fn():
@@ -125,10 +125,10 @@ def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Pa
 
 
 def export_views(config_path: Path, out_dir: Path, split: str = "train", downscale: int = 1, alpha_min: float = 0.5,
-                 with_rgb: bool = True, depth: str = "median") -> dict:
+                 with_rgb: bool = True, depth: str = "median", trust: bool = False) -> dict:
     """Render every view's median (or expected) depth and colour of a run into a view archive;
-    returns timing info."""
-    pipeline, transform, scale = load_run(config_path)
+    returns timing info. `trust`: as :func:`load_run`."""
+    pipeline, transform, scale = load_run(config_path, trust)
     t0 = time.time()
     index = write_view_archive(
         model_views(pipeline, TSDFParams(alpha_min=alpha_min), transform, scale, split=split, downscale=downscale,
@@ -160,6 +160,10 @@ class ExportMesh:
     view_stride: int = 1
     """Use every N-th training view (ignored with --views)."""
     params: TSDFParams = field(default_factory=TSDFParams)
+    trust_config: bool = False
+    """Load --load-config with nerfstudio's own YAML loader, which runs any code the file names: only
+    for a config you trust that the safe loader refuses (by default a config may hold only config
+    dataclasses, enums, class references and paths)."""
 
     def __post_init__(self) -> None:
         # before the model load (~10 s): every number, and the inputs' existence
@@ -176,7 +180,8 @@ class ExportMesh:
 
     def main(self) -> None:
         info = extract_mesh(self.load_config or None, self.output_dir / "mesh.ply", self.params,
-                            downscale=self.downscale, views=self.views, stride=self.view_stride)
+                            downscale=self.downscale, views=self.views, stride=self.view_stride,
+                            trust=self.trust_config)
         print(f"mesh: {info['mesh']}  ({info['vertices']} vertices, {info['triangles']} triangles, "
               f"{info['seconds']} s)  picture: {info['preview']}")
 
@@ -194,6 +199,9 @@ class ExportViews:
     """Store colour too (for vertex colours)."""
     depth: Literal["median", "expected"] = "median"
     """The depth fused: median (T = 0.5 crossing) or expected (alpha-normalized mean)."""
+    trust_config: bool = False
+    """Load --load-config with nerfstudio's own YAML loader, which runs any code the file names (see
+    `stars-gs export mesh --help`)."""
 
     def __post_init__(self) -> None:
         _check_positive_int(self.downscale, "--downscale", "1 renders at full resolution")
@@ -202,6 +210,6 @@ class ExportViews:
 
     def main(self) -> None:
         info = export_views(self.load_config, self.output_dir, downscale=self.downscale, alpha_min=self.alpha_min,
-                            with_rgb=self.rgb, depth=self.depth)
+                            with_rgb=self.rgb, depth=self.depth, trust=self.trust_config)
         print(f"views: {info['archive']}  ({info['views']} views at {info['size'][0]}x{info['size'][1]}, "
               f"{info['ms_per_view']} ms/view)  mesh it with: stars-gs export mesh --views {info['archive']}")

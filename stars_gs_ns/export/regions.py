@@ -26,10 +26,11 @@ def label_by_nearest(points: np.ndarray, ref_xyz: np.ndarray, ref_labels: np.nda
     return ref_labels[idx]
 
 
-def export_regions(config_path: Path, partition: Path, output_dir: Path) -> dict:
-    """Write regions.ply (Gaussian centres coloured by region) and regions.png into `output_dir`."""
+def export_regions(config_path: Path, partition: Path, output_dir: Path, trust: bool = False) -> dict:
+    """Write regions.ply (Gaussian centres coloured by region) and regions.png into `output_dir`.
+    `trust`: as :func:`stars_gs_ns.export.mesh.load_run`."""
     ref_xyz, ref_labels = load_region_points(partition)
-    pipeline, transform, scale = load_run(config_path)
+    pipeline, transform, scale = load_run(config_path, trust)
     means = to_colmap_frame(pipeline.model.means.detach().cpu().numpy(), transform, scale)
     labels = label_by_nearest(means, ref_xyz, ref_labels)
     output_dir = Path(output_dir)
@@ -51,8 +52,11 @@ class ExportRegions:
     partition: Path
     """The partition folder (DATA/partitions) written by `stars-gs partition`."""
     output_dir: Path = Path("exports")
+    trust_config: bool = False
+    """Load --load-config with nerfstudio's own YAML loader, which runs any code the file names (see
+    `stars-gs export mesh --help`)."""
 
     def main(self) -> None:
-        info = export_regions(self.load_config, self.partition, self.output_dir)
+        info = export_regions(self.load_config, self.partition, self.output_dir, self.trust_config)
         per = ", ".join(f"{r}: {n}" for r, n in info["gaussians"].items())
         print(f"regions: {info['ply']}, look at {info['png']}  (Gaussians per region: {per})")

@@ -38,7 +38,7 @@ from stars_gs_ns.refine.boundary import GEOMETRIC, RefineConfig, apply_update, m
 from stars_gs_ns.partition.io import load_partition
 from stars_gs_ns.training.region_job import RegionJob
 from stars_gs_ns.utils.atomic import atomic_file
-from stars_gs_ns.utils.checkpoints import load_checkpoint, load_safely
+from stars_gs_ns.utils.checkpoints import load_checkpoint, load_safely, load_trained_pipeline
 from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
 from stars_gs_ns.utils.safe_config import load_config
 
@@ -73,22 +73,11 @@ class SceneData:
 
 
 def load_region_model(config: Path, checkpoint: Optional[Path] = None, fix: Optional[str] = None):
-    """The model of a region run (as nerfstudio's eval_setup, but the config is read with the safe
-    loader and the checkpoint -- default the run's latest -- with weights_only=True)."""
-    cfg = load_config(config)
-    cfg.load_dir = cfg.get_checkpoint_dir()
-    if checkpoint is None:
-        found = sorted(Path(cfg.load_dir).glob("step-*.ckpt"))
-        if not found:
-            raise ValueError(f"no checkpoint in {cfg.load_dir}; retrain the region (rerun the same command)")
-        checkpoint = found[-1]
-    state = load_checkpoint(checkpoint, fix or f"delete {checkpoint} to retrain its region")
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    pipeline = cfg.pipeline.setup(device=device, test_mode="inference")
-    pipeline.eval()
-    pipeline.load_pipeline(state["pipeline"], state["step"])
-    pipeline.model.eval()
-    return pipeline.model
+    """The model of a region run (:func:`load_trained_pipeline`: the config read with the safe loader,
+    the checkpoint -- default the run's latest -- with weights_only=True)."""
+    fix = fix or (f"delete {checkpoint} to retrain its region" if checkpoint is not None
+                  else "retrain the region (rerun the same command)")
+    return load_trained_pipeline(config, checkpoint=checkpoint, fix=fix, say=None).model
 
 
 def _pair_fix(path: Path) -> str:

@@ -89,17 +89,36 @@ TrustedConfigLoader.add_multi_constructor("tag:yaml.org,2002:python/object/apply
 TrustedConfigLoader.add_multi_constructor("tag:yaml.org,2002:python/object:", _object)
 
 
-def load_config(path: Union[str, Path]):
-    """The TrainerConfig of a `config.yml` stars-gs wrote; a missing, unreadable or foreign file
-    (anything beyond config dataclasses, enums, class references, paths) is a one-line ValueError."""
+REBUILD = "delete it (or the run folder it is in) and rerun to rebuild it"
+"""The fix for a config stars-gs wrote itself: it can be rebuilt."""
+
+
+def _first_line(err: BaseException) -> str:
+    return (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
+
+
+def load_config(path: Union[str, Path], trust: bool = False, fix: str = REBUILD):
+    """The TrainerConfig of a `config.yml`, built by :class:`TrustedConfigLoader` (with `trust`: by
+    nerfstudio's own `yaml.Loader`, which runs whatever the file names). A missing, unreadable,
+    non-text or non-YAML file, one naming anything beyond config dataclasses, enums, class
+    references and paths, or one that holds no TrainerConfig is a one-line ValueError ending with `fix`."""
+    from nerfstudio.engine.trainer import TrainerConfig
+
     path = Path(path)
     try:
-        text = path.read_text()
+        data = path.read_bytes()
     except OSError as err:
-        raise ValueError(f"{path} cannot be read ({err.strerror}); rerun the same command to rebuild it") from None
+        raise ValueError(f"{path} cannot be read ({err.strerror}); {fix}") from None
     try:
-        return yaml.load(text, Loader=TrustedConfigLoader)
-    except (UnsafeConfigError, yaml.YAMLError, ImportError, AttributeError) as err:
-        line = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
-        raise ValueError(f"{path} is not a config stars-gs wrote ({line}); delete it (or the run folder it is in) "
-                         "and rerun to rebuild it") from None
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path} is not a YAML config.yml (binary data, not text: a mesh, image or checkpoint?); "
+                         f"{fix}") from None
+    try:
+        config = yaml.load(text, Loader=yaml.Loader if trust else TrustedConfigLoader)
+    except Exception as err:  # UnsafeConfigError, YAMLError, ImportError; with `trust` whatever the file runs
+        raise ValueError(f"{path} is not a config stars-gs wrote ({_first_line(err)}); {fix}") from None
+    if not isinstance(config, TrainerConfig):
+        raise ValueError(f"{path} is not a nerfstudio config.yml (it holds a {type(config).__name__}, "
+                         f"not a TrainerConfig); {fix}")
+    return config
