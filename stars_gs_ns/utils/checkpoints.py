@@ -85,7 +85,7 @@ def check_splat_model(config, path: Path) -> None:
     if not (isinstance(target, type) and issubclass(target, SplatfactoModel)):
         name = getattr(target, "__name__", type(target).__name__)
         raise ValueError(f"{path} is a {getattr(config, 'method_name', '?')} run (model {name}), not a "
-                         f"{SPLAT_METHODS} run; {user_config_fix()}")
+                         f"{SPLAT_METHODS} run: it has no Gaussians; pass the config.yml of such a run")
 
 
 def checkpoint_dir_of(config, path: Path) -> Path:
