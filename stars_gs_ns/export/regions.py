@@ -29,11 +29,11 @@ def label_by_nearest(points: np.ndarray, ref_xyz: np.ndarray, ref_labels: np.nda
     return ref_labels[idx]
 
 
-def run_scene(config_path: Path) -> Tuple[Optional[Path], Optional[Path]]:
+def run_scene(config_path: Path, trust: bool = False) -> Tuple[Optional[Path], Optional[Path]]:
     """(scene folder, COLMAP model folder) a run was trained on, from its config.yml (the model as the
     stars-colmap dataparser finds it: its colmap_path when that holds a model, else auto-detected);
     None where the config does not say or the folder holds no model."""
-    cfg = load_config(config_path)
+    cfg = load_config(config_path, trust)
     dm = cfg.pipeline.datamanager
     data = getattr(dm, "data", None) or getattr(dm.dataparser, "data", None)
     if data is None:
@@ -45,16 +45,17 @@ def run_scene(config_path: Path) -> Tuple[Optional[Path], Optional[Path]]:
     return data, io.scene_model_dir(data)
 
 
-def export_regions(config_path: Path, partition: Path, output_dir: Path) -> dict:
+def export_regions(config_path: Path, partition: Path, output_dir: Path, trust: bool = False) -> dict:
     """Write regions.ply (Gaussian centres coloured by region) and regions.png into `output_dir`.
-    A partition made from another scene than the run's is refused before the model is loaded."""
+    A partition made from another scene than the run's is refused before the model is loaded. `trust`: as
+    :func:`stars_gs_ns.export.mesh.load_run`."""
     partition_dir = Path(partition) if Path(partition).is_dir() else Path(partition).parent
     doc = load_partition(partition_dir)
     if Path(config_path).exists():
-        scene, model_dir = run_scene(config_path)
+        scene, model_dir = run_scene(config_path, trust)
         io.check_partition_scene(doc, partition_dir, model_dir, scene)
     ref_xyz, ref_labels = load_region_points(partition)
-    pipeline, transform, scale = load_run(config_path)
+    pipeline, transform, scale = load_run(config_path, trust)
     means = to_colmap_frame(pipeline.model.means.detach().cpu().numpy(), transform, scale)
     labels = label_by_nearest(means, ref_xyz, ref_labels)
     output_dir = Path(output_dir)
@@ -76,8 +77,11 @@ class ExportRegions:
     partition: Path
     """The partition folder (DATA/partitions) written by `stars-gs partition`."""
     output_dir: Path = Path("exports")
+    trust_config: bool = False
+    """Load --load-config with nerfstudio's own YAML loader, which runs any code the file names (see
+    `stars-gs export mesh --help`)."""
 
     def main(self) -> None:
-        info = export_regions(self.load_config, self.partition, self.output_dir)
+        info = export_regions(self.load_config, self.partition, self.output_dir, self.trust_config)
         per = ", ".join(f"{r}: {n}" for r, n in info["gaussians"].items())
         print(f"regions: {info['ply']}, look at {info['png']}  (Gaussians per region: {per})")
