@@ -9,6 +9,7 @@ p_ns = s (R p + t), so we map the cameras back and divide depths by s; voxel siz
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Optional, Tuple
@@ -82,7 +83,44 @@ def tsdf_param_errors(p: TSDFParams) -> list:
         (_finite(p.max_memory_fraction) and 0 < p.max_memory_fraction <= 1,
          f"--max-memory-fraction must be in (0, 1], got {p.max_memory_fraction}"),
     ]
-    return [msg for ok, msg in checks if not ok]
+    return [msg for ok, msg in checks if not ok] + [m for m in [o3d_device_error(p.device)] if m]
+
+
+def o3d_device_error(choice: str) -> Optional[str]:
+    """Why --device `choice` cannot fuse here (None when it can): auto, CPU:0, or CUDA:N of an open3d
+    build with CUDA that sees GPU N. open3d is imported only for a CUDA device."""
+    m = re.fullmatch(r"(cpu|cuda|sycl)(?::(\d+))?", str(choice).strip(), re.IGNORECASE)
+    if str(choice) == "auto" or (m and m.group(1).lower() == "cpu" and int(m.group(2) or 0) == 0):
+        return None
+    if m is None or m.group(1).lower() == "cpu":
+        return f"--device {choice!r}: must be auto, CPU:0 or CUDA:N (open3d device for the TSDF fusion)"
+    if m.group(1).lower() == "sycl":
+        return f"--device {choice}: SYCL is not supported here; use auto, CPU:0 or CUDA:N"
+    import open3d as o3d
+
+    n = o3d.core.cuda.device_count() if o3d.core.cuda.is_available() else 0
+    if int(m.group(2) or 0) >= n:
+        return (f"--device {choice}: this open3d build sees {n} CUDA device(s); use --device auto or CPU:0"
+                + ("" if n else " (no CUDA here)"))
+    return None
+
+
+def crop_error(spec: Optional[str], written_later: Iterable[Path] = ()) -> Optional[str]:
+    """Why --crop `spec` is unusable (None when it is fine or unset), checked before any work: as
+    `parse_crop`, except that a partition in `written_later` (one the command writes itself before it
+    fuses) need not exist yet."""
+    if not spec:
+        return None
+    later = {Path(p).resolve() for p in written_later}
+    later |= {p / "partitions.json" for p in later}
+    path = spec if Path(spec).exists() else spec.partition(":")[0]
+    if len(spec.split(",")) != 6 and Path(path).resolve() in later:
+        return None
+    try:
+        parse_crop(spec)
+    except (ValueError, OSError) as err:
+        return str(err)
+    return None
 
 
 BLOCK_RESOLUTION = 8

@@ -45,14 +45,14 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Dict, List, Literal, Optional
+from typing import Dict, List, Literal, Optional, Tuple
 
 import tyro
 from PIL import Image
 from typing_extensions import Annotated
 
 from stars_gs_ns.export.mesh import default_voxel, extract_mesh, load_run, sfm_points_colmap
-from stars_gs_ns.export.tsdf import TSDFParams
+from stars_gs_ns.export.tsdf import TSDFParams, crop_error
 from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 from stars_gs_ns.partition import io
 from stars_gs_ns.partition.io import load_partition
@@ -64,11 +64,13 @@ from stars_gs_ns.site.executors import make_executor, visible_gpus
 from stars_gs_ns.site.progress import RegionTable
 from stars_gs_ns.site.size import fit_partition, region_cap
 from stars_gs_ns.training.ablations import method_overrides
+from stars_gs_ns.training.launch import build_config, parse_overrides, set_dotted
 from stars_gs_ns.training.region_job import RegionJob
 from stars_gs_ns.training.schedule import neighbourhood_schedule, short_schedule
 from stars_gs_ns.utils.atomic import atomic_write_text
 from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
 from stars_gs_ns.utils.lock import RunLock
+from stars_gs_ns.utils.paths import check_input_dir, check_output_dir
 from stars_gs_ns.utils.processes import cmdline, hostname, pid_alive, stop
 
 try:  # pycolmap's glog installs its SIGTERM failure handler at import: before `_sigterm_as_interrupt` replaces it
@@ -143,8 +145,10 @@ class Train:
     """Regions at once (local: default one per visible GPU, more share the GPUs round-robin, 1 on CPU;
     ray: CPUs of a local instance)."""
     rasterizer: Literal["auto", "gsplat", "torch"] = "auto"
-    extra: Dict[str, str] = field(default_factory=dict)
-    """Further dotted overrides of the region TrainerConfig, e.g. pipeline.model.sh_degree=1."""
+    extra: Annotated[Tuple[Tuple[str, ...], ...], tyro.conf.UseAppendAction,
+                     tyro.conf.arg(metavar="KEY=VALUE [KEY=VALUE ...]")] = ()
+    """Further dotted overrides of the region TrainerConfig (as ns-train's flags, without --), e.g.
+    --extra pipeline.model.sh_degree=1 pipeline.model.cull_alpha_thresh=0.1; checked before any work."""
     quiet: bool = False
     """No live table (logs only)."""
     min_region_points: int = 20000
@@ -173,6 +177,30 @@ class Train:
         for flag, value, ok, need in checks:
             if not ok:
                 raise ValueError(f"{flag} {value}: must be {need}")
+        check_input_dir(self.data, "--data", "images/ and a COLMAP model (sparse/0 or colmap/sparse/0)")
+        check_output_dir(self._out, "--output-dir" if self.output_dir is not None else "--data (default output)")
+        self._check_region_config()
+        if self.mesh:
+            for msg in filter(None, [crop_error(self.tsdf.crop, written_later=[self._out / "partitions"])]):
+                raise ValueError(msg)
+
+    @property
+    def _out(self) -> Path:
+        return Path(self.output_dir or Path(self.data) / "stars_gs_run")
+
+    def _check_region_config(self) -> None:
+        """--model and every --extra override, applied once to a region's TrainerConfig (as each
+        region job will), so that a bad key or value is one line before anything runs."""
+        extra = self._region_extra()
+        user = parse_overrides(self.extra)
+        config = build_config(Path(self.data), self._out, self.iterations, self.rasterizer,
+                              extra={k: v for k, v in extra.items() if k not in user})
+        for key, value in user.items():
+            try:
+                set_dotted(config, key, value)
+            except (AttributeError, ValueError, TypeError) as err:
+                raise ValueError(f"--extra: {err}; see `ns-train stars-gs --help` for the options (drop the "
+                                 "leading --)") from None
 
     # ------------------------------------------------------------------ entry
     def main(self) -> Path:
@@ -280,7 +308,7 @@ class Train:
         extra: Dict[str, object] = {**short_schedule(self.iterations), **neighbourhood_schedule(self.iterations),
                                     **method_overrides(self.model)}
         extra["pipeline.datamanager.dataparser.tau_track"] = self.partition.tau_track
-        extra.update({k: _parse_value(v) for k, v in self.extra.items()})
+        extra.update(parse_overrides(self.extra))
         if self.max_gaussians is not None:  # only when set: unchanged jobs (and resumes) otherwise
             extra["pipeline.model.max_gaussians"] = int(self.max_gaussians)
         return extra
@@ -607,16 +635,3 @@ def _downscale(data: Path, extra: Dict[str, object], max_side: int) -> int:
             factors = sorted(int(v) for v in suffixes if v.isdigit() and int(v) > 1)
             configured = factors[0] if factors else None
     return planning.downscale_factor(max_side, None if configured is None else int(configured))
-
-
-def _parse_value(text: str):
-    """'3' -> 3, '0.5' -> 0.5, 'true' -> True, anything else stays a string."""
-    low = text.lower()
-    if low in ("true", "false"):
-        return low == "true"
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    return text

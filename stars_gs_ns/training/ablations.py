@@ -33,5 +33,9 @@ def method_overrides(method: str) -> Dict[str, object]:
         return {}
     name = method[len("stars-gs-"):] if method.startswith("stars-gs-") else None
     if name not in ABLATIONS:
-        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+        # only the stars-gs model takes these overrides: splatfacto (in METHODS) is nerfstudio's own model
+        names = ", ".join(m for m in METHODS if m != "splatfacto")
+        hint = (" (splatfacto is nerfstudio's own model, trained by `stars-gs demo` and `stars-gs benchmark`; "
+                "stars-gs-skeleton is the stars-gs model with its features off)" if method == "splatfacto" else "")
+        raise ValueError(f"unknown method {method!r}; choose from {names}{hint}")
     return dict(ABLATIONS[name])

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+import typing
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any, Dict, Iterable, Mapping, Optional, Union
 
 import torch
 
@@ -32,7 +34,98 @@ def set_dotted(config: Any, key: str, value: Any) -> None:
             return set_dotted(obj, new, value)
     if not hasattr(obj, leaf):
         raise AttributeError(f"{type(obj).__name__} has no option {leaf!r} (from {key!r})")
+    expected = _field_type(obj, leaf)
+    if not _fits(value, expected, getattr(obj, leaf)):
+        raise ValueError(f"{key}={value!r}: {type(obj).__name__}.{leaf} takes {_type_name(expected)}")
     setattr(obj, leaf, value)
+
+
+def _field_type(obj: Any, name: str) -> Any:
+    """The annotated type of dataclass field `name` of `obj` (None when unknown or unresolvable)."""
+    if not dataclasses.is_dataclass(obj):
+        return None
+    try:
+        return typing.get_type_hints(type(obj)).get(name)
+    except Exception:  # an annotation naming something not importable here: no check
+        return None
+
+
+def _fits(value: Any, tp: Any, current: Any) -> bool:
+    """Whether `value` may replace `current` in a field annotated `tp`: only scalar types (bool, int,
+    float, Literal, None and unions of them) and nested configs are checked; other types pass."""
+    if dataclasses.is_dataclass(current) and not isinstance(current, type):
+        return dataclasses.is_dataclass(value)
+    if tp is None:
+        return True
+    origin = typing.get_origin(tp)
+    if origin is Union:
+        return any(_fits(value, arg, None) for arg in typing.get_args(tp))
+    if origin is typing.Literal:
+        return value in typing.get_args(tp)
+    if tp is type(None):
+        return value is None
+    if tp is bool:
+        return isinstance(value, bool)
+    if tp is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if tp is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return True
+
+
+def _type_name(tp: Any) -> str:
+    """`tp` as a user reads it: 'one of: a, b', 'int', 'float or None'."""
+    origin = typing.get_origin(tp)
+    if origin is Union:
+        return " or ".join(_type_name(a) for a in typing.get_args(tp))
+    if origin is typing.Literal:
+        return "one of: " + ", ".join(str(a) for a in typing.get_args(tp))
+    if tp is type(None):
+        return "None"
+    return getattr(tp, "__name__", str(tp))
+
+
+def parse_value(text: str) -> Any:
+    """'3' -> 3, '0.5' -> 0.5, 'true' -> True, anything else stays a string."""
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return text
+
+
+def parse_overrides(items: Union[Mapping[str, Any], Iterable[Any]]) -> Dict[str, Any]:
+    """Dotted overrides from the command line: `KEY=VALUE` words (nested lists of them, as repeated
+    flags give), or `KEY VALUE` word pairs; a mapping's string values are parsed the same way.
+    Values go through `parse_value`. A key without a value is a one-line ValueError."""
+    if isinstance(items, Mapping):
+        return {str(k): parse_value(v) if isinstance(v, str) else v for k, v in items.items()}
+    words = list(_flatten(items))
+    out: Dict[str, Any] = {}
+    i = 0
+    while i < len(words):
+        key, sep, value = words[i].partition("=")
+        if not sep:
+            if i + 1 >= len(words) or "=" in words[i + 1]:
+                raise ValueError(f"--extra {words[i]}: no value; write KEY=VALUE, e.g. pipeline.model.sh_degree=1")
+            value, i = words[i + 1], i + 1
+        if not key:
+            raise ValueError(f"--extra {words[i]}: no key; write KEY=VALUE, e.g. pipeline.model.sh_degree=1")
+        out[key] = parse_value(value)
+        i += 1
+    return out
+
+
+def _flatten(items: Iterable[Any]) -> Iterable[str]:
+    for item in items:
+        if isinstance(item, str):
+            yield item
+        else:
+            yield from _flatten(item)
 
 
 def train_stars_gs(data: Path, output_dir: Path, iterations: int, **options) -> Path:
