@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import time
@@ -20,7 +21,8 @@ from stars_gs_ns.evaluation.seams_cli import EvalSeams
 from stars_gs_ns.export.gaussians import ExportGaussians
 from stars_gs_ns.export.mesh import ExportMesh, ExportViews, extract_mesh
 from stars_gs_ns.export.regions import ExportRegions
-from stars_gs_ns.export.tsdf import TSDFParams
+from stars_gs_ns.export.tsdf import TSDFParams, crop_error
+from stars_gs_ns.model.budget import check_max_gaussians
 from stars_gs_ns.partition.compute import PartitionConfig, compute_partition, write_partition
 from stars_gs_ns.partition.view_assignment import band_neighbours
 from stars_gs_ns.site.command import Train
@@ -30,6 +32,7 @@ from stars_gs_ns.synthetic.tiny import make_tiny_scene
 from stars_gs_ns.training.launch import train_for_demo
 from stars_gs_ns.training.schedule import DEMO_PRESETS
 from stars_gs_ns.utils.atomic import atomic_write_text
+from stars_gs_ns.utils.paths import check_input_dir, check_output_dir, os_error_line
 
 
 @dataclass
@@ -57,6 +60,9 @@ class TinyScene:
     output_dir: Path = Path("runs/tiny-scene")
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        check_output_dir(self.output_dir, "--output-dir")
+
     def main(self) -> None:
         path = make_tiny_scene(self.output_dir, seed=self.seed)
         print(f"scene written to {path}  (train: ns-train stars-gs --data {path})")
@@ -71,7 +77,7 @@ class Demo:
     output_dir: Path = Path("runs/demo")
     """Everything goes here: scene/, train/, mesh.ply, geometry.png, summary.json."""
     iterations: Optional[int] = None
-    """Training iterations (default: per preset, shorter on CPU)."""
+    """Training iterations, >= 1 (default: per preset, shorter on CPU)."""
     seed: int = 0
     method: Literal["stars-gs", "splatfacto"] = "stars-gs"
     """splatfacto trains the same model with STARS-GS features off (the baseline)."""
@@ -83,10 +89,21 @@ class Demo:
     tsdf: TSDFParams = field(default_factory=lambda: TSDFParams(voxel_size=0.0))
     """TSDF options; voxel-size 0 means the preset's default."""
 
+    def __post_init__(self) -> None:
+        # before the scene and the training: what would only fail at the mesh or after training
+        if self.iterations is not None and (isinstance(self.iterations, bool) or self.iterations < 1):
+            raise ValueError(f"--iterations {self.iterations}: must be >= 1 (leave it out for the preset's default)")
+        check_max_gaussians(self.max_gaussians)
+        check_output_dir(self.output_dir, "--output-dir")
+        if self.scene_dir is not None:
+            check_output_dir(self.scene_dir, "--scene-dir")
+        for msg in filter(None, [crop_error(self.tsdf.crop)]):
+            raise ValueError(msg)
+
     def main(self) -> Dict[str, object]:
         cuda = torch.cuda.is_available()
         cpu_iters, gpu_iters, voxel = DEMO_PRESETS[self.preset]
-        iterations = self.iterations or (gpu_iters if cuda else cpu_iters)
+        iterations = self.iterations if self.iterations is not None else (gpu_iters if cuda else cpu_iters)
         tsdf = TSDFParams(**{**vars(self.tsdf), "voxel_size": self.tsdf.voxel_size or voxel})
         out = self.output_dir
         times = {}
@@ -153,6 +170,14 @@ class Partition:
     output_dir: Optional[Path] = None
     """Default: DATA/partitions."""
 
+    def __post_init__(self) -> None:
+        check_input_dir(self.data, "--data", "images/ and a COLMAP model (sparse/0 or colmap/sparse/0)")
+        out = self.output_dir if self.output_dir is not None else Path(self.data) / "partitions"
+        check_output_dir(out, "--output-dir" if self.output_dir is not None else "--data (default output)")
+
+    # a Ctrl-C leaves no partial partition: it is written to a temporary folder, then renamed
+    interrupted_note = "nothing written (the partition is replaced only when complete)"
+
     def main(self) -> None:
         result = compute_partition(self.data, self.config)
         t0 = time.perf_counter()
@@ -210,15 +235,40 @@ Commands = Union[
 ]
 
 
+def _value_errors_as_raised():
+    """Context in which a command's own `__post_init__` ValueError leaves `tyro.cli` as a ValueError
+    (printed on one line by `entrypoint`) instead of inside tyro's box. It uses tyro's parse-error
+    hook, a private tyro API: where this tyro lacks it, tyro's box stays."""
+    try:
+        from tyro import _errors
+        hook, failure = _errors.on_parse_error, _errors.InstantiationFailure
+    except (ImportError, AttributeError):
+        return contextlib.nullcontext()
+
+    def handle(event) -> None:
+        if isinstance(event, failure):
+            raise ValueError(event.message)
+
+    return hook(handle)
+
+
 def entrypoint() -> None:
+    cmd = None
     try:
         # inside the try: tyro does not report a nested config's __post_init__ ValueError itself
         # (PartitionConfig is flattened into `partition` with an empty prefix)
-        cmd = tyro.cli(Commands, config=(tyro.conf.OmitSubcommandPrefixes, tyro.conf.OmitArgPrefixes))
+        with _value_errors_as_raised():
+            cmd = tyro.cli(Commands, config=(tyro.conf.OmitSubcommandPrefixes, tyro.conf.OmitArgPrefixes))
         cmd.main()
-    except (ValueError, FileNotFoundError, FileExistsError) as err:
-        # input problems (StarsDataError is a ValueError) get one line, not a traceback
-        print(f"error: {err}", file=sys.stderr)
+    except KeyboardInterrupt:
+        note = getattr(cmd, "interrupted_note", "outputs written so far are kept; rerun the command to redo the rest")
+        print(f"interrupted; {note}", file=sys.stderr)
+        sys.exit(130)
+    except (ValueError, OSError) as err:
+        # input problems (StarsDataError is a ValueError) and unwritable or clashing paths get one
+        # line, not a traceback
+        line = os_error_line(err) if isinstance(err, OSError) else None
+        print(f"error: {line or ' '.join(str(err).split())}", file=sys.stderr)
         sys.exit(2)
 
 

@@ -130,6 +130,10 @@ class Benchmark:
 
     def __post_init__(self):
         check_max_gaussians(self.max_gaussians)
+        for flag, n in (("--iterations", self.iterations), ("--region-iterations", self.region_iterations),
+                        ("--refine-iterations", self.refine_iterations)):
+            if n is not None and n < 1:
+                raise ValueError(f"{flag} {n}: must be >= 1 (leave it out for the default)")
 
     def main(self) -> Path:
         out = Path(self.out)

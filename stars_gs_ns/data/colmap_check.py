@@ -11,7 +11,8 @@ length (``std::bad_alloc`` after minutes) or end in a ``struct.error``. So befor
   of ``cameras.bin``. Text models (``.txt``) are not walked; their readers' errors are wrapped by the
   callers, and :func:`check_cameras` applies the camera rules to what they read.
 * :func:`check_images` compares each registered image's file header (no decoding) with its camera's
-  size and names the first unreadable or mismatched file.
+  size and names the first unreadable, mismatched or truncated file (a JPEG or PNG that does not end
+  with its format's end marker is decoded fully to tell; :func:`truncated_image`).
 
 Every error is a :class:`ColmapModelError` (a ``StarsDataError``, so a ``ValueError``) on one line.
 """
@@ -185,9 +186,10 @@ def check_min_images(n_images: int, folder: Path) -> None:
 
 
 def check_images(files: Sequence[Path], sizes: Sequence[Tuple[int, int]]) -> None:
-    """Each image file opens (header only, no decoding) and is ``sizes[i]`` = (width, height) pixels.
+    """Each image file opens (header only, no decoding), is ``sizes[i]`` = (width, height) pixels and
+    is not truncated (:func:`truncated_image`).
 
-    Raises :class:`ColmapModelError` naming the first unreadable or mismatched file.
+    Raises :class:`ColmapModelError` naming the first unreadable, mismatched or truncated file.
     """
     for f, (w, h) in zip(files, sizes):
         try:
@@ -205,3 +207,33 @@ def check_images(files: Sequence[Path], sizes: Sequence[Tuple[int, int]]) -> Non
                 f"image {f} is {got[0]}x{got[1]} pixels but its COLMAP camera is {int(w)}x{int(h)}; use the images "
                 "the model was built from (not resized copies), or re-run COLMAP on these images"
             )
+        why = truncated_image(f)
+        if why:
+            raise ColmapModelError(f"image {f} is truncated ({why}); replace it with the original image or remove it "
+                                   "from the COLMAP model")
+
+
+# the bytes a complete file of the format ends with (trailing padding after them is allowed)
+_END_MARKERS = {b"\xff\xd8": b"\xff\xd9",  # JPEG: SOI ... EOI
+                b"\x89PNG": b"IEND\xaeB`\x82"}  # PNG: the IEND chunk's type and CRC
+
+
+def truncated_image(path: Path) -> Optional[str]:
+    """Why a JPEG or PNG file is cut short (None when it is complete or another format). Cheap for a
+    complete file: only its first and last bytes are read; a file that does not end with its format's
+    end marker (a cut-off download or copy, or trailing data after the marker) is decoded fully,
+    which tells the two apart."""
+    with open(path, "rb") as fh:
+        head = fh.read(4)
+        end = next((e for start, e in _END_MARKERS.items() if head.startswith(start)), None)
+        if end is None:
+            return None
+        fh.seek(max(0, fh.seek(0, 2) - 64))
+        if fh.read().rstrip(b"\x00\r\n ").endswith(end):
+            return None
+    try:
+        with Image.open(path) as im:
+            im.load()
+    except (OSError, SyntaxError, ValueError) as exc:
+        return " ".join(str(exc).split())[:120] or type(exc).__name__
+    return None

@@ -11,10 +11,11 @@ from typing import List, Literal, Sequence, Tuple, Union
 import numpy as np
 
 from stars_gs_ns.data.transforms import to_colmap_frame
-from stars_gs_ns.export.tsdf import TSDFParams, backproject, fuse_views, model_views, plan_grid
+from stars_gs_ns.export.tsdf import TSDFParams, backproject, crop_error, fuse_views, model_views, plan_grid
 from stars_gs_ns.export.mesh_preview import draw_mesh_preview
 from stars_gs_ns.export.view_archive import camera_centre, read_view_archive, write_view_archive
 from stars_gs_ns.utils.atomic import atomic_file, atomic_write_text
+from stars_gs_ns.utils.paths import check_output_dir
 
 
 def write_mesh_atomic(mesh, path: Path) -> None:
@@ -173,6 +174,13 @@ class ExportMesh:
         for v in self.views:
             if not Path(v).exists():
                 raise ValueError(f"--views {v} does not exist; pass a folder written by `stars-gs export views`")
+        check_output_dir(self.output_dir, "--output-dir")
+        for target in (self.output_dir / "mesh.ply", self.output_dir / "mesh.json", self.output_dir / "mesh.png"):
+            if target.is_dir():
+                raise ValueError(f"--output-dir {self.output_dir}: {target} is a folder; remove it or choose another "
+                                 "--output-dir")
+        for msg in filter(None, [crop_error(self.params.crop)]):
+            raise ValueError(msg)
 
     def main(self) -> None:
         info = extract_mesh(self.load_config or None, self.output_dir / "mesh.ply", self.params,
