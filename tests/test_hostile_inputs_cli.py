@@ -248,7 +248,7 @@ def test_truncated_image_body_is_named_up_front(tmp_path, suffix):
     check_images([good, trailer], [(64, 48), (64, 48)])
     with pytest.raises(ColmapModelError) as exc:
         check_images([good, cut], [(64, 48), (64, 48)])
-    assert f"image {cut} is truncated" in one_line(exc)
+    assert f"cannot decode image {cut} (image file is truncated" in one_line(exc)
 
 
 def test_truncated_image_fails_the_partition_of_train(tiny_scene, tmp_path):
@@ -258,7 +258,7 @@ def test_truncated_image_fails_the_partition_of_train(tiny_scene, tmp_path):
     _, views = io.load_colmap(scene)
     victim = scene / "images" / views.names[3]
     victim.write_bytes(victim.read_bytes()[:2000])
-    with pytest.raises(ValueError, match=f"image {victim} is truncated"):
+    with pytest.raises(ValueError, match=f"cannot decode image {victim} \\(image file is truncated"):
         io.check_view_images(scene / "images", views)
 
 

@@ -146,7 +146,7 @@ def test_estimate_respects_max_gaussians(planned, tiny_scene, tmp_path, monkeypa
 
     assert [j.extra["pipeline.model.max_gaussians"] for j in jobs] == [1000, 1000]
     assert region_config(jobs[0]).pipeline.model.max_gaussians == 1000
-    assert "pipeline.model.max_gaussians" not in _train(Path("x"), out)._region_extra()  # unset: jobs unchanged
+    assert "pipeline.model.max_gaussians" not in _train(tiny_scene, out)._region_extra()  # unset: jobs unchanged
 
 
 # ---------------------------------------------------------------- the refusal

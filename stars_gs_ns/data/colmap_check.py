@@ -209,8 +209,8 @@ def check_images(files: Sequence[Path], sizes: Sequence[Tuple[int, int]]) -> Non
             )
         why = truncated_image(f)
         if why:
-            raise ColmapModelError(f"image {f} is truncated ({why}); replace it with the original image or remove it "
-                                   "from the COLMAP model")
+            raise ColmapModelError(f"cannot decode image {f} ({why}); replace it with the original image or remove "
+                                   "it from the COLMAP model")
 
 
 # the bytes a complete file of the format ends with (trailing padding after them is allowed)

@@ -123,8 +123,8 @@ class Train:
     iterations: int = 30000
     """Training iterations per region (schedules of issues D/E are scaled to it)."""
     model: str = "stars-gs"
-    """Region model: stars-gs or a named ablation (stars-gs-no-neighbourhood, -depth-normal, -no-surface,
-    -uniform-surface, -skeleton)."""
+    """Region model: stars-gs or a named ablation (stars-gs-no-neighbourhood, -random-init, -depth-normal,
+    -no-surface, -uniform-surface, -skeleton: stars-gs with its features off); splatfacto is not a region model."""
     refine: bool = True
     """Boundary refinement of each adjacent region pair (--no-refine: merge straight away)."""
     refine_config: Annotated[RefineConfig, tyro.conf.arg(name="")] = field(default_factory=RefineConfig)
