@@ -95,7 +95,7 @@ class Demo:
             raise ValueError(f"--iterations {self.iterations}: must be >= 1 (leave it out for the preset's default)")
         check_max_gaussians(self.max_gaussians)
         check_output_dir(self.output_dir, "--output-dir")
-        if self.scene_dir is not None:
+        if self.scene_dir is not None and not (self.scene_dir / "gt" / "meta.json").exists():  # else only read
             check_output_dir(self.scene_dir, "--scene-dir")
         for msg in filter(None, [crop_error(self.tsdf.crop)]):
             raise ValueError(msg)
