@@ -262,6 +262,7 @@ def test_benchmark_rows_and_keys_carry_the_budget(tmp_path, monkeypatch):
     monkeypatch.setattr(bench_run, "export_views", lambda *a, **kw: {"archive": str(tmp_path / "views")})
     monkeypatch.setattr(bench_run, "_gaussian_count", lambda config: 7)
     scene = Scene("s", tmp_path / "scene", None)
+    scene.path.mkdir()  # `stars-gs train` checks that --data is a folder when it is built
     out = tmp_path / "bench"
     capped = Benchmark(scenes=(), out=out, iterations=40, region_iterations=30, max_gaussians=900)
     plain = Benchmark(scenes=(), out=out, iterations=40, region_iterations=30)
