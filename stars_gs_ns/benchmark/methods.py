@@ -1,8 +1,10 @@
 """Benchmark methods: the rows of the paper's ablation table plus the baselines.
 
 A method is either one model over the whole scene (`single`: nerfstudio method name or a
-stars-gs ablation, trained with `ns-train`) or the region pipeline of `stars-gs train`
-(`regions`: partition method, refinement, region model). Names are stable: results are keyed by them.
+stars-gs ablation, trained with `ns-train`), the region pipeline of `stars-gs train`
+(`regions`: partition method, refinement, region model) or the exact depth of a generated scene
+(`truth`: its true mesh ray cast at the training cameras, no training; the protocol's ceiling).
+Names are stable: results are keyed by them.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from stars_gs_ns.model.budget import check_max_gaussians
 @dataclass(frozen=True)
 class Method:
     name: str
-    kind: str  # "single" | "regions"
+    kind: str  # "single" | "regions" | "truth"
     model: str = "stars-gs"
     """nerfstudio method (single) or region model (regions): splatfacto, stars-2dgs, stars-gs, stars-gs-<ablation>."""
     partition: str = "structure"
@@ -31,6 +33,8 @@ class Method:
 
 
 METHODS: Dict[str, Method] = {m.name: m for m in (
+    Method("gt-depth", "truth", model="", description="the true mesh ray cast at the training cameras (exact depth, "
+                                                      "no training): the protocol's ceiling"),
     Method("full", "regions", description="structure-aware partition, D + E, boundary refinement"),
     Method("grid", "regions", partition="grid", description="camera-grid partition (VastGaussian-like)"),
     Method("density", "regions", partition="density", description="kd density partition (BlockGaussian-like)"),
@@ -46,7 +50,7 @@ METHODS: Dict[str, Method] = {m.name: m for m in (
     Method("2dgs", "single", model="stars-2dgs", description="2DGS surfels (gsplat), same mesh extraction"),
 )}
 
-TABLE_ORDER = ("splatfacto", "2dgs", "no-neighbourhood", "depth-normal", "no-surface", "uniform-surface", "stars-gs",
+TABLE_ORDER = ("gt-depth", "splatfacto", "2dgs", "no-neighbourhood", "depth-normal", "no-surface", "uniform-surface", "stars-gs",
                "grid", "density", "no-refine", "full")
 
 
@@ -75,6 +79,8 @@ def get_method(name: str) -> Method:
     method = METHODS[base]
     if not options:
         return method
+    if method.kind == "truth":
+        raise ValueError(f"method {name!r}: {base} takes no options (it is the exact depth, nothing is trained)")
     if method.kind != "single":
         if len(options) != 1 or options[0] not in ("steps=total", "steps=per-region"):
             raise ValueError(f"method {name!r}: a region method takes one option, steps=total (the single model's "

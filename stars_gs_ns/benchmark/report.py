@@ -32,10 +32,76 @@ def _sizes(rows: List[Dict]) -> str:
     return ", ".join(f"{k} ({', '.join(v)})" for k, v in by.items())
 
 
-def _classes(rows: List[Dict]) -> List[str]:
-    """The LiDAR classes any row has a per-class F1 for (`f1_roof`, ...), in table order."""
-    found = {k[3:] for r in rows for k in r if k.startswith("f1_") and r[k] is not None}
+def _classes(rows: List[Dict], suffix: str = "") -> List[str]:
+    """The LiDAR classes any row has a per-class F1 for (`f1_roof`, ... ; with `suffix` "_fine":
+    `f1_roof_fine`, ...), in table order."""
+    found = {k[3:len(k) - len(suffix)] for r in rows for k in r
+             if k.startswith("f1_") and k.endswith(suffix) and r[k] is not None}
+    if not suffix:  # the fine protocol's fields are not classes of the paper's
+        found = {c for c in found if c != "fine" and not c.endswith("_fine")}
+    found.discard("")
     return [c for c in CLASSES if c in found] + sorted(found - set(CLASSES))
+
+
+def _protocol_text(rows: List[Dict], suffix: str) -> str:
+    """'voxel 0.6 m, tau 0.438 m' of a protocol (each distinct value when the rows differ)."""
+    def values(key):
+        vals = sorted({round(r[key], 4) for r in rows if r.get(key) is not None})
+        return "/".join(f"{v:g}" for v in vals) or "?"
+
+    return f"voxel {values('voxel' + suffix)} m, tau {values('tau' + suffix)} m"
+
+
+def _mean_table(title: str, cols, cell: Dict, scenes: List[str], order: List[str]) -> List[str]:
+    """A table of one row per method: each (key, header, format) column's mean over the scenes."""
+    lines = ["", title, "", "| method | " + " | ".join(h for _, h, _ in cols) + " |", "|---|" + "---|" * len(cols)]
+    for m in order:
+        rs = [cell[(s, m)] for s in scenes if (s, m) in cell]
+        if rs:
+            lines.append(f"| {m} | " + " | ".join(_f(_mean(r.get(k) for r in rs), fmt) for k, _, fmt in cols) + " |")
+    return lines
+
+
+def _fine_tables(rows: List[Dict], cell: Dict, scenes: List[str], order: List[str]) -> List[str]:
+    """The fine protocol's P / R / F1 per scene, its per-class F1, the distance percentiles of both
+    protocols and the per-view depth errors (rows of cells scored with them only)."""
+    fine_rows = [r for r in rows if r.get("f1_fine") is not None]
+    if not fine_rows:
+        return []
+    fine_scenes = [s for s in scenes if any(r["scene"] == s for r in fine_rows)]
+    lines = ["", f"## Fine protocol ({_protocol_text(fine_rows, '_fine')}): P / R / F1 per scene", "",
+             "| method | " + " | ".join(f"{s} {n}" for s in fine_scenes for n in ("P", "R", "F1")) + " | mean F1 |",
+             "|---|" + "---|" * (3 * len(fine_scenes) + 1)]
+    for m in order:
+        if not any((s, m) in cell for s in fine_scenes):
+            continue
+        cols = [_f(cell.get((s, m), {}).get(k + "_fine")) for s in fine_scenes for k in ("precision", "recall", "f1")]
+        lines.append(f"| {m} | " + " | ".join(cols) + f" | {_f(_mean(cell.get((s, m), {}).get('f1_fine') for s in fine_scenes))} |")
+    lines += ["", "Voxel: half the images' ground sample distance; tau: the LiDAR's median point spacing, at least "
+              "the voxel; the mesh fused inside the scored site only (docs/benchmarks.md)."]
+    classes = _classes(fine_rows, "_fine")
+    if classes:
+        lines += _mean_table("## F1 per LiDAR class, fine protocol (mean over scenes)",
+                             [(f"f1_{c}_fine", f"F1 {c}", "{:.3f}") for c in classes], cell, fine_scenes, order)
+    quantiles = [(f"{d}_p{q}{sfx}", f"{name} {d.replace('_to_', '→').replace('ref', 'LiDAR')} p{q}", "{:.3f}")
+                 for sfx, name in (("", "paper"), ("_fine", "fine")) for d in ("mesh_to_ref", "ref_to_mesh")
+                 for q in (50, 90, 95)]
+    lines += _mean_table("## Distances (m) between mesh and LiDAR, both protocols (mean over scenes)", quantiles,
+                         cell, fine_scenes, order)
+    lines += ["", "mesh→LiDAR: the scored mesh samples' distance to the nearest LiDAR point (a far tail: floaters, "
+              "thick surfaces); LiDAR→mesh: the other way (a far tail: holes)."]
+    depth = [("depth_abs_median", "median abs err m", "{:.3f}"), ("depth_abs_p95", "p95 m", "{:.2f}"),
+             ("depth_within_tau", "within tau", "{:.3f}"), ("depth_within_tau_fine", "within tau fine", "{:.3f}"),
+             ("depth_front_1m", "> 1 m in front", "{:.3f}"), ("depth_behind_1m", "> 1 m behind", "{:.3f}"),
+             ("depth_normal_deg", "normal angle deg", "{:.1f}"), ("depth_found", "depth found", "{:.3f}")]
+    lines += _mean_table("## Per-view depth against the ray-cast truth (training views, mean over scenes)", depth,
+                         cell, fine_scenes, order)
+    lines += ["", "Over the pixels of the fused (training) views whose true surface point is inside the scored crop: "
+              "z-depth error, predicted - true (behind: positive); within tau: |error| <= the paper's / the fine "
+              "tau; normal angle: between the two depth maps' gradient normals, off occlusion edges; depth found: "
+              "share of those pixels with a predicted depth (the errors are over these). Pictures: "
+              "maps/SCENE__METHOD__depth.png."]
+    return lines
 
 
 def _grouping_text(rows: List[Dict]) -> str:
@@ -51,13 +117,17 @@ def _grouping_text(rows: List[Dict]) -> str:
 def markdown(rows: List[Dict], scenes: List[str], methods: List[str]) -> str:
     """Per-scene P / R / F1 / PSNR per method (PSNR / SSIM for scenes without ground truth), then
     the mean, the planarity split (when any scene has one), the F1 per LiDAR class (when any row
-    has one: a column per class) and the costs."""
+    has one: a column per class), the fine protocol's tables (when any row has them: P / R / F1,
+    per class, distance percentiles, per-view depth errors) and the costs."""
     cell = {(r["scene"], r["method"]): r for r in rows}
     order = [m for m in TABLE_ORDER if m in methods] + [m for m in methods if m not in TABLE_ORDER]
     scored = {s for (s, _), r in cell.items() if r.get("f1") is not None}
     cols_of = {s: (("precision", "P"), ("recall", "R"), ("f1", "F1"), ("psnr", "PSNR")) if s in scored or not cell
                else (("psnr", "PSNR"), ("ssim", "SSIM")) for s in scenes}
-    lines = ["## Accuracy (P / R / F1 vs LiDAR) and PSNR per scene" if scored else "## Image metrics per scene", ""]
+    title = "## Accuracy (P / R / F1 vs LiDAR) and PSNR per scene"
+    if any(r.get("tau") is not None for r in rows):
+        title += f", paper protocol ({_protocol_text(rows, '')})"
+    lines = [title if scored else "## Image metrics per scene", ""]
     head = "| method | " + " | ".join(f"{s} {name}" for s in scenes for _, name in cols_of[s])
     head += " | mean F1 | mean PSNR |" if scored else " | mean PSNR |"
     lines += [head, "|" + "---|" * (1 + sum(len(c) for c in cols_of.values()) + (2 if scored else 1))]
@@ -88,6 +158,7 @@ def markdown(rows: List[Dict], scenes: List[str], methods: List[str]) -> str:
         lines += ["", "Classes of the LiDAR's materials: " + _grouping_text(rows) + ". Recall of a class: its "
                   "LiDAR points within tau of the mesh; precision: the mesh samples whose nearest LiDAR point "
                   "is of the class."]
+    lines += _fine_tables(rows, cell, scenes, order)
     lines += ["", "## Cost (mean over scenes)", "", "| method | train s | Gaussians | peak GPU GiB | SSIM | surface px | device |",
               "|---|---|---|---|---|---|---|"]
     for m in order:

@@ -3,8 +3,12 @@
 Every (scene, method) cell is trained with the same seed and schedule, rendered into a median-depth
 view archive, meshed with the scene's TSDF parameters (identical for all methods) and scored:
 P/R/F1 against the scene's LiDAR (also split by planarity) where the scene has ground truth,
-PSNR/SSIM(/LPIPS) on the eval split, training time, Gaussian count and peak GPU memory. Each
-cell writes `cells/SCENE/METHOD/{train,geometry}.json` atomically; a cell whose files exist for
+PSNR/SSIM(/LPIPS) on the eval split, training time, Gaussian count and peak GPU memory. Scenes
+with ground truth are also scored under a fine protocol (`benchmark.protocol`: a second mesh at a
+voxel tied to the ground sample distance, tau from the LiDAR's spacing; fields `*_fine`), with the
+distances' percentiles both ways and the per-view depth errors against the ray-cast true mesh
+(`benchmark.depth_error`; fields `depth_*`), and the `gt-depth` cell fuses that exact depth: the
+ceiling row. Each cell writes `cells/SCENE/METHOD/{train,geometry}.json` atomically; a cell whose files exist for
 the same settings is not redone, so an interrupted benchmark resumes. `--stage gpu` trains and
 renders only (a GPU machine without open3d), `--stage mesh` fuses and scores what it rendered,
 `--stage report` only rewrites the report (results.json, results.md, f1.png, maps/).
@@ -22,8 +26,11 @@ from typing import Dict, List, Literal, Optional, Tuple
 
 import torch
 
+from stars_gs_ns.benchmark.depth_error import archive_errors
 from stars_gs_ns.benchmark.methods import Method, get_method, parse_methods
+from stars_gs_ns.benchmark.protocol import crop_box, fine_protocol
 from stars_gs_ns.benchmark.report import copy_class_maps, f1_plot, markdown
+from stars_gs_ns.benchmark.truth import training_cameras, truth_scene, truth_views
 from stars_gs_ns.evaluation.geometry import SCORING_VERSION
 from stars_gs_ns.evaluation.geometry_cli import score_mesh, worst_class
 from stars_gs_ns.evaluation.images import evaluate_images
@@ -31,7 +38,7 @@ from stars_gs_ns.evaluation.lpips import offline_lpips_for_splatfacto
 from stars_gs_ns.export.mesh import default_voxel, export_views, extract_mesh
 from stars_gs_ns.export.mesh_preview import PreviewFrame, write_mesh_preview
 from stars_gs_ns.export.tsdf import TSDFParams
-from stars_gs_ns.export.view_archive import camera_centres, view_coverage
+from stars_gs_ns.export.view_archive import camera_centres, view_coverage, write_view_archive
 from stars_gs_ns.merge.ownership import PREFIX
 from stars_gs_ns.model.budget import check_max_gaussians
 from stars_gs_ns.partition.io import load_colmap
@@ -96,9 +103,11 @@ class Benchmark:
     """PRESET:SEED (synthetic with ground truth: tiny, small, city, city-bench) or [NAME=]PATH (COLMAP folder,
     images only)."""
     methods: Optional[str] = None
-    """Comma-separated (default all): splatfacto, 2dgs, stars-gs, no-neighbourhood, depth-normal, no-surface,
-    uniform-surface, grid, density, no-refine, full. A study variant of a single-model method is
-    METHOD+OPTION=VALUE (a model option or a dotted config path), e.g. stars-gs+neighbourhood.lambda_max=0.1."""
+    """Comma-separated (default all): gt-depth, splatfacto, 2dgs, stars-gs, no-neighbourhood, depth-normal,
+    no-surface, uniform-surface, grid, density, no-refine, full. gt-depth is the generated scene's true mesh
+    ray cast at the training cameras, fused and scored like the others (the ceiling; CPU, no training,
+    made by --stage all or mesh). A study variant of a single-model method is METHOD+OPTION=VALUE (a
+    model option or a dotted config path), e.g. stars-gs+neighbourhood.lambda_max=0.1."""
     out: Path = Path("runs/benchmark")
     iterations: Optional[int] = None
     """Steps per model (and per region unless --region-iterations); default: the preset's demo schedule."""
@@ -140,12 +149,20 @@ class Benchmark:
         if unbudgeted and self.stage in ("all", "gpu"):
             raise ValueError(f"--max-gaussians: {', '.join(unbudgeted)} (nerfstudio's own splatfacto) has no "
                              "Gaussian budget; leave it out of --methods or drop --max-gaussians")
+        real = [s.name for s in scenes if s.preset is None]
+        if real and self.methods is not None and any(m.kind == "truth" for m in methods):
+            raise ValueError(f"--methods gt-depth needs a generated scene with its true mesh (PRESET:SEED); "
+                             f"{', '.join(real)} has none: leave gt-depth out for real scenes")
         for scene in scenes:
-            if self.stage in ("all", "gpu"):
+            if self.stage in ("all", "gpu") or (self.stage == "mesh" and any(m.kind == "truth" for m in methods)):
                 ensure_scene(scene)
             for method in methods:
                 cell = out / "cells" / scene.name / method.name
-                if self.stage in ("all", "gpu"):
+                if method.kind == "truth":  # the exact depth: CPU, no training, beside the GPU cells at home
+                    if scene.preset is None or self.stage not in ("all", "mesh"):
+                        continue
+                    self.truth_cell(scene, method, cell)
+                elif self.stage in ("all", "gpu"):
                     self.train_cell(scene, method, cell)
                 if self.stage in ("all", "mesh") and (cell / "train.json").exists():
                     self.mesh_cell(scene, method, cell)
@@ -201,6 +218,38 @@ class Benchmark:
         atomic_write_text(cell / "train.json", json.dumps(row, indent=1))
         return row
 
+    def truth_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
+        """The `gt-depth` cell: the true mesh ray cast at the training cameras (at --downscale) into
+        the cell's view archive; train.json records no training (0 s, no PSNR, no Gaussians)."""
+        key = _key([vars(method), str(scene.path), self.downscale, self.depth])
+        done = _read(cell / "train.json")
+        if done and done.get("key") == key:
+            return done
+        print(f"\n== {scene.name} / {method.name}: ray casting the true mesh ==", flush=True)
+        t0 = time.time()
+        cameras = training_cameras(scene.path, self.downscale)
+        write_view_archive(truth_views(self._truth(scene), cameras), cell / "views", with_rgb=False)
+        row = {"key": key, "scene": scene.name, "method": method.name, "iterations": 0, "region_iterations": None,
+               "total_steps": 0, "max_gaussians": None, "train_s": 0.0, "raycast_s": round(time.time() - t0, 1),
+               "gaussians": None, "peak_gpu_gib": None, "device": "cpu", "config": None,
+               "views": str(cell / "views"), "psnr": None, "ssim": None}
+        atomic_write_text(cell / "train.json", json.dumps(row, indent=1))
+        return row
+
+    def _truth(self, scene: Scene):
+        """The ray caster of `scene`'s true mesh, built once per run."""
+        cache = self.__dict__.setdefault("_rays", {})
+        if scene.name not in cache:
+            cache[scene.name] = truth_scene(scene.path)
+        return cache[scene.name]
+
+    def _fine(self, scene: Scene) -> dict:
+        """`scene`'s fine protocol (voxel, tau; `benchmark.protocol`), computed once per run."""
+        cache = self.__dict__.setdefault("_fine_protocols", {})
+        if scene.name not in cache:
+            cache[scene.name] = fine_protocol(scene.path)
+        return cache[scene.name]
+
     def _train(self, scene: Scene, method: Method, cell: Path, iters: int) -> Tuple[Path, Optional[float]]:
         if method.kind == "single":
             offline_lpips_for_splatfacto()
@@ -243,16 +292,21 @@ class Benchmark:
         return frames[scene.name]
 
     def mesh_cell(self, scene: Scene, method: Method, cell: Path) -> Optional[dict]:
-        """Fuse (when the mesh key -- training key, voxel -- changed) and score (also when only the
-        scoring key -- mesh key, scoring version, seed -- changed, e.g. a cell meshed before the
-        per-class scores: it is re-scored, not re-fused) one cell; writes geometry.json."""
+        """Fuse (when the mesh key -- training key, voxel -- changed; likewise the fine mesh) and
+        score (also when only the scoring key -- mesh keys, scoring version, seed -- changed, e.g. a
+        cell meshed before the per-class scores: it is re-scored, not re-fused) one cell; writes
+        geometry.json."""
         train = _read(cell / "train.json")
         voxel = self._voxel(scene)
         key = _key([train["key"], voxel])
-        score_key = _score_key(key, self.seed)
+        fine = self._fine(scene) if scene.has_gt else None
+        fine_key = _key([train["key"], fine["voxel"], "fine"]) if fine else None
+        score_key = _score_key(key, self.seed, fine)
         done = _read(cell / "geometry.json")
         row = done if done and done.get("key") == key and (cell / "mesh.ply").exists() else None
-        scored = row is not None and (not scene.has_gt or row.get("score_key") == score_key)
+        fused_fine = row is not None and (fine is None or (row.get("fine_key") == fine_key
+                                                            and (cell / "mesh_fine.ply").exists()))
+        scored = fused_fine and (not scene.has_gt or row.get("score_key") == score_key)
         if scored and Path(row.get("preview") or "").exists():
             return row
         if row is None:
@@ -260,9 +314,16 @@ class Benchmark:
             info = extract_mesh(None, cell / "mesh.ply", TSDFParams(voxel_size=voxel), views=[Path(train["views"])],
                                 preview=False)
             row = {"key": key, "voxel": voxel, "triangles": info["triangles"], "fuse_s": info["seconds"]}
+        if fine is not None and not (row.get("fine_key") == fine_key and (cell / "mesh_fine.ply").exists()):
+            print(f"\n== {scene.name} / {method.name}: fine mesh (voxel {fine['voxel']}, crop) ==", flush=True)
+            info = extract_mesh(None, cell / "mesh_fine.ply", TSDFParams(voxel_size=fine["voxel"], crop=crop_box(scene.path)),
+                                views=[Path(train["views"])], preview=False)
+            row.update(fine_key=fine_key, voxel_fine=fine["voxel"], triangles_fine=info["triangles"],
+                       fuse_s_fine=info["seconds"], score_key=None)
         if scene.has_gt and row.get("score_key") != score_key:
             row = {k: v for k, v in row.items() if not _is_score_key(k)}
-            row.update(_score_cell(scene, cell, self.seed), score_key=score_key)
+            row.update(_score_cell(scene, cell, self.seed, fine, self._truth(scene), Path(train["views"]),
+                                   f"{scene.name} / {method.name}"), score_key=score_key)
         # every method of a scene drawn in one frame and colour range, so the pictures compare
         row["preview"] = str(write_mesh_preview(cell / "mesh.ply", cell / "mesh.png", title=f"{scene.name} / {method.name}",
                                                 frame=self._preview_frame(scene, Path(train["views"]))))
@@ -271,34 +332,56 @@ class Benchmark:
 
 
 _SCORE_FIELDS = ("precision", "recall", "f1", "tau", "by_planarity", "by_class", "error_map", "class_error_map",
-                 "worst_class", "scoring_version", "score_key")
+                 "worst_class", "scoring_version", "score_key", "depth_error_map", "fine_protocol", "tau_fine")
+
+INSTRUMENT_VERSION = 1
+"""Bumped when the fields scored beside the paper's protocol change (fine protocol, distance
+percentiles, per-view depth errors); part of the scoring key, so old cells are re-scored, not re-fused."""
 
 
 def _is_score_key(k: str) -> bool:
     """Whether a geometry.json field comes from scoring (dropped before a re-score)."""
-    return k in _SCORE_FIELDS or k.startswith(("f1_", "precision_", "recall_"))
+    return k in _SCORE_FIELDS or k.startswith(("f1_", "precision_", "recall_", "mesh_to_ref_", "ref_to_mesh_", "depth_"))
 
 
-def _score_key(mesh_key: str, seed: int) -> str:
-    """The scoring key of a cell: its mesh, the scoring protocol's version and the sampling seed."""
-    return _key([mesh_key, "score", SCORING_VERSION, seed])
+def _score_key(mesh_key: str, seed: int, fine: Optional[dict] = None) -> str:
+    """The scoring key of a cell: its mesh, the scoring protocol's version, the sampling seed and
+    the fine protocol with the instrument's version (cells of scenes without one keep their keys)."""
+    return _key([mesh_key, "score", SCORING_VERSION, seed, *([] if fine is None else [fine, INSTRUMENT_VERSION])])
 
 
-def _score_cell(scene: Scene, cell: Path, seed: int) -> dict:
+def _protocol_fields(geo, suffix: str = "") -> dict:
+    """P / R / F1 / tau, per class (`f1_roof`, ...) and the distance percentiles of one scored
+    protocol, each name with `suffix` (the fine protocol's `_fine`)."""
+    out = dict(precision=geo.precision, recall=geo.recall, f1=geo.f1, tau=geo.tau, **geo.distance_quantiles())
+    for name, c in ((geo.by_class or {}).get("classes") or {}).items():
+        out.update({f"f1_{name}": c["f1"], f"precision_{name}": c["precision"], f"recall_{name}": c["recall"]})
+    return {f"{k}{suffix}": v for k, v in out.items()}
+
+
+def _score_cell(scene: Scene, cell: Path, seed: int, fine: Optional[dict] = None, rays=None,
+                views: Optional[Path] = None, title: str = "") -> dict:
     """Score `cell/mesh.ply` against the scene's LiDAR: the geometry row's score fields, with flat
-    per-class keys (`f1_roof`, `precision_roof`, `recall_roof`, ... for each class the LiDAR has)
-    and the worst class's error picture."""
+    per-class keys (`f1_roof`, `precision_roof`, `recall_roof`, ... for each class the LiDAR has),
+    the distance percentiles (`mesh_to_ref_p95`, ...) and the worst class's error picture; with
+    `fine`, also `cell/mesh_fine.ply` under the fine protocol (the same names + `_fine`) and the
+    per-view depth errors of the `views` archive against the truth `rays` (`depth_*`, and the
+    picture `eval/depth_error.png`)."""
     geo = score_mesh(scene.path, cell / "mesh.ply", cell / "eval", seed, split_by_planarity=True, class_report="worst")
-    out = dict(precision=geo.precision, recall=geo.recall, f1=geo.f1, tau=geo.tau, by_planarity=geo.by_planarity,
-               error_map=str(cell / "eval" / "geometry.png"))
+    out = dict(_protocol_fields(geo), by_planarity=geo.by_planarity, error_map=str(cell / "eval" / "geometry.png"))
     if geo.by_class:
-        classes = geo.by_class["classes"]
-        out["by_class"] = {"classes": classes, "grouping": geo.by_class["grouping"]}
-        for name, c in classes.items():
-            out.update({f"f1_{name}": c["f1"], f"precision_{name}": c["precision"], f"recall_{name}": c["recall"]})
+        out["by_class"] = {"classes": geo.by_class["classes"], "grouping": geo.by_class["grouping"]}
         worst = worst_class(geo.by_class)
         if worst and (cell / "eval" / f"geometry_{worst}.png").exists():
             out.update(worst_class=worst, class_error_map=str(cell / "eval" / f"geometry_{worst}.png"))
+    if fine is not None:
+        fine_geo = score_mesh(scene.path, cell / "mesh_fine.ply", cell / "eval_fine", seed, tau=fine["tau"])
+        out.update(_protocol_fields(fine_geo, "_fine"), fine_protocol=fine)
+        meta = json.loads((scene.path / "gt" / "meta.json").read_text())
+        picture = cell / "eval" / "depth_error.png"
+        out.update(archive_errors(views, rays, meta["crop_polygon"], meta["z_range"],
+                                  {"tau": geo.tau, "tau_fine": fine["tau"]}, picture=picture, title=title),
+                   depth_error_map=str(picture))
     out["scoring_version"] = SCORING_VERSION
     return out
 
@@ -347,11 +430,16 @@ def collect(out: Path, scenes: List[str], methods: List[str]) -> List[Dict]:
 
 
 def copy_maps(out: Path, rows: List[Dict]) -> None:
+    """Each cell's error map (or mesh picture) as maps/SCENE__METHOD.png, its depth error picture
+    as maps/SCENE__METHOD__depth.png."""
     (out / "maps").mkdir(exist_ok=True)
     for r in rows:
         picture = r.get("error_map") or r.get("preview")
         if picture and Path(picture).exists():
             shutil.copy(picture, out / "maps" / f"{r['scene']}__{r['method']}.png")
+        depth = r.get("depth_error_map")
+        if depth and Path(depth).exists():
+            shutil.copy(depth, out / "maps" / f"{r['scene']}__{r['method']}__depth.png")
 
 
 def write_report(out: Path, scenes: List[str], methods: List[str]) -> Path:

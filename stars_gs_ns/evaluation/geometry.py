@@ -87,6 +87,7 @@ except ImportError:
 
 __all__ = [
     "CLASSES",
+    "DISTANCE_QUANTILES",
     "Footprint",
     "GeometryResult",
     "SAMPLES_PER_TAU2",
@@ -118,6 +119,9 @@ MAX_SAMPLES = 200_000_000
 
 SAMPLE_CHUNK = 2_000_000
 """Samples drawn, cropped and downsampled at a time."""
+
+DISTANCE_QUANTILES = (50, 90, 95)
+"""Percentiles of the scored distances that :meth:`GeometryResult.distance_quantiles` reports."""
 
 CLASSES = ("roof", "facade", "ground", "tree", "other")
 """The classes of :func:`split_by_class`, in table order."""
@@ -360,6 +364,7 @@ def estimate_tau(
     factor: float = 1.5,
     max_queries: int = 200_000,
     seed: int = 0,
+    statistic: str = "mean",
 ) -> float:
     """Distance threshold ``tau`` = ``factor`` (1.5) x mean nearest-neighbour distance of the reference.
 
@@ -371,11 +376,15 @@ def estimate_tau(
             ``max_queries`` query points (the KD-tree still holds every point), which keeps the
             estimate unbiased and the cost bounded on tens of millions of points.
         seed: seed of that subset.
+        statistic: "mean" (the protocol) or "median" of the nearest-neighbour distances (with
+            ``factor`` 1: the reference's typical point spacing, robust to sparse strips).
 
     Returns:
         ``tau`` as a float. Exactly coincident points (zero NN distance, e.g. duplicated LiDAR
         returns) are left out of the mean so they do not shrink ``tau``.
     """
+    if statistic not in ("mean", "median"):
+        raise ValueError(f"statistic must be 'mean' or 'median', got {statistic!r}")
     pts = _as_points(reference, "reference")
     if downsample_voxel is not None:
         pts = voxel_downsample(pts, downsample_voxel)
@@ -390,7 +399,7 @@ def estimate_tau(
     nn = nn[np.isfinite(nn) & (nn > 0)]
     if len(nn) == 0:
         raise ValueError("all reference points coincide, tau cannot be estimated; pass tau explicitly")
-    return float(factor * nn.mean())
+    return float(factor * (nn.mean() if statistic == "mean" else np.median(nn)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -596,14 +605,26 @@ class GeometryResult:
     sampling: Dict[str, Any] = field(default_factory=dict)
     """How the mesh was sampled: mode ('density' | 'count' | 'points'), samples, area, capped."""
 
+    def distance_quantiles(self, quantiles: Sequence[int] = DISTANCE_QUANTILES) -> Dict[str, Optional[float]]:
+        """``mesh_to_ref_pQ`` / ``ref_to_mesh_pQ``: percentiles of the scored distances both ways
+        (precision's and recall's distances): a far tail of mesh_to_ref shows floaters and thick
+        surfaces, one of ref_to_mesh shows holes."""
+        out: Dict[str, Optional[float]] = {}
+        for name, d in (("mesh_to_ref", self.mesh_dist), ("ref_to_mesh", self.reference_dist)):
+            d = np.asarray(d)[np.isfinite(d)]
+            values = np.percentile(d, list(quantiles)) if len(d) else [None] * len(quantiles)
+            out.update({f"{name}_p{q}": None if v is None else float(v) for q, v in zip(quantiles, values)})
+        return out
+
     def to_dict(self) -> Dict[str, Any]:
         """JSON-ready summary (scalars, crop and distance statistics; no per-point arrays)."""
 
         def stats(d: np.ndarray) -> Dict[str, Optional[float]]:
             d = d[np.isfinite(d)]
             if len(d) == 0:
-                return {"mean": None, "median": None}
-            return {"mean": float(d.mean()), "median": float(np.median(d))}
+                return {"mean": None, "median": None, "p90": None, "p95": None}
+            p90, p95 = np.percentile(d, [90, 95])
+            return {"mean": float(d.mean()), "median": float(np.median(d)), "p90": float(p90), "p95": float(p95)}
 
         return {
             "precision": float(self.precision),

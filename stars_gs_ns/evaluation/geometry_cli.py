@@ -355,10 +355,12 @@ def class_table(by_class: Dict[str, Any]) -> str:
 
 
 def score_mesh(scene: Path, mesh: Path, output_dir: Path, seed: int = 0, split_by_planarity: bool = False,
-               class_report: Optional[str] = None):
+               class_report: Optional[str] = None, tau: Optional[float] = None):
     """P/R/F1 of `mesh` against a generated scene's LiDAR (writes geometry.json/png to output_dir),
     also per class (roof, facade, ground, tree, other: `result.by_class`); `class_report` ("worst" or a
-    class) also draws that class's errors (geometry_CLASS.png)."""
+    class) also draws that class's errors (geometry_CLASS.png). `tau`: the distance threshold;
+    default the paper protocol's, estimated from the LiDAR. The result's
+    ``distance_quantiles()`` gives the distances' percentiles both ways."""
 
     meta = json.loads((scene / "gt" / "meta.json").read_text())
     # tau from the LiDAR thinned to the images' ground sample distance: a surface cannot be
@@ -366,5 +368,5 @@ def score_mesh(scene: Path, mesh: Path, output_dir: Path, seed: int = 0, split_b
     return EvalGeometry(
         mesh=mesh, reference=scene / "gt" / "lidar.ply", crop=scene / "gt" / "meta.json",
         output_dir=output_dir, seed=seed, reference_voxel=float(meta["gsd_m"]), split_by_planarity=split_by_planarity,
-        class_report=class_report,
+        class_report=class_report, tau=tau,
     ).main()
