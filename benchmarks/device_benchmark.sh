@@ -18,7 +18,55 @@
 # sparse.tar.xz instead of sparse/ is unpacked to /tmp/hbench/scenes/NAME). The scene lands in /tmp/hbench/scenes/PRESET_SEED, the same path as at home,
 # so the cells' recorded paths stay valid there. BUDGET_S (default 420) is the deadline of all trainings, so
 # the packing at the end always runs inside the call's limit; a cell cut off is reported as failed.
+#
+# Packing: one file per cell, NAME__METHOD.tar.xz; a file over SPLIT_BYTES (default 15 MiB: the return
+# limit drops any file over 16 MiB) is split into NAME__METHOD.tar.xz.part00, .part01, ... At home,
+# `python benchmarks/offline.py unpack FILES_DIR /tmp/hbench` joins the parts and unpacks every file.
+#   bash benchmarks/device_benchmark.sh --pack ROOT NAME METHODS   only packs the cells under ROOT into $OUT
 set -u
+
+# pack_cells ROOT NAME METHODS: the logs and each cell of METHODS into $OUT, within the return limits
+# (8 files, 62 MiB in all); a cell that does not fit is left on the machine, with a line saying so.
+pack_cells() {
+  local root=$1 name=$2 methods=$3 split_bytes=${SPLIT_BYTES:-$((15 * 1024 * 1024))}
+  cd "$root" || return 1
+  # The views' depth is stored uncompressed and xz'd with a delta filter: about half the size of the
+  # archives' own deflate (neighbouring depths differ little); np.load reads both.
+  python3 - cells/$name/*/views <<'PY'
+import sys, pathlib, numpy as np
+for d in sys.argv[1:]:
+    for f in pathlib.Path(d).glob("*.npz"):
+        with np.load(f) as z:
+            arrays = {k: z[k] for k in z.files}
+        np.savez(f, **arrays)
+PY
+  tar -c logs | xz -T0 -6 > "$OUT/${name}__logs.tar.xz"
+  local total files=1 m f size parts
+  total=$(stat -c %s "$OUT/${name}__logs.tar.xz")
+  for m in ${methods//,/ }; do
+    [ -f "cells/$name/$m/train.json" ] || continue
+    f="$OUT/${name}__$(echo "$m" | tr -c 'A-Za-z0-9._\n-' '_').tar.xz"
+    tar -c cells/$name/$m/train.json cells/$name/$m/views cells/$name/$m/run/run.json \
+      cells/$name/$m/run/regions/*/done.json 2>/dev/null | xz -T0 --delta=dist=2 --lzma2=preset=6 > "$f"
+    size=$(stat -c %s "$f")
+    parts=$(( (size + split_bytes - 1) / split_bytes ))
+    if [ $((total + size)) -gt $((62 * 1024 * 1024)) ] || [ $((files + parts)) -gt 8 ]; then
+      echo "  $m: $((size / 1048576)) MiB packed ($parts file(s)), over the return limits: left on the machine"; rm -f "$f"
+      continue
+    fi
+    if [ "$parts" -gt 1 ]; then
+      split -b "$split_bytes" -d -a 2 "$f" "$f.part" && rm -f "$f" || return 1
+      echo "  $m: $((size / 1048576)) MiB packed, split into $parts parts"
+    fi
+    total=$((total + size)) files=$((files + parts))
+  done
+}
+
+if [ "${1:-}" = "--pack" ]; then
+  pack_cells "$2" "$3" "$4"
+  exit $?
+fi
+
 carried=$1 spec=$2 iters=$3 region_iters=$4 refine=$5
 # region methods first: they take longest
 methods=${6:-full,grid,density,no-refine,splatfacto,stars-gs,no-neighbourhood,depth-normal,no-surface,uniform-surface}
@@ -53,30 +101,6 @@ for m in ${methods//,/ }; do
     echo "  $m FAILED: tail of its log"; tail -5 "$root/logs/${name}__$m.txt"
   fi
 done
-# One file per cell, in the order of METHODS, while the return limits allow (8 files, 16 MiB each,
-# 64 MiB in all). The views' depth is stored uncompressed and xz'd with a delta filter: about half
-# the size of the archives' own deflate (neighbouring depths differ little); np.load reads both.
-cd "$root" || exit 1
-python3 - cells/$name/*/views <<'PY'
-import sys, pathlib, numpy as np
-for d in sys.argv[1:]:
-    for f in pathlib.Path(d).glob("*.npz"):
-        with np.load(f) as z:
-            arrays = {k: z[k] for k in z.files}
-        np.savez(f, **arrays)
-PY
-tar -c logs | xz -T0 -6 > "$OUT/${name}__logs.tar.xz"
-total=$(stat -c %s "$OUT/${name}__logs.tar.xz")
-for m in ${methods//,/ }; do
-  [ -f "cells/$name/$m/train.json" ] || continue
-  f="$OUT/${name}__$(echo "$m" | tr -c 'A-Za-z0-9._\n-' '_').tar.xz"
-  tar -c cells/$name/$m/train.json cells/$name/$m/views cells/$name/$m/run/run.json \
-    cells/$name/$m/run/regions/*/done.json 2>/dev/null | xz -T0 --delta=dist=2 --lzma2=preset=6 > "$f"
-  size=$(stat -c %s "$f")
-  if [ $((total + size)) -gt $((62 * 1024 * 1024)) ] || [ "$size" -gt $((16 * 1024 * 1024)) ]; then
-    echo "  $m: $((size / 1048576)) MiB packed, over the return limits: left on the machine"; rm -f "$f"
-  else
-    total=$((total + size))
-  fi
-done
+# One file (or its parts) per cell, in the order of METHODS, while the return limits allow.
+pack_cells "$root" "$name" "$methods" || exit 1
 ls -la "$OUT"
