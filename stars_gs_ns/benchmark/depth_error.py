@@ -18,6 +18,7 @@ from typing import Dict, Optional, Sequence, Tuple
 import numpy as np
 
 from stars_gs_ns.evaluation.geometry import crop_points
+from stars_gs_ns.export.tsdf import _pixels_to_world
 from stars_gs_ns.export.view_archive import read_view_archive
 from stars_gs_ns.synthetic.common import RayScene
 from stars_gs_ns.utils.atomic import atomic_file
@@ -33,18 +34,18 @@ PICTURE_CLIP_M = 2.0
 """The error picture's colour range: +-this many metres."""
 
 
-def camera_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """[H, W, 3] camera-frame points of a z-depth map through the pixel centres."""
+def pixel_points(depth: np.ndarray, K: np.ndarray, w2c: np.ndarray = np.eye(4)) -> np.ndarray:
+    """[H, W, 3] points of a z-depth map through the pixel centres, in the frame `w2c` maps from
+    (default: the camera's own)."""
     H, W = depth.shape
     v, u = np.mgrid[0:H, 0:W]
-    z = depth.astype(np.float64)
-    return np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], -1)
+    return _pixels_to_world(u + 0.5, v + 0.5, depth, K, w2c)
 
 
 def depth_normals(depth: np.ndarray, K: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """([H, W, 3] unit normals, [H, W] defined) of a z-depth map from central differences of its
     back-projected points; defined where the pixel and its four neighbours have depth."""
-    P = camera_points(depth, K)
+    P = pixel_points(depth, K)
     n = np.zeros_like(P)
     ok = np.zeros(depth.shape, bool)
     du = P[1:-1, 2:] - P[1:-1, :-2]
@@ -76,9 +77,7 @@ def view_comparison(pred: np.ndarray, true: np.ndarray, K: np.ndarray, w2c: np.n
     predicted depth), ``error`` [N] signed z error of the ``both`` pixels (row-major order) and
     ``angle`` [M] degrees between the two maps' normals where both are defined off true edges."""
     true = np.asarray(true, np.float64)
-    P = camera_points(true, K).reshape(-1, 3)
-    c2w = np.linalg.inv(np.asarray(w2c, np.float64))
-    world = P @ c2w[:3, :3].T + c2w[:3, 3]
+    world = pixel_points(true, K, np.asarray(w2c, np.float64)).reshape(-1, 3)
     inside = ((true > 0).reshape(-1) & crop_points(world, polygon, None if z_range is None else tuple(z_range)))
     inside = inside.reshape(true.shape)
     both = inside & (pred > 0)
