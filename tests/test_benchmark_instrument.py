@@ -133,7 +133,7 @@ def test_fine_protocol_ties_voxel_to_gsd_and_tau_to_lidar_spacing(gt_bench):
     fine = fine_protocol(scene)
     assert fine["voxel"] == pytest.approx(0.5 * meta["gsd_m"], abs=1e-4)
     assert fine["lidar_spacing"] == pytest.approx(spacing, abs=1e-4)
-    assert fine["tau"] == pytest.approx(max(spacing, fine["voxel"]), abs=1e-4)
+    assert fine["tau"] == pytest.approx(max(2 * spacing, fine["voxel"]), abs=1e-4)
     lo_hi = [float(v) for v in crop_box(scene).split(",")]
     assert lo_hi[:2] == [-32.0, -32.0] and lo_hi[3:5] == [32.0, 32.0] and lo_hi[2] == meta["z_range"][0] - 2
 

@@ -10,7 +10,9 @@ resolve (docs/benchmarks.md gives the measurements behind the factors):
   into sloped surfaces seen obliquely (one pixel's depth spans more than the truncation band);
 * tau = :data:`TAU_PER_SPACING` x the median nearest-neighbour spacing of the LiDAR inside the
   crop (unthinned: the reference's own resolution), but never below the voxel: a tau under the
-  voxel would measure the TSDF's discretisation rather than the depth;
+  voxel would measure the TSDF's discretisation rather than the depth. One spacing is too strict:
+  a perfect surface's samples lie about half a spacing from the nearest LiDAR point on average, so
+  at tau = 1 spacing even the exact depth's precision is 0.28 on city-bench (recall 0.96);
 * the fine mesh is fused only inside the crop box (plus :data:`CROP_MARGIN_M`), so its memory
   follows the scored site, not the terrain the oblique views reach.
 """
@@ -26,7 +28,7 @@ import numpy as np
 from stars_gs_ns.evaluation.geometry import crop_points, estimate_tau
 
 VOXEL_PER_GSD = 0.5
-TAU_PER_SPACING = 1.0
+TAU_PER_SPACING = 2.0
 CROP_MARGIN_M = 2.0
 
 

@@ -77,8 +77,8 @@ def _fine_tables(rows: List[Dict], cell: Dict, scenes: List[str], order: List[st
             continue
         cols = [_f(cell.get((s, m), {}).get(k + "_fine")) for s in fine_scenes for k in ("precision", "recall", "f1")]
         lines.append(f"| {m} | " + " | ".join(cols) + f" | {_f(_mean(cell.get((s, m), {}).get('f1_fine') for s in fine_scenes))} |")
-    lines += ["", "Voxel: half the images' ground sample distance; tau: the LiDAR's median point spacing, at least "
-              "the voxel; the mesh fused inside the scored site only (docs/benchmarks.md)."]
+    lines += ["", "Voxel: half the images' ground sample distance; tau: twice the LiDAR's median point spacing, at "
+              "least the voxel; the mesh fused inside the scored site only (docs/benchmarks.md)."]
     classes = _classes(fine_rows, "_fine")
     if classes:
         lines += _mean_table("## F1 per LiDAR class, fine protocol (mean over scenes)",

@@ -104,10 +104,10 @@ class Benchmark:
     images only)."""
     methods: Optional[str] = None
     """Comma-separated (default all): gt-depth, splatfacto, 2dgs, stars-gs, no-neighbourhood, depth-normal,
-    no-surface, uniform-surface, grid, density, no-refine, full. gt-depth is the generated scene's true mesh
-    ray cast at the training cameras, fused and scored like the others (the ceiling; CPU, no training,
-    made by --stage all or mesh). A study variant of a single-model method is METHOD+OPTION=VALUE (a
-    model option or a dotted config path), e.g. stars-gs+neighbourhood.lambda_max=0.1."""
+    no-surface, uniform-surface, grid, density, no-refine, full. A study variant of a single-model method is
+    METHOD+OPTION=VALUE (a model option or a dotted config path), e.g. stars-gs+neighbourhood.lambda_max=0.1.
+    gt-depth is a generated scene's true mesh ray cast at the training cameras, fused and scored like the
+    others: the ceiling (CPU, no training; made by --stage all or mesh)."""
     out: Path = Path("runs/benchmark")
     iterations: Optional[int] = None
     """Steps per model (and per region unless --region-iterations); default: the preset's demo schedule."""
@@ -221,7 +221,7 @@ class Benchmark:
     def truth_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
         """The `gt-depth` cell: the true mesh ray cast at the training cameras (at --downscale) into
         the cell's view archive; train.json records no training (0 s, no PSNR, no Gaussians)."""
-        key = _key([vars(method), str(scene.path), self.downscale, self.depth])
+        key = _key([vars(method), str(scene.path), self.downscale])
         done = _read(cell / "train.json")
         if done and done.get("key") == key:
             return done
