@@ -20,6 +20,7 @@ from stars_gs_ns.partition import io
 from stars_gs_ns.partition.io import load_partition, load_region_points
 from stars_gs_ns.partition.preview import write_preview, write_regions_ply
 from stars_gs_ns.partition.compute import partition_frame
+from stars_gs_ns.utils.checkpoints import user_config_fix
 from stars_gs_ns.utils.safe_config import load_config
 
 
@@ -33,7 +34,7 @@ def run_scene(config_path: Path, trust: bool = False) -> Tuple[Optional[Path], O
     """(scene folder, COLMAP model folder) a run was trained on, from its config.yml (the model as the
     stars-colmap dataparser finds it: its colmap_path when that holds a model, else auto-detected);
     None where the config does not say or the folder holds no model."""
-    cfg = load_config(config_path, trust)
+    cfg = load_config(config_path, trust, fix=user_config_fix())
     dm = cfg.pipeline.datamanager
     data = getattr(dm, "data", None) or getattr(dm.dataparser, "data", None)
     if data is None:
