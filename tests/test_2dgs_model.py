@@ -144,7 +144,7 @@ def test_median_depth_views_lie_on_the_scene_surfaces(trained, tiny_scene):
     _, pipeline, _, _ = eval_setup(config, test_mode="test")
     called = []
     own = pipeline.model.get_median_depth
-    pipeline.model.get_median_depth = lambda cam: called.append(1) or own(cam)
+    pipeline.model.get_median_depth = lambda cam, surface="centre": called.append(1) or own(cam, surface)
     transform, scale = load_dataparser_transform(Path(config).parent / "dataparser_transforms.json")
     points = []
     for depth, _, K, w2c in model_views(pipeline, TSDFParams(), transform, scale, stride=3):
@@ -167,7 +167,7 @@ def test_expected_depth_views_are_the_models_own_depth_render(trained, tiny_scen
 
     config = trained["config"]
     _, pipeline, _, _ = eval_setup(config, test_mode="test")
-    pipeline.model.get_median_depth = lambda cam: pytest.fail("expected depth must not read the median")
+    pipeline.model.get_median_depth = lambda cam, surface="centre": pytest.fail("expected depth must not read the median")
     transform, scale = load_dataparser_transform(Path(config).parent / "dataparser_transforms.json")
     cam = pipeline.datamanager.train_dataset.cameras[0:1].to(pipeline.model.device)
     with torch.no_grad():
@@ -177,5 +177,5 @@ def test_expected_depth_views_are_the_models_own_depth_render(trained, tiny_scen
     assert len(views) == 1 and np.allclose(views[0][0], want, rtol=1e-5, atol=1e-6)
     z = backproject(views[0][0], views[0][2], views[0][3])[:, 2]
     assert ((z > -0.4) & (z < 1.6)).mean() > 0.85
-    with pytest.raises(ValueError, match="median or expected"):
+    with pytest.raises(ValueError, match="choose one of median, ray, expected"):
         next(model_views(pipeline, TSDFParams(), transform, scale, depth_kind="mean"))

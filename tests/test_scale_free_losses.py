@@ -22,7 +22,8 @@ def _scene_model(scale: float, **overrides):
     xyz = torch.cat([xy, z], 1) * scale
     rgb = (torch.rand(n, 3, generator=g) * 255).to(torch.uint8)
     kw = dict(warmup_length=1, refine_every=10**6, num_downscales=0, cull_alpha_thresh=0.0, sh_degree=1,
-              rasterizer="torch", surf_start_step=0, surf_ramp_steps=1, surf_lambda_max=0.1, flat_lambda=0.1)
+              rasterizer="torch", surf_start_step=0, surf_ramp_steps=1, surf_lambda_max=0.1, flat_lambda=0.1,
+              surf_var_weight=1.0)  # L_var is off by default; the scale test runs it
     kw.update(overrides)
     nbr = NeighbourhoodConfig(start=0, ramp=1, k=8, lambda_max=1.0, rebuild_every=0)
     torch.manual_seed(0)

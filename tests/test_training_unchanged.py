@@ -31,6 +31,7 @@ OVERRIDES = {
     "pipeline.model.surf_start_step": 50,
     "pipeline.model.surf_ramp_steps": 30,
     "pipeline.model.surf_lambda_max": 0.1,
+    "pipeline.model.surf_var_weight": 0.01,  # L_var is off by default; the fixture runs it
     "machine.seed": 7,
     "pipeline.model.schedule": "fixed",  # the steps above as given, the rest at their defaults
 }

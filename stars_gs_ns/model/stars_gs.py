@@ -102,9 +102,11 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """Pixels with more accumulated opacity are surface pixels for the depth-variance term."""
     surf_bin_weight: float = 1.0
     """Weight of L_bin inside L_surf (0: L_var alone)."""
-    surf_var_weight: float = 1.0
-    """Weight of L_var inside L_surf (0: L_bin alone). L_var counts the depth spread in pixel
-    footprints (Var(d) / (d / f)^2), so it does not depend on the scene's scale."""
+    surf_var_weight: float = 0.0
+    """Weight of L_var inside L_surf (0: L_bin alone, the default). L_var counts the depth spread in
+    pixel footprints (Var(d) / (d / f)^2), so it does not depend on the scene's scale. Measured on
+    city-bench at 10k steps: 0.01 lowers F1 (0.429 against 0.451) and PSNR (-0.4 dB), 0.1 and 1 wreck
+    training (PSNR 17.8); docs/method.md."""
     flat_lambda: float = 0.0
     """Weight of L_flat = mean(s_min / s_max), our addition (PGSR/GOF flatten Gaussians the same
     way): 0 = off (the paper). Applies from flat_start_step."""
