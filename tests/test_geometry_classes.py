@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 import warnings
 
 import numpy as np
@@ -246,6 +247,11 @@ def test_mesh_cell_rescores_a_cell_meshed_before_without_refusing(tiny, tmp_path
     cell.mkdir(parents=True)
     shutil.copy(scene_path / "gt" / "mesh.ply", cell / "mesh.ply")
     (cell / "mesh.png").write_bytes(b"\x89PNG")
+    # the cell's views: the exact depth at two training cameras (the per-view errors read them)
+    from stars_gs_ns.benchmark.truth import training_cameras, truth_scene, truth_views
+    from stars_gs_ns.export.view_archive import write_view_archive
+
+    write_view_archive(truth_views(truth_scene(scene_path), training_cameras(scene_path)[:2]), tmp_path / "views")
     (cell / "train.json").write_text(json.dumps({"key": "t0", "views": str(tmp_path / "views")}))
     voxel = bench._voxel(scene)
     old = {"key": _key(["t0", voxel]), "voxel": voxel, "triangles": 1, "fuse_s": 1.0, "precision": 0.1,
@@ -256,7 +262,13 @@ def test_mesh_cell_rescores_a_cell_meshed_before_without_refusing(tiny, tmp_path
     def no_fusing(*a, **k):
         raise AssertionError("the mesh was re-fused")
 
-    monkeypatch.setattr(bench_run, "extract_mesh", no_fusing)
+    def fine_only(config, output_path, *a, **k):  # the fine mesh is new since the cell was scored
+        if Path(output_path).name != "mesh_fine.ply":
+            no_fusing()
+        shutil.copy(scene_path / "gt" / "mesh.ply", output_path)
+        return {"triangles": 2, "seconds": 0.0}
+
+    monkeypatch.setattr(bench_run, "extract_mesh", fine_only)
     monkeypatch.setattr(bench_run, "write_mesh_preview", lambda mesh, png, **k: png)
     monkeypatch.setattr(Benchmark, "_preview_frame", lambda self, scene, views: None)
     method = type("M", (), {"name": "stars-gs"})()
@@ -270,5 +282,6 @@ def test_mesh_cell_rescores_a_cell_meshed_before_without_refusing(tiny, tmp_path
     assert json.loads((cell / "geometry.json").read_text()) == row
 
     # scored with the current protocol: nothing is redone
+    monkeypatch.setattr(bench_run, "extract_mesh", no_fusing)
     monkeypatch.setattr(bench_run, "score_mesh", no_fusing)
     assert bench.mesh_cell(scene, method, cell) == row
