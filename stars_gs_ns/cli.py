@@ -16,6 +16,7 @@ from typing_extensions import Annotated
 
 from stars_gs_ns.benchmark.run import Benchmark
 from stars_gs_ns.evaluation.geometry_cli import EvalGeometry, score_mesh
+from stars_gs_ns.evaluation.floaters import EvalFloaters
 from stars_gs_ns.evaluation.images import evaluate_images
 from stars_gs_ns.evaluation.seams_cli import EvalSeams
 from stars_gs_ns.export.gaussians import ExportGaussians
@@ -200,11 +201,13 @@ class Partition:
 
 @dataclass
 class Eval:
-    """Evaluate a mesh (geometry; seams: inside the overlap bands vs away) or a trained run (images)."""
+    """Evaluate a mesh (geometry; seams: inside the overlap bands vs away) or a trained run (images;
+    floaters: which Gaussians its wrong depths come from)."""
 
     cmd: Union[
         Annotated[EvalGeometry, tyro.conf.subcommand("geometry")],
         Annotated[EvalImages, tyro.conf.subcommand("images")],
+        Annotated[EvalFloaters, tyro.conf.subcommand("floaters")],
         Annotated[EvalSeams, tyro.conf.subcommand("seams")],
     ]
 
