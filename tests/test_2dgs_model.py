@@ -12,6 +12,18 @@ import pytest
 import torch
 
 ITERS = 100
+TINY_RUN = {
+    "machine.device_type": "cpu",
+    "pipeline.model.num_downscales": 0,
+    "pipeline.model.warmup_length": 10,
+    "pipeline.model.refine_every": 20,
+    "pipeline.model.stop_split_at": 60,  # one refinement round (step 40; 20 is in the reset pause)
+    "pipeline.model.densify_grad_thresh": 1e-9,  # every visible surfel grows
+    "pipeline.model.sh_degree_interval": 20,
+    "pipeline.model.dist_start_step": 5,
+    "pipeline.model.normal_start_step": 5,
+}
+"""A 100-step CPU run of the tiny scene with both 2DGS losses on and one densification round."""
 
 
 @pytest.fixture(scope="module")
@@ -21,17 +33,7 @@ def trained(tiny_scene, tmp_path_factory):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny tensors: one thread is faster, and much faster on a busy machine
     try:
-        extra = {
-            "machine.device_type": "cpu",
-            "pipeline.model.num_downscales": 0,
-            "pipeline.model.warmup_length": 10,
-            "pipeline.model.refine_every": 20,
-            "pipeline.model.stop_split_at": 60,  # one refinement round (step 40; 20 is in the reset pause)
-            "pipeline.model.densify_grad_thresh": 1e-9,  # every visible surfel grows
-            "pipeline.model.sh_degree_interval": 20,
-            "pipeline.model.dist_start_step": 5,
-            "pipeline.model.normal_start_step": 5,
-        }
+        extra = dict(TINY_RUN)
         config = build_config(tiny_scene, tmp_path_factory.mktemp("run"), ITERS, rasterizer="torch",
                               experiment_name="tiny", extra=extra, trainer="stars-2dgs")
         config.save_config()
@@ -40,20 +42,25 @@ def trained(tiny_scene, tmp_path_factory):
         model = trainer.pipeline.model
         n_seed = model.num_points
         scales0 = model.gauss_params["scales"].detach().clone()
-        losses = []
-        loss_dict = model.get_loss_dict
-
-        def recording(outputs, batch, metrics_dict=None):
-            out = loss_dict(outputs, batch, metrics_dict)
-            losses.append({k: float(v.detach()) for k, v in out.items()})
-            return out
-
-        model.get_loss_dict = recording
+        losses = record_losses(model)
         trainer.train()
         yield {"config": config.get_base_dir() / "config.yml", "model": model, "losses": losses, "n_seed": n_seed,
                "scales0": scales0}
     finally:
         torch.set_num_threads(threads)
+
+
+def record_losses(model) -> list:
+    """The list the model's get_loss_dict appends each call's losses (floats) to, from now on."""
+    losses, loss_dict = [], model.get_loss_dict
+
+    def recording(outputs, batch, metrics_dict=None):
+        out = loss_dict(outputs, batch, metrics_dict)
+        losses.append({k: float(v.detach()) for k, v in out.items()})
+        return out
+
+    model.get_loss_dict = recording
+    return losses
 
 
 def test_method_is_registered_with_its_own_name():

@@ -134,7 +134,7 @@ def test_a_mesh_or_a_plain_yaml_passed_as_config_is_named(tmp_path, run):
             with pytest.raises(ValueError) as err:
                 make().main()
             msg = one_line(err)
-            assert str(path) in msg and needle in msg and "stars-gs, stars-2dgs or splatfacto" in msg, msg
+            assert str(path) in msg and needle in msg and "stars-gs, stars-2dgs, stars-surfels or splatfacto" in msg, msg
 
 
 def test_a_config_of_another_nerfstudio_model_is_refused_before_building_it(tmp_path, run):
@@ -154,7 +154,7 @@ def test_a_config_of_another_nerfstudio_model_is_refused_before_building_it(tmp_
         with pytest.raises(ValueError) as err:
             EvalImages(load_config=path, **trusted).main()
         msg = one_line(err)
-        assert "is a nerfacto run (model NerfactoModel), not a stars-gs, stars-2dgs or splatfacto run" in msg, msg
+        assert "is a nerfacto run (model NerfactoModel), not a stars-gs, stars-2dgs, stars-surfels or splatfacto run" in msg, msg
 
 
 # ---------------------------------------------------------------- a copied run

@@ -20,7 +20,8 @@ class Method:
     name: str
     kind: str  # "single" | "regions" | "truth"
     model: str = "stars-gs"
-    """nerfstudio method (single) or region model (regions): splatfacto, stars-2dgs, stars-gs, stars-gs-<ablation>."""
+    """nerfstudio method (single) or region model (regions): splatfacto, stars-2dgs, stars-surfels, stars-gs,
+    stars-gs-<ablation>."""
     partition: str = "structure"
     refine: bool = True
     description: str = ""
@@ -48,10 +49,12 @@ METHODS: Dict[str, Method] = {m.name: m for m in (
     Method("stars-gs", "single", description="one stars-gs model over the whole scene"),
     Method("splatfacto", "single", model="splatfacto", description="nerfstudio splatfacto, same mesh extraction"),
     Method("2dgs", "single", model="stars-2dgs", description="2DGS surfels (gsplat), same mesh extraction"),
+    Method("surfels", "single", model="stars-surfels", description="2DGS surfels with the neighbourhood graph (D) "
+                                                                    "and L_bin (E): beyond the paper"),
 )}
 
 TABLE_ORDER = ("gt-depth", "splatfacto", "2dgs", "no-neighbourhood", "depth-normal", "no-surface", "uniform-surface", "stars-gs",
-               "grid", "density", "no-refine", "full")
+               "surfels", "grid", "density", "no-refine", "full")
 
 
 TRAINER_FIELDS = ("pipeline", "machine", "optimizers", "viewer", "logging")

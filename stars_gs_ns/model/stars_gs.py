@@ -46,7 +46,7 @@ from stars_gs_ns.partition.io import apply_partition_features, partition_diagona
 from stars_gs_ns.regularization.photometric import masked_photometric_loss, masked_psnr
 from stars_gs_ns.regularization.surface import binarization_loss, depth_variance_loss, flatness_loss
 from stars_gs_ns.render.channels import geometry_features, geometry_maps
-from stars_gs_ns.training.schedule import follow_run_length, ramp_weight, schedule_line
+from stars_gs_ns.training.schedule import follow_run_length, ramp_weight, run_schedule, schedule_line
 from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
 
 # Loading a stars-gs config.yml imports this module, before any checkpoint is read.
@@ -142,6 +142,8 @@ class StarsGSModel(SplatfactoModel):
     config: StarsGSModelConfig
     gradient_key = "means2d"
     """The rasterizer's `info` entry whose 2D gradient drives densification."""
+    run_schedule = staticmethod(run_schedule)
+    """Step options scaled to the run's length (with `schedule` run-length): dotted name -> value."""
 
     # ---------------------------------------------------------------- set-up
     def populate_modules(self):
@@ -234,7 +236,7 @@ class StarsGSModel(SplatfactoModel):
         densification strategy from it and print it; the trainer config's config.yml is rewritten
         when anything changed, so evaluation and reloads read the schedule that ran."""
         cfg = self.config
-        changed = follow_run_length(cfg, iterations) if cfg.schedule == "run-length" else {}
+        changed = follow_run_length(cfg, iterations, self.run_schedule) if cfg.schedule == "run-length" else {}
         if changed:
             self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key)
             self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
@@ -415,7 +417,7 @@ class StarsGSModel(SplatfactoModel):
         else:
             loss = super().get_loss_dict(outputs, batch, metrics_dict)
         surf = self.surface_weight() if self.training else 0.0
-        if surf > 0 and "depth_sq" in outputs:
+        if surf > 0:
             radii = self.info["radii"]
             visible = radii.reshape(radii.shape[0], radii.shape[1], -1).amax(-1)[0] > 0
             mode = self.config.surface_reg
@@ -423,7 +425,7 @@ class StarsGSModel(SplatfactoModel):
             if cfg.surf_bin_weight > 0:
                 loss["surf_bin"] = surf * cfg.surf_bin_weight * binarization_loss(
                     torch.sigmoid(self.opacities)[:, 0], visible, self.planarity[:, 0], mode)
-            if cfg.surf_var_weight > 0:
+            if cfg.surf_var_weight > 0 and "depth_sq" in outputs:  # the 3DGS geometry pass (not surfels)
                 # depth spread in pixel footprints: the same in every scene scale and frame
                 loss["surf_var"] = surf * cfg.surf_var_weight * depth_variance_loss(
                     outputs["depth"], outputs["depth_sq"], outputs["planarity"], outputs["accumulation"], mode,

@@ -7,6 +7,12 @@ graph, no surface regularizer, splatfacto-style random rotations. What is 2DGS's
 rasterizer, depth distortion and normal consistency losses with gsplat's 2DGS trainer's weights
 and start steps, densification from the surfels' pixel-shift gradient (`gradient_2dgs`), and the
 2DGS median depth for meshing.
+
+`stars-surfels` (:func:`surfels_config`) is the same model with the neighbourhood graph (normal
+alignment, tangent coplanarity, update modulation) and the adaptive L_bin switched on and the
+surfels' normals seeded from the SfM features: the paper's Gaussian organization on 2DGS's
+representation, beyond the paper. L_var needs the depth-squared channel of the 3DGS pass, which the
+2DGS rasterizer does not render; 2DGS's own depth distortion plays its part.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from stars_gs_ns import render
 from stars_gs_ns.model.stars_gs import StarsGSModel, StarsGSModelConfig
 from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
 from stars_gs_ns.regularization.two_dgs_losses import distortion_loss, normal_consistency_loss, start_weight
+from stars_gs_ns.training.schedule import surfel_schedule
 
 # Third log-scale relative to the in-plane ones: the rasterizer ignores it; DefaultStrategy's
 # size tests (max scale), split offsets and 3DGS exports read it, so it must be negligible there.
@@ -62,12 +69,13 @@ class Stars2DGSModel(StarsGSModel):
 
     config: Stars2DGSModelConfig
     gradient_key = "gradient_2dgs"  # splatfacto's schedule, the 2D gradient from the surfels' pixel shift
+    run_schedule = staticmethod(surfel_schedule)  # 2DGS's rhythm and loss starts, the graph's and L_bin's starts
 
     def populate_modules(self):
         cfg = self.config
-        if cfg.neighbourhood.mode != "off" or cfg.surface_reg != "none":
-            raise ValueError("stars-2dgs is the 2DGS baseline: keep --pipeline.model.neighbourhood.mode off and "
-                             "--pipeline.model.surface-reg none")
+        if cfg.neighbourhood.mode == "depth-normal":
+            raise ValueError("surfels have their own depth-normal consistency (--pipeline.model.normal-lambda): "
+                             "set --pipeline.model.neighbourhood.mode graph or off")
         if cfg.use_absgrad:
             raise ValueError("stars-2dgs densifies from gradient_2dgs, which has no absgrad: set "
                              "--pipeline.model.use-absgrad False")
@@ -184,3 +192,12 @@ class Stars2DGSModel(StarsGSModel):
             loss["normal_consistency"] = lam * normal_consistency_loss(
                 outputs["render_normals"], outputs["surf_normals"], outputs["accumulation"])
         return loss
+
+
+def surfels_config(**overrides) -> Stars2DGSModelConfig:
+    """`stars-surfels`: 2DGS surfels with the neighbourhood graph, the adaptive L_bin and normal-seeded
+    surfels (2DGS's densification rhythm and losses kept); `overrides` as config fields."""
+    fields = dict(neighbourhood=NeighbourhoodConfig(mode="graph"), surface_reg="adaptive",
+                  align_init_to_normals=True, accel="auto", schedule="run-length")
+    fields.update(overrides)
+    return Stars2DGSModelConfig(**fields)

@@ -9,14 +9,14 @@ from typing import Any, Dict, Iterable, Mapping, Optional, Union
 
 import torch
 
-from method_configs.stars_2dgs import stars_2dgs_trainer_config
+from method_configs.stars_2dgs import stars_2dgs_trainer_config, stars_surfels_trainer_config
 from method_configs.stars_gs import stars_gs_trainer_config
 from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
 from stars_gs_ns.model.budget import check_max_gaussians
 from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 from stars_gs_ns.neighbourhood.strategy import legacy_option
 from stars_gs_ns.training.ablations import method_overrides
-from stars_gs_ns.training.schedule import neighbourhood_schedule, short_schedule, two_dgs_schedule
+from stars_gs_ns.training.schedule import neighbourhood_schedule, short_schedule, surfel_schedule, two_dgs_schedule
 
 
 def set_dotted(config: Any, key: str, value: Any) -> None:
@@ -141,7 +141,7 @@ def train_stars_gs(data: Path, output_dir: Path, iterations: int, **options) -> 
 
 def train_for_demo(scene: Path, output_dir: Path, iterations: int, method: str, rasterizer: str = "auto",
                    overrides: Optional[Dict[str, object]] = None, max_gaussians: Optional[int] = None) -> Path:
-    """Train `method` (splatfacto, stars-2dgs, stars-gs or stars-gs-<ablation>) on a generated scene
+    """Train `method` (splatfacto, stars-2dgs, stars-surfels, stars-gs or stars-gs-<ablation>) on a generated scene
     with the demo schedule. `max_gaussians`: the model's Gaussian budget (None: none); a variant's
     own `pipeline.model.max_gaussians` in `overrides` wins over it."""
     check_max_gaussians(max_gaussians)
@@ -151,6 +151,8 @@ def train_for_demo(scene: Path, output_dir: Path, iterations: int, method: str, 
     extra = short_schedule(iterations)
     if method == "stars-2dgs":
         extra.update(two_dgs_schedule(iterations))
+    elif method == "stars-surfels":
+        extra.update(surfel_schedule(iterations))
     elif method != "splatfacto":
         extra.update(neighbourhood_schedule(iterations))
         extra.update(method_overrides(method))
@@ -159,7 +161,7 @@ def train_for_demo(scene: Path, output_dir: Path, iterations: int, method: str, 
     extra.update(overrides or {})  # study variants: on top of the schedule
     return train_stars_gs(data=scene, output_dir=output_dir, iterations=iterations, rasterizer=rasterizer,
                           experiment_name=method, extra=extra, baseline=method == "splatfacto",
-                          trainer="stars-2dgs" if method == "stars-2dgs" else "stars-gs")
+                          trainer=method if method in ("stars-2dgs", "stars-surfels") else "stars-gs")
 
 
 def build_config(
@@ -172,7 +174,7 @@ def build_config(
     baseline: bool = False,
     trainer: str = "stars-gs",
 ):
-    """The TrainerConfig `train_stars_gs` runs: the `trainer` method (stars-gs or stars-2dgs; or
+    """The TrainerConfig `train_stars_gs` runs: the `trainer` method (stars-gs, stars-2dgs or stars-surfels; or
     splatfacto with `baseline`) on `data`, `iterations` steps, outputs under
     `output_dir/experiment_name`; `extra` holds dotted overrides (`pipeline.model.sh_degree`: 1)."""
     if baseline:
@@ -185,10 +187,12 @@ def build_config(
         config.pipeline.datamanager.dataparser = StarsColmapDataParserConfig(load_3D_points=True)
     elif trainer == "stars-2dgs":
         config = stars_2dgs_trainer_config()
+    elif trainer == "stars-surfels":
+        config = stars_surfels_trainer_config()
     elif trainer == "stars-gs":
         config = stars_gs_trainer_config()
     else:
-        raise ValueError(f"unknown trainer {trainer!r}; choose stars-gs or stars-2dgs")
+        raise ValueError(f"unknown trainer {trainer!r}; choose stars-gs, stars-2dgs or stars-surfels")
     config.data = Path(data)
     config.pipeline.datamanager.data = Path(data)
     config.output_dir = Path(output_dir)

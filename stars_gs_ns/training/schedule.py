@@ -81,6 +81,15 @@ def two_dgs_schedule(iterations: int) -> Dict[str, object]:
     }
 
 
+def surfel_schedule(iterations: int) -> Dict[str, object]:
+    """`stars-surfels`' schedule: 2DGS's densification rhythm (splatfacto's, `short_schedule`) and loss
+    starts (`two_dgs_schedule`), with the paper's neighbourhood and surface starts and ramps
+    (`neighbourhood_schedule` without its densification rhythm), scaled to `iterations`."""
+    rhythm = ("pipeline.model.refine_every", "pipeline.model.reset_alpha_every")
+    nbr = {k: v for k, v in neighbourhood_schedule(iterations).items() if k not in rhythm}
+    return {**short_schedule(iterations), **two_dgs_schedule(iterations), **nbr}
+
+
 PAPER_ITERATIONS = 30000
 """The run length the paper's (and the model defaults') step counts are given for."""
 
@@ -109,12 +118,12 @@ def _field_default(obj: Any, name: str) -> Any:
     raise AttributeError(f"{type(obj).__name__} has no option {name!r}")
 
 
-def follow_run_length(model_config: Any, iterations: int) -> Dict[str, object]:
-    """Scale the step options of a model config (`pipeline.model.*` of `run_schedule`) that are
-    still at their defaults to a run of `iterations` steps, in place; options set to anything else
-    are kept. Returns the options changed (dotted names relative to the model config)."""
+def follow_run_length(model_config: Any, iterations: int, schedule=None) -> Dict[str, object]:
+    """Scale the step options of a model config (`pipeline.model.*` of `schedule`, default
+    `run_schedule`) that are still at their defaults to a run of `iterations` steps, in place; options
+    set to anything else are kept. Returns the options changed (dotted names relative to the model config)."""
     changed: Dict[str, object] = {}
-    for key, value in run_schedule(iterations).items():
+    for key, value in (schedule or run_schedule)(iterations).items():
         *parents, leaf = key[len("pipeline.model."):].split(".")
         obj = model_config
         for name in parents:

@@ -65,7 +65,7 @@ def load_checkpoint(path: Union[str, Path], fix: str) -> dict:
     return ckpt
 
 
-SPLAT_METHODS = "stars-gs, stars-2dgs or splatfacto"
+SPLAT_METHODS = "stars-gs, stars-2dgs, stars-surfels or splatfacto"
 """The runs whose models the export and image-evaluation commands read (nerfstudio's Gaussian splats)."""
 
 
