@@ -103,7 +103,7 @@ class Benchmark:
     """PRESET:SEED (synthetic with ground truth: tiny, small, city, city-bench) or [NAME=]PATH (COLMAP folder,
     images only)."""
     methods: Optional[str] = None
-    """Comma-separated (default all): gt-depth, splatfacto, 2dgs, stars-gs, no-neighbourhood, depth-normal,
+    """Comma-separated (default all): gt-depth, splatfacto, 2dgs, surfels, stars-gs, no-neighbourhood, depth-normal,
     no-surface, uniform-surface, grid, density, no-refine, full. A study variant of a single-model method is
     METHOD+OPTION=VALUE (a model option or a dotted config path), e.g. stars-gs+neighbourhood.lambda_max=0.1.
     gt-depth is a generated scene's true mesh ray cast at the training cameras, fused and scored like the
