@@ -119,4 +119,4 @@ def test_partition_cli(aerial, tmp_path):
                          capture_output=True, text=True, timeout=300)
     errors = [line for line in bad.stderr.splitlines() if "error:" in line]
     assert bad.returncode == 2 and len(errors) == 1 and "Traceback" not in bad.stderr
-    assert "no COLMAP model" in errors[0]
+    assert "nope does not exist" in errors[0] and "COLMAP model" in errors[0]  # checked before any work
