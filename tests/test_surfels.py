@@ -89,7 +89,7 @@ def trained(tiny_scene, tmp_path_factory):
         torch.set_num_threads(threads)
 
 
-def test_surfels_start_on_the_seed_normals(trained, tiny_scene, tmp_path):
+def test_surfels_start_on_the_seed_normals(tiny_scene, tmp_path):
     from stars_gs_ns.training.launch import build_config
 
     config = build_config(tiny_scene, tmp_path, 10, rasterizer="torch", trainer="stars-surfels",

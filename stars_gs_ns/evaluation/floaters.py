@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -92,15 +92,22 @@ def gaussian_attributes(model, scale: float) -> Dict[str, Tensor]:
     return attrs
 
 
-def _match(truth: List[Tuple[np.ndarray, np.ndarray, np.ndarray]], w2c: np.ndarray, tol: float) -> Optional[int]:
-    """Index of the truth view whose camera is `w2c` (centre within `tol`, same orientation), else None."""
+def check_thresholds(tau: float, far: float) -> None:
+    """tau (right) and far (far off), metres: 0 < tau < far, else a one-line ValueError."""
+    if not (tau > 0 and far > tau):
+        raise ValueError(f"--tau {tau}, --far {far}: need 0 < tau < far (metres)")
+
+
+def _match(centres: np.ndarray, rotations: np.ndarray, w2c: np.ndarray, tol: float) -> Optional[int]:
+    """Index of the truth camera (centres [V, 3], world-to-camera rotations [V, 3, 3]) that is `w2c`
+    (centre within `tol`, same orientation), else None."""
     from stars_gs_ns.export.view_archive import camera_centre
 
-    c = camera_centre(w2c)
-    best = min(range(len(truth)), key=lambda i: np.linalg.norm(camera_centre(truth[i][2]) - c), default=None)
-    if best is None or np.linalg.norm(camera_centre(truth[best][2]) - c) > tol:
+    dist = np.linalg.norm(centres - camera_centre(w2c), axis=1)
+    best = int(np.argmin(dist))
+    if dist[best] > tol or np.abs(rotations[best] - w2c[:3, :3]).max() >= 1e-3:
         return None
-    return best if np.abs(truth[best][2][:3, :3] - w2c[:3, :3]).max() < 1e-3 else None
+    return best
 
 
 @dataclass
@@ -130,15 +137,15 @@ def floater_report(config: Path, truth: Path, output_dir: Path, tau: float, far:
     archive has to its median Gaussian; write `output_dir/floaters.json` atomically and return it."""
     from stars_gs_ns.export.mesh import load_run
     from stars_gs_ns.export.tsdf import colmap_camera_from_ns
-    from stars_gs_ns.export.view_archive import read_view_archive
-    from nerfstudio.models.splatfacto import get_viewmat
-
-    from stars_gs_ns.render import median_depth, resolve_backend
+    from stars_gs_ns.export.view_archive import camera_centre, read_view_archive
+    from stars_gs_ns.render import resolve_backend, splat_median_ids
     from stars_gs_ns.utils.atomic import atomic_write_text
 
-    if not (tau > 0 and far > tau):
-        raise ValueError(f"--tau {tau}, --far {far}: need 0 < tau < far (metres)")
-    truth_views = [(d, K, w2c) for d, _, K, w2c in read_view_archive(truth)]
+    check_thresholds(tau, far)
+    truth_views = [(d, np.asarray(w2c)) for d, _, _, w2c in read_view_archive(truth)]
+    centres = np.stack([camera_centre(w2c) for _, w2c in truth_views])
+    rotations = np.stack([w2c[:3, :3] for _, w2c in truth_views])
+    tol = 1e-3 * max(1.0, float(np.abs(centres).max()))
     pipeline, transform, scale = load_run(config, trust)
     model = pipeline.model
     model.eval()
@@ -146,25 +153,18 @@ def floater_report(config: Path, truth: Path, output_dir: Path, tau: float, far:
     backend = resolve_backend("auto", model.device)
 
     ids_all, cls_all, used = [], [], 0
-    tol = 1e-3 * max(1.0, float(np.abs(np.stack([np.asarray(v[2])[:3, 3] for v in truth_views])).max()))
     for i in range(0, len(cameras), max(1, stride)):
-        cam = cameras[i:i + 1].to(model.device)
-        w2c = colmap_camera_from_ns(cam.camera_to_worlds[0].cpu().numpy(), transform, scale)
-        j = _match(truth_views, w2c, tol)
+        cam = cameras[i:i + 1]
+        j = _match(centres, rotations, colmap_camera_from_ns(cam.camera_to_worlds[0].cpu().numpy(), transform, scale),
+                   tol)
         if j is None:
             continue
         true = torch.from_numpy(truth_views[j][0]).float()
-        W, H = int(cam.width.item()), int(cam.height.item())
-        if tuple(true.shape) != (H, W):
+        if tuple(true.shape) != (int(cam.height.item()), int(cam.width.item())):
             continue
-        depth, ids = median_depth(
-            backend, "centre", means=model.means, quats=model.quats, scales=torch.exp(model.scales),
-            opacities=torch.sigmoid(model.opacities).squeeze(-1), viewmats=get_viewmat(cam.camera_to_worlds),
-            Ks=cam.get_intrinsics_matrices().to(model.device), width=W, height=H,
-            rasterize_mode=model.config.rasterize_mode, return_ids=True)
-        pred = depth[0, ..., 0].cpu() / scale
-        ids_all.append(ids[0].cpu().reshape(-1))
-        cls_all.append(pixel_classes(pred, true, tau, far).reshape(-1))
+        depth, ids = splat_median_ids(model, cam, backend)
+        ids_all.append(ids.cpu().reshape(-1))
+        cls_all.append(pixel_classes(depth[..., 0].cpu() / scale, true, tau, far).reshape(-1))
         used += 1
     if not used:
         raise ValueError(f"{truth}: none of its views has a camera of the run {config}; give the exact depth "
@@ -200,8 +200,7 @@ class EvalFloaters:
     def __post_init__(self) -> None:
         from stars_gs_ns.utils.paths import check_output_dir
 
-        if not (self.tau > 0 and self.far > self.tau):
-            raise ValueError(f"--tau {self.tau}, --far {self.far}: need 0 < tau < far (metres)")
+        check_thresholds(self.tau, self.far)
         if self.view_stride < 1:
             raise ValueError(f"--view-stride {self.view_stride}: must be >= 1 (1 uses every view)")
         if not (Path(self.truth) / "views.json").exists():

@@ -6,7 +6,7 @@ pinhole, packed=False) and a median-depth renderer. The model only calls the fun
 
 from __future__ import annotations
 
-from typing import Literal, Optional
+from typing import Dict, Literal, Optional, Tuple
 
 import torch
 from nerfstudio.models.splatfacto import get_viewmat
@@ -106,6 +106,24 @@ def median_depth(backend: Backend, surface: MedianSurface = "centre", **kwargs) 
     return ray_peak_depth(ids, kwargs["means"], kwargs["quats"], kwargs["scales"], kwargs["viewmats"], kwargs["Ks"])
 
 
+def _splat_median_kwargs(model, camera) -> Dict[str, object]:
+    """:func:`median_depth`'s keyword arguments for one camera (nerfstudio Cameras, one) of a
+    splatfacto-family model."""
+    assert camera.shape[0] == 1, "one camera at a time"
+    camera = camera.to(model.device)
+    return dict(
+        means=model.means,
+        quats=model.quats,
+        scales=torch.exp(model.scales),
+        opacities=torch.sigmoid(model.opacities).squeeze(-1),
+        viewmats=get_viewmat(camera.camera_to_worlds),
+        Ks=camera.get_intrinsics_matrices().to(model.device),
+        width=int(camera.width.item()),
+        height=int(camera.height.item()),
+        rasterize_mode=model.config.rasterize_mode,
+    )
+
+
 @torch.no_grad()
 def splat_median_depth(model, camera, backend: Optional[Backend] = None, surface: MedianSurface = "centre") -> Tensor:
     """Median depth [H, W, 1] of one camera (nerfstudio Cameras, one) for any splatfacto-family
@@ -113,20 +131,14 @@ def splat_median_depth(model, camera, backend: Optional[Backend] = None, surface
 
     Works on nerfstudio's own SplatfactoModel too, so baselines go through the same mesh extraction.
     """
-    assert camera.shape[0] == 1, "one camera at a time"
-    camera = camera.to(model.device)
     backend = backend or resolve_backend("auto", model.device)
-    K = camera.get_intrinsics_matrices().to(model.device)
-    return median_depth(
-        backend,
-        surface,
-        means=model.means,
-        quats=model.quats,
-        scales=torch.exp(model.scales),
-        opacities=torch.sigmoid(model.opacities).squeeze(-1),
-        viewmats=get_viewmat(camera.camera_to_worlds),
-        Ks=K,
-        width=int(camera.width.item()),
-        height=int(camera.height.item()),
-        rasterize_mode=model.config.rasterize_mode,
-    )[0]
+    return median_depth(backend, surface, **_splat_median_kwargs(model, camera))[0]
+
+
+@torch.no_grad()
+def splat_median_ids(model, camera, backend: Optional[Backend] = None) -> Tuple[Tensor, Tensor]:
+    """(centre median depth [H, W, 1], index [H, W] of the Gaussian that brings each pixel's
+    transmittance to 0.5, -1 where none) of one camera, as :func:`splat_median_depth`."""
+    backend = backend or resolve_backend("auto", model.device)
+    depth, ids = median_depth(backend, "centre", **_splat_median_kwargs(model, camera), return_ids=True)
+    return depth[0], ids[0]
