@@ -13,13 +13,13 @@ import torch
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
-from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
 from stars_gs_ns.data.datamanager import StarsGSDataManagerConfig
 from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
 from stars_gs_ns.model.stars_gs import StarsGSModelConfig
+from stars_gs_ns.training.trainer import StarsTrainerConfig
 from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
 
 # ns-viewer / ns-eval / ns-export import this module before they load a checkpoint.
@@ -59,10 +59,10 @@ def stars_gs_optimizers(max_steps: int = 30000) -> dict:
 
 
 def stars_gs_trainer_config(method_name: str = "stars-gs", model: Optional[StarsGSModelConfig] = None
-                            ) -> TrainerConfig:
+                            ) -> StarsTrainerConfig:
     """The stars-gs trainer; `method_name` and `model` let baselines on the same skeleton (stars-2dgs)
     share everything else."""
-    return TrainerConfig(
+    return StarsTrainerConfig(
         method_name=method_name,
         steps_per_eval_image=100,
         steps_per_eval_batch=0,

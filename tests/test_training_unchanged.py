@@ -34,6 +34,9 @@ OVERRIDES = {
     "pipeline.model.surf_var_weight": 0.01,  # L_var is off by default; the fixture runs it
     "machine.seed": 7,
     "pipeline.model.schedule": "fixed",  # the steps above as given, the rest at their defaults
+    # fused Adam rounds differently from the Adam the fixture was recorded with (test_step_speed
+    # compares the two); everything else of the sync-free step (accel auto) is in the run
+    "fused_adam": False,
 }
 ROWS = 6  # leading rows stored verbatim besides the per-parameter sums
 

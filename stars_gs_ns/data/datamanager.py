@@ -130,6 +130,19 @@ class StarsGSDataManager(FullImageDatamanager):
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
                          **kwargs)
 
+    def next_train(self, step: int):
+        camera, data = super().next_train(step)
+        # the image size as host ints: the model reads it without waiting on the GPU copy of the cameras
+        idx = camera.metadata["cam_idx"]
+        camera.metadata["image_size"] = self.train_image_sizes[idx]
+        return camera, data
+
+    @cached_property
+    def train_image_sizes(self) -> List[tuple]:
+        """(width, height) of every training camera, read once from the dataset's host-side cameras."""
+        cams = self.train_dataset.cameras
+        return list(zip(cams.width.reshape(-1).tolist(), cams.height.reshape(-1).tolist()))
+
     def _region_outputs(self, outputs: DataparserOutputs, split: str) -> DataparserOutputs:
         index = match_views(outputs.image_filenames, self.region["views"], self.known_names)
         if not index and split == "train":

@@ -20,9 +20,40 @@ from torch.nn import Parameter
 from stars_gs_ns.model import budget
 
 
-def make_strategy(cfg, num_train_data: int, key_for_gradient: str) -> DefaultStrategy:
-    """Splatfacto's DefaultStrategy from a model config (its densification and reset schedule)."""
-    return DefaultStrategy(
+class SteadyStrategy(DefaultStrategy):
+    """gsplat's DefaultStrategy whose per-step statistics never wait on the GPU.
+
+    gsplat gathers the visible Gaussians with `torch.where(radii > 0)` (a host sync every step, to
+    size the result); this update runs over all Gaussians and masks instead. With one camera per
+    step (as nerfstudio trains) the statistics are bit-identical: the same norms are added to the
+    same rows, the other rows get exact zeros.
+    """
+
+    def _update_state(self, params, state, info, packed: bool = False):
+        if packed:  # packed renders carry their ids already: gsplat's own update
+            return super()._update_state(params, state, info, packed=packed)
+        raw = info[self.key_for_gradient]
+        grads = (raw.absgrad if self.absgrad else raw.grad).clone()  # [C, N, 2]
+        grads[..., 0] *= info["width"] / 2.0 * info["n_cameras"]
+        grads[..., 1] *= info["height"] / 2.0 * info["n_cameras"]
+        n = len(list(params.values())[0])
+        for key in ("grad2d", "count") + (("radii",) if self.refine_scale2d_stop_iter > 0 else ()):
+            if state[key] is None:
+                state[key] = torch.zeros(n, device=grads.device)
+        radii = info["radii"]
+        seen = radii.reshape(radii.shape[0], radii.shape[1], -1).amax(-1) > 0.0  # [C, N]
+        zero = grads.new_zeros(())
+        state["grad2d"] += torch.where(seen, grads.norm(dim=-1), zero).sum(0)
+        state["count"] += seen.sum(0, dtype=torch.float32)
+        if self.refine_scale2d_stop_iter > 0:
+            size = radii.reshape(seen.shape + (-1,)).amax(-1) / float(max(info["width"], info["height"]))
+            state["radii"] = torch.where(seen, torch.maximum(state["radii"], size), state["radii"]).amax(0)
+
+
+def make_strategy(cfg, num_train_data: int, key_for_gradient: str, steady: bool = False) -> DefaultStrategy:
+    """Splatfacto's DefaultStrategy from a model config (its densification and reset schedule);
+    `steady`: its sync-free form (:class:`SteadyStrategy`, the same statistics)."""
+    return (SteadyStrategy if steady else DefaultStrategy)(
         prune_opa=cfg.cull_alpha_thresh,
         grow_grad2d=cfg.densify_grad_thresh,
         grow_scale3d=cfg.densify_size_thresh,

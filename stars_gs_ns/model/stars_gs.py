@@ -26,7 +26,6 @@ from nerfstudio.models.splatfacto import (
     RGB2SH,
     SplatfactoModel,
     SplatfactoModelConfig,
-    get_viewmat,
     num_sh_bases,
     random_quat_tensor,
 )
@@ -35,7 +34,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 
 from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
-from stars_gs_ns.model import budget, densify
+from stars_gs_ns.model import budget, camera_tensors, densify
 from stars_gs_ns.model.gaussian_geometry import gaussian_normals, quats_from_normals
 from stars_gs_ns.model.ray_bundle import camera_from_ray_bundle
 from stars_gs_ns.neighbourhood.strategy import (REMOVED_SPEED_MESSAGE, REMOVED_SPEED_OPTIONS, NeighbourhoodConfig,
@@ -84,9 +83,11 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     """Neighbourhood constraints: `neighbourhood.mode` graph (L_nor + L_tan + update modulation),
     depth-normal or off (ablations), and the graph's options."""
     accel: Literal["auto", "eager"] = "auto"
-    """auto: on CUDA, the neighbourhood's per-step work on its fastest measured path (Triton edge
-    kernels, torch.compile, CUDA-graph replay, a side stream); eager: plain torch ops (debugging).
-    On CPU both are plain torch."""
+    """auto: a training step that does not wait on the GPU (fused Adam, metrics on logging steps only,
+    no host syncs: `training/trainer.py`) and, on CUDA, the neighbourhood's per-step work on its
+    fastest measured path (Triton edge kernels, torch.compile, CUDA-graph replay, a side stream);
+    eager: nerfstudio's stock step and plain torch ops (debugging; the reference the fast paths are
+    tested against)."""
     removed_speed_switch: Annotated[Optional[str], tyro.conf.arg(aliases=tuple(
         "--pipeline.model." + name.replace("_", "-") for name in REMOVED_SPEED_OPTIONS))] = None
     """Removed: the nbr-backend/compile/overlap/triton/cuda-graphs/spatial-order switches are
@@ -219,8 +220,10 @@ class StarsGSModel(SplatfactoModel):
             self.bil_grids = BilateralGrid(
                 num=self.num_train_data, grid_X=cfg.grid_shape[0], grid_Y=cfg.grid_shape[1], grid_W=cfg.grid_shape[2]
             )
-        self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key)
-        self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
+        self.metrics_due = True
+        """Whether this training step computes its metrics (the stars-gs trainer clears it on the
+        steps the writer does not log, with `accel` auto)."""
+        self._make_strategy()
         self.neighbourhood = cfg.neighbourhood.setup(accel=cfg.accel)
         self.neighbourhood.scene_diagonal = scene_diag
 
@@ -238,12 +241,16 @@ class StarsGSModel(SplatfactoModel):
         cfg = self.config
         changed = follow_run_length(cfg, iterations, self.run_schedule) if cfg.schedule == "run-length" else {}
         if changed:
-            self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key)
-            self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
+            self._make_strategy()
             if trainer_config is not None and hasattr(trainer_config, "save_config"):
                 trainer_config.save_config()
         CONSOLE.log(schedule_line(cfg, iterations))
         return changed
+
+    def _make_strategy(self) -> None:
+        cfg = self.config
+        self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key, steady=cfg.accel == "auto")
+        self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
 
     def _seed_features(self, means: torch.Tensor, meta: Dict, seed_rows: Optional[torch.Tensor],
                        from_colmap: bool) -> Dict:
@@ -289,13 +296,10 @@ class StarsGSModel(SplatfactoModel):
             c2w = self.camera_optimizer.apply_to_camera(camera)
         else:
             c2w = camera.camera_to_worlds
-        scale = self._get_downscale_factor()
-        camera.rescale_output_resolution(1 / scale)
-        viewmat = get_viewmat(c2w)
-        K = camera.get_intrinsics_matrices().to(self.device)
-        W, H = int(camera.width.item()), int(camera.height.item())
-        camera.rescale_output_resolution(scale)
-        return viewmat, K, W, H
+        scale = 1 / self._get_downscale_factor()
+        # nerfstudio's rescale/get_viewmat/get_intrinsics_matrices values, built without host syncs
+        W, H = camera_tensors.image_size(camera, scale)
+        return camera_tensors.world_to_camera(c2w), camera_tensors.intrinsics(camera, scale).to(self.device), W, H
 
     def _crop_ids(self) -> Optional[torch.Tensor]:
         if self.crop_box is not None and not self.training:
@@ -307,7 +311,9 @@ class StarsGSModel(SplatfactoModel):
         geometry channels can share its pass."""
         if self.config.sh_degree > 0:
             degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
-            cam_center = torch.linalg.inv(viewmat[0])[:3, 3]
+            # the camera centre -R^T t of the world-to-camera matrix (linalg.inv checks for
+            # singular input: a host sync every step)
+            cam_center = -viewmat[0, :3, :3].T @ viewmat[0, :3, 3]
             dirs = means - cam_center[None, :]
             return torch.clamp_min(render.eval_sh(backend, degree, dirs, features) + 0.5, 0.0)
         return torch.sigmoid(features[:, 0, :])
@@ -414,6 +420,9 @@ class StarsGSModel(SplatfactoModel):
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
         if "mask" in batch:
             loss = self._masked_loss_dict(outputs, batch)
+        elif self.config.accel == "auto" and not (self.config.use_scale_regularization
+                                                  or self.config.use_bilateral_grid):
+            loss = self._photometric_loss_dict(outputs, batch)
         else:
             loss = super().get_loss_dict(outputs, batch, metrics_dict)
         surf = self.surface_weight() if self.training else 0.0
@@ -437,6 +446,8 @@ class StarsGSModel(SplatfactoModel):
         return loss
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:
+        if self.training and not self.metrics_due:
+            return {}
         metrics = super().get_metrics_dict(outputs, batch)
         if self.training:
             metrics.update(self.neighbourhood.metrics(self.gauss_params, self.step))
@@ -450,6 +461,20 @@ class StarsGSModel(SplatfactoModel):
         """The batch's mask at the current resolution: a coarse pixel of the early downscaled steps
         counts only when its whole block is inside (its averaged colour must not mix in outside)."""
         return self._downscale_if_required(batch["mask"].float()).to(self.device) > 1.0 - 1e-6
+
+    def _photometric_loss_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:
+        """Splatfacto's loss without its per-step host syncs (its zero scale_reg is a CPU tensor
+        copied to the GPU, and the SSIM window is copied there at every call): the same values."""
+        gt = self.composite_with_background(self.get_gt_img(batch["image"]), outputs["background"])
+        pred = outputs["rgb"]
+        self.ssim.win = self.ssim.win.to(pred.device)
+        l1 = torch.abs(gt - pred).mean()
+        sim = 1 - self.ssim(gt.permute(2, 0, 1)[None, ...], pred.permute(2, 0, 1)[None, ...])
+        lam = self.config.ssim_lambda
+        loss = {"main_loss": (1 - lam) * l1 + lam * sim, "scale_reg": pred.new_zeros(())}
+        if self.training:
+            self.camera_optimizer.get_loss_dict(loss)
+        return loss
 
     def _masked_loss_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:
         """Splatfacto's L1 + SSIM loss inside a region mask, normalized by the mask's area."""

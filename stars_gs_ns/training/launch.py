@@ -131,7 +131,11 @@ def _flatten(items: Iterable[Any]) -> Iterable[str]:
 def train_stars_gs(data: Path, output_dir: Path, iterations: int, **options) -> Path:
     """Train `stars-gs` (or, with `baseline=True`, nerfstudio's own splatfacto through our
     dataparser) on a COLMAP folder; returns the run's config.yml. Options as `build_config`."""
-    config = build_config(data, output_dir, iterations, **options)
+    return run_config(build_config(data, output_dir, iterations, **options))
+
+
+def run_config(config) -> Path:
+    """Train a TrainerConfig as `ns-train` does; returns the run's config.yml."""
     # nerfstudio's method registry (loaded by this module) imports every installed method: seconds, so only here
     from nerfstudio.scripts.train import main as ns_train_main
 
@@ -142,8 +146,14 @@ def train_stars_gs(data: Path, output_dir: Path, iterations: int, **options) -> 
 def train_for_demo(scene: Path, output_dir: Path, iterations: int, method: str, rasterizer: str = "auto",
                    overrides: Optional[Dict[str, object]] = None, max_gaussians: Optional[int] = None) -> Path:
     """Train `method` (splatfacto, stars-2dgs, stars-surfels, stars-gs or stars-gs-<ablation>) on a generated scene
-    with the demo schedule. `max_gaussians`: the model's Gaussian budget (None: none); a variant's
-    own `pipeline.model.max_gaussians` in `overrides` wins over it."""
+    with the demo schedule (`demo_config`); returns the run's config.yml."""
+    return run_config(demo_config(scene, output_dir, iterations, method, rasterizer, overrides, max_gaussians))
+
+
+def demo_config(scene: Path, output_dir: Path, iterations: int, method: str, rasterizer: str = "auto",
+                overrides: Optional[Dict[str, object]] = None, max_gaussians: Optional[int] = None):
+    """The TrainerConfig `train_for_demo` runs. `max_gaussians`: the model's Gaussian budget (None:
+    none); a variant's own `pipeline.model.max_gaussians` in `overrides` wins over it."""
     check_max_gaussians(max_gaussians)
     if max_gaussians is not None and method == "splatfacto":
         raise ValueError("max_gaussians: the splatfacto baseline is nerfstudio's own model and has no Gaussian "
@@ -159,9 +169,9 @@ def train_for_demo(scene: Path, output_dir: Path, iterations: int, method: str, 
     if max_gaussians is not None:
         extra["pipeline.model.max_gaussians"] = max_gaussians
     extra.update(overrides or {})  # study variants: on top of the schedule
-    return train_stars_gs(data=scene, output_dir=output_dir, iterations=iterations, rasterizer=rasterizer,
-                          experiment_name=method, extra=extra, baseline=method == "splatfacto",
-                          trainer=method if method in ("stars-2dgs", "stars-surfels") else "stars-gs")
+    return build_config(data=scene, output_dir=output_dir, iterations=iterations, rasterizer=rasterizer,
+                        experiment_name=method, extra=extra, baseline=method == "splatfacto",
+                        trainer=method if method in ("stars-2dgs", "stars-surfels") else "stars-gs")
 
 
 def build_config(

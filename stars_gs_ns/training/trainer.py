@@ -1,0 +1,81 @@
+"""The stars-gs trainer: nerfstudio's Trainer with a step whose host work does not wait on the GPU.
+
+nerfstudio's loop is kept as it is (callbacks, writer, evaluation, checkpoints); with the model's
+`accel` auto the trainer changes two things, both pure speed changes:
+
+- every Adam of the Gaussian groups is torch's fused Adam (one kernel per parameter tensor instead
+  of a dozen multi-tensor launches; the same update to float rounding);
+- the model computes its training metrics (PSNR, the graph's unweighted terms) only on the steps
+  the writer logs them, so the other steps launch none of that work.
+
+The rest of the sync-free step lives where the work is (`model.densify.SteadyStrategy`, the
+model's loss and camera set-up, the datamanager's host-side image sizes). `accel` eager keeps
+nerfstudio's stock step: the reference the speed changes are tested against.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Dict, Type
+
+from nerfstudio.engine.optimizers import AdamOptimizerConfig, Optimizers
+from nerfstudio.engine.trainer import Trainer, TrainerConfig
+from nerfstudio.utils.misc import step_check
+
+
+@dataclass
+class FusedAdamOptimizerConfig(AdamOptimizerConfig):
+    """Adam through torch's fused kernel (`torch.optim.Adam(fused=True)`)."""
+
+    fused: bool = True
+
+
+def fused_optimizers(optimizers: Dict[str, Dict]) -> Dict[str, Dict]:
+    """A copy of a trainer's optimizer table with every plain Adam made fused (other optimizers,
+    and Adams with options the fused kernel lacks, are kept)."""
+    out = {}
+    for name, group in optimizers.items():
+        opt = group.get("optimizer")
+        if type(opt) is AdamOptimizerConfig:
+            opt = FusedAdamOptimizerConfig(**{f.name: getattr(opt, f.name) for f in dataclasses.fields(opt)})
+        out[name] = {**group, "optimizer": opt}
+    return out
+
+
+def lean_step(model) -> bool:
+    """Whether `model` trains with the sync-free step (its config's `accel` is auto)."""
+    return getattr(getattr(model, "config", None), "accel", "eager") == "auto"
+
+
+@dataclass
+class StarsTrainerConfig(TrainerConfig):
+    """nerfstudio's TrainerConfig, building :class:`StarsTrainer`."""
+
+    _target: Type = field(default_factory=lambda: StarsTrainer)
+    fused_adam: bool = True
+    """With the model's accel auto: the Gaussians' Adams through torch's fused kernel. The update
+    is the same to float rounding (~1e-7 after 300 steps), but over a densifying run those ulps
+    move a few Gaussians across the split thresholds, so runs compared bit for bit turn it off."""
+
+
+class StarsTrainer(Trainer):
+    """See the module docstring."""
+
+    config: StarsTrainerConfig
+
+    def setup_optimizers(self) -> Optimizers:
+        table = self.config.optimizers.copy()
+        if self.config.fused_adam and lean_step(self.pipeline.model):
+            table = fused_optimizers(table)
+        return Optimizers(table, self.pipeline.get_param_groups())
+
+    def train_iteration(self, step: int):
+        model = self.pipeline.model
+        if lean_step(model):
+            model.metrics_due = step_check(step, self.config.logging.steps_per_log, run_at_zero=True)
+        try:
+            return super().train_iteration(step)
+        finally:
+            model.metrics_due = True  # evaluation and other callers always get metrics
+
