@@ -34,7 +34,8 @@ def test_variant_overrides_reach_the_trainer_config(tmp_path, monkeypatch):
     from stars_gs_ns.training.schedule import neighbourhood_schedule
 
     seen = {}
-    monkeypatch.setattr(launch, "train_stars_gs", lambda **kw: seen.update(kw) or tmp_path / "config.yml")
+    monkeypatch.setattr(launch, "build_config", lambda **kw: seen.update(kw) or kw)  # what demo_config builds
+    monkeypatch.setattr(launch, "run_config", lambda config: tmp_path / "config.yml")
     m = get_method("stars-gs+refine_every=77+flat_lambda=0.5")
     launch.train_for_demo(tmp_path, tmp_path / "out", 10000, m.model, overrides=dict(m.overrides))
     extra = seen["extra"]

@@ -235,9 +235,11 @@ def test_budget_variant_and_option_reach_the_model_config(tmp_path, monkeypatch)
     with pytest.raises(ValueError, match="stars-gs\\+max_gaussians=0.*>= 1"):
         get_method("stars-gs+max_gaussians=0")
     seen = {}
-    monkeypatch.setattr(launch, "train_stars_gs", lambda **kw: seen.update(kw) or tmp_path / "config.yml")
+    build = launch.build_config
+    monkeypatch.setattr(launch, "build_config", lambda **kw: seen.update(kw) or kw)  # what demo_config builds
+    monkeypatch.setattr(launch, "run_config", lambda config: tmp_path / "config.yml")
     launch.train_for_demo(tmp_path, tmp_path / "out", 100, m.model, overrides=dict(m.overrides))
-    config = launch.build_config(tmp_path, tmp_path / "out", 100, extra=seen["extra"])
+    config = build(tmp_path, tmp_path / "out", 100, extra=seen["extra"])
     assert config.pipeline.model.max_gaussians == 4000
     launch.train_for_demo(tmp_path, tmp_path / "out", 100, "stars-2dgs", max_gaussians=777)
     assert seen["extra"]["pipeline.model.max_gaussians"] == 777
