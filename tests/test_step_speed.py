@@ -172,6 +172,7 @@ def test_photometric_loss_is_splatfactos(tiny_scene, tmp_path):
     trainer.setup()
     model = trainer.pipeline.model
     model.train()
+    model.optimizers = trainer.optimizers.optimizers  # as the trainer's step callback sets it
     camera, batch = trainer.pipeline.datamanager.next_train(0)
     assert camera.metadata["image_size"] == (int(camera.width.item()), int(camera.height.item()))
     outputs = model(camera)

@@ -332,7 +332,9 @@ class StarsGSModel(SplatfactoModel):
         means, quats, scales = p["means"], p["quats"], torch.exp(p["scales"])
         features = torch.cat((p["features_dc"][:, None, :], p["features_rest"]), dim=1)
 
-        geometry = (not self.training or self.config.geometry_channels_in_training or self.surface_weight() > 0
+        # L_bin reads opacities only: the depth channels cost a wider render only where L_var is on
+        geometry = (not self.training or self.config.geometry_channels_in_training
+                    or (self.surface_weight() > 0 and self.config.surf_var_weight > 0)
                     or self.neighbourhood.needs_geometry(self.step))
         self.last_K = K[0]
         if geometry:
