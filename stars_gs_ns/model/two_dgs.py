@@ -50,11 +50,11 @@ class Stars2DGSModelConfig(StarsGSModelConfig):
     normal_start_step: int = 7000
     depth_mode: Literal["expected", "median"] = "expected"
     """Depth the surface normals are taken from (2DGS: expected for unbounded scenes, median for objects)."""
-    # 2DGS's defaults where they differ from stars-gs / splatfacto; the graph's CUDA machinery off
+    # 2DGS's defaults where they differ from stars-gs / splatfacto (accel stays auto: the sync-free
+    # step; with the graph off none of the neighbourhood's CUDA paths run)
     neighbourhood: NeighbourhoodConfig = field(default_factory=lambda: NeighbourhoodConfig(mode="off"))
     surface_reg: Literal["adaptive", "uniform", "none"] = "none"
     align_init_to_normals: bool = False
-    accel: Literal["auto", "eager"] = "eager"
     use_absgrad: bool = False
     """gsplat's `gradient_2dgs` has no absolute-gradient variant (2DGS trainer: absgrad off)."""
     densify_grad_thresh: float = 0.0002
