@@ -30,7 +30,7 @@ from typing import Dict, List
 
 import torch
 
-from offline import splatfacto_offline  # noqa: F401  (no LPIPS download on an offline machine)
+from stars_gs_ns.evaluation.lpips import offline_lpips_for_splatfacto
 
 LAUNCHES = ("cudaLaunchKernel", "cudaLaunchKernelExC", "cuLaunchKernel", "cuLaunchKernelEx", "cudaGraphLaunch",
             "cudaMemcpyAsync", "cudaMemsetAsync", "cudaLaunchCooperativeKernel")
@@ -40,6 +40,7 @@ SYNC_WORDS = ("Synchronize", "cudaMemcpy ", "cudaMemcpy2D")
 def build_trainer(data: Path, out: Path, method: str, accel: str, rasterizer: str = "auto"):
     from stars_gs_ns.training.launch import demo_config
 
+    offline_lpips_for_splatfacto()  # splatfacto builds LPIPS at set-up: no download on an offline machine
     config = demo_config(data, out, 10000, method, rasterizer, overrides={} if method == "splatfacto" else
                          {"pipeline.model.accel": accel})
     if not torch.cuda.is_available():
