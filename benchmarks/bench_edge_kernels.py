@@ -18,7 +18,7 @@ import time
 import torch
 import torch.nn.functional as F
 
-from stars_gs_ns.model.gaussian_geometry import gaussian_normals
+from stars_gs_ns.geometry.gaussians import gaussian_normals
 from stars_gs_ns.neighbourhood import kernels, losses
 from stars_gs_ns.neighbourhood.accel import CompiledOnCuda
 

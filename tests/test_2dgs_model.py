@@ -76,7 +76,7 @@ def test_method_is_registered_with_its_own_name():
 
 
 def test_two_dgs_schedule_scales_the_start_steps():
-    from stars_gs_ns.training.schedule import two_dgs_schedule
+    from stars_gs_ns.model.schedule import two_dgs_schedule
 
     assert two_dgs_schedule(30000) == {}
     assert two_dgs_schedule(3000) == {"pipeline.model.dist_start_step": 300, "pipeline.model.normal_start_step": 700}

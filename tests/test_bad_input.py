@@ -19,11 +19,11 @@ import pycolmap
 import pytest
 from PIL import Image
 
-from stars_gs_ns.data.colmap_check import ColmapModelError
 from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
-from stars_gs_ns.data.errors import StarsDataError
 from stars_gs_ns.partition import io
+from stars_gs_ns.partition.colmap_check import ColmapModelError
 from stars_gs_ns.partition.compute import PartitionConfig, compute_partition
+from stars_gs_ns.utils.errors import StarsDataError
 
 STARS_GS = str(Path(sys.executable).parent / "stars-gs")
 

@@ -31,7 +31,7 @@ def test_bad_method_names_say_what_to_write(name, message):
 def test_variant_overrides_reach_the_trainer_config(tmp_path, monkeypatch):
     """train_for_demo applies a variant's overrides on top of the method's schedule."""
     from stars_gs_ns.training import launch
-    from stars_gs_ns.training.schedule import neighbourhood_schedule
+    from stars_gs_ns.model.schedule import neighbourhood_schedule
 
     seen = {}
     monkeypatch.setattr(launch, "build_config", lambda **kw: seen.update(kw) or kw)  # what demo_config builds

@@ -16,7 +16,6 @@ from PIL import Image
 
 import stars_gs_ns.data.dataparser as dp_module
 from stars_gs_ns.data.dataparser import StarsColmapDataParser, StarsColmapDataParserConfig
-from stars_gs_ns.data.errors import StarsDataError
 from stars_gs_ns.data.transforms import (
     from_colmap_frame,
     load_dataparser_transform,
@@ -24,6 +23,7 @@ from stars_gs_ns.data.transforms import (
     mesh_to_colmap_frame,
     to_colmap_frame,
 )
+from stars_gs_ns.utils.errors import StarsDataError
 
 CALITERRA = Path("/work/shared/data/caliterra")
 REPO = Path(__file__).resolve().parents[1]

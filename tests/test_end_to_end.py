@@ -230,7 +230,7 @@ def test_ns_viewer_loads_checkpoint(trained):
 def test_camera_recovered_from_ray_bundle():
     from nerfstudio.cameras.cameras import Cameras
 
-    from stars_gs_ns.model.gaussian_geometry import quat_to_rotmat
+    from stars_gs_ns.geometry.gaussians import quat_to_rotmat
     from stars_gs_ns.model.ray_bundle import camera_from_ray_bundle
 
     R = quat_to_rotmat(torch.tensor([[0.3, -0.5, 0.2, 0.8]]))[0]

@@ -16,7 +16,7 @@ from stars_gs_ns.export.gaussians import (
     rotmat_to_quat,
     sh_band_rotations,
 )
-from stars_gs_ns.model.gaussian_geometry import quat_to_rotmat
+from stars_gs_ns.geometry.gaussians import quat_to_rotmat
 from stars_gs_ns.render.sh import eval_sh
 
 

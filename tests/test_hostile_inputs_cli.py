@@ -21,10 +21,10 @@ from PIL import Image
 
 from stars_gs_ns import cli
 from stars_gs_ns.benchmark.run import Benchmark
-from stars_gs_ns.data.colmap_check import ColmapModelError, check_images
 from stars_gs_ns.export.mesh import ExportMesh
 from stars_gs_ns.export.tsdf import TSDFParams
 from stars_gs_ns.partition import io
+from stars_gs_ns.partition.colmap_check import ColmapModelError, check_images
 from stars_gs_ns.site.command import Train
 
 STARS_GS = str(Path(sys.executable).parent / "stars-gs")

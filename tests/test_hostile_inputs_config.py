@@ -20,11 +20,11 @@ import tyro
 import yaml
 
 from stars_gs_ns.cli import Commands, EvalImages
-from stars_gs_ns.data.errors import StarsDataError
 from stars_gs_ns.evaluation.geometry_cli import EvalGeometry
 from stars_gs_ns.export.gaussians import ExportGaussians
 from stars_gs_ns.export.mesh import ExportMesh, ExportViews
 from stars_gs_ns.export.regions import ExportRegions
+from stars_gs_ns.utils.errors import StarsDataError
 
 STARS_GS = str(Path(sys.executable).parent / "stars-gs")
 RUN = Path("tiny") / "stars-gs" / "latest"

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from stars_gs_ns import render
-from stars_gs_ns.model.gaussian_geometry import gaussian_normals, orient_towards, quat_to_rotmat, shortest_axis
+from stars_gs_ns.geometry.gaussians import gaussian_normals, orient_towards, quat_to_rotmat, shortest_axis
 from stars_gs_ns.partition.features import covariance_features
 
 

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
-from stars_gs_ns.model.gaussian_geometry import gaussian_normals
+from stars_gs_ns.geometry.gaussians import gaussian_normals
 from stars_gs_ns.neighbourhood.losses import (
     depth_normal_consistency_loss,
     depth_normals,
@@ -456,7 +456,7 @@ def test_graph_losses_and_grads_match_autograd():
 
 
 def test_gaussian_normals_vjp_matches_autograd():
-    from stars_gs_ns.model.gaussian_geometry import gaussian_normals_vjp
+    from stars_gs_ns.geometry.gaussians import gaussian_normals_vjp
 
     g = torch.Generator().manual_seed(12)
     quats = (3 * torch.randn(50, 4, generator=g, dtype=torch.float64)).requires_grad_()  # unnormalized

@@ -6,8 +6,8 @@ from __future__ import annotations
 import torch
 from test_model_parts import _nadir_camera
 
-from stars_gs_ns.model.gaussian_geometry import gaussian_normals, quats_from_normals
-from stars_gs_ns.training.schedule import ramp_weight
+from stars_gs_ns.geometry.gaussians import gaussian_normals, quats_from_normals
+from stars_gs_ns.regularization.weights import ramp_weight
 
 
 def _model(n=80, seed=0, **overrides):
@@ -372,7 +372,7 @@ def test_stars_gs_densifies_every_250_steps_with_splatfacto_reset_period():
     at the full schedule (config defaults) and in the scaled one the benchmark and regions use."""
     from nerfstudio.models.splatfacto import SplatfactoModelConfig
 
-    from stars_gs_ns.training.schedule import neighbourhood_schedule, short_schedule
+    from stars_gs_ns.model.schedule import neighbourhood_schedule, short_schedule
     from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 
     cfg, splat = StarsGSModelConfig(), SplatfactoModelConfig()

@@ -51,7 +51,7 @@ def _ns_train_config(*args):
 
 
 def _schedule(model_config) -> dict:
-    from stars_gs_ns.training.schedule import run_schedule
+    from stars_gs_ns.model.schedule import run_schedule
 
     out = {}
     for key in run_schedule(1000):
@@ -64,7 +64,8 @@ def _schedule(model_config) -> dict:
 
 
 def test_ns_train_at_10k_steps_turns_both_terms_on():
-    from stars_gs_ns.training.schedule import follow_run_length, ramp_weight
+    from stars_gs_ns.model.schedule import follow_run_length
+    from stars_gs_ns.regularization.weights import ramp_weight
 
     config = _ns_train_config("--max-num-iterations", "10000")
     model = config.pipeline.model
@@ -81,7 +82,7 @@ def test_ns_train_schedule_equals_the_benchmark_schedule(iterations):
     """The benchmark sets short_schedule + neighbourhood_schedule as overrides (launch.train_for_demo);
     ns-train's run-length scaling gives the same steps, and they survive the model's own scaling."""
     from stars_gs_ns.training.launch import build_config
-    from stars_gs_ns.training.schedule import follow_run_length, neighbourhood_schedule, short_schedule
+    from stars_gs_ns.model.schedule import follow_run_length, neighbourhood_schedule, short_schedule
 
     bench = build_config("scene", "out", iterations,
                          extra={**short_schedule(iterations), **neighbourhood_schedule(iterations)})
@@ -94,7 +95,7 @@ def test_ns_train_schedule_equals_the_benchmark_schedule(iterations):
 
 
 def test_explicit_steps_are_kept():
-    from stars_gs_ns.training.schedule import follow_run_length
+    from stars_gs_ns.model.schedule import follow_run_length
 
     config = _ns_train_config("--max-num-iterations", "10000", "--pipeline.model.surf-start-step", "9000")
     follow_run_length(config.pipeline.model, 10000)
@@ -203,7 +204,7 @@ def _gaussians(n=40, seed=0, spread=1.0):
 
 
 def test_sum_reduction_is_the_papers_double_sum_over_i_and_j_in_n_i():
-    from stars_gs_ns.model.gaussian_geometry import gaussian_normals
+    from stars_gs_ns.geometry.gaussians import gaussian_normals
     from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
 
     params = _gaussians()

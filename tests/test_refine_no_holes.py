@@ -52,7 +52,7 @@ def pair():
     cams = [_camera(-0.2), _camera(0.2)]
     whole = R.BandParams(ma.gauss_params, torch.arange(len(ma.means)))
     with torch.no_grad():
-        imgs = [R.render_band(ma, whole, c, R._backend(ma))["rgb"] for c in cams]
+        imgs = [R.render_band(ma, whole, c, render.model_backend(ma))["rgb"] for c in cams]
     band_xyz = np.stack([np.zeros(20), np.linspace(-1, 1, 20), np.zeros(20)], 1)
     return ma, mb, cams, imgs, band_xyz
 
@@ -139,7 +139,7 @@ def test_the_guard_reverts_gaussians_that_moved_away(pair):
         params.train_params["means"].add_(torch.tensor([0.0, 0.0, 10.0]))  # behind the cameras
         params.train_params["opacities"].add_(2.0)  # higher than before: restoring it changes nothing
     moved = {k: v.detach().clone() for k, v in params.train_params.items()}
-    stats = R.guard_coverage(ma, params, cams, R._backend(ma), ALPHA)
+    stats = R.guard_coverage(ma, params, cams, render.model_backend(ma), ALPHA)
     assert stats["uncovered_before_guard"] > 0 and stats["uncovered_after"] == 0 and stats["reverted"] > 0
     assert _lost(ma, params.update(), cams) == 0
     still_moved = (params.train_params["means"] == moved["means"]).all(-1)
@@ -153,7 +153,7 @@ def test_contributors_are_the_gaussians_composited_into_the_pixels(pair):
     tensors = {k: ma.gauss_params[k].detach() for k in R.GEOMETRIC}
     pixels = torch.zeros(H, W, dtype=torch.bool)
     pixels[H // 2, W // 2] = True
-    hit = R.contributors(ma, tensors, cams[0], R._backend(ma), pixels)
+    hit = R.contributors(ma, tensors, cams[0], render.model_backend(ma), pixels)
     assert 0 < int(hit.sum()) < len(hit)
     # hiding every contributor empties the pixel; hiding all the others leaves it unchanged
     def alpha_without(mask):

@@ -131,7 +131,8 @@ def test_refinement_freezes_everything_outside_the_band_and_lowers_l_ov(run):
 
 def test_merge_keeps_owned_gaussians_and_renders_regions_as_well(run):
     from stars_gs_ns.regularization.photometric import masked_psnr
-    from stars_gs_ns.refine.stage import SceneData, merge_all
+    from stars_gs_ns.merge.stage import merge_all
+    from stars_gs_ns.refine.stage import SceneData
     from stars_gs_ns.merge.ownership import PREFIX, partition_labels
     from stars_gs_ns.training.region_job import RegionJob
 

@@ -95,7 +95,7 @@ def test_deleted_merged_run_is_rebuilt(site, aerial):
 def test_replaced_checkpoint_redoes_refinement_merge_and_mesh(site, aerial, tmp_path, capsys):
     """A different checkpoint at the same path: the pair, merge and mesh are recomputed from it.
     Before: the old model's band updates were applied to it and the old merge/mesh kept (exit 0)."""
-    from stars_gs_ns.refine.stage import merge_all
+    from stars_gs_ns.merge.stage import merge_all
     from stars_gs_ns.training.region_job import RegionJob
     from stars_gs_ns.utils.fingerprint import file_sha256
 

@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from stars_gs_ns import render
-from stars_gs_ns.model.gaussian_geometry import quat_to_rotmat
+from stars_gs_ns.geometry.gaussians import quat_to_rotmat
 from stars_gs_ns.render.surface_depth import ray_peak_depth
 
 

@@ -24,7 +24,7 @@ def test_method_is_registered_with_the_graph_and_l_bin_on():
 
 
 def test_surfel_schedule_scales_the_graph_and_surface_starts_but_keeps_2dgs_rhythm():
-    from stars_gs_ns.training.schedule import neighbourhood_schedule, surfel_schedule, two_dgs_schedule
+    from stars_gs_ns.model.schedule import neighbourhood_schedule, surfel_schedule, two_dgs_schedule
 
     s = surfel_schedule(10000)
     assert s["pipeline.model.neighbourhood.start"] == 2333 and s["pipeline.model.surf_start_step"] == 5000

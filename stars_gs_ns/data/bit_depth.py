@@ -27,7 +27,7 @@ from typing import Dict, List, Sequence
 import cv2
 import numpy as np
 
-from stars_gs_ns.data.errors import StarsDataError
+from stars_gs_ns.utils.errors import StarsDataError
 from stars_gs_ns.utils.fingerprint import file_stamp
 
 SUFFIX = "_8bit"

@@ -24,8 +24,8 @@ from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from nerfstudio.utils.rich_utils import CONSOLE
 from PIL import Image, UnidentifiedImageError
 
-from stars_gs_ns.data.errors import StarsDataError
 from stars_gs_ns.partition.io import load_partition
+from stars_gs_ns.utils.errors import StarsDataError
 
 
 @dataclass

@@ -12,8 +12,8 @@ Differences from nerfstudio's ``colmap`` dataparser:
   temporary folder, then renamed);
 * 16-bit PNG images (which nerfstudio reads as black or noise) are read from an 8-bit copy,
   ``images_8bit/``, written the same way (:mod:`stars_gs_ns.data.bit_depth`);
-* dataset problems raise :class:`~stars_gs_ns.data.errors.StarsDataError` with a one-line fix; the
-  model is validated before it is read (:mod:`stars_gs_ns.data.colmap_check`: truncated / zero-byte
+* dataset problems raise :class:`~stars_gs_ns.utils.errors.StarsDataError` with a one-line fix; the
+  model is validated before it is read (:mod:`stars_gs_ns.partition.colmap_check`: truncated / zero-byte
   ``.bin`` files, focal length or image size <= 0, fewer than 2 registered images, image files that do
   not open or differ in size from their camera), and points with NaN / inf coordinates are dropped with
   a message that counts them.
@@ -48,14 +48,15 @@ from nerfstudio.data.utils import colmap_parsing_utils as colmap_utils
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from stars_gs_ns.data.bit_depth import SUFFIX, ensure_8bit_copy, sixteen_bit_pngs
-from stars_gs_ns.data.colmap_check import (
+from stars_gs_ns.partition.colmap_check import (
     check_cameras,
     check_images,
     check_min_images,
     check_model_files,
     check_unique_names,
 )
-from stars_gs_ns.data.errors import StarsDataError
+from stars_gs_ns.partition.io import model_format
+from stars_gs_ns.utils.errors import StarsDataError
 
 # Model folders tried (relative to --data) when colmap_path is left at its default.
 COLMAP_PATH_CANDIDATES: Tuple[Path, ...] = (Path("colmap/sparse/0"), Path("sparse/0"), Path("sparse"))
@@ -83,15 +84,6 @@ class StarsColmapDataParserConfig(ColmapDataParserConfig):
         df = self.downscale_factor
         if df is not None and (int(df) != df or df < 1):
             raise StarsDataError(f"--downscale-factor must be an integer >= 1, got {df}; pass 1, 2, 4, ... or leave it unset")
-
-
-def _model_format(folder: Path) -> Optional[str]:
-    """'bin' / 'txt' when ``folder`` holds a COLMAP model (cameras, images, points3D), else None.
-    Binary wins when both are present, matching nerfstudio's points3D reader."""
-    for ext in ("bin", "txt"):
-        if all((folder / f"{name}.{ext}").is_file() for name in ("cameras", "images", "points3D")):
-            return ext
-    return None
 
 
 def _scaled_size(w: int, h: int, factor: int, mode: str) -> Tuple[int, int]:
@@ -123,7 +115,7 @@ class StarsColmapDataParser(ColmapDataParser):
         for cand in candidates:
             folder = data / cand
             tried.append(str(folder))
-            if _model_format(folder) is not None:
+            if model_format(folder) is not None:
                 if (folder / "cameras.bin").is_file() and (folder / "cameras.txt").is_file():
                     CONSOLE.log(
                         f"[yellow]{folder} holds both binary and text COLMAP files; nerfstudio reads cameras/images "
@@ -252,7 +244,7 @@ class StarsColmapDataParser(ColmapDataParser):
             check_images(check, sizes)
 
     def _load_3D_points(self, colmap_path: Path, transform_matrix: torch.Tensor, scale_factor: float):
-        fmt = _model_format(colmap_path) or ("bin" if (colmap_path / "points3D.bin").exists() else "txt")
+        fmt = model_format(colmap_path) or ("bin" if (colmap_path / "points3D.bin").exists() else "txt")
         if fmt == "bin":
             points = colmap_utils.read_points3D_binary(colmap_path / "points3D.bin")
         else:

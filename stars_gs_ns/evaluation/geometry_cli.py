@@ -23,7 +23,7 @@ material, in ``geometry.json`` ``"by_class"``. Material names come from ``"mater
 the generator's table (:data:`stars_gs_ns.synthetic.aerial.MATERIALS`). Without the property
 the per-class part is absent.
 
-Every input problem raises :class:`stars_gs_ns.data.errors.StarsDataError` (a ``ValueError``)
+Every input problem raises :class:`stars_gs_ns.utils.errors.StarsDataError` (a ``ValueError``)
 with a one-line message saying what is wrong and how to fix it.
 """
 
@@ -37,7 +37,6 @@ from typing import Any, Dict, Optional, Tuple
 import numpy as np
 import trimesh
 
-from stars_gs_ns.data.errors import StarsDataError
 from stars_gs_ns.evaluation.geometry import (
     CLASSES,
     MAX_SAMPLES,
@@ -48,6 +47,7 @@ from stars_gs_ns.evaluation.geometry import (
     write_report_png,
 )
 from stars_gs_ns.synthetic.aerial import MATERIALS
+from stars_gs_ns.utils.errors import StarsDataError
 
 MESH_SUFFIXES = {".ply", ".obj", ".off", ".stl", ".gltf", ".glb"}
 MAX_EXTENT_RATIO = 10.0

@@ -1,9 +1,9 @@
 """Seam metrics: how good the surface is inside the overlap bands between regions, as numbers.
 
 The whole-site pipeline trains each region of a partition on its own, refines the overlap band of
-every neighbouring pair and merges (:mod:`stars_gs_ns.refine.stage`); a seam shows up
-as a surface that is worse -- missing, doubled, raised or sunk -- where two regions meet. This
-module scores a mesh *inside each pair's band* and *away from all bands* with the protocol of
+every neighbouring pair and merges (:mod:`stars_gs_ns.refine.stage`, :mod:`stars_gs_ns.merge.stage`);
+a seam shows up as a surface that is worse -- missing, doubled, raised or sunk -- where two regions
+meet. This module scores a mesh *inside each pair's band* and *away from all bands* with the protocol of
 :mod:`stars_gs_ns.evaluation.geometry` (same sampling, crop, ``tau / 2`` downsampling and
 nearest-neighbour distances; its :func:`~stars_gs_ns.evaluation.geometry.evaluate_geometry` is run
 once and its per-point distances are split by where the points lie), plus a height-map (DSM) error
@@ -70,7 +70,6 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from scipy.spatial import cKDTree
 
-from stars_gs_ns.data.errors import StarsDataError
 from stars_gs_ns.evaluation.geometry import (
     SAMPLES_PER_TAU2,
     GeometryResult,
@@ -81,10 +80,11 @@ from stars_gs_ns.evaluation.geometry import (
     sample_mesh,
 )
 from stars_gs_ns.evaluation.geometry_cli import load_crop, load_mesh_or_points, load_points
+from stars_gs_ns.partition.compute import partition_frame
 from stars_gs_ns.partition.frame import SiteFrame
 from stars_gs_ns.partition.io import check_partition_scene, load_colmap, load_partition, scene_model_dir
-from stars_gs_ns.partition.compute import partition_frame
 from stars_gs_ns.utils.atomic import atomic_file
+from stars_gs_ns.utils.errors import StarsDataError
 
 __all__ = [
     "AWAY",
@@ -201,7 +201,7 @@ class BandMasks:
 
     Attributes:
         pairs: ``[(a, b)]`` region ids of each band, ``a < b``, in ``partitions.json`` order sorted
-            (as ``refine_stage._pairs``).
+            (as ``refine.stage.band_pairs``).
         points: per band, its points' ground coordinates ``[M_i, 3]`` (XY + height).
         radii: ``[B]`` band radius.
         frame: ground frame: ``p_ground = frame.to_site(p)`` (identity: COLMAP/scene axes, z up).
@@ -647,7 +647,7 @@ def load_bands(partition_dir: Union[str, Path], scene_dir: Optional[Union[str, P
             some point (then ``sparse/0`` etc. via :func:`stars_gs_ns.partition.io.load_colmap`).
 
     Returns:
-        ``(doc, pairs [(a, b)] sorted as refine_stage._pairs, band xyz per pair [M_i, 3],
+        ``(doc, pairs [(a, b)] sorted as refine.stage.band_pairs, band xyz per pair [M_i, 3],
         all partition points [S, 3])``, COLMAP frame.
 
     Raises:

@@ -62,7 +62,8 @@ import yaml
 from nerfstudio.models.splatfacto import get_viewmat
 from scipy.spatial import cKDTree
 
-from stars_gs_ns.refine.boundary import BandParams, _backend, band_membership, band_pixels, render_band
+from stars_gs_ns import render
+from stars_gs_ns.refine.boundary import BandParams, band_membership, band_pixels, render_band
 from stars_gs_ns.utils.atomic import atomic_output_dir
 from stars_gs_ns.utils.safe_config import load_config
 
@@ -267,7 +268,7 @@ def score_band(model_a, model_b, band_a: torch.Tensor, band_b: torch.Tensor, ban
     """
     B = len(band_xyz)
     pa, pb = BandParams(model_a.gauss_params, band_a), BandParams(model_b.gauss_params, band_b)
-    backend = _backend(model_a)
+    backend = render.model_backend(model_a)
     xyz = torch.as_tensor(np.asarray(band_xyz), dtype=torch.float32, device=model_a.device)
     sums = {k: torch.zeros(B, dtype=torch.float64) for k in ("a", "b")}
     count = torch.zeros(B, dtype=torch.long)

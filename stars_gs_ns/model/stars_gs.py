@@ -34,9 +34,10 @@ from nerfstudio.utils.rich_utils import CONSOLE
 
 from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
+from stars_gs_ns.geometry.gaussians import gaussian_normals, quats_from_normals
 from stars_gs_ns.model import budget, camera_tensors, densify
-from stars_gs_ns.model.gaussian_geometry import gaussian_normals, quats_from_normals
 from stars_gs_ns.model.ray_bundle import camera_from_ray_bundle
+from stars_gs_ns.model.schedule import follow_run_length, run_schedule, schedule_line
 from stars_gs_ns.neighbourhood.strategy import (REMOVED_SPEED_MESSAGE, REMOVED_SPEED_OPTIONS, NeighbourhoodConfig,
                                                upgrade_flat_options)
 from stars_gs_ns.partition.compute import seed_point_features
@@ -44,8 +45,8 @@ from stars_gs_ns.partition.features import DENSITY_QUANTILE, covariance_features
 from stars_gs_ns.partition.io import apply_partition_features, partition_diagonal, scene_diagonal
 from stars_gs_ns.regularization.photometric import masked_photometric_loss, masked_psnr
 from stars_gs_ns.regularization.surface import binarization_loss, depth_variance_loss, flatness_loss
+from stars_gs_ns.regularization.weights import ramp_weight
 from stars_gs_ns.render.channels import geometry_features, geometry_maps
-from stars_gs_ns.training.schedule import follow_run_length, ramp_weight, run_schedule, schedule_line
 from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
 
 # Loading a stars-gs config.yml imports this module, before any checkpoint is read.
@@ -119,7 +120,7 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     schedule: Literal["run-length", "fixed"] = "run-length"
     """run-length: the step options still at their 30,000-step defaults (neighbourhood and surface
     starts and ramps, graph rebuilds, densification and warm-ups) are scaled to the trainer's
-    --max-num-iterations when training starts (`training.schedule.run_schedule`, the benchmark's
+    --max-num-iterations when training starts (`model.schedule.run_schedule`, the benchmark's
     and `stars-gs train`'s schedule); fixed: every step option is used as given."""
     max_gaussians: Optional[int] = None
     """Gaussian budget: the model never holds more than this many Gaussians after a densification

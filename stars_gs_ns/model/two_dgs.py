@@ -27,10 +27,11 @@ from nerfstudio.models.splatfacto import get_viewmat
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from stars_gs_ns import render
+from stars_gs_ns.model.schedule import surfel_schedule
 from stars_gs_ns.model.stars_gs import StarsGSModel, StarsGSModelConfig
 from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
-from stars_gs_ns.regularization.two_dgs_losses import distortion_loss, normal_consistency_loss, start_weight
-from stars_gs_ns.training.schedule import surfel_schedule
+from stars_gs_ns.regularization.two_dgs_losses import distortion_loss, normal_consistency_loss
+from stars_gs_ns.regularization.weights import start_weight
 
 # Third log-scale relative to the in-plane ones: the rasterizer ignores it; DefaultStrategy's
 # size tests (max scale), split offsets and 3DGS exports read it, so it must be negligible there.

@@ -35,7 +35,7 @@ from typing import Callable, Optional, Tuple
 import torch
 from torch import Tensor
 
-from stars_gs_ns.model.gaussian_geometry import gaussian_normals, gaussian_normals_vjp
+from stars_gs_ns.geometry.gaussians import gaussian_normals, gaussian_normals_vjp
 from stars_gs_ns.neighbourhood import kernels
 from stars_gs_ns.neighbourhood.losses import graph_losses_and_grads
 

@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.optim import Optimizer
 
-from stars_gs_ns.model.gaussian_geometry import gaussian_normals
+from stars_gs_ns.geometry.gaussians import gaussian_normals
 from stars_gs_ns.neighbourhood import kernels
 from stars_gs_ns.neighbourhood.accel import CompiledOnCuda, GraphReplay, accelerated
 from stars_gs_ns.neighbourhood.losses import align_signs

@@ -31,14 +31,14 @@ from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor
 from typing_extensions import Annotated
 
-from stars_gs_ns.model.gaussian_geometry import gaussian_normals
+from stars_gs_ns.geometry.gaussians import gaussian_normals
 from stars_gs_ns.neighbourhood import kernels
 from stars_gs_ns.neighbourhood.accel import edge_losses_fn
 from stars_gs_ns.neighbourhood.graph import build_graph, interpolate_attributes, update_graph_after_densify
 from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, median_edge_length, paper_sum_factor
 from stars_gs_ns.neighbourhood.modulation import ModulatedStep
 from stars_gs_ns.neighbourhood.overlap import PrecomputedLoss, SideStream
-from stars_gs_ns.training.schedule import ramp_weight
+from stars_gs_ns.regularization.weights import ramp_weight
 
 Accel = Literal["auto", "eager"]
 

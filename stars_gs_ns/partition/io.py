@@ -10,7 +10,7 @@
   COLMAP's measured keypoints, as stored (distorted image, pixel centres at +0.5).
 * Points are sorted by COLMAP ``point3D_id``; the observations of a point (its track, CSR layout) are
   ordered by view index. Observations in unregistered images are dropped.
-* The model is validated before it is read (:mod:`stars_gs_ns.data.colmap_check`): truncated or
+* The model is validated before it is read (:mod:`stars_gs_ns.partition.colmap_check`): truncated or
   zero-byte ``.bin`` files, cameras with focal length or size <= 0, models with fewer than two
   registered images and an image name registered twice fail at once with one line naming the file.
   Points with NaN / inf coordinates are dropped with a warning that counts them (the rest of the
@@ -32,7 +32,7 @@ from typing import Dict, Optional, Tuple
 import numpy as np
 from nerfstudio.data.utils import colmap_parsing_utils as colmap
 
-from stars_gs_ns.data.colmap_check import (
+from stars_gs_ns.partition.colmap_check import (
     check_cameras,
     check_images,
     check_min_images,
@@ -54,13 +54,18 @@ MODEL_CANDIDATES: Tuple[str, ...] = ("sparse/0", "colmap/sparse/0", "sparse")
 _MODEL_FILES = ("cameras", "images", "points3D")
 
 
-def _has_model_ext(folder: Path, ext: str) -> bool:
-    return all((folder / f"{name}.{ext}").is_file() for name in _MODEL_FILES)
+def model_format(folder: Path) -> Optional[str]:
+    """'bin' / 'txt' when ``folder`` holds a COLMAP model (cameras, images, points3D), else None.
+    Binary wins when both are present, matching nerfstudio's points3D reader."""
+    for ext in ("bin", "txt"):
+        if all((folder / f"{name}.{ext}").is_file() for name in _MODEL_FILES):
+            return ext
+    return None
 
 
 def has_model(folder: Path) -> bool:
     """Does ``folder`` hold a COLMAP model (cameras, images, points3D; .bin or .txt)?"""
-    return _has_model_ext(folder, "bin") or _has_model_ext(folder, "txt")
+    return model_format(folder) is not None
 
 
 def find_model_dir(data_dir: Path, model_dir: Optional[Path] = None) -> Path:

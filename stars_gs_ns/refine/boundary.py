@@ -273,10 +273,6 @@ def band_render_loss(rendered: torch.Tensor, gt: torch.Tensor, pixels: torch.Ten
     return masked_photometric_loss(rendered, gt, pixels[..., None], ssim, config.ssim_lambda)
 
 
-def _backend(model) -> render.Backend:
-    return model.backend if hasattr(model, "backend") else render.resolve_backend("auto", model.device)
-
-
 def _pair_params(model_a, model_b, band_xyz, spacing, config: RefineConfig) -> Tuple[BandParams, BandParams]:
     """The two models' Gaussians with their band rows (within band_radius_factor x spacing) trainable."""
     return tuple(BandParams(m.gauss_params, band_gaussians(m.means, band_xyz, config.band_radius_factor * sp))
@@ -307,7 +303,7 @@ def refine_pair(model_a, model_b, band_xyz: np.ndarray, cameras: Sequence, image
     """
     if len(cameras) == 0:
         raise ValueError("the band has no co-visible view; re-run `stars-gs partition` with a larger --band-grow")
-    backend = _backend(model_a)
+    backend = render.model_backend(model_a)
     pa, pb = _pair_params(model_a, model_b, band_xyz, spacing, config)
     groups = [{"params": [p[k] for p in (pa.train_params, pb.train_params)], "lr": LEARNING_RATES[k]}
               for k in GEOMETRIC]
@@ -444,7 +440,7 @@ def coverage_summary(per_model: Dict[str, Dict[str, int]], config: RefineConfig)
 
 def mean_l_ov(model_a, model_b, band_xyz, cameras, spacing, config: RefineConfig) -> float:
     """L_ov averaged over all co-visible views (no gradient): the before/after figure."""
-    backend = _backend(model_a)
+    backend = render.model_backend(model_a)
     pa, pb = _pair_params(model_a, model_b, band_xyz, spacing, config)
     vals = []
     with torch.no_grad():

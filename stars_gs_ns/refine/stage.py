@@ -1,12 +1,9 @@
-"""The refinement and merge stages of `stars-gs train` (file handling around `stars_gs_ns.refine.boundary` and `stars_gs_ns.merge.ownership`).
+"""The refinement stage of `stars-gs train` (file handling around `stars_gs_ns.refine.boundary`).
 
 Each adjacent pair's refinement is stored as `refine/pair_A_B.pt` (written atomically) holding the
 refined band rows of both models; pairs run in a fixed order and a pair starts from its regions'
-checkpoints plus the updates of the earlier pairs that touch them. The merge applies all updates
-to the region checkpoints and keeps each region's owned Gaussians (see `merge.ownership`); inside
-the bands the merge rule (`--merge`: nearest-point, band-render, renormalise; `merge.ownership`
-says what each does) decides, and the merge result (in run.json, and each pair's entry there
-under "merge") records per pair how many band Gaussians each region had and kept.
+checkpoints plus the updates of the earlier pairs that touch them. The merge stage
+(`stars_gs_ns.merge.stage`) applies all updates to the region checkpoints.
 
 Each pair's results (the pair file and its run.json entry) record the no-holes guard's counts
 (`refine.boundary.guard_coverage`): pixels of the band views covered before refinement, those
@@ -32,14 +29,11 @@ from nerfstudio.data.datasets.base_dataset import InputDataset
 from tqdm import tqdm
 
 from stars_gs_ns.data.datamanager import match_views
-from stars_gs_ns.merge.ownership import (MERGE_RULES, PREFIX, band_rule_masks, merge_region_gaussians, partition_labels,
-                                       score_band, write_merged_run)
-from stars_gs_ns.refine.boundary import GEOMETRIC, RefineConfig, apply_update, mean_l_ov, median_spacing, refine_pair
 from stars_gs_ns.partition.io import load_partition
+from stars_gs_ns.refine.boundary import RefineConfig, apply_update, mean_l_ov, median_spacing, refine_pair
 from stars_gs_ns.training.region_job import RegionJob
 from stars_gs_ns.utils.atomic import atomic_file
-from stars_gs_ns.utils.checkpoints import load_checkpoint, load_safely, load_trained_pipeline
-from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
+from stars_gs_ns.utils.checkpoints import load_safely, load_trained_pipeline
 from stars_gs_ns.utils.safe_config import load_config
 
 
@@ -105,7 +99,8 @@ def region_results(jobs: List[RegionJob]) -> Dict[int, dict]:
     return out
 
 
-def _pairs(partition: dict) -> List[Tuple[int, int, dict]]:
+def band_pairs(partition: dict) -> List[Tuple[int, int, dict]]:
+    """The partition's bands as (lower region id, higher region id, band), in the order pairs are refined."""
     return sorted((min(b["regions"]), max(b["regions"]), b) for b in partition["bands"])
 
 
@@ -124,7 +119,7 @@ def refine_all(out: Path, part_dir: Path, jobs: List[RegionJob], config: RefineC
     manifest.save()
     t_stage = time.time()
     scene, files, keys = None, [], {}
-    for a, b, band in _pairs(partition):
+    for a, b, band in band_pairs(partition):
         path = folder / f"pair_{a:03d}_{b:03d}.pt"
         earlier = [f for f in files if _touches(f, a, b)]
         key = _key([fps[a], fps[b], vars(config), band["point_ids"][:50],
@@ -143,7 +138,7 @@ def refine_all(out: Path, part_dir: Path, jobs: List[RegionJob], config: RefineC
         ma, mb = (load_region_model(Path(results[r]["config"]), Path(results[r]["checkpoint"]),
                                     f"delete {results[r]['checkpoint']} to retrain region {r}") for r in (a, b))
         for f in earlier:
-            _apply_file(f, {a: (ma.gauss_params, fps[a]), b: (mb.gauss_params, fps[b])})
+            apply_pair_file(f, {a: (ma.gauss_params, fps[a]), b: (mb.gauss_params, fps[b])})
         cams, imgs = scene.views(band["views"])
         band_xyz = scene.points(band["point_ids"])
         spacing = (median_spacing(scene.points(regions[a]["point_ids"])),
@@ -192,7 +187,7 @@ def _touches(path: Path, a: int, b: int) -> bool:
     return bool({ra, rb} & {a, b})
 
 
-def _apply_file(path: Path, targets: Dict[int, Tuple[Dict[str, torch.Tensor], str]]) -> None:
+def apply_pair_file(path: Path, targets: Dict[int, Tuple[Dict[str, torch.Tensor], str]]) -> None:
     """Apply a pair's update file to the regions of `targets` (region id -> (name -> [N, ...],
     fingerprint of the checkpoint they come from)); an update for another model is refused."""
     doc = load_pair(path)
@@ -201,80 +196,3 @@ def _apply_file(path: Path, targets: Dict[int, Tuple[Dict[str, torch.Tensor], st
         if rid in targets:
             tensors, model = targets[rid]
             apply_update(tensors, upd, model=model, source=str(path))
-
-
-def merge_all(out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Path], rule: str = "nearest-point",
-              band_radius_factor: float = 3.0) -> dict:
-    """Apply the refinement updates to the region checkpoints, keep each region's Gaussians under
-    the merge `rule` (`merge.ownership`; band radius = `band_radius_factor` x the region's median SfM
-    spacing, as the refinement), write the merged run; returns {"config", "gaussians", "owned"
-    (kept per region), "rule", "pairs" ("A-B" -> band Gaussians and kept band Gaussians per
-    region), "checkpoint", ...}."""
-    if rule not in MERGE_RULES:
-        raise ValueError(f"--merge {rule!r}: choose one of {', '.join(MERGE_RULES)}")
-    t0 = time.time()
-    results = region_results(jobs)
-    states, steps = {}, []
-    for rid, res in results.items():
-        ckpt = load_checkpoint(res["checkpoint"], f"delete {res['checkpoint']} to retrain region {rid}")
-        states[rid] = dict(ckpt["pipeline"])
-        steps.append(int(ckpt["step"]))
-    # the checkpoints were just loaded for this merge: their tensors can be updated in place
-    gaussians = {rid: ({k: st[PREFIX + k] for k in GEOMETRIC}, results[rid]["checkpoint_sha256"])
-                 for rid, st in states.items()}
-    for path in updates:
-        _apply_file(path, gaussians)
-    device = torch.device("cuda" if rule == "band-render" and torch.cuda.is_available() else "cpu")
-    scene = SceneData(Path(results[min(results)]["config"]), device)
-    partition = load_partition(part_dir)
-    rows, labels = partition_labels(partition, scene.ids)
-    keeps, opacities, pairs = band_rule_keeps(rule, states, results, partition, scene, scene.xyz[rows], labels,
-                                              band_radius_factor)
-    merged, owned = merge_region_gaussians(states, scene.xyz[rows], labels, keeps=keeps, opacities=opacities)
-    config = write_merged_run(Path(results[min(results)]["config"]), merged, max(steps), out)
-    ckpt = merged_checkpoint(config)
-    return {"config": str(config), "gaussians": int(merged[PREFIX + "means"].shape[0]),
-            "owned": {str(k): v for k, v in owned.items()}, "rule": rule, "pairs": pairs,
-            "seconds": round(time.time() - t0, 2), "checkpoint": str(ckpt),
-            "checkpoint_sha256": file_sha256(ckpt), "checkpoint_stamp": file_stamp(ckpt)}
-
-
-def band_rule_keeps(rule: str, states: Dict[int, Dict[str, torch.Tensor]], results: Dict[int, dict], partition: dict,
-                    scene: SceneData, point_xyz: np.ndarray, point_labels: np.ndarray, band_radius_factor: float
-                    ) -> Tuple[Dict[int, torch.Tensor], Dict[int, torch.Tensor], Dict[str, dict]]:
-    """`merge.ownership.band_rule_masks` on the (updated) region `states` of a partition: bands and
-    radii as the refinement has them; for band-render each pair's two models are loaded (with the
-    updates) and rendered on the band's co-visible views."""
-    regions = {int(r["id"]): r for r in partition["regions"]}
-    radius = {rid: band_radius_factor * median_spacing(scene.points(regions[rid]["point_ids"])) for rid in states}
-    pairs = {(a, b): band for a, b, band in _pairs(partition) if a in states and b in states}
-    bands = {p: scene.points(band["point_ids"]) for p, band in pairs.items()}
-
-    def scorer(a: int, b: int, ia: torch.Tensor, ib: torch.Tensor) -> dict:
-        ma, mb = (_merge_model(results[r], states[r]) for r in (a, b))
-        cams, imgs = scene.views(pairs[(a, b)]["views"])
-        scores = score_band(ma, mb, ia, ib, bands[(a, b)], cams, imgs, depth_tol=max(radius[a], radius[b]))
-        return {**scores, "views": len(cams)}
-
-    means = {rid: st[PREFIX + "means"] for rid, st in states.items()}
-    opacities = {rid: st[PREFIX + "opacities"] for rid, st in states.items()}
-    return band_rule_masks(rule, means, opacities, bands, radius, point_xyz, point_labels,
-                           scorer if rule == "band-render" else None)
-
-
-def _merge_model(result: dict, state: Dict[str, torch.Tensor]):
-    """A region's model holding the Gaussians of `state` (its checkpoint with the updates applied)."""
-    model = load_region_model(Path(result["config"]), Path(result["checkpoint"]),
-                              f"delete {result['checkpoint']} to retrain its region")
-    with torch.no_grad():
-        for k in GEOMETRIC:
-            model.gauss_params[k].data.copy_(state[PREFIX + k].to(model.gauss_params[k].device))
-    return model
-
-
-def merged_checkpoint(config: Path) -> Path:
-    """The checkpoint of the merged run whose config is `config` (there is exactly one)."""
-    found = sorted((Path(config).parent / "nerfstudio_models").glob("step-*.ckpt"))
-    if not found:
-        raise ValueError(f"the merged run {Path(config).parent} has no checkpoint; delete it and rerun to merge again")
-    return found[-1]

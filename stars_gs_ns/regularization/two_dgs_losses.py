@@ -28,9 +28,3 @@ def normal_consistency_loss(render_normals: Tensor, surf_normals: Tensor, alpha:
     Both normal maps in the same frame. Returns [].
     """
     return (1.0 - (render_normals * surf_normals * alpha.detach()).sum(dim=-1)).mean()
-
-
-def start_weight(step: int, start: int, lam: float) -> float:
-    """lam after `start` steps (strictly after, as gsplat's trainer), else 0."""
-    return lam if step > start else 0.0
-

@@ -37,6 +37,12 @@ def resolve_backend(choice: BackendChoice, device: torch.device | str) -> Backen
     return choice
 
 
+def model_backend(model) -> Backend:
+    """The rasterizer `model` renders with: its own (a stars-gs model's `backend`), else auto for its
+    device (nerfstudio's splatfacto has no such choice)."""
+    return model.backend if hasattr(model, "backend") else resolve_backend("auto", model.device)
+
+
 def rasterization(backend: Backend, **kwargs):
     """Render with the chosen backend; arguments and returns as `gsplat.rendering.rasterization`."""
     if backend == "gsplat":

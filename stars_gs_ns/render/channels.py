@@ -9,7 +9,7 @@ from typing import Dict
 import torch
 from torch import Tensor
 
-from stars_gs_ns.model.gaussian_geometry import gaussian_normals, orient_towards
+from stars_gs_ns.geometry.gaussians import gaussian_normals, orient_towards
 from stars_gs_ns.regularization.surface import depth_variance
 
 

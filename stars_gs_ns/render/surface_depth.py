@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from stars_gs_ns.model.gaussian_geometry import quat_to_rotmat
+from stars_gs_ns.geometry.gaussians import quat_to_rotmat
 
 
 def ray_peak_depth(ids: Tensor, means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor,

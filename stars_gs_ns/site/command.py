@@ -54,12 +54,14 @@ from typing_extensions import Annotated
 from stars_gs_ns.data.gsd import ground_sample_distance
 from stars_gs_ns.export.mesh import VOXEL_GSD, extract_mesh, gsd_voxel
 from stars_gs_ns.export.tsdf import TSDFParams, crop_error
+from stars_gs_ns.merge.stage import merge_all
+from stars_gs_ns.model.schedule import neighbourhood_schedule, short_schedule
 from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 from stars_gs_ns.partition import io
-from stars_gs_ns.partition.io import load_partition
 from stars_gs_ns.partition.compute import PartitionConfig, compute_partition, fingerprint, write_partition
+from stars_gs_ns.partition.io import load_partition
 from stars_gs_ns.refine.boundary import RefineConfig
-from stars_gs_ns.refine.stage import merge_all, refine_all, region_results
+from stars_gs_ns.refine.stage import refine_all, region_results
 from stars_gs_ns.site import plan as planning
 from stars_gs_ns.site.executors import make_executor, visible_gpus
 from stars_gs_ns.site.progress import RegionTable
@@ -67,7 +69,7 @@ from stars_gs_ns.site.size import fit_partition, region_cap
 from stars_gs_ns.training.ablations import method_overrides
 from stars_gs_ns.training.launch import build_config, parse_overrides, set_dotted
 from stars_gs_ns.training.region_job import RegionJob
-from stars_gs_ns.training.schedule import neighbourhood_schedule, refine_steps, short_schedule
+from stars_gs_ns.training.schedule import refine_steps
 from stars_gs_ns.utils.atomic import atomic_write_text
 from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
 from stars_gs_ns.utils.lock import RunLock

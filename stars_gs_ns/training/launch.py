@@ -13,10 +13,10 @@ from method_configs.stars_2dgs import stars_2dgs_trainer_config, stars_surfels_t
 from method_configs.stars_gs import stars_gs_trainer_config
 from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
 from stars_gs_ns.model.budget import check_max_gaussians
+from stars_gs_ns.model.schedule import neighbourhood_schedule, short_schedule, surfel_schedule, two_dgs_schedule
 from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 from stars_gs_ns.neighbourhood.strategy import legacy_option
 from stars_gs_ns.training.ablations import method_overrides
-from stars_gs_ns.training.schedule import neighbourhood_schedule, short_schedule, surfel_schedule, two_dgs_schedule
 
 
 def set_dotted(config: Any, key: str, value: Any) -> None:

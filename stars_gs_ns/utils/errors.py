@@ -1,4 +1,4 @@
-"""Errors raised by the STARS-GS data layer.
+"""Errors about the user's data (COLMAP models, images, partitions, meshes), raised by every stage.
 
 Every message is a single line that says what is wrong and how to fix it, so it reads well both
 in a terminal (``ns-train`` prints the exception) and in logs / test assertions.

@@ -27,7 +27,7 @@ from typing import Dict, Iterable, Optional, Sequence, Tuple
 
 from PIL import Image, UnidentifiedImageError
 
-from stars_gs_ns.data.errors import StarsDataError
+from stars_gs_ns.utils.errors import StarsDataError
 
 # COLMAP camera model id -> (name, number of parameters, number of focal-length parameters at the start)
 CAMERA_MODELS: Dict[int, Tuple[str, int, int]] = {
