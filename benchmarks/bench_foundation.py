@@ -1,4 +1,4 @@
-"""Issue A benchmark (GPU): torch rasterizer vs gsplat, and stars-gs vs splatfacto training.
+"""Foundation benchmark (GPU): torch rasterizer vs gsplat, and stars-gs vs splatfacto training.
 
     python benchmarks/bench_foundation.py --data .device/data/caliterra --out $OUT --iterations 7000
 
@@ -271,7 +271,7 @@ def configs(data: Path, iterations: int):
             set_dotted(cfg, key, value)
         return cfg
 
-    skeleton = ABLATIONS["skeleton"]  # issue A's skeleton: issues D and E off
+    skeleton = ABLATIONS["skeleton"]  # the neighbourhood organization and the surface terms off
     all_points = {"pipeline.datamanager.dataparser.tau_track": 0}
     yield "stars-gs", stars()
     yield "stars-gs skeleton", stars(**skeleton)

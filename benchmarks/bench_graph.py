@@ -1,4 +1,4 @@
-"""Neighbourhood graph (STARS-GS step 6): build time per kNN backend and incremental update time.
+"""Neighbourhood graph: build time per kNN backend and incremental update time.
 
     python benchmarks/bench_graph.py --sizes 100000 1000000
 

@@ -1,4 +1,4 @@
-"""Issue C benchmark (CPU): time per partition stage for 100k and 1M points.
+"""Partition benchmark (CPU): time per partition stage for 100k and 1M points.
 
     python benchmarks/bench_partition.py --sizes 100000 1000000
 

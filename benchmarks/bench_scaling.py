@@ -1,4 +1,4 @@
-"""Issue I: region-stage scaling of `stars-gs train` with the local and Ray executors.
+"""Region-stage scaling of `stars-gs train` with the local and Ray executors.
 
     python benchmarks/bench_scaling.py --preset small --grid 2 2 --iterations 300 --workers 1 2   # CPU here
     python benchmarks/bench_scaling.py --preset city --grid 4 2 --iterations 7000 --workers 1 8   # 8-GPU node

@@ -1,4 +1,4 @@
-"""Bad input fails fast with one line naming the file or flag and the fix (issue 24, "Bad input").
+"""Bad input fails fast with one line naming the file or flag and the fix.
 
 Broken copies of the tiny aerial scene: zero-byte / truncated COLMAP files, focal length 0, one
 registered image, NaN points, resized and corrupt images; out-of-range numbers of the partition,

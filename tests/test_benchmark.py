@@ -1,4 +1,4 @@
-"""Issue H on CPU: `stars-gs benchmark` cells (one single-model and one region method on the tiny
+"""`stars-gs benchmark` cells on CPU (one single-model and one region method on the tiny
 preset), split into the GPU and mesh stages, report files, resume without retraining."""
 
 from __future__ import annotations

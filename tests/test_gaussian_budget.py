@@ -1,4 +1,4 @@
-"""Issue K, part 1: the per-model Gaussian budget `max_gaussians`, enforced by densification (lowest
+"""The per-model Gaussian budget `max_gaussians`, enforced by densification (lowest
 opacity pruned first, through gsplat's ops.remove inside the parent-tracking block), the seed cut,
 its validation, and the benchmark's --max-gaussians (cell key, result rows, region and variant paths)."""
 
@@ -289,7 +289,7 @@ def test_benchmark_rows_and_keys_carry_the_budget(tmp_path, monkeypatch):
     variant = get_method("stars-gs+max_gaussians=4000")
     row = plain.train_cell(scene, variant, out / "cells" / "s" / variant.name)
     assert row["max_gaussians"] == 4000
-    # an unbudgeted row says None; rows written before the fields get them in collect
+    # an unbudgeted row says None; rows without the fields get them in collect
     row = plain.train_cell(scene, get_method("2dgs"), out / "cells" / "s" / "2dgs")
     assert row["max_gaussians"] is None and row["region_iterations"] is None
     old = out / "cells" / "s" / "no-refine"

@@ -1,4 +1,4 @@
-"""Issue J part 3: per-class P/R/F1 against the generated scenes' LiDAR, area-density mesh sampling
+"""Per-class P/R/F1 against the generated scenes' LiDAR, area-density mesh sampling
 (scores independent of the tessellation), and the benchmark's per-class columns and re-scoring. CPU only."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue K (merge): the band merge rules of `merge.ownership` (nearest-point, band-render,
+"""The band merge rules of `merge.ownership` (nearest-point, band-render,
 renormalise) on constructed scenes rendered with the real (torch) rasterizer, and `stars-gs train
 --merge` redoing only the merge on a tiny two-region aerial scene."""
 

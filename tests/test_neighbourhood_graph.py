@@ -1,7 +1,7 @@
 """Radius-kNN backends, neighbourhood graph build, its update after densification, interpolation.
 
 References are independent: numpy loops over nodes, written here from the rule in
-``stars_gs_ns/neighbourhood/graph.py`` (DESIGN.md step 6), not from the implementation.
+``stars_gs_ns/neighbourhood/graph.py``, not from the implementation.
 """
 
 from __future__ import annotations

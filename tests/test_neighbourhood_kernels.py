@@ -1,4 +1,4 @@
-"""Issue D, speed: the graph's Triton kernels (`neighbourhood.kernels`) against their torch references.
+"""The graph's Triton kernels (`neighbourhood.kernels`) against their torch references.
 
 The kernels themselves run in Triton's CPU interpreter, in a subprocess: TRITON_INTERPRET must be set
 before Triton compiles a kernel, and in this process the model's CPU training must keep using the

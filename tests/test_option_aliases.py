@@ -13,9 +13,10 @@ from nerfstudio.configs.method_configs import AnnotatedBaseConfigUnion
 
 from method_configs.stars_gs import stars_gs_trainer_config
 from stars_gs_ns.model.stars_gs import StarsGSModelConfig
-from stars_gs_ns.neighbourhood.strategy import LEGACY_OPTIONS, REMOVED_SPEED_OPTIONS, NeighbourhoodConfig
+from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
 from stars_gs_ns.training.launch import set_dotted
 from stars_gs_ns.utils import safe_config
+from stars_gs_ns.utils.legacy_options import LEGACY_OPTIONS, REMOVED_SPEED_OPTIONS
 
 
 def _parse(*args):
@@ -66,7 +67,7 @@ def test_dotted_overrides_with_old_names_reach_the_nested_options():
 
 
 def _old_style_yaml() -> str:
-    """A model config dumped the way a run before the move wrote it: flat nbr_* entries."""
+    """A model config dumped the way a run with the flat names wrote it: flat nbr_* entries."""
     state = {k: v for k, v in vars(StarsGSModelConfig()).items()
              if k not in ("neighbourhood", "accel", "removed_speed_switch")}
     state.update(neighbourhood="depth-normal", nbr_k=9, nbr_lambda_max=0.2, nbr_rebuild_every=50,

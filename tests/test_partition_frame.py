@@ -92,7 +92,7 @@ def test_partition_files_record_the_frame_and_stay_in_colmap_coordinates(aerial,
         np.testing.assert_allclose(rb["normal"], Q @ np.asarray(ra["normal"]), atol=1e-7)
         for name, mask in ra["masks"].items():  # image space: the same pixels
             assert (out_a / mask).read_bytes() == (out_b / rb["masks"][name]).read_bytes()
-    # readers of files from before the field: COLMAP's axes
+    # a file without the field reads as COLMAP's axes
     old = dict(a)
     old.pop("site_frame")
     for r in old["regions"]:

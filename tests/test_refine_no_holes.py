@@ -1,4 +1,4 @@
-"""Issue K, part B: boundary refinement never opens holes. Two small region models (planes of
+"""Boundary refinement never opens holes. Two small region models (planes of
 Gaussians overlapping in a band, pure-torch rasterizer) are refined with a huge sparsity weight:
 without the coverage guard band pixels that were covered (alpha >= 0.5) are uncovered, with it none
 is -- checked here with renders of our own, not with the guard's counts."""

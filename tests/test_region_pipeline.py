@@ -1,5 +1,5 @@
-"""Issue F on CPU: boundary refinement, merge and the `stars-gs train` orchestrator (local + Ray,
-failure reporting, kill-and-resume) on a tiny two-region aerial scene."""
+"""Boundary refinement, merge and the `stars-gs train` orchestrator (local + Ray,
+failure reporting, kill-and-resume) on a tiny two-region aerial scene, on CPU."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Region training (DESIGN.md step 5): StarsGSDataManager restricted to one partition region,
+"""Region training: StarsGSDataManager restricted to one partition region,
 its hull masks in the batch, the masked photometric loss and a short RegionJob run, all on CPU.
 
 The partition is a 2 x 1 camera grid of the tiny aerial scene with view_threshold=0.7: at the

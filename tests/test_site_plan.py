@@ -1,4 +1,4 @@
-"""Issue K, part A: the plan `stars-gs train` prints and writes (plan.json) before any region trains,
+"""The plan `stars-gs train` prints and writes (plan.json) before any region trains,
 and its refusal of regions that cannot fit the GPU (CPU: the GPU memory is given with
 --gpu-memory-gib; region training is replaced by a stop, so nothing trains)."""
 

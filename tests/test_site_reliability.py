@@ -1,4 +1,4 @@
-"""Issue 24 (N) on CPU: reliability of `stars-gs train` on the tiny two-region aerial scene.
+"""Reliability of `stars-gs train` on the tiny two-region aerial scene (CPU).
 
 Content keys (a deleted or replaced checkpoint redoes what follows; deleted outputs are rebuilt),
 the output-folder lock, safe loading (no pickle runs code), Ctrl-C / SIGTERM / SIGKILL of the

@@ -1,4 +1,4 @@
-"""Chaos test of `stars-gs train` (issue 24, N): SIGKILL the orchestrator at random points of a tiny
+"""Chaos test of `stars-gs train`: SIGKILL the orchestrator at random points of a tiny
 two-region run -- its whole process group (as a closed terminal or an OOM killer of the group
 would) or the orchestrator alone (its region process must then exit by itself) -- rerun the same
 command, and check that the rerun finishes with the same merged model as an uninterrupted run and

@@ -1,4 +1,4 @@
-"""Issue E: opacity binarization and depth variance, against formulas, brute force and gradients."""
+"""Opacity binarization and depth variance, against formulas, brute force and gradients."""
 
 from __future__ import annotations
 

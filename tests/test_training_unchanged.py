@@ -1,8 +1,9 @@
-"""The fixed-seed CPU training of the tiny scene ends with the same Gaussians as before the
-neighbourhood moved into its strategy object (values recorded before the move, in a fixture).
+"""The fixed-seed CPU training of the tiny scene ends with the Gaussians recorded in a fixture, so a
+change meant to leave training alone fails here when it does not.
 
-The run switches on every stage the move touched: densification, the graph (built, updated after
-each densification and rebuilt), its losses, the update modulation and the surface terms.
+The run switches on every stage of the training step: densification, the graph (built, updated
+after each densification and rebuilt), its losses, the update modulation and the surface terms.
+The fixture can be recorded with the flat option names too (`old`, below): both give the same run.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-FIXTURE = Path(__file__).parent / "fixtures" / "tiny_training_before_move.json"
+FIXTURE = Path(__file__).parent / "fixtures" / "tiny_training.json"
 ITERATIONS = 120
 # every neighbourhood and surface stage inside the 120 steps, graph rebuilt twice
 OVERRIDES = {
@@ -77,7 +78,7 @@ def test_tiny_training_ends_with_the_gaussians_recorded_before_the_move(tiny_sce
 if __name__ == "__main__":  # record the fixture: python tests/test_training_unchanged.py SCENE OUT [old]
     scene, out = Path(sys.argv[1]), Path(sys.argv[2])
     overrides = OVERRIDES
-    if len(sys.argv) > 3 and sys.argv[3] == "old":  # the flat names before the move
+    if len(sys.argv) > 3 and sys.argv[3] == "old":  # the flat names (utils.legacy_options)
         old = {"start": "nbr_start_step", "ramp": "nbr_ramp_steps", "rebuild_every": "nbr_rebuild_every",
                "lambda_max": "nbr_lambda_max"}
         overrides = {(f"pipeline.model.{old[k.rsplit('.', 1)[1]]}" if ".neighbourhood." in k else k): v

@@ -49,8 +49,8 @@ METHODS: Dict[str, Method] = {m.name: m for m in (
     Method("stars-gs", "single", description="one stars-gs model over the whole scene"),
     Method("splatfacto", "single", model="splatfacto", description="nerfstudio splatfacto, same mesh extraction"),
     Method("2dgs", "single", model="stars-2dgs", description="2DGS surfels (gsplat), same mesh extraction"),
-    Method("surfels", "single", model="stars-surfels", description="2DGS surfels with the neighbourhood graph (D) "
-                                                                    "and L_bin (E): beyond the paper"),
+    Method("surfels", "single", model="stars-surfels", description="2DGS surfels with the neighbourhood graph "
+                                                                    "and L_bin: beyond the paper"),
 )}
 
 TABLE_ORDER = ("gt-depth", "splatfacto", "2dgs", "no-neighbourhood", "depth-normal", "no-surface", "uniform-surface", "stars-gs",

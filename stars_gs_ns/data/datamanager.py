@@ -1,6 +1,6 @@
 """StarsGSDataManager: nerfstudio's full-image datamanager restricted to one partition region.
 
-With `partition_file` and `region_id` set (DESIGN.md step 5), training uses only the region's
+With `partition_file` and `region_id` set (per-region training, docs/method.md), training uses only the region's
 assigned views, each batch carries the region's convex-hull mask (`batch["mask"]`, bool [H, W, 1]
 at the cached image size) and the seed points are the region's SfM points. Without them it is
 exactly FullImageDatamanager. The camera frame is the dataparser's frame over *all* images, so
@@ -124,7 +124,7 @@ class StarsGSDataManager(FullImageDatamanager):
                 raise ValueError(f"region {config.region_id} is not in {self.partition_dir}; "
                                  f"it has regions {sorted(regions)}")
             self.region = regions[config.region_id]
-            # every registered image (older partitions: those of some region), so a name never
+            # every registered image (a partition without that list: those of its regions), so a name never
             # matches an image that is registered under a longer name
             self.known_names = doc.get("images") or sorted({n for r in doc["regions"] for n in r["views"]})
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,

@@ -2,7 +2,7 @@
 
 Each view's median depth (the T = 0.5 crossing) and colour are fused with open3d's tensor
 `VoxelBlockGrid` one view at a time, so memory does not grow with the number of views. open3d
-0.20's legacy `ScalableTSDFVolume` returns empty meshes (DESIGN.md), hence the tensor API.
+0.20's legacy `ScalableTSDFVolume` returns empty meshes, hence the tensor API.
 Integration happens directly in the COLMAP frame: nerfstudio's dataparser maps COLMAP points as
 p_ns = s (R p + t), so we map the cameras back and divide depths by s; voxel sizes are metres.
 """

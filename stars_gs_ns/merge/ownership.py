@@ -1,4 +1,4 @@
-"""Merge region models into one stars-gs run (DESIGN.md step 8).
+"""Merge region models into one stars-gs run (step 8 of docs/method.md's chain).
 
 Ownership rule: a Gaussian of region K is kept when the SfM point nearest to its centre (over all
 points of the partition, in the shared training frame) is labelled K. Inside an overlap band both
@@ -41,7 +41,7 @@ differ by a few Gaussians from the refinement's own band (taken before it moved 
 records per pair: cells, cells with band Gaussians of both regions, band Gaussians and those kept
 per region (also what nearest-point would have kept), and the rule's own counts.
 
-Measured (issue K, tiny aerial scene, 2x1 grid, 300 iterations, CPU): nearest-point is better than
+Measured (tiny aerial scene, 2x1 grid, 300 iterations, CPU; benchmarks/RESULTS.md): nearest-point is better than
 band-render and renormalise on mesh F1, band F1 and PSNR, so it stays the default. In the shared
 cells the region that owns the cell's point renders it better about 2 times in 3; handing the
 others to the better-rendering region keeps Gaussians from outside their region's mask, which fit

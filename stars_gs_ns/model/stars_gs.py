@@ -14,7 +14,6 @@ from typing import Dict, List, Literal, Optional, Tuple, Type, Union
 
 import numpy as np
 import torch
-import tyro
 from pytorch_msssim import SSIM
 from torch.nn import Parameter
 from torchmetrics.image import PeakSignalNoiseRatio
@@ -38,8 +37,7 @@ from stars_gs_ns.geometry.gaussians import gaussian_normals, quats_from_normals
 from stars_gs_ns.model import budget, camera_tensors, densify
 from stars_gs_ns.model.ray_bundle import camera_from_ray_bundle
 from stars_gs_ns.model.schedule import follow_run_length, run_schedule, schedule_line
-from stars_gs_ns.neighbourhood.strategy import (REMOVED_SPEED_MESSAGE, REMOVED_SPEED_OPTIONS, NeighbourhoodConfig,
-                                               upgrade_flat_options)
+from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
 from stars_gs_ns.partition.compute import seed_point_features
 from stars_gs_ns.partition.features import DENSITY_QUANTILE, covariance_features
 from stars_gs_ns.partition.io import apply_partition_features, partition_diagonal, scene_diagonal
@@ -48,6 +46,7 @@ from stars_gs_ns.regularization.surface import binarization_loss, depth_variance
 from stars_gs_ns.regularization.weights import ramp_weight
 from stars_gs_ns.render.channels import geometry_features, geometry_maps
 from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
+from stars_gs_ns.utils.legacy_options import REMOVED_SPEED_MESSAGE, removed_speed_aliases, upgrade_flat_options
 
 # Loading a stars-gs config.yml imports this module, before any checkpoint is read.
 allow_nerfstudio_checkpoints()
@@ -89,8 +88,7 @@ class StarsGSModelConfig(SplatfactoModelConfig):
     fastest measured path (Triton edge kernels, torch.compile, CUDA-graph replay, a side stream);
     eager: nerfstudio's stock step and plain torch ops (debugging; the reference the fast paths are
     tested against)."""
-    removed_speed_switch: Annotated[Optional[str], tyro.conf.arg(aliases=tuple(
-        "--pipeline.model." + name.replace("_", "-") for name in REMOVED_SPEED_OPTIONS))] = None
+    removed_speed_switch: Annotated[Optional[str], removed_speed_aliases()] = None
     """Removed: the nbr-backend/compile/overlap/triton/cuda-graphs/spatial-order switches are
     --pipeline.model.accel now."""
     surface_reg: Literal["adaptive", "uniform", "none"] = "adaptive"
@@ -135,11 +133,12 @@ class StarsGSModelConfig(SplatfactoModelConfig):
 
     def __setstate__(self, state: Dict) -> None:
         # a config.yml from before the neighbourhood options were nested (yaml.Loader calls this)
-        self.__dict__.update(upgrade_flat_options(state))
+        self.__dict__.update(upgrade_flat_options(state, NeighbourhoodConfig))
 
 
 class StarsGSModel(SplatfactoModel):
-    """Gaussian splatting model of STARS-GS (see DESIGN.md, step 6)."""
+    """Gaussian splatting model of STARS-GS: splatfacto with the neighbourhood organization and the
+    surface regularization (docs/method.md)."""
 
     config: StarsGSModelConfig
     gradient_key = "means2d"

@@ -1,1 +1,1 @@
-"""Neighbourhood-aware Gaussian organization (STARS-GS step 6): graph, losses, update modulation."""
+"""Neighbourhood-aware Gaussian organization (docs/method.md): graph, losses, update modulation."""

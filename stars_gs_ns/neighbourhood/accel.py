@@ -8,9 +8,9 @@ walks the graph's adjacency once per pass, without atomics, and is the default).
 function needs autograd (the losses' gradients are analytic, `losses.graph_losses_and_grads`), so
 each step crosses two compiled boundaries: one for the losses, one for the commit.
 
-Measured on an NVIDIA H100 (1M Gaussians, 800x600, `benchmarks/bench_neighbourhood.py`, session 6,
-autograd losses): the plain step 10.20 ms; eager graph work 16.70 ms (1.64x); compiled 12.92 ms
-(1.27x). CUDA-graph replay of the eager kernels gave no gain and was removed. Compiling costs a few
+Measured on an NVIDIA H100 (1M Gaussians, 800x600, `benchmarks/bench_neighbourhood.py`, autograd
+losses; benchmarks/RESULTS.md): the plain step 10.20 ms; eager graph work 16.70 ms (1.64x);
+compiled 12.92 ms (1.27x). CUDA-graph replay of the eager kernels gives no gain, so it is not used. Compiling costs a few
 seconds once, at the first step with the graph on (shapes are symbolic, so densification does not
 recompile).
 

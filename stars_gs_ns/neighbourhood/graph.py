@@ -1,9 +1,9 @@
-"""Neighbourhood graph of Gaussians (STARS-GS step 6) and its update after densification.
+"""Neighbourhood graph of Gaussians (docs/method.md, "The graph") and its update after densification.
 
 Pure, vectorized functions on the input device; no Python loop runs over nodes or edges.
 
-Graph rule (``/work/shared/DESIGN.md`` section 1, step 6)
---------------------------------------------------------
+Graph rule
+----------
 For every node i, its *candidates* are its ``k`` nearest other Gaussians with distance strictly
 below ``r_max`` (:func:`~stars_gs_ns.neighbourhood.knn.radius_knn`). Each candidate edge is scored
 (:func:`edge_scores`)::
@@ -20,8 +20,8 @@ sorted lexicographically.
 
 Dynamic rule (:func:`update_graph_after_densify`)
 ------------------------------------------------
-After a refinement step every new Gaussian ``n`` has a parent ``parent[n]`` (old index; the
-``arange`` state trick of DESIGN.md section 3). ``copies(p)`` are the new nodes with parent p; an
+After a refinement step every new Gaussian ``n`` has a parent ``parent[n]`` (old index, as
+:mod:`stars_gs_ns.model.densify` tracks it through the densification). ``copies(p)`` are the new nodes with parent p; an
 old node with no copy was pruned. A node is *fresh* when its parent has two or more copies
 (both split children; for a clone, the copy and the original), otherwise *stable*.
 """

@@ -1,10 +1,11 @@
-"""Hand-written Triton kernels for the graph's two edge passes of every training step (issue D, speed).
+"""Hand-written Triton kernels for the graph's two edge passes of every training step (speed).
 
 Each training step with the graph on makes two passes over all E edges (E ~ 6.5M at 1M Gaussians):
 L_nor/L_tan with their gradients, and the modulation's neighbour sum. Written with torch ops each
 pass gathers both ends of every edge and scatter-adds into both: Inductor fuses that into a few
 kernels, but the scatters are float atomics, 12 per edge for the losses, and they bound the pass
-(a one-kernel edge-list version with atomics measured no faster than Inductor's, H100, session 12).
+(a one-kernel edge-list version with atomics measured no faster than Inductor's on an H100;
+benchmarks/RESULTS.md).
 
 Here the graph is read node by node instead, from its adjacency (CSR: each node's neighbours
 contiguous, both directions of every edge stored): one program lane per node walks its own

@@ -1,4 +1,4 @@
-"""Neighbourhood losses of STARS-GS (DESIGN.md step 6) and the per-pixel depth-normal baseline.
+"""Neighbourhood losses of STARS-GS (docs/method.md, "Losses") and the per-pixel depth-normal baseline.
 
 Graph losses act on a Gaussian graph given as ``edges`` [E, 2] (int64, i < j, unique):
 

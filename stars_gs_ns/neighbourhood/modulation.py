@@ -1,4 +1,4 @@
-"""Update modulation with a provisional update (DESIGN.md step 6).
+"""Update modulation with a provisional update (docs/method.md, "Update modulation").
 
 Each Gaussian i takes a provisional step; the normal n_hat_i that step would give is compared with
 the sign-aligned mean normal nbar_i of its graph neighbours, and the *update* of its geometric

@@ -1,4 +1,4 @@
-"""The graph's per-step work on a second CUDA stream, overlapping the main stream (issue D, speed).
+"""The graph's per-step work on a second CUDA stream, overlapping the main stream (speed).
 
 A training step with the graph on adds edge-sized work that does not depend on the render: L_nor
 and L_tan with their gradients need only the Gaussians' parameters, and the modulation's commit

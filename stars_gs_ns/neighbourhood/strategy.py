@@ -26,7 +26,6 @@ from dataclasses import dataclass, field
 from typing import Dict, Literal, Mapping, Optional, Sequence, Tuple, Type
 
 import torch
-import tyro
 from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor
 from typing_extensions import Annotated
@@ -39,23 +38,9 @@ from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, medi
 from stars_gs_ns.neighbourhood.modulation import ModulatedStep
 from stars_gs_ns.neighbourhood.overlap import PrecomputedLoss, SideStream
 from stars_gs_ns.regularization.weights import ramp_weight
+from stars_gs_ns.utils.legacy_options import flat_alias
 
 Accel = Literal["auto", "eager"]
-
-
-LEGACY_OPTIONS: Dict[str, str] = {
-    "nbr_k": "k", "nbr_r_max": "r_max", "nbr_radius_from": "radius_from", "nbr_loss_reduction": "loss_reduction",
-    "nbr_keep_fraction": "keep_fraction", "nbr_lambda_max": "lambda_max", "nbr_start_step": "start",
-    "nbr_ramp_steps": "ramp", "nbr_modulation": "modulation", "nbr_rebuild_every": "rebuild_every",
-}
-"""The model's flat options before the neighbourhood had its own config: old name -> field of
-NeighbourhoodConfig (`--pipeline.model.nbr-k` is `--pipeline.model.neighbourhood.k`)."""
-_FLAT_NAME = {new: old for old, new in LEGACY_OPTIONS.items()} | {"mode": "neighbourhood"}
-
-
-def _was(field_name: str):
-    """The field's flag from before the neighbourhood had its own config, as an alias (one release)."""
-    return tyro.conf.arg(aliases=("--pipeline.model." + _FLAT_NAME[field_name].replace("_", "-"),))
 
 
 @dataclass
@@ -63,32 +48,32 @@ class NeighbourhoodConfig(InstantiateConfig):
     """The neighbourhood constraints (`--pipeline.model.neighbourhood.*`)."""
 
     _target: Type = field(default_factory=lambda: NeighbourhoodStrategy)
-    mode: Annotated[Literal["graph", "depth-normal", "off"], _was("mode")] = "graph"
+    mode: Annotated[Literal["graph", "depth-normal", "off"], flat_alias("mode")] = "graph"
     """graph: the geometry-aware graph (L_nor + L_tan + update modulation); depth-normal: the
     conventional per-pixel depth-normal consistency (ablation); off: none (ablation)."""
-    k: Annotated[int, _was("k")] = 20
+    k: Annotated[int, flat_alias("k")] = 20
     """Nearest Gaussians considered per node."""
-    r_max: Annotated[float, _was("r_max")] = 0.0
+    r_max: Annotated[float, flat_alias("r_max")] = 0.0
     """Neighbour radius (training-frame units); 0: from `radius_from`, re-read at each full rebuild."""
-    radius_from: Annotated[Literal["scales", "diagonal"], _was("radius_from")] = "scales"
+    radius_from: Annotated[Literal["scales", "diagonal"], flat_alias("radius_from")] = "scales"
     """With r_max = 0: scales = 3 x the median largest Gaussian scale (follows densification);
     diagonal = the paper's 0.005 x the scene diagonal (the bounding box of the whole site's SfM
     points, also when training one region of it)."""
-    loss_reduction: Annotated[Literal["mean", "sum"], _was("loss_reduction")] = "mean"
+    loss_reduction: Annotated[Literal["mean", "sum"], flat_alias("loss_reduction")] = "mean"
     """mean: L_nor and L_tan are means over the edges and L_tan is divided by the squared median
     edge length, so lambda means the same at any scene size and Gaussian count; sum: the paper's
     sums over i and j in N(i) (each edge twice), L_tan in training-frame units (scale lambda down by
     about twice the edge count)."""
-    keep_fraction: Annotated[float, _was("keep_fraction")] = 0.5
+    keep_fraction: Annotated[float, flat_alias("keep_fraction")] = 0.5
     """Share of each node's best-scoring candidate edges kept (then symmetric union)."""
-    lambda_max: Annotated[float, _was("lambda_max")] = 0.01
-    start: Annotated[int, _was("start")] = 7000
+    lambda_max: Annotated[float, flat_alias("lambda_max")] = 0.01
+    start: Annotated[int, flat_alias("start")] = 7000
     """First step with the constraints on (the paper's 7k of 30k)."""
-    ramp: Annotated[int, _was("ramp")] = 15000
+    ramp: Annotated[int, flat_alias("ramp")] = 15000
     """lambda ramps linearly from 0.5 to 1 x lambda_max over this many steps after the start."""
-    modulation: Annotated[bool, _was("modulation")] = True
+    modulation: Annotated[bool, flat_alias("modulation")] = True
     """Scale each Gaussian's committed geometric update by w = exp(-|n_hat - n_bar|)."""
-    rebuild_every: Annotated[int, _was("rebuild_every")] = 3000
+    rebuild_every: Annotated[int, flat_alias("rebuild_every")] = 3000
     """Full graph rebuild every this many steps (safety net for the incremental updates); 0: never."""
 
 
@@ -292,40 +277,3 @@ class NeighbourhoodStrategy:
             for name in attributes:
                 values = params[name].data
                 values[fresh] = interpolate_attributes(self.edges, values, fresh)
-
-
-REMOVED_SPEED_OPTIONS = ("nbr_backend", "nbr_compile", "nbr_overlap", "nbr_triton", "nbr_cuda_graphs",
-                         "nbr_spatial_order")
-"""Speed switches folded into the model's one `accel` option (spatial order removed: no measured gain)."""
-REMOVED_SPEED_MESSAGE = ("the speed switches --pipeline.model.nbr-backend/compile/overlap/triton/cuda-graphs/"
-                         "spatial-order were removed: use --pipeline.model.accel auto (the fastest measured CUDA "
-                         "path) or eager (plain torch)")
-
-
-def legacy_option(name: str) -> Optional[str]:
-    """The new dotted name (under the model) of an old flat model option, None if `name` is not one;
-    raises for a removed speed switch, naming its replacement."""
-    if name in REMOVED_SPEED_OPTIONS:
-        raise ValueError(f"{name}: {REMOVED_SPEED_MESSAGE}")
-    if name == "neighbourhood":
-        return "neighbourhood.mode"
-    return f"neighbourhood.{LEGACY_OPTIONS[name]}" if name in LEGACY_OPTIONS else None
-
-
-def upgrade_flat_options(state: Dict) -> Dict:
-    """A model config's fields as a config.yml from before the move stored them (flat nbr_*
-    entries, `neighbourhood` a mode string) -> the current fields: those entries in a
-    NeighbourhoodConfig, the removed speed switches dropped. Current fields pass unchanged."""
-    state = dict(state)
-    nbr = state.get("neighbourhood")
-    if not isinstance(nbr, NeighbourhoodConfig):
-        nbr = NeighbourhoodConfig(**({"mode": nbr} if isinstance(nbr, str) else {}))
-    for old in list(state):
-        if old in REMOVED_SPEED_OPTIONS:
-            del state[old]
-        elif old in LEGACY_OPTIONS:
-            setattr(nbr, LEGACY_OPTIONS[old], state.pop(old))
-    state["neighbourhood"] = nbr
-    state.setdefault("accel", "auto")
-    state.setdefault("removed_speed_switch", None)
-    return state

@@ -1,4 +1,4 @@
-"""The partition stage end to end: COLMAP folder -> `partitions/` (DESIGN.md steps 1-5, 7).
+"""The partition stage end to end: COLMAP folder -> `partitions/` (steps 1-5 of docs/method.md's chain).
 
 Stages: load + track filter -> joint features -> regions (structure: seeds, supervoxels, RAG
 merge; or a baseline: camera grid / density kd split) -> view assignment + hull masks -> overlap
@@ -9,8 +9,8 @@ Frame: everything from the features on is computed in the site frame (:mod:`star
 keeps COLMAP's z for georeferenced models), so a rotated copy of a model gives the same partition.
 Every output stays in COLMAP coordinates (bounds, regions/*.npz, regions.ply, normals; masks are
 image space); partitions.json records the frame (``site_frame``, with each region's ``site_bounds``)
-and preview.png is drawn top-down in it. Both fields are optional: files without them (version 1
-from before) were computed with COLMAP's z up, which :func:`partition_frame` returns for them.
+and preview.png is drawn top-down in it. Both fields are optional: files without them were
+computed with COLMAP's z up, which :func:`partition_frame` returns for them.
 
 Parameters are checked in :meth:`PartitionConfig.__post_init__`, before any work. Each stage is timed; `partitions/` is written into a temporary folder and swapped
 in at the end, so a failed run never leaves a half-written or mixed partition behind.

@@ -1,6 +1,6 @@
 """Joint per-point features for structure-aware partitioning (numpy / scipy only; no nerfstudio).
 
-Step 2 of the method (``/work/shared/DESIGN.md`` section 1): for every SfM point
+Step 2 of docs/method.md's chain: for every SfM point
 
 * **Local shape** from the covariance of its neighbourhood: the ``k`` nearest points (the point itself
   included) that lie within ``r_max`` (default ``0.005 * scene diagonal``). With eigenvalues

@@ -129,7 +129,7 @@ class SiteFrame:
 
     @classmethod
     def from_dict(cls, doc: Optional[dict]) -> "SiteFrame":
-        """Inverse of :meth:`to_dict`; None (a partitions.json from before the field) -> :meth:`identity`."""
+        """Inverse of :meth:`to_dict`; None (a partitions.json without the field) -> :meth:`identity`."""
         if not doc:
             return cls.identity()
         return cls(np.asarray(doc["rotation"], np.float64), np.asarray(doc["origin"], np.float64),

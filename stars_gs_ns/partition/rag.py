@@ -1,4 +1,4 @@
-"""Region adjacency graph and structure-aware merging (method step 4). numpy / scipy only.
+"""Region adjacency graph and structure-aware merging (step 4 of docs/method.md's chain). numpy / scipy only.
 
 Regions are the nodes; an edge joins two regions A, B when some point of A lies within ``eps`` of some
 point of B (:func:`region_adjacency`; exact, found through an eps-cell hash plus KD-tree checks of the

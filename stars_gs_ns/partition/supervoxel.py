@@ -1,4 +1,5 @@
-"""Structure-aware supervoxels (method step 3): seed allocation, seed placement, relocation, assignment.
+"""Structure-aware supervoxels (step 3 of docs/method.md's chain): seed allocation, seed placement,
+relocation, assignment.
 
 Pure numpy / scipy functions on plain arrays (no nerfstudio, no dependency on the feature module):
 ``xyz [P, 3]`` positions, ``normals [P, 3]`` the robust normals N_P (unsigned: only the line matters,

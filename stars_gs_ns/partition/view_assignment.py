@@ -1,4 +1,4 @@
-"""View assignment, per-view convex-hull loss masks and overlap bands (DESIGN.md steps 5 and 7)."""
+"""View assignment, per-view convex-hull loss masks and overlap bands (step 5 of docs/method.md's chain)."""
 
 from __future__ import annotations
 

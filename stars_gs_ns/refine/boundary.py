@@ -1,4 +1,4 @@
-"""Boundary refinement of two adjacent regions (DESIGN.md step 8, paper section 3.5).
+"""Boundary refinement of two adjacent regions (paper section 3.5; docs/method.md).
 
 Both region models are loaded; every Gaussian outside the pair's overlap band is frozen (it is not
 even a leaf of the optimizer, so it stays bit-identical), and the band Gaussians of A and of B are
@@ -9,8 +9,8 @@ refined together on the band's co-visible views:
     L_ov = (|I_A - I_B|_1 + |D_A - D_B|_1)_band,  L_sparse = 1/2 (mean band opacity of A + of B)
 
 (the paper's composition; L_render is the regions' training loss, (1 - l) L1 + l (1 - SSIM), over
-the band pixels). `boundary_loss="legacy"` restores the form used before, L1 only and lambda_sp on
-the sum of the two means outside lambda_bd (about 200x the paper's sparsity weight).
+the band pixels). `boundary_loss="legacy"` is an older form kept for comparison: L1 only and
+lambda_sp on the sum of the two means outside lambda_bd (about 200x the paper's sparsity weight).
 
 "band pixels" are those a band Gaussian dominates in either model: the band indicator, rendered
 as an extra channel of the same pass, composites to more than half of the pixel's opacity. D is

@@ -1,4 +1,4 @@
-"""Adaptive surface regularization (STARS-GS step 6, paper section 3.4): L_surf = L_bin + L_var.
+"""Adaptive surface regularization (paper section 3.4; docs/method.md): L_surf = L_bin + L_var.
 
 * L_bin pushes the opacities of the Gaussians seen in the current view towards 0 or 1 (their
   binary entropy), more strongly on planar structure (roofs, facades, roads) than on vegetation:

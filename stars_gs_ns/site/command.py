@@ -124,7 +124,7 @@ class Train:
     partition: Annotated[PartitionConfig, tyro.conf.arg(name="")] = field(default_factory=PartitionConfig)
     """Partition options (as `stars-gs partition`): --method structure|grid|density, --grid M N, ..."""
     iterations: int = 30000
-    """Training iterations per region (schedules of issues D/E are scaled to it)."""
+    """Training iterations per region (the neighbourhood and surface schedules are scaled to it)."""
     model: str = "stars-gs"
     """Region model: stars-gs or a named ablation (stars-gs-no-neighbourhood, -random-init, -depth-normal,
     -no-surface, -uniform-surface, -skeleton: stars-gs with its features off); splatfacto is not a region model."""

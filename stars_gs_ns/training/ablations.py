@@ -10,13 +10,13 @@ from __future__ import annotations
 from typing import Dict
 
 ABLATIONS: Dict[str, Dict[str, object]] = {
-    # issue D off: random rotations at init, no graph, no modulation
+    # the neighbourhood organization off: random rotations at init, no graph, no modulation
     "no-neighbourhood": {"pipeline.model.neighbourhood.mode": "off", "pipeline.model.align_init_to_normals": False},
-    # issue D's graph and modulation, but random rotations at init (isolates the normal-aligned init)
+    # the graph and modulation, but random rotations at init (isolates the normal-aligned init)
     "random-init": {"pipeline.model.align_init_to_normals": False},
-    # issue D's graph replaced by 2DGS/PGSR-style rendered depth-normal consistency
+    # the graph replaced by 2DGS/PGSR-style rendered depth-normal consistency
     "depth-normal": {"pipeline.model.neighbourhood.mode": "depth-normal"},
-    # issue E off / with weights 1
+    # the surface regularization off / with uniform weights
     "no-surface": {"pipeline.model.surface_reg": "none"},
     "uniform-surface": {"pipeline.model.surface_reg": "uniform"},
     # vanilla 3DGS's densification in place of splatfacto's defaults: cull alpha 0.005 (splatfacto 0.1),
@@ -24,7 +24,7 @@ ABLATIONS: Dict[str, Dict[str, object]] = {
     # resolution from the first step (no warm-up)
     "vanilla": {"pipeline.model.cull_alpha_thresh": 0.005, "pipeline.model.densify_grad_thresh": 0.0002,
                 "pipeline.model.use_absgrad": False, "pipeline.model.num_downscales": 0},
-    # issue A's skeleton: both off
+    # splatfacto with the seed features: the neighbourhood organization and the surface terms both off
     "skeleton": {"pipeline.model.neighbourhood.mode": "off", "pipeline.model.align_init_to_normals": False,
                  "pipeline.model.surface_reg": "none"},
 }

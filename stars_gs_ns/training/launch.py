@@ -15,8 +15,8 @@ from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
 from stars_gs_ns.model.budget import check_max_gaussians
 from stars_gs_ns.model.schedule import neighbourhood_schedule, short_schedule, surfel_schedule, two_dgs_schedule
 from stars_gs_ns.model.stars_gs import StarsGSModelConfig
-from stars_gs_ns.neighbourhood.strategy import legacy_option
 from stars_gs_ns.training.ablations import method_overrides
+from stars_gs_ns.utils.legacy_options import legacy_option
 
 
 def set_dotted(config: Any, key: str, value: Any) -> None:
