@@ -16,7 +16,6 @@ renders only (a GPU machine without open3d), `--stage mesh` fuses and scores wha
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import time
@@ -50,10 +49,7 @@ from stars_gs_ns.training.launch import train_for_demo
 from stars_gs_ns.training.schedule import DEMO_PRESETS
 from stars_gs_ns.utils.atomic import atomic_write_text
 from stars_gs_ns.utils.checkpoints import load_checkpoint
-
-
-def _key(obj) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+from stars_gs_ns.utils.fingerprint import config_key
 
 
 @dataclass
@@ -193,7 +189,7 @@ class Benchmark:
         cap = self._max_gaussians(method)
         budget = [] if cap is None else [{"max_gaussians": cap}]  # unbudgeted cells keep their keys
         fields = {k: v for k, v in vars(method).items() if not (k == "steps" and v == "per-region")}  # old keys stay
-        return _key([fields, str(scene.path), self._iterations(scene, method), self.refine_iterations, self.grid,
+        return config_key([fields, str(scene.path), self._iterations(scene, method), self.refine_iterations, self.grid,
                      self.downscale, self.seed, *depth, *budget])
 
     def train_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
@@ -225,7 +221,7 @@ class Benchmark:
     def truth_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
         """The `gt-depth` cell: the true mesh ray cast at the training cameras (at --downscale) into
         the cell's view archive; train.json records no training (0 s, no PSNR, no Gaussians)."""
-        key = _key([vars(method), str(scene.path), self.downscale])
+        key = config_key([vars(method), str(scene.path), self.downscale])
         done = _read(cell / "train.json")
         if done and done.get("key") == key:
             return done
@@ -302,9 +298,9 @@ class Benchmark:
         geometry.json."""
         train = _read(cell / "train.json")
         voxel = self._voxel(scene)
-        key = _key([train["key"], voxel])
+        key = config_key([train["key"], voxel])
         fine = self._fine(scene) if scene.has_gt else None
-        fine_key = _key([train["key"], fine["voxel"], "fine"]) if fine else None
+        fine_key = config_key([train["key"], fine["voxel"], "fine"]) if fine else None
         score_key = _score_key(key, self.seed, fine)
         done = _read(cell / "geometry.json")
         row = done if done and done.get("key") == key and (cell / "mesh.ply").exists() else None
@@ -351,7 +347,7 @@ def _is_score_key(k: str) -> bool:
 def _score_key(mesh_key: str, seed: int, fine: Optional[dict] = None) -> str:
     """The scoring key of a cell: its mesh, the scoring protocol's version, the sampling seed and
     the fine protocol with the instrument's version (cells of scenes without one keep their keys)."""
-    return _key([mesh_key, "score", SCORING_VERSION, seed, *([] if fine is None else [fine, INSTRUMENT_VERSION])])
+    return config_key([mesh_key, "score", SCORING_VERSION, seed, *([] if fine is None else [fine, INSTRUMENT_VERSION])])
 
 
 def _protocol_fields(geo, suffix: str = "") -> dict:

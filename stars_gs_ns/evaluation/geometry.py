@@ -63,7 +63,6 @@ import json
 import math
 import os
 import time
-import uuid
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -79,6 +78,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from stars_gs_ns.partition.features import covariance_features
+from stars_gs_ns.utils.atomic import atomic_file
 
 try:  # optional: exact polygon crops; matplotlib's point-in-polygon test otherwise
     import shapely
@@ -166,26 +166,6 @@ def _nn_query(queries: np.ndarray, targets: np.ndarray) -> Tuple[np.ndarray, np.
         return np.full(len(queries), np.inf), np.full(len(queries), -1, dtype=np.int64)
     dist, idx = _kdtree(targets).query(queries, k=1, workers=-1)
     return np.asarray(dist, dtype=np.float64), np.asarray(idx, dtype=np.int64)
-
-
-def _atomic_target(path: Union[str, Path]) -> Tuple[Path, str]:
-    """``(path, temp name)``: a unique hidden temp file next to ``path`` (same filesystem, so
-    ``os.replace`` is atomic; created by ordinary ``open`` so the umask sets its permissions)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:12]}.tmp"
-    return path, str(tmp)
-
-
-def _finish_atomic(tmp: str, path: Path) -> None:
-    os.replace(tmp, path)
-
-
-def _discard(tmp: str) -> None:
-    try:
-        os.unlink(tmp)
-    except OSError:
-        pass
 
 
 # --------------------------------------------------------------------------------------------
@@ -1054,17 +1034,12 @@ def save_result_json(result: GeometryResult, path: Union[str, Path], extra: Opti
     if extra:
         data.update(extra)
     text = json.dumps(data, indent=2, allow_nan=False, default=str)
-    path, tmp = _atomic_target(path)
-    try:
+    with atomic_file(path) as tmp:
         with open(tmp, "w", encoding="utf-8") as fh:
             fh.write(text + "\n")
             fh.flush()
             os.fsync(fh.fileno())
-        _finish_atomic(tmp, path)
-    except BaseException:
-        _discard(tmp)
-        raise
-    return path
+    return Path(path)
 
 
 def _f3(v: Optional[float]) -> str:
@@ -1195,11 +1170,6 @@ def write_report_png(
     ax_leg.legend(handles=handles, loc="center", ncol=len(handles), fontsize=10, frameon=False)
     ax_r.set_ylabel("")
 
-    path, tmp = _atomic_target(path)
-    try:
+    with atomic_file(path) as tmp:
         fig.savefig(tmp, format="png")
-        _finish_atomic(tmp, path)
-    except BaseException:
-        _discard(tmp)
-        raise
-    return path
+    return Path(path)

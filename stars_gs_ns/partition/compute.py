@@ -18,7 +18,6 @@ in at the end, so a failed run never leaves a half-written or mixed partition be
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -37,7 +36,7 @@ from stars_gs_ns.partition.preview import write_preview, write_regions_ply
 from stars_gs_ns.partition.types import Features, PointSet, Views
 from stars_gs_ns.partition.view_assignment import band_neighbours, hull_mask, mask_filename, project_region
 from stars_gs_ns.utils.atomic import atomic_output_dir
-from stars_gs_ns.utils.fingerprint import colmap_model_sha256
+from stars_gs_ns.utils.fingerprint import colmap_model_sha256, json_sha256
 
 
 
@@ -131,8 +130,7 @@ class PartitionResult:
 
 def fingerprint(model_dir: Path, config: PartitionConfig) -> Dict[str, str]:
     """Hashes of the COLMAP model files and of the parameters (stale-partition detection)."""
-    params = hashlib.sha256(json.dumps(asdict(config), sort_keys=True, default=str).encode()).hexdigest()
-    return {"model_sha256": colmap_model_sha256(model_dir), "params_sha256": params}
+    return {"model_sha256": colmap_model_sha256(model_dir), "params_sha256": json_sha256(asdict(config))}
 
 
 def compute_partition(data_dir: Path, config: PartitionConfig, progress: bool = True,

@@ -17,7 +17,6 @@ model it was computed for and is refused by any other. Pair files and checkpoint
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from pathlib import Path
@@ -34,11 +33,8 @@ from stars_gs_ns.refine.boundary import RefineConfig, apply_update, mean_l_ov, m
 from stars_gs_ns.training.region_job import RegionJob
 from stars_gs_ns.utils.atomic import atomic_file
 from stars_gs_ns.utils.checkpoints import load_safely, load_trained_pipeline
+from stars_gs_ns.utils.fingerprint import config_key
 from stars_gs_ns.utils.safe_config import load_config
-
-
-def _key(obj) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 class SceneData:
@@ -122,7 +118,7 @@ def refine_all(out: Path, part_dir: Path, jobs: List[RegionJob], config: RefineC
     for a, b, band in band_pairs(partition):
         path = folder / f"pair_{a:03d}_{b:03d}.pt"
         earlier = [f for f in files if _touches(f, a, b)]
-        key = _key([fps[a], fps[b], vars(config), band["point_ids"][:50],
+        key = config_key([fps[a], fps[b], vars(config), band["point_ids"][:50],
                     len(band["point_ids"]), [keys[str(f)] for f in earlier]])
         keys[str(path)] = key
         rec = manifest.doc["pairs"].setdefault(f"{a}-{b}", {})

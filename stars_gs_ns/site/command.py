@@ -33,7 +33,6 @@ Layout of OUTPUT_DIR:
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import importlib.util
 import json
 import math
@@ -71,7 +70,7 @@ from stars_gs_ns.training.launch import build_config, parse_overrides, set_dotte
 from stars_gs_ns.training.region_job import RegionJob
 from stars_gs_ns.training.schedule import refine_steps
 from stars_gs_ns.utils.atomic import atomic_write_text
-from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
+from stars_gs_ns.utils.fingerprint import config_key, file_sha256, file_stamp
 from stars_gs_ns.utils.lock import RunLock
 from stars_gs_ns.utils.paths import check_input_dir, check_output_dir
 from stars_gs_ns.utils.processes import cmdline, hostname, pid_alive, stop
@@ -82,10 +81,6 @@ except ImportError:  # e.g. a GPU machine without it
     pass
 
 SCHEMA = "stars-gs-run"
-
-
-def _hash(obj) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 class Manifest:
@@ -298,7 +293,7 @@ class Train:
         if current.exists() and _partition_ok(load_partition(part_dir), part_dir, fp):
             st = manifest.stage("partition")
             if st.get("state") != "done":
-                st.update(state="done", key=_hash(fp), result=str(part_dir))
+                st.update(state="done", key=config_key(fp), result=str(part_dir))
                 manifest.save()
             return part_dir
 
@@ -308,7 +303,7 @@ class Train:
             return str(part_dir)
 
         manifest.stage("partition")["state"] = "pending"  # force: the inputs changed
-        self._run_stage(manifest, "partition", _hash(fp), run)
+        self._run_stage(manifest, "partition", config_key(fp), run)
         return part_dir
 
     def _region_extra(self) -> Dict[str, object]:
@@ -323,7 +318,7 @@ class Train:
     def _region_jobs(self, out: Path, part_dir: Path) -> List[RegionJob]:
         doc = load_partition(part_dir)
         extra = self._region_extra()
-        tag = _hash(doc["fingerprint"])  # a changed partition retrains every region
+        tag = config_key(doc["fingerprint"])  # a changed partition retrains every region
         return [RegionJob(data=str(self.data), partition_dir=str(part_dir), region_id=int(r["id"]),
                           out_dir=str(out / "regions" / f"region_{int(r['id']):03d}"), iterations=self.iterations,
                           extra=extra, rasterizer=self.rasterizer, tag=tag) for r in doc["regions"]]
@@ -484,7 +479,7 @@ class Train:
                  [[u.name, file_sha256(u)] for u in updates]]
         if self.merge != "nearest-point":  # the default's key is unchanged: earlier runs resume as they were
             parts.append({"rule": self.merge, "band_radius_factor": self.refine_config.band_radius_factor})
-        merged = self._run_stage(manifest, "merge", _hash(parts), lambda: merge_all(
+        merged = self._run_stage(manifest, "merge", config_key(parts), lambda: merge_all(
             out, part_dir, jobs, updates, rule=self.merge, band_radius_factor=self.refine_config.band_radius_factor),
             ok=_merged_ok)
         for name, rec in (merged.get("pairs") or {}).items():  # per pair: band Gaussians kept by each region
@@ -512,7 +507,7 @@ class Train:
                     "picture": info["preview"]}
 
         merge = manifest.stage("merge").get("result") or {}
-        key = _hash(["mesh-v3", merge.get("checkpoint_sha256"), asdict(self.tsdf)])
+        key = config_key(["mesh-v3", merge.get("checkpoint_sha256"), asdict(self.tsdf)])
         self._run_stage(manifest, "mesh", key, run, ok=lambda res: bool(res) and Path(res["path"]).exists())
 
 

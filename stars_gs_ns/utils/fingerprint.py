@@ -1,11 +1,23 @@
-"""Content fingerprints of the files a run writes (keys of the stages that read them)."""
+"""Content fingerprints of the files a run writes and of the options it ran with (keys of the stages
+that read them)."""
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from pathlib import Path
-from typing import Union
+from typing import Any, Union
+
+
+def json_sha256(obj: Any) -> str:
+    """Hex sha256 of `obj` as canonical JSON (keys sorted, anything JSON lacks as its str)."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def config_key(obj: Any) -> str:
+    """A stage's key: the first 16 hex digits of :func:`json_sha256` of its inputs and options."""
+    return json_sha256(obj)[:16]
 
 
 def file_sha256(path: Union[str, Path], chunk: int = 1 << 20) -> str:
