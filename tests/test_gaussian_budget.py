@@ -252,7 +252,8 @@ def test_budget_variant_and_option_reach_the_model_config(tmp_path, monkeypatch)
 def test_benchmark_rows_and_keys_carry_the_budget(tmp_path, monkeypatch):
     from stars_gs_ns.benchmark import run as bench_run
     from stars_gs_ns.benchmark.methods import get_method
-    from stars_gs_ns.benchmark.run import Benchmark, Scene, _key, collect
+    from stars_gs_ns.benchmark.run import Benchmark, Scene, collect
+    from stars_gs_ns.utils.fingerprint import config_key
     from stars_gs_ns.site import command
 
     trains = []
@@ -275,7 +276,7 @@ def test_benchmark_rows_and_keys_carry_the_budget(tmp_path, monkeypatch):
     assert capped._train_key(scene, grid) != plain._train_key(scene, grid)
     # an unbudgeted cell keeps the key it had before budgets (and region step modes) existed
     before = {k: v for k, v in vars(stars).items() if k != "steps"}
-    assert plain._train_key(scene, stars) == _key([before, str(scene.path), 40, None, (2, 2), 1, 0])
+    assert plain._train_key(scene, stars) == config_key([before, str(scene.path), 40, None, (2, 2), 1, 0])
     assert Benchmark(scenes=(), max_gaussians=901, iterations=40)._train_key(scene, stars) != capped._train_key(
         scene, stars)
 

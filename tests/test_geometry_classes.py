@@ -238,7 +238,8 @@ def test_markdown_has_a_column_per_class():
 
 def test_mesh_cell_rescores_a_cell_meshed_before_without_refusing(tiny, tmp_path, monkeypatch):
     import stars_gs_ns.benchmark.run as bench_run
-    from stars_gs_ns.benchmark.run import Benchmark, Scene, _key
+    from stars_gs_ns.benchmark.run import Benchmark, Scene
+    from stars_gs_ns.utils.fingerprint import config_key
 
     scene_path = tiny[0]
     scene = Scene("tiny_0", scene_path, "tiny")
@@ -254,7 +255,7 @@ def test_mesh_cell_rescores_a_cell_meshed_before_without_refusing(tiny, tmp_path
     write_view_archive(truth_views(truth_scene(scene_path), training_cameras(scene_path)[:2]), tmp_path / "views")
     (cell / "train.json").write_text(json.dumps({"key": "t0", "views": str(tmp_path / "views")}))
     voxel = bench._voxel(scene)
-    old = {"key": _key(["t0", voxel]), "voxel": voxel, "triangles": 1, "fuse_s": 1.0, "precision": 0.1,
+    old = {"key": config_key(["t0", voxel]), "voxel": voxel, "triangles": 1, "fuse_s": 1.0, "precision": 0.1,
            "recall": 0.1, "f1": 0.1, "tau": 1.0, "preview": str(cell / "mesh.png")}
     (cell / "geometry.json").write_text(json.dumps(old))  # scored before per-class scores existed
     stamp = (cell / "mesh.ply").stat().st_mtime_ns
