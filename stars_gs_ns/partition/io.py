@@ -217,7 +217,7 @@ def _read_nerfstudio(folder: Path):
     """Same as `_read_pycolmap` through nerfstudio's COLMAP parser (every image in a model file
     is registered)."""
     try:
-        ext = ".bin" if _has_model_ext(folder, "bin") else ".txt"  # explicit: read_model would print its guess
+        ext = "." + (model_format(folder) or "txt")  # explicit: read_model would print its guess
         cameras, images_by_id, points = colmap.read_model(str(folder), ext)
     except Exception as exc:  # malformed files raise struct / value errors
         raise ValueError(f"could not read the COLMAP model in {folder}: {exc}") from exc
