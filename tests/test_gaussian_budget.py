@@ -1,4 +1,4 @@
-"""Issue K, part 1: the per-model Gaussian budget `max_gaussians`, enforced by densification (lowest
+"""The per-model Gaussian budget `max_gaussians`, enforced by densification (lowest
 opacity pruned first, through gsplat's ops.remove inside the parent-tracking block), the seed cut,
 its validation, and the benchmark's --max-gaussians (cell key, result rows, region and variant paths)."""
 
@@ -252,7 +252,8 @@ def test_budget_variant_and_option_reach_the_model_config(tmp_path, monkeypatch)
 def test_benchmark_rows_and_keys_carry_the_budget(tmp_path, monkeypatch):
     from stars_gs_ns.benchmark import run as bench_run
     from stars_gs_ns.benchmark.methods import get_method
-    from stars_gs_ns.benchmark.run import Benchmark, Scene, _key, collect
+    from stars_gs_ns.benchmark.run import Benchmark, Scene, collect
+    from stars_gs_ns.utils.fingerprint import config_key
     from stars_gs_ns.site import command
 
     trains = []
@@ -275,7 +276,7 @@ def test_benchmark_rows_and_keys_carry_the_budget(tmp_path, monkeypatch):
     assert capped._train_key(scene, grid) != plain._train_key(scene, grid)
     # an unbudgeted cell keeps the key it had before budgets (and region step modes) existed
     before = {k: v for k, v in vars(stars).items() if k != "steps"}
-    assert plain._train_key(scene, stars) == _key([before, str(scene.path), 40, None, (2, 2), 1, 0])
+    assert plain._train_key(scene, stars) == config_key([before, str(scene.path), 40, None, (2, 2), 1, 0])
     assert Benchmark(scenes=(), max_gaussians=901, iterations=40)._train_key(scene, stars) != capped._train_key(
         scene, stars)
 
@@ -289,7 +290,7 @@ def test_benchmark_rows_and_keys_carry_the_budget(tmp_path, monkeypatch):
     variant = get_method("stars-gs+max_gaussians=4000")
     row = plain.train_cell(scene, variant, out / "cells" / "s" / variant.name)
     assert row["max_gaussians"] == 4000
-    # an unbudgeted row says None; rows written before the fields get them in collect
+    # an unbudgeted row says None; rows without the fields get them in collect
     row = plain.train_cell(scene, get_method("2dgs"), out / "cells" / "s" / "2dgs")
     assert row["max_gaussians"] is None and row["region_iterations"] is None
     old = out / "cells" / "s" / "no-refine"

@@ -1,4 +1,4 @@
-"""Merge region models into one stars-gs run (DESIGN.md step 8).
+"""Merge region models into one stars-gs run (step 8 of docs/method.md's chain).
 
 Ownership rule: a Gaussian of region K is kept when the SfM point nearest to its centre (over all
 points of the partition, in the shared training frame) is labelled K. Inside an overlap band both
@@ -41,7 +41,7 @@ differ by a few Gaussians from the refinement's own band (taken before it moved 
 records per pair: cells, cells with band Gaussians of both regions, band Gaussians and those kept
 per region (also what nearest-point would have kept), and the rule's own counts.
 
-Measured (issue K, tiny aerial scene, 2x1 grid, 300 iterations, CPU): nearest-point is better than
+Measured (tiny aerial scene, 2x1 grid, 300 iterations, CPU; benchmarks/RESULTS.md): nearest-point is better than
 band-render and renormalise on mesh F1, band F1 and PSNR, so it stays the default. In the shared
 cells the region that owns the cell's point renders it better about 2 times in 3; handing the
 others to the better-rendering region keeps Gaussians from outside their region's mask, which fit
@@ -62,7 +62,8 @@ import yaml
 from nerfstudio.models.splatfacto import get_viewmat
 from scipy.spatial import cKDTree
 
-from stars_gs_ns.refine.boundary import BandParams, _backend, band_membership, band_pixels, render_band
+from stars_gs_ns import render
+from stars_gs_ns.refine.boundary import BandParams, band_membership, band_pixels, render_band
 from stars_gs_ns.utils.atomic import atomic_output_dir
 from stars_gs_ns.utils.safe_config import load_config
 
@@ -267,7 +268,7 @@ def score_band(model_a, model_b, band_a: torch.Tensor, band_b: torch.Tensor, ban
     """
     B = len(band_xyz)
     pa, pb = BandParams(model_a.gauss_params, band_a), BandParams(model_b.gauss_params, band_b)
-    backend = _backend(model_a)
+    backend = render.model_backend(model_a)
     xyz = torch.as_tensor(np.asarray(band_xyz), dtype=torch.float32, device=model_a.device)
     sums = {k: torch.zeros(B, dtype=torch.float64) for k in ("a", "b")}
     count = torch.zeros(B, dtype=torch.long)

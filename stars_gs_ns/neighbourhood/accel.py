@@ -8,9 +8,9 @@ walks the graph's adjacency once per pass, without atomics, and is the default).
 function needs autograd (the losses' gradients are analytic, `losses.graph_losses_and_grads`), so
 each step crosses two compiled boundaries: one for the losses, one for the commit.
 
-Measured on an NVIDIA H100 (1M Gaussians, 800x600, `benchmarks/bench_neighbourhood.py`, session 6,
-autograd losses): the plain step 10.20 ms; eager graph work 16.70 ms (1.64x); compiled 12.92 ms
-(1.27x). CUDA-graph replay of the eager kernels gave no gain and was removed. Compiling costs a few
+Measured on an NVIDIA H100 (1M Gaussians, 800x600, `benchmarks/bench_neighbourhood.py`, autograd
+losses; benchmarks/RESULTS.md): the plain step 10.20 ms; eager graph work 16.70 ms (1.64x);
+compiled 12.92 ms (1.27x). CUDA-graph replay of the eager kernels gives no gain, so it is not used. Compiling costs a few
 seconds once, at the first step with the graph on (shapes are symbolic, so densification does not
 recompile).
 
@@ -35,7 +35,7 @@ from typing import Callable, Optional, Tuple
 import torch
 from torch import Tensor
 
-from stars_gs_ns.model.gaussian_geometry import gaussian_normals, gaussian_normals_vjp
+from stars_gs_ns.geometry.gaussians import gaussian_normals, gaussian_normals_vjp
 from stars_gs_ns.neighbourhood import kernels
 from stars_gs_ns.neighbourhood.losses import graph_losses_and_grads
 

@@ -1,4 +1,4 @@
-"""Update modulation with a provisional update (DESIGN.md step 6).
+"""Update modulation with a provisional update (docs/method.md, "Update modulation").
 
 Each Gaussian i takes a provisional step; the normal n_hat_i that step would give is compared with
 the sign-aligned mean normal nbar_i of its graph neighbours, and the *update* of its geometric
@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.optim import Optimizer
 
-from stars_gs_ns.model.gaussian_geometry import gaussian_normals
+from stars_gs_ns.geometry.gaussians import gaussian_normals
 from stars_gs_ns.neighbourhood import kernels
 from stars_gs_ns.neighbourhood.accel import CompiledOnCuda, GraphReplay, accelerated
 from stars_gs_ns.neighbourhood.losses import align_signs

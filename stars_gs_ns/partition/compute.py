@@ -1,4 +1,4 @@
-"""The partition stage end to end: COLMAP folder -> `partitions/` (DESIGN.md steps 1-5, 7).
+"""The partition stage end to end: COLMAP folder -> `partitions/` (steps 1-5 of docs/method.md's chain).
 
 Stages: load + track filter -> joint features -> regions (structure: seeds, supervoxels, RAG
 merge; or a baseline: camera grid / density kd split) -> view assignment + hull masks -> overlap
@@ -9,8 +9,8 @@ Frame: everything from the features on is computed in the site frame (:mod:`star
 keeps COLMAP's z for georeferenced models), so a rotated copy of a model gives the same partition.
 Every output stays in COLMAP coordinates (bounds, regions/*.npz, regions.ply, normals; masks are
 image space); partitions.json records the frame (``site_frame``, with each region's ``site_bounds``)
-and preview.png is drawn top-down in it. Both fields are optional: files without them (version 1
-from before) were computed with COLMAP's z up, which :func:`partition_frame` returns for them.
+and preview.png is drawn top-down in it. Both fields are optional: files without them were
+computed with COLMAP's z up, which :func:`partition_frame` returns for them.
 
 Parameters are checked in :meth:`PartitionConfig.__post_init__`, before any work. Each stage is timed; `partitions/` is written into a temporary folder and swapped
 in at the end, so a failed run never leaves a half-written or mixed partition behind.
@@ -18,7 +18,6 @@ in at the end, so a failed run never leaves a half-written or mixed partition be
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -37,7 +36,7 @@ from stars_gs_ns.partition.preview import write_preview, write_regions_ply
 from stars_gs_ns.partition.types import Features, PointSet, Views
 from stars_gs_ns.partition.view_assignment import band_neighbours, hull_mask, mask_filename, project_region
 from stars_gs_ns.utils.atomic import atomic_output_dir
-from stars_gs_ns.utils.fingerprint import colmap_model_sha256
+from stars_gs_ns.utils.fingerprint import colmap_model_sha256, json_sha256
 
 
 
@@ -131,8 +130,7 @@ class PartitionResult:
 
 def fingerprint(model_dir: Path, config: PartitionConfig) -> Dict[str, str]:
     """Hashes of the COLMAP model files and of the parameters (stale-partition detection)."""
-    params = hashlib.sha256(json.dumps(asdict(config), sort_keys=True, default=str).encode()).hexdigest()
-    return {"model_sha256": colmap_model_sha256(model_dir), "params_sha256": params}
+    return {"model_sha256": colmap_model_sha256(model_dir), "params_sha256": json_sha256(asdict(config))}
 
 
 def compute_partition(data_dir: Path, config: PartitionConfig, progress: bool = True,

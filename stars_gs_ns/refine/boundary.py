@@ -1,4 +1,4 @@
-"""Boundary refinement of two adjacent regions (DESIGN.md step 8, paper section 3.5).
+"""Boundary refinement of two adjacent regions (paper section 3.5; docs/method.md).
 
 Both region models are loaded; every Gaussian outside the pair's overlap band is frozen (it is not
 even a leaf of the optimizer, so it stays bit-identical), and the band Gaussians of A and of B are
@@ -9,8 +9,8 @@ refined together on the band's co-visible views:
     L_ov = (|I_A - I_B|_1 + |D_A - D_B|_1)_band,  L_sparse = 1/2 (mean band opacity of A + of B)
 
 (the paper's composition; L_render is the regions' training loss, (1 - l) L1 + l (1 - SSIM), over
-the band pixels). `boundary_loss="legacy"` restores the form used before, L1 only and lambda_sp on
-the sum of the two means outside lambda_bd (about 200x the paper's sparsity weight).
+the band pixels). `boundary_loss="legacy"` is an older form kept for comparison: L1 only and
+lambda_sp on the sum of the two means outside lambda_bd (about 200x the paper's sparsity weight).
 
 "band pixels" are those a band Gaussian dominates in either model: the band indicator, rendered
 as an extra channel of the same pass, composites to more than half of the pixel's opacity. D is
@@ -273,10 +273,6 @@ def band_render_loss(rendered: torch.Tensor, gt: torch.Tensor, pixels: torch.Ten
     return masked_photometric_loss(rendered, gt, pixels[..., None], ssim, config.ssim_lambda)
 
 
-def _backend(model) -> render.Backend:
-    return model.backend if hasattr(model, "backend") else render.resolve_backend("auto", model.device)
-
-
 def _pair_params(model_a, model_b, band_xyz, spacing, config: RefineConfig) -> Tuple[BandParams, BandParams]:
     """The two models' Gaussians with their band rows (within band_radius_factor x spacing) trainable."""
     return tuple(BandParams(m.gauss_params, band_gaussians(m.means, band_xyz, config.band_radius_factor * sp))
@@ -307,7 +303,7 @@ def refine_pair(model_a, model_b, band_xyz: np.ndarray, cameras: Sequence, image
     """
     if len(cameras) == 0:
         raise ValueError("the band has no co-visible view; re-run `stars-gs partition` with a larger --band-grow")
-    backend = _backend(model_a)
+    backend = render.model_backend(model_a)
     pa, pb = _pair_params(model_a, model_b, band_xyz, spacing, config)
     groups = [{"params": [p[k] for p in (pa.train_params, pb.train_params)], "lr": LEARNING_RATES[k]}
               for k in GEOMETRIC]
@@ -444,7 +440,7 @@ def coverage_summary(per_model: Dict[str, Dict[str, int]], config: RefineConfig)
 
 def mean_l_ov(model_a, model_b, band_xyz, cameras, spacing, config: RefineConfig) -> float:
     """L_ov averaged over all co-visible views (no gradient): the before/after figure."""
-    backend = _backend(model_a)
+    backend = render.model_backend(model_a)
     pa, pb = _pair_params(model_a, model_b, band_xyz, spacing, config)
     vals = []
     with torch.no_grad():
