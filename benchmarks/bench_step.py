@@ -30,6 +30,8 @@ from typing import Dict, List
 
 import torch
 
+from trace_summary import union_length
+
 from stars_gs_ns.evaluation.lpips import offline_lpips_for_splatfacto
 
 LAUNCHES = ("cudaLaunchKernel", "cudaLaunchKernelExC", "cuLaunchKernel", "cuLaunchKernelEx", "cudaGraphLaunch",
@@ -200,16 +202,7 @@ def breakdown(trace: dict, steps: int) -> Dict:
         lab = corr.get(e.get("args", {}).get("correlation"), "unattributed")
         stats[lab]["device_ms"] += e["dur"] / 1000
         intervals.append((e["ts"], e["ts"] + e["dur"]))
-    busy, cur = 0.0, None
-    for s, en in sorted(intervals):
-        if cur is None or s > cur[1]:
-            if cur is not None:
-                busy += cur[1] - cur[0]
-            cur = [s, en]
-        else:
-            cur[1] = max(cur[1], en)
-    if cur is not None:
-        busy += cur[1] - cur[0]
+    busy = union_length(intervals)
     out = {k: {kk: round(vv / steps, 3) if isinstance(vv, float) else round(vv / steps, 2) for kk, vv in v.items()}
            for k, v in stats.items()}
     return {"stages": out, "device_busy_ms": round(busy / 1000 / steps, 3)}

@@ -41,12 +41,13 @@ class SteadyStrategy(DefaultStrategy):
             if state[key] is None:
                 state[key] = torch.zeros(n, device=grads.device)
         radii = info["radii"]
-        seen = radii.reshape(radii.shape[0], radii.shape[1], -1).amax(-1) > 0.0  # [C, N]
+        radii = radii.reshape(radii.shape[0], radii.shape[1], -1).amax(-1)  # [C, N]
+        seen = radii > 0.0
         zero = grads.new_zeros(())
         state["grad2d"] += torch.where(seen, grads.norm(dim=-1), zero).sum(0)
         state["count"] += seen.sum(0, dtype=torch.float32)
         if self.refine_scale2d_stop_iter > 0:
-            size = radii.reshape(seen.shape + (-1,)).amax(-1) / float(max(info["width"], info["height"]))
+            size = radii / float(max(info["width"], info["height"]))
             state["radii"] = torch.where(seen, torch.maximum(state["radii"], size), state["radii"]).amax(0)
 
 

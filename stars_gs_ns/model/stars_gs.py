@@ -249,7 +249,7 @@ class StarsGSModel(SplatfactoModel):
 
     def _make_strategy(self) -> None:
         cfg = self.config
-        self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key, steady=cfg.accel == "auto")
+        self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key, steady=self.sync_free_step)
         self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
 
     def _seed_features(self, means: torch.Tensor, meta: Dict, seed_rows: Optional[torch.Tensor],
@@ -275,6 +275,11 @@ class StarsGSModel(SplatfactoModel):
         super().load_state_dict(state_dict, **kwargs)  # splatfacto re-creates every Gaussian tensor
         for name in STRUCTURE_ATTRIBUTES:
             self.gauss_params[name].requires_grad_(False)
+
+    @property
+    def sync_free_step(self) -> bool:
+        """Whether training runs the step without host syncs (`accel` auto; `training/trainer.py`)."""
+        return self.config.accel == "auto"
 
     @property
     def planarity(self) -> torch.Tensor:
@@ -422,8 +427,7 @@ class StarsGSModel(SplatfactoModel):
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
         if "mask" in batch:
             loss = self._masked_loss_dict(outputs, batch)
-        elif self.config.accel == "auto" and not (self.config.use_scale_regularization
-                                                  or self.config.use_bilateral_grid):
+        elif self.sync_free_step and not (self.config.use_scale_regularization or self.config.use_bilateral_grid):
             loss = self._photometric_loss_dict(outputs, batch)
         else:
             loss = super().get_loss_dict(outputs, batch, metrics_dict)

@@ -44,8 +44,8 @@ def fused_optimizers(optimizers: Dict[str, Dict]) -> Dict[str, Dict]:
 
 
 def lean_step(model) -> bool:
-    """Whether `model` trains with the sync-free step (its config's `accel` is auto)."""
-    return getattr(getattr(model, "config", None), "accel", "eager") == "auto"
+    """Whether `model` trains with the sync-free step (a stars-gs model with `accel` auto)."""
+    return getattr(model, "sync_free_step", False)
 
 
 @dataclass
