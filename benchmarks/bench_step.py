@@ -9,7 +9,8 @@ the speed work), started at step START (6,000: full resolution, SH degree 3, sta
 surface terms on). For each count its Gaussians are resampled to exactly N (rows repeated with a
 jitter, optimizers and strategy state rebuilt) and densification and opacity resets are put out of
 reach, then nerfstudio's `Trainer.train` runs WARMUP steps, TIMED steps (mean wall ms per step,
-CUDA synchronized at both ends) and PROFILED steps under torch.profiler with every stage wrapped in
+CUDA synchronized at both ends; each stage's host wall time is clocked too, and what no stage holds is
+"loop (unlabelled)") and PROFILED steps under torch.profiler with every stage wrapped in
 a record_function. Per stage: host ms (exclusive), device ms (kernels it launched), launches and
 host syncs per step. Device busy = device ms per step (union of kernels) / timed wall ms.
 Writes step_profile.json (all of it) and step_speed_rows.json (benchmarks/results/step_speed.json rows).
@@ -97,9 +98,37 @@ def run_steps(trainer, start: int, steps: int) -> float:
     return time.perf_counter() - t0
 
 
+class StageClock:
+    """Host wall time per stage, exclusive of the stages nested in it (perf_counter, no syncs): the
+    timed steps' own split, eval images and every other step the profiled window may miss included."""
+
+    def __init__(self) -> None:
+        self.ms: Dict[str, float] = collections.defaultdict(float)
+        self._stack: List[list] = []
+
+    @contextlib.contextmanager
+    def __call__(self, label: str):
+        t0 = time.perf_counter()
+        self._stack.append([label, 0.0])
+        try:
+            yield
+        finally:
+            _, inner = self._stack.pop()
+            dt = time.perf_counter() - t0
+            self.ms[label] += (dt - inner) * 1000
+            if self._stack:
+                self._stack[-1][1] += dt
+
+    def per_step(self, steps: int, wall_s: float) -> Dict[str, float]:
+        out = {k: round(v / steps, 3) for k, v in sorted(self.ms.items(), key=lambda kv: -kv[1])}
+        out["loop (unlabelled)"] = round((wall_s * 1000 - sum(self.ms.values())) / steps, 3)
+        return out
+
+
 @contextlib.contextmanager
-def stage_labels(trainer):
-    """Every stage of the loop wrapped in a record_function (restored afterwards)."""
+def stage_labels(trainer, span=torch.profiler.record_function):
+    """Every stage of the loop wrapped in `span(label)` (a record_function, or a StageClock),
+    restored afterwards."""
     from nerfstudio.utils import writer
 
     undo = []
@@ -110,7 +139,7 @@ def stage_labels(trainer):
             return
 
         def wrapped(*a, **k):
-            with torch.profiler.record_function(label):
+            with span(label):
                 return fn(*a, **k)
 
         had = attr in vars(obj) if hasattr(obj, "__dict__") else False
@@ -140,7 +169,7 @@ def stage_labels(trainer):
     backward = torch.Tensor.backward
 
     def bw(self, *a, **k):
-        with torch.profiler.record_function("backward"):
+        with span("backward"):
             return backward(self, *a, **k)
 
     torch.Tensor.backward = bw
@@ -219,10 +248,12 @@ def main() -> None:
     ap.add_argument("--timed", type=int, default=200)
     ap.add_argument("--profiled", type=int, default=10)
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--commit", default=None, help="recorded in the rows (default: git rev-parse of the checkout)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     counts = [int(x) for x in args.gaussians.split(",")]
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    commit = args.commit or subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                                           text=True).stdout.strip()
     device = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu (a smoke run: no timings)"
     activities = [torch.profiler.ProfilerActivity.CPU] + (
         [torch.profiler.ProfilerActivity.CUDA] if torch.cuda.is_available() else [])
@@ -235,7 +266,9 @@ def main() -> None:
             resize(trainer, n)
             run_steps(trainer, step, args.warmup)
             step += args.warmup
-            wall = run_steps(trainer, step, args.timed)
+            clock = StageClock()
+            with stage_labels(trainer, clock):
+                wall = run_steps(trainer, step, args.timed)
             step += args.timed
             trainer.pipeline.model.train()
             with stage_labels(trainer), torch.profiler.profile(activities=activities) as prof:
@@ -251,6 +284,7 @@ def main() -> None:
                    "height": int(trainer.pipeline.datamanager.train_dataset.cameras.height[0]),
                    "step_ms": round(wall / args.timed * 1000, 3), "device": device, "commit": commit, **prof_b}
             row["device_busy"] = round(row["device_busy_ms"] / row["step_ms"], 3)
+            row["timed_host_ms"] = clock.per_step(args.timed, wall)
             results.append(row)
             print(f"{variant:<16} N={row['gaussians']:>8}  step {row['step_ms']:7.2f} ms  device {row['device_busy_ms']:6.2f}"
                   f" ms  busy {row['device_busy']:.2f}", flush=True)
@@ -264,6 +298,9 @@ def main() -> None:
         print(f"  {'stage':<34}{'host ms':>9}{'device ms':>11}{'launches':>10}{'syncs':>7}")
         for name, s in sorted(r["stages"].items(), key=lambda kv: -kv[1]["host_ms"]):
             print(f"  {name:<34}{s['host_ms']:9.3f}{s['device_ms']:11.3f}{s['launches']:10.1f}{s['syncs']:7.1f}")
+        print(f"  timed steps, host wall ms per step by stage (no profiler; waits included where the host waits):")
+        for name, ms in r["timed_host_ms"].items():
+            print(f"    {name:<34}{ms:9.3f}")
     rows = []
     for n in counts:
         by = {r["variant"]: r for r in results if abs(r["gaussians"] - n) <= 1}

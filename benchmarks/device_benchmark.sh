@@ -27,27 +27,32 @@ set -u
 
 # pack_cells ROOT NAME METHODS: the logs and each cell of METHODS into $OUT, within the return limits
 # (8 files, 62 MiB in all); a cell that does not fit is left on the machine, with a line saying so.
+# The cells are compressed side by side (one xz each: a cell's stream is too short for xz's own threads),
+# then kept in the order of METHODS while the limits allow. DEPTH_STEP (metres, default: as exported,
+# 5 mm) re-quantizes the views' depth first: 0.01 packs a 480x360 cell in ~8.9 MiB instead of ~9.7.
 pack_cells() {
   local root=$1 name=$2 methods=$3 split_bytes=${SPLIT_BYTES:-$((15 * 1024 * 1024))}
   cd "$root" || return 1
-  # The views' depth is stored uncompressed and xz'd with a delta filter: about half the size of the
-  # archives' own deflate (neighbouring depths differ little); np.load reads both.
-  python3 - cells/$name/*/views <<'PY'
-import sys, pathlib, numpy as np
-for d in sys.argv[1:]:
-    for f in pathlib.Path(d).glob("*.npz"):
-        with np.load(f) as z:
-            arrays = {k: z[k] for k in z.files}
-        np.savez(f, **arrays)
+  python3 - ${DEPTH_STEP:-none} cells/$name/*/views <<'PY'
+import sys
+from stars_gs_ns.export.view_archive import repack_for_transport
+step = None if sys.argv[1] == "none" else float(sys.argv[1])
+for d in sys.argv[2:]:
+    repack_for_transport(d, step)
 PY
   tar -c logs | xz -T0 -6 > "$OUT/${name}__logs.tar.xz"
   local total files=1 m f size parts
-  total=$(stat -c %s "$OUT/${name}__logs.tar.xz")
   for m in ${methods//,/ }; do
     [ -f "cells/$name/$m/train.json" ] || continue
     f="$OUT/${name}__$(echo "$m" | tr -c 'A-Za-z0-9._\n-' '_').tar.xz"
     tar -c cells/$name/$m/train.json cells/$name/$m/views cells/$name/$m/run/run.json \
-      cells/$name/$m/run/regions/*/done.json 2>/dev/null | xz -T0 --delta=dist=2 --lzma2=preset=6 > "$f"
+      cells/$name/$m/run/regions/*/done.json 2>/dev/null | xz -T1 --delta=dist=2 --lzma2=preset=6 > "$f" &
+  done
+  wait
+  total=$(stat -c %s "$OUT/${name}__logs.tar.xz")
+  for m in ${methods//,/ }; do
+    f="$OUT/${name}__$(echo "$m" | tr -c 'A-Za-z0-9._\n-' '_').tar.xz"
+    [ -f "$f" ] || continue
     size=$(stat -c %s "$f")
     parts=$(( (size + split_bytes - 1) / split_bytes ))
     if [ $((total + size)) -gt $((62 * 1024 * 1024)) ] || [ $((files + parts)) -gt 8 ]; then

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from stars_gs_ns.export.view_archive import decode_depth, encode_depth, read_view_archive, view_coverage, write_view_archive
+from stars_gs_ns.export.view_archive import (decode_depth, encode_depth, read_view_archive, repack_for_transport,
+                                             view_coverage, write_view_archive)
 
 
 def test_depth_quantization_error_is_within_half_a_step():
@@ -123,3 +124,24 @@ def test_view_coverage_is_the_mean_surface_fraction(tmp_path):
     quarter[0, :] = 0.0  # leaves 5 of 20
     write_view_archive([(full, None, K, w2c), (quarter, None, K, w2c)], tmp_path / "a", with_rgb=False)
     assert view_coverage(tmp_path / "a") == pytest.approx((1.0 + 0.25) / 2)
+
+
+def test_repack_for_transport_requantizes_within_half_the_new_step(tmp_path):
+    rng = np.random.default_rng(3)
+    depths = [rng.uniform(90.0, 140.0, size=(30, 40)).astype(np.float32) for _ in range(2)]
+    depths[1][:5] = 0.0  # no depth there
+    K, w2c = np.eye(3), np.eye(4)
+    write_view_archive([(d, np.zeros(d.shape + (3,)), K, w2c) for d in depths], tmp_path / "a", with_rgb=False)
+    before = [v[0] for v in read_view_archive(tmp_path / "a")]
+    assert repack_for_transport(tmp_path / "a", step=0.01) == 2
+    after = [v[0] for v in read_view_archive(tmp_path / "a")]
+    for d, b, a in zip(depths, before, after):
+        assert ((a == 0) == (d == 0)).all()
+        assert np.abs(a - d)[d > 0].max() <= 0.005 + 0.0025 + 1e-4  # the new half step plus the old one
+        assert np.abs(a - b)[d > 0].max() > 0.001  # it did change: coarser than the 5 mm it had
+    with np.load(tmp_path / "a" / "00000.npz") as z:
+        assert float(z["depth_step"]) == pytest.approx(0.01)
+    assert not list((tmp_path / "a").glob("*.tmp.npz"))
+    # no step: only stored uncompressed, the depths bit for bit
+    repack_for_transport(tmp_path / "a")
+    assert all((x == y).all() for x, y in zip(after, (v[0] for v in read_view_archive(tmp_path / "a"))))
