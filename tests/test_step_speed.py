@@ -182,3 +182,24 @@ def test_photometric_loss_is_splatfactos(tiny_scene, tmp_path):
     for k in ours:
         assert torch.equal(ours[k], theirs[k]), k
     assert math.isfinite(float(ours["main_loss"])) and float(ours["main_loss"]) > 0
+
+
+@pytest.mark.parametrize("shape", [(1, 3, 90, 120), (2, 3, 11, 37)])
+def test_fused_ssim_is_pytorch_msssims_to_rounding(shape):
+    from pytorch_msssim import SSIM as Reference
+
+    from stars_gs_ns.regularization.ssim import SSIM
+
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(shape, generator=g, dtype=torch.float64)
+    y = (x + 0.2 * torch.randn(shape, generator=g, dtype=torch.float64)).clamp(0, 1)
+    for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-6)):
+        a, b = x.to(dtype).requires_grad_(), x.to(dtype).requires_grad_()
+        ref = Reference(data_range=1.0, size_average=True, channel=shape[1])(y.to(dtype), a)
+        ours = SSIM(data_range=1.0)(y.to(dtype), b)
+        (ga,), (gb,) = torch.autograd.grad(ref, a), torch.autograd.grad(ours, b)
+        assert abs(float(ref) - float(ours)) <= tol
+        assert float((ga - gb).abs().max()) <= tol * float(ga.abs().max())
+        assert 0.0 < float(ours) < 1.0  # not identical images: a real SSIM, not 1
+    with pytest.raises(ValueError, match="at least 11x11"):
+        SSIM()(x[..., :10, :], y[..., :10, :])

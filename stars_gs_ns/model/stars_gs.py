@@ -14,7 +14,6 @@ from typing import Dict, List, Literal, Optional, Tuple, Type, Union
 
 import numpy as np
 import torch
-from pytorch_msssim import SSIM
 from torch.nn import Parameter
 from torchmetrics.image import PeakSignalNoiseRatio
 from typing_extensions import Annotated
@@ -43,6 +42,7 @@ from stars_gs_ns.partition.features import DENSITY_QUANTILE, covariance_features
 from stars_gs_ns.partition.io import apply_partition_features, partition_diagonal, scene_diagonal
 from stars_gs_ns.regularization.photometric import masked_photometric_loss, masked_psnr
 from stars_gs_ns.regularization.surface import binarization_loss, depth_variance_loss, flatness_loss
+from stars_gs_ns.regularization.ssim import SSIM
 from stars_gs_ns.regularization.weights import ramp_weight
 from stars_gs_ns.render.channels import geometry_features, geometry_maps
 from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
@@ -208,7 +208,7 @@ class StarsGSModel(SplatfactoModel):
         self.camera_optimizer = cfg.camera_optimizer.setup(num_cameras=self.num_train_data, device="cpu")
 
         self.psnr = PeakSignalNoiseRatio(data_range=1.0)
-        self.ssim = SSIM(data_range=1.0, size_average=True, channel=3)
+        self.ssim = SSIM(data_range=1.0)  # pytorch_msssim's values in 6 launches instead of 46
         self.lpips = LazyLPIPS()
         self.step = 0
         self.crop_box = None
@@ -470,10 +470,9 @@ class StarsGSModel(SplatfactoModel):
 
     def _photometric_loss_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:
         """Splatfacto's loss without its per-step host syncs (its zero scale_reg is a CPU tensor
-        copied to the GPU, and the SSIM window is copied there at every call): the same values."""
+        copied to the GPU) and with its SSIM in a few launches (`regularization.ssim`): the same values."""
         gt = self.composite_with_background(self.get_gt_img(batch["image"]), outputs["background"])
         pred = outputs["rgb"]
-        self.ssim.win = self.ssim.win.to(pred.device)
         l1 = torch.abs(gt - pred).mean()
         sim = 1 - self.ssim(gt.permute(2, 0, 1)[None, ...], pred.permute(2, 0, 1)[None, ...])
         lam = self.config.ssim_lambda
