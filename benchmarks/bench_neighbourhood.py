@@ -128,23 +128,10 @@ def finish_mode(st: dict, profile: int = 0, phases: int = 0, trace: str = "") ->
         syncs = list_syncs(model, opts, cam, image, nxt + 1 + profile + phases)
         print(f"-- {mode}: host-device syncs in one step: " + (", ".join(f"{n}x {w}" for w, n in syncs) or "none"))
     if "graph" in mode and device == "cuda":  # what actually ran: a failed compile or capture falls back
-        from stars_gs_ns.neighbourhood import kernels
-
-        nbr = model.neighbourhood
-        mod = nbr.modulator
-        fast = nbr.accel == "auto"
-        triton = ("failed" if kernels._failed else "ok") if fast else "off"
-        compiled = "off" if not fast else ("failed" if nbr.compiled.failed or mod._compiled.failed else "ok")
-        print(f"-- {mode}: compiled parts {compiled}; Triton edge kernels {triton}; CUDA graphs: losses "
-              f"{_captures(nbr._losses)} captures, commit {_captures(mod._run)}")
+        print(f"-- {mode}: fast path {model.neighbourhood.fast_path}")
     edges = 0 if model.neighbourhood.edges is None else len(model.neighbourhood.edges)
     return dict(mode=mode, times=list(st["times"]), build_s=st["build_s"] if "graph" in mode else 0.0, edges=edges,
                 ops=ops, first_s=st["first_s"], phases=split)
-
-
-def _captures(fn) -> str:
-    """CUDA-graph captures of a GraphReplay ('-' for a plain or compiled function)."""
-    return f"{fn.captures}{' (failed)' if fn.failed else ''}" if hasattr(fn, "captures") else "-"
 
 
 def run_modes(n: int, modes: list, steps: int, rounds: int, W: int, H: int, device: str, profile: int = 0,

@@ -51,7 +51,7 @@ kernels._BLOCK = out["block"]
 
 quats = torch.randn(N, 4, generator=g)
 scales = torch.randn(N, 3, generator=g)
-a = KernelEdgeLosses(compile=False)(means, quats, scales, adj, scale)
+a = KernelEdgeLosses()(means, quats, scales, adj, scale)
 b = edge_losses_and_grads(means, quats, scales, e, scale)
 out["model_losses"] = [float((x - y).abs().max()) for x, y in zip(a, b)]
 
@@ -61,7 +61,7 @@ for triton in (False, True):
     opts = {n: torch.optim.Adam([p], lr=0.05) for n, p in zip(("means", "scales", "quats"), params)}
     for p in params:
         p.grad = torch.randn(p.shape, generator=torch.Generator().manual_seed(5))
-    w = ModulatedStep(triton=triton).step(opts, adj if triton else e)
+    w = ModulatedStep(fused=triton).step(opts, adj if triton else e)
     results.append([w] + [p.detach() for p in params])
 out["commit"] = [float((x - y).abs().max()) for x, y in zip(*results)]
 out["weights_spread"] = float(results[0][0].max() - results[0][0].min())

@@ -354,7 +354,7 @@ def test_hooks_match_explicit_step():
 
 
 def test_persistent_snapshot_buffers_train_like_fresh_copies():
-    """cuda_graphs keeps the snapshots in buffers reused across steps (a CUDA graph replays fixed
+    """The fused commit keeps the snapshots in buffers reused across steps (a CUDA graph replays fixed
     addresses): through the hooks the result must be bit-identical to fresh copies, the buffers
     must be reused while the shape stays, and a new row count must get a new buffer."""
     params, edges = _scene()
@@ -362,7 +362,7 @@ def test_persistent_snapshot_buffers_train_like_fresh_copies():
     fresh_t, fresh_o = _optimizers(params)
     kept_t, kept_o = _optimizers(params)
     ModulatedStep().attach(fresh_o, lambda: edges)
-    kept = ModulatedStep(cuda_graphs=True)
+    kept = ModulatedStep(fused=True)
     kept.attach(kept_o, lambda: edges)
     seen = []
     for _ in range(3):

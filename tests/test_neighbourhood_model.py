@@ -179,11 +179,7 @@ def test_partition_normals_initialise_the_seed_gaussians(tiny_scene, tmp_path):
 
 def _compiled_parts(strategy):
     """Every CompiledOnCuda inside the strategy's fast paths (losses and modulation commit)."""
-    from stars_gs_ns.neighbourhood.accel import CompiledOnCuda
-
-    parts = list(getattr(strategy._losses, "fn", strategy._losses).__dict__.get("_parts", ()))
-    parts += list(getattr(strategy.modulator, "_parts", ()))
-    return [p for p in parts if isinstance(p, CompiledOnCuda)]
+    return strategy.compiled_parts
 
 
 def test_accel_auto_trains_like_eager_through_densification():
@@ -222,7 +218,9 @@ def test_accel_auto_trains_like_eager_through_densification():
         finally:
             kernels.graph_losses_and_grads, kernels.neighbour_sums = real_losses, real_sums
     (a, la), (b, lb) = runs
-    assert all(not p.failed and p._compiled is not None for p in _compiled_parts(b.neighbourhood))
+    assert all(not p.failed and p.compiled for p in _compiled_parts(b.neighbourhood))
+    assert b.neighbourhood.fast_path["mode"] == "fused" and b.neighbourhood.fast_path["compiled"]
+    assert b.neighbourhood.fast_path["fell_back"] == [] and a.neighbourhood.fast_path == {"mode": "eager"}
     assert a.num_points == b.num_points > 80 and calls["losses"] >= 6 and calls["sums"] >= 6
     assert sum("nbr_normal" in x for x in lb) >= 6
     for x, y in zip(la, lb):

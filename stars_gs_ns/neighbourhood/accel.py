@@ -21,16 +21,17 @@ recompile).
   op) it warns once and stays eager from then on: slower, never wrong.
 - `GraphReplay`: a (compiled) function replayed from a CUDA graph while its inputs keep their
   addresses, one launch instead of one per kernel; captured again when they move.
-- `accelerated`: a function through either or both.
-- `KernelEdgeLosses`, `edge_losses_fn`: the losses with their edge pass in a hand-written Triton
-  kernel (`kernels`) that walks the graph's adjacency without atomics (accel auto).
+- `KernelEdgeLosses`: the losses with their edge pass in a hand-written Triton kernel (`kernels`)
+  that walks the graph's adjacency without atomics, the node-sized parts compiled.
+- `edge_losses_fn`: the one place that picks the eager losses or the fused ones (accel auto);
+  `fast_path_report`: what a fused path fell back to, for the strategy's `fast_path` property.
 """
 
 from __future__ import annotations
 
 import contextlib
 import warnings
-from typing import Callable, Optional, Tuple
+from typing import Callable, Dict, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor
@@ -62,20 +63,18 @@ def edge_losses_and_grads(means: Tensor, quats: Tensor, scales: Tensor, edges: T
 class KernelEdgeLosses:
     """`edge_losses_and_grads` with its edge pass in one Triton kernel (`kernels.graph_losses_and_grads`,
     given the graph as an `adjacency`; an edge list takes the torch reference) and its node-sized
-    parts (the normals, their VJP) through torch.compile if `compile`. Off CUDA the kernel's torch
-    reference runs, so results are those of `edge_losses_and_grads`."""
+    parts (the normals, their VJP) through torch.compile. Off CUDA the kernel's torch reference and
+    the eager parts run, so results are those of `edge_losses_and_grads`."""
 
     __name__ = "edge_losses_and_grads"
 
-    def __init__(self, compile: bool = True) -> None:
-        self.normals = CompiledOnCuda(gaussian_normals)
-        self._parts = (self.normals, CompiledOnCuda(gaussian_normals_vjp)) if compile else (gaussian_normals,
-                                                                                          gaussian_normals_vjp)
+    def __init__(self) -> None:
+        self.parts = (CompiledOnCuda(gaussian_normals), CompiledOnCuda(gaussian_normals_vjp))
 
     @torch.no_grad()
     def __call__(self, means: Tensor, quats: Tensor, scales: Tensor, edges: Tensor, length_scale: Tensor
                  ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
-        normals_fn, vjp_fn = self._parts
+        normals_fn, vjp_fn = self.parts
         l_nor, l_tan, grad_means, grad_normals = kernels.graph_losses_and_grads(
             means, normals_fn(quats, scales), edges, length_scale)
         return l_nor, l_tan, grad_means, vjp_fn(quats, scales, grad_normals)
@@ -102,6 +101,11 @@ class CompiledOnCuda:
         self.devices = devices
         self._compiled: Optional[Callable] = None
         self.failed = False
+
+    @property
+    def compiled(self) -> bool:
+        """Whether `fn` has been compiled (at its first CUDA call)."""
+        return self._compiled is not None
 
     def __call__(self, *args):
         if self.failed or args[0].device.type not in self.devices:
@@ -189,20 +193,20 @@ class GraphReplay:
         return True
 
 
-def accelerated(fn: Callable, compile: bool, cuda_graphs: bool) -> Tuple[Callable, CompiledOnCuda]:
-    """`fn` through torch.compile if `compile`, replayed from a CUDA
-    graph if `cuda_graphs` (either alone, or both). Returns (the callable, its CompiledOnCuda, for
-    inspection; unused when `compile` is off)."""
-    compiled = CompiledOnCuda(fn)
-    base = compiled if compile else fn
-    return (GraphReplay(base) if cuda_graphs else base), compiled
+def edge_losses_fn(fused: bool) -> Callable:
+    """The one choice between the losses' two implementations: `edge_losses_and_grads` (eager torch
+    ops, the reference) or, `fused`, `KernelEdgeLosses` replayed from a CUDA graph."""
+    return GraphReplay(KernelEdgeLosses()) if fused else edge_losses_and_grads
 
 
-def edge_losses_fn(compile: bool, cuda_graphs: bool, triton: bool) -> Tuple[Callable, object]:
-    """The losses' function: with `triton`, `KernelEdgeLosses` (its
-    own node-sized parts compiled), else `edge_losses_and_grads` compiled whole. Returns (the
-    callable, the object whose `.failed` tells whether compiling fell back)."""
-    if not triton:
-        return accelerated(edge_losses_and_grads, compile, cuda_graphs)
-    fn = KernelEdgeLosses(compile)
-    return (GraphReplay(fn) if cuda_graphs else fn), fn.normals
+def fast_path_report(replays: Dict[str, Callable], compiled: Sequence["CompiledOnCuda"]) -> Dict[str, object]:
+    """What a fused path ran as: `fell_back` lists the parts that went eager (a failed compile, CUDA
+    graph capture or Triton kernel: slower, never wrong), `captures` the CUDA graphs captured per
+    replayed function, `compiled` whether every compiled part has compiled yet."""
+    fell_back = [name for name, fn in replays.items() if getattr(fn, "failed", False)]
+    if any(p.failed for p in compiled):
+        fell_back.append("torch.compile")
+    if kernels.failed():
+        fell_back.append("triton kernels")
+    return {"fell_back": fell_back, "captures": {name: getattr(fn, "captures", 0) for name, fn in replays.items()},
+            "compiled": bool(compiled) and all(p.compiled for p in compiled)}

@@ -54,6 +54,11 @@ def interpreting() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
 
 
+def failed() -> bool:
+    """Whether the kernels failed once and the torch references run from then on."""
+    return _failed
+
+
 def usable(device: torch.device) -> bool:
     """Whether the kernels run (rather than the torch references) for tensors on `device`."""
     if triton is None or _failed:

@@ -22,7 +22,7 @@ exp_avg / exp_avg_sq / step are those of the unmodulated run for the same gradie
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Literal, Mapping, Optional, Tuple
+from typing import Callable, Dict, List, Mapping, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -31,7 +31,7 @@ from torch.optim import Optimizer
 
 from stars_gs_ns.geometry.gaussians import gaussian_normals
 from stars_gs_ns.neighbourhood import kernels
-from stars_gs_ns.neighbourhood.accel import CompiledOnCuda, GraphReplay, accelerated
+from stars_gs_ns.neighbourhood.accel import CompiledOnCuda, GraphReplay
 from stars_gs_ns.neighbourhood.losses import align_signs
 from stars_gs_ns.neighbourhood.overlap import SideStream
 
@@ -121,19 +121,12 @@ class ModulatedStep:
     quats: str = "quats"
     enabled: bool = True
     """False: optimizers step as usual, nothing is touched (bit-identical to no modulation)."""
-    neighbours_from: Literal["provisional", "current"] = "provisional"
-    """Which normals form nbar: the neighbours' provisional normals (a neighbourhood turning
-    together is not damped) or their pre-step normals."""
-    compile: bool = False
-    """On CUDA, run the commit (weights + lerp, ~40 kernels) through torch.compile (a few fused
-    kernels); the strategy sets it with accel auto."""
-    cuda_graphs: bool = False
-    """On CUDA, replay the commit from a CUDA graph (one launch instead of one per kernel); the
-    snapshots then go to persistent buffers, so the graph's addresses stay fixed between densifications."""
-    triton: bool = False
-    """On CUDA, run the neighbour sum (the commit's edge pass) as one Triton kernel
-    (`kernels.neighbour_sums`; pass the graph as `kernels.adjacency`); its node-sized parts then go
-    through torch.compile if `compile`."""
+    fused: bool = False
+    """The commit's one fast path (the strategy sets it with accel auto): the neighbour sum as a Triton
+    kernel over `kernels.adjacency` (`kernels.neighbour_sums`), the node-sized parts around it through
+    torch.compile, the whole replayed from a CUDA graph (its snapshots in persistent buffers, so the
+    addresses stay fixed between densifications). Off CUDA every part runs its torch reference: the
+    eager path's results to float rounding. False: plain torch ops over the edge list."""
     side: Optional[SideStream] = field(default=None, repr=False)
     """Queue the commit on this side stream (overlapping the other parameters' Adam steps); the
     owner must `side.join()` before the geometric tensors are read again. `step()` joins itself."""
@@ -141,15 +134,14 @@ class ModulatedStep:
     """[N] weights of the last commit, for logging (after the side stream's join)."""
 
     def __post_init__(self) -> None:
-        if self.triton:
-            self._compiled = CompiledOnCuda(self._provisional)
-            # the node-sized parts around the kernel, as `compile` says
-            self._parts = ((self._compiled, CompiledOnCuda(self._finish_rows)) if self.compile
-                           else (self._provisional, self._finish_rows))
-            run = self._commit_rows_kernel
-            self._run = GraphReplay(run) if self.cuda_graphs else run
+        if self.fused:
+            self.parts: Tuple[CompiledOnCuda, ...] = (CompiledOnCuda(self._provisional),
+                                                      CompiledOnCuda(self._finish_rows))
+            self.replay: Optional[GraphReplay] = GraphReplay(self._commit_rows_kernel)
+            self._run = self.replay
         else:
-            self._run, self._compiled = accelerated(self._commit_rows, self.compile, self.cuda_graphs)
+            self.parts, self.replay = (), None
+            self._run = self._commit_rows
         self._buffers: Dict[str, Tensor] = {}
 
     @property
@@ -161,8 +153,8 @@ class ModulatedStep:
         return {name: self._copy(name, _param(optimizers[name])) for name in self.names}
 
     def _copy(self, name: str, param: Tensor) -> Tensor:
-        """A copy of `param`; with cuda_graphs, in a buffer kept while the shape stays."""
-        if not self.cuda_graphs:
+        """A copy of `param`; when fused, in a buffer kept while the shape stays."""
+        if not self.fused:
             return param.detach().clone()
         buf = self._buffers.get(name)
         if buf is None or buf.shape != param.shape or buf.device != param.device:
@@ -205,8 +197,7 @@ class ModulatedStep:
     def _provisional(self, old_s: Tensor, old_q: Tensor, new_s: Tensor, new_q: Tensor) -> Tuple[Tensor, Tensor]:
         """(n_hat [N, 3], the unit normals that form nbar [N, 3]) from the pre-step and stepped tensors."""
         n_hat = provisional_normals(old_q, old_s, new_q - old_q, new_s - old_s)
-        source = n_hat if self.neighbours_from == "provisional" else gaussian_normals(old_q, old_s)
-        return n_hat, F.normalize(source, dim=-1)
+        return n_hat, F.normalize(n_hat, dim=-1)  # nbar from the neighbours' provisional normals too
 
     def _finish_rows(self, n_hat: Tensor, source: Tensor, sums: Tensor, old_m: Tensor, old_s: Tensor, old_q: Tensor,
                      new_m: Tensor, new_s: Tensor, new_q: Tensor) -> Tensor:
@@ -220,8 +211,8 @@ class ModulatedStep:
     def _commit_rows_kernel(self, old_m: Tensor, old_s: Tensor, old_q: Tensor, new_m: Tensor, new_s: Tensor,
                             new_q: Tensor, edges: Tensor) -> Tensor:
         """`_commit_rows` with the edge pass in `kernels.neighbour_sums`, the node-sized parts around it
-        compiled (if `compile`): same results to float rounding."""
-        provisional, finish = self._parts
+        compiled: same results to float rounding."""
+        provisional, finish = self.parts
         n_hat, source = provisional(old_s, old_q, new_s, new_q)
         return finish(n_hat, source, kernels.neighbour_sums(source, edges), old_m, old_s, old_q, new_m, new_s, new_q)
 

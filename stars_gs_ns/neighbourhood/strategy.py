@@ -23,7 +23,7 @@ next active step rebuilds it.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, Literal, Mapping, Optional, Sequence, Tuple, Type
+from typing import Dict, List, Literal, Mapping, Optional, Sequence, Tuple, Type
 
 import torch
 from nerfstudio.configs.base_config import InstantiateConfig
@@ -32,7 +32,7 @@ from typing_extensions import Annotated
 
 from stars_gs_ns.geometry.gaussians import gaussian_normals
 from stars_gs_ns.neighbourhood import kernels
-from stars_gs_ns.neighbourhood.accel import edge_losses_fn
+from stars_gs_ns.neighbourhood.accel import CompiledOnCuda, edge_losses_fn, fast_path_report
 from stars_gs_ns.neighbourhood.graph import build_graph, interpolate_attributes, update_graph_after_densify
 from stars_gs_ns.neighbourhood.losses import depth_normal_consistency_loss, median_edge_length, paper_sum_factor
 from stars_gs_ns.neighbourhood.modulation import ModulatedStep
@@ -106,8 +106,23 @@ class NeighbourhoodStrategy:
         self._terms: Optional[Tuple[tuple, tuple]] = None  # (inputs key, losses and gradients)
         self._hooked: Optional[Mapping] = None  # the optimizers the modulation is attached to
         self.side = SideStream(enabled=fast)
-        self.modulator = ModulatedStep(enabled=False, compile=fast, cuda_graphs=fast, triton=fast, side=self.side)
-        self._losses, self.compiled = edge_losses_fn(compile=fast, cuda_graphs=fast, triton=fast)
+        self.modulator = ModulatedStep(enabled=False, fused=fast, side=self.side)
+        self._losses = edge_losses_fn(fused=fast)
+
+    @property
+    def compiled_parts(self) -> List[CompiledOnCuda]:
+        """The torch.compile'd parts of the fused path (losses, then the commit); none when eager."""
+        return [*getattr(getattr(self._losses, "fn", None), "parts", ()), *self.modulator.parts]
+
+    @property
+    def fast_path(self) -> Dict[str, object]:
+        """What runs the per-step work: `mode` (fused with accel auto, else eager) and, fused, the
+        parts that fell back to eager torch ops, the CUDA graphs captured and whether the compiled
+        parts have compiled (at their first CUDA call): `accel.fast_path_report`."""
+        if self.accel != "auto":
+            return {"mode": "eager"}
+        replays = {"losses": self._losses, "commit": self.modulator.replay}
+        return {"mode": "fused", **fast_path_report(replays, self.compiled_parts)}
 
     # ---------------------------------------------------------------- schedule
     def weight(self, step: int) -> float:
