@@ -203,3 +203,29 @@ def test_fused_ssim_is_pytorch_msssims_to_rounding(shape):
         assert 0.0 < float(ours) < 1.0  # not identical images: a real SSIM, not 1
     with pytest.raises(ValueError, match="at least 11x11"):
         SSIM()(x[..., :10, :], y[..., :10, :])
+
+
+def test_bench_steps_stage_clock_is_exclusive_and_accounts_for_the_rest(monkeypatch):
+    """bench_step's StageClock: a stage's time excludes the stages nested in it, repeated stages add
+    up, and what no stage holds is the timed wall minus the sum ("loop (unlabelled)")."""
+    import importlib.util
+    from pathlib import Path
+
+    bench_dir = Path(__file__).resolve().parents[1] / "benchmarks"
+    monkeypatch.syspath_prepend(str(bench_dir))  # bench_step imports trace_summary beside it
+    spec = importlib.util.spec_from_file_location("bench_step", bench_dir / "bench_step.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    ticks = iter([0.000, 0.001, 0.003, 0.010, 0.020, 0.0205])  # seconds
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: next(ticks))
+    clock = bench.StageClock()
+    with clock("outer"):
+        with clock("inner"):
+            pass
+    with clock("inner"):
+        pass
+    out = clock.per_step(steps=2, wall_s=0.030)
+    assert out["outer"] == pytest.approx(4.0)  # (10 - 2) ms over 2 steps
+    assert out["inner"] == pytest.approx(1.25)  # (2 + 0.5) ms over 2 steps
+    assert out["loop (unlabelled)"] == pytest.approx((30 - 8 - 2.5) / 2)
+    assert list(out)[:2] == ["outer", "inner"]  # largest first
