@@ -412,3 +412,18 @@ def test_paper_forms_of_the_graph_loss_and_radius():
     model.config.neighbourhood.radius_from = "diagonal"
     means = model.means.detach()
     assert abs(model.neighbourhood.radius(model.gauss_params) - 0.005 * float((means.amax(0) - means.amin(0)).norm())) < 1e-9
+
+
+def test_fast_path_reports_what_fell_back():
+    """`NeighbourhoodStrategy.fast_path`: eager says only so; fused lists each part that went eager
+    (a replay whose capture failed, a compile that failed) and whether the compiled parts compiled."""
+    from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
+
+    assert NeighbourhoodConfig().setup(accel="eager").fast_path == {"mode": "eager"}
+    fused = NeighbourhoodConfig().setup(accel="auto")
+    report = fused.fast_path
+    assert report["mode"] == "fused" and report["fell_back"] == [] and not report["compiled"]  # nothing ran yet
+    assert set(report["captures"]) == {"losses", "commit"} and len(fused.compiled_parts) == 4
+    fused.compiled_parts[2].failed = True  # the commit's first compiled part
+    fused.modulator.replay.failed = True
+    assert fused.fast_path["fell_back"] == ["commit", "torch.compile"]
