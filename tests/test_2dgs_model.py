@@ -134,6 +134,8 @@ def test_checkpoint_reloads_and_renders_every_output(trained):
 
     median = model.get_median_depth(cam)
     assert median.shape == (H, W, 1)
+    with pytest.raises(ValueError, match="gsplat's own median"):  # no other threshold for surfels
+        model.get_median_depth(cam, "ray", 0.7)
     m, e = median[hit][:, 0], outs["depth"][hit][:, 0]
     assert torch.all(m > 0)
     assert float(((m - e).abs() / e).median()) < 0.1
@@ -151,7 +153,7 @@ def test_median_depth_views_lie_on_the_scene_surfaces(trained, tiny_scene):
     _, pipeline, _, _ = eval_setup(config, test_mode="test")
     called = []
     own = pipeline.model.get_median_depth
-    pipeline.model.get_median_depth = lambda cam, surface="centre": called.append(1) or own(cam, surface)
+    pipeline.model.get_median_depth = lambda cam, surface="centre", threshold=0.5: called.append(1) or own(cam, surface, threshold)
     transform, scale = load_dataparser_transform(Path(config).parent / "dataparser_transforms.json")
     points = []
     for depth, _, K, w2c in model_views(pipeline, TSDFParams(), transform, scale, stride=3):
@@ -174,7 +176,7 @@ def test_expected_depth_views_are_the_models_own_depth_render(trained, tiny_scen
 
     config = trained["config"]
     _, pipeline, _, _ = eval_setup(config, test_mode="test")
-    pipeline.model.get_median_depth = lambda cam, surface="centre": pytest.fail("expected depth must not read the median")
+    pipeline.model.get_median_depth = lambda cam, surface="centre", threshold=0.5: pytest.fail("expected depth must not read the median")
     transform, scale = load_dataparser_transform(Path(config).parent / "dataparser_transforms.json")
     cam = pipeline.datamanager.train_dataset.cameras[0:1].to(pipeline.model.device)
     with torch.no_grad():

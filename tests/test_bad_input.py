@@ -250,6 +250,8 @@ def test_export_mesh_numbers_are_checked_before_the_model_load(tmp_path):
         (lambda: TSDFParams(alpha_min=2.0), "--alpha-min"),
         (lambda: ExportMesh(load_config=(tmp_path / "missing.yml",)), "--load-config .* does not exist"),
         (lambda: ExportViews(load_config=cfg, downscale=0), "--downscale"),
+        (lambda: ExportViews(load_config=cfg, median_threshold=1.0), "--median-threshold must be between 0 and 1"),
+        (lambda: ExportViews(load_config=cfg, median_threshold=0.0), "--median-threshold must be between 0 and 1"),
     ]
     for make, match in cases:
         with pytest.raises(ValueError, match=match):

@@ -689,3 +689,30 @@ def test_unsupported_options_raise():
         rasterization(*args, camera_model="fisheye")
     with pytest.raises(ValueError):
         rasterization(*args, render_mode="N")
+
+
+@pytest.mark.parametrize("backend_api", [False, True])
+def test_median_depth_reads_other_transmittance_thresholds(backend_api):
+    """Three Gaussians of opacity 0.3 stacked on one pixel's ray at z = 2, 3, 4: the transmittance
+    after each is 0.7, 0.49, 0.343, so the depth read at T <= 0.75 / 0.5 / 0.4 is the first / second /
+    third Gaussian's, and at T <= 0.3 there is none (0)."""
+    from stars_gs_ns import render
+
+    K = torch.tensor([[[30.0, 0.0, 16.0], [0.0, 30.0, 12.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)
+    vm = torch.eye(4, dtype=torch.float64)[None]
+    z = torch.tensor([2.0, 3.0, 4.0], dtype=torch.float64)
+    means = torch.stack([(16.5 - 16) / 30 * z, (12.5 - 12) / 30 * z, z], -1)  # on pixel (16, 12)'s centre ray
+    quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64).expand(3, 4)
+    scales = torch.full((3, 3), 0.3, dtype=torch.float64)
+    opac = torch.full((3,), 0.3, dtype=torch.float64)
+    for threshold, expected in ((0.75, 2.0), (0.5, 3.0), (0.4, 4.0), (0.3, 0.0)):
+        if backend_api:
+            med = render.median_depth("torch", "centre", threshold, means=means, quats=quats, scales=scales,
+                                      opacities=opac, viewmats=vm, Ks=K, width=W, height=H)
+        else:
+            med = median_depth(means, quats, scales, opac, vm, K, W, H, threshold=threshold)
+        assert float(med[0, 12, 16, 0]) == expected, threshold
+    if backend_api:
+        with pytest.raises(ValueError, match="between 0 and 1"):
+            render.median_depth("torch", "centre", 1.0, means=means, quats=quats, scales=scales, opacities=opac,
+                                viewmats=vm, Ks=K, width=W, height=H)

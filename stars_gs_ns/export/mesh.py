@@ -141,14 +141,15 @@ def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Pa
 
 
 def export_views(config_path: Path, out_dir: Path, split: str = "train", downscale: int = 1, alpha_min: float = 0.5,
-                 with_rgb: bool = True, depth: str = "median", trust: bool = False) -> dict:
+                 with_rgb: bool = True, depth: str = "median", trust: bool = False, median_threshold: float = 0.5) -> dict:
     """Render every view's median (centre or ray) or expected depth and colour of a run into a view archive;
-    returns timing info. `trust`: as :func:`load_run`."""
+    returns timing info. `trust`: as :func:`load_run`; `median_threshold`: the transmittance at which
+    the median depth is read (`render.median_depth`)."""
     pipeline, transform, scale = load_run(config_path, trust)
     t0 = time.time()
     index = write_view_archive(
         model_views(pipeline, TSDFParams(alpha_min=alpha_min), transform, scale, split=split, downscale=downscale,
-                    depth_kind=depth),
+                    depth_kind=depth, median_threshold=median_threshold),
         out_dir, with_rgb=with_rgb,
     )
     seconds = time.time() - t0
@@ -225,6 +226,9 @@ class ExportViews:
     depth: Literal["median", "ray", "expected"] = "median"
     """The depth fused: median (centre depth of the Gaussian at the T = 0.5 crossing), ray (where the
     pixel's ray meets that Gaussian: its plane when it is flat) or expected (alpha-normalized mean)."""
+    median_threshold: float = 0.5
+    """The transmittance at which median and ray depth are read: 0.5 is the median; 0.7 reads where 30 %
+    of a pixel's opacity has accumulated, nearer the front of a thick layer of 3D Gaussians (3DGS models only)."""
     trust_config: bool = False
     """Load --load-config with nerfstudio's own YAML loader, which runs any code the file names (see
     `stars-gs export mesh --help`)."""
@@ -233,9 +237,13 @@ class ExportViews:
         _check_positive_int(self.downscale, "--downscale", "1 renders at full resolution")
         if not 0 <= self.alpha_min <= 1:
             raise ValueError(f"--alpha-min must be in [0, 1], got {self.alpha_min}")
+        if not 0 < self.median_threshold < 1:
+            raise ValueError(f"--median-threshold must be between 0 and 1 exclusive (0.5: the median), got "
+                             f"{self.median_threshold}")
 
     def main(self) -> None:
         info = export_views(self.load_config, self.output_dir, downscale=self.downscale, alpha_min=self.alpha_min,
-                            with_rgb=self.rgb, depth=self.depth, trust=self.trust_config)
+                            with_rgb=self.rgb, depth=self.depth, trust=self.trust_config,
+                            median_threshold=self.median_threshold)
         print(f"views: {info['archive']}  ({info['views']} views at {info['size'][0]}x{info['size'][1]}, "
               f"{info['ms_per_view']} ms/view)  mesh it with: stars-gs export mesh --views {info['archive']}")

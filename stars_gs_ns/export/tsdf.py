@@ -358,7 +358,7 @@ DEPTH_KINDS = ("median", "ray", "expected")
 
 @torch.no_grad()
 def model_views(pipeline, params: TSDFParams, transform: np.ndarray, scale: float, split: str = "train",
-                downscale: int = 1, stride: int = 1, depth_kind: str = "median"):
+                downscale: int = 1, stride: int = 1, depth_kind: str = "median", median_threshold: float = 0.5):
     """Yield fusable views of a trained nerfstudio pipeline: depth, colour, K, w2c (COLMAP frame).
 
     `downscale` renders every view at 1/downscale of its resolution (a TSDF voxel usually spans
@@ -385,8 +385,8 @@ def model_views(pipeline, params: TSDFParams, transform: np.ndarray, scale: floa
             # a model with its own median (stars-2dgs: the surfels' render_median) uses it
             surface = "ray" if depth_kind == "ray" else "centre"
             get_median = getattr(model, "get_median_depth", None)
-            median = (get_median(cam, surface) if get_median is not None
-                      else splat_median_depth(model, cam, surface=surface))[..., 0]
+            median = (get_median(cam, surface, median_threshold) if get_median is not None
+                      else splat_median_depth(model, cam, surface=surface, threshold=median_threshold))[..., 0]
         ok = (outputs["accumulation"][..., 0] >= params.alpha_min) & (median > 0)
         depth = torch.where(ok, median / scale, torch.zeros_like(median)).cpu().numpy()
         rgb = outputs["rgb"].clamp(0, 1).cpu().numpy()

@@ -494,10 +494,11 @@ class StarsGSModel(SplatfactoModel):
         return loss
 
     @torch.no_grad()
-    def get_median_depth(self, camera: Cameras, surface: render.MedianSurface = "centre") -> torch.Tensor:
+    def get_median_depth(self, camera: Cameras, surface: render.MedianSurface = "centre",
+                         threshold: float = 0.5) -> torch.Tensor:
         """Median depth [H, W, 1] of one camera at full resolution (0 where no surface); `surface`
-        as in `render.median_depth`."""
-        return render.splat_median_depth(self, camera, self.backend, surface)
+        and `threshold` as in `render.median_depth`."""
+        return render.splat_median_depth(self, camera, self.backend, surface, threshold)
 
     @torch.no_grad()
     def get_outputs_for_camera_ray_bundle(self, camera_ray_bundle) -> Dict[str, torch.Tensor]:

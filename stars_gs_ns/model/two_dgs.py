@@ -160,10 +160,14 @@ class Stars2DGSModel(StarsGSModel):
         return outputs
 
     @torch.no_grad()
-    def get_median_depth(self, camera: Cameras, surface: str = "ray") -> torch.Tensor:
+    def get_median_depth(self, camera: Cameras, surface: str = "ray", threshold: float = 0.5) -> torch.Tensor:
         """2DGS median depth [H, W, 1] of one camera at full resolution (0 where no surfel contributes).
 
-        Surfels are intersected with the pixel's ray already, so `surface` changes nothing."""
+        Surfels are intersected with the pixel's ray already, so `surface` changes nothing; the
+        depth is gsplat's 2DGS median, read at transmittance 0.5 only."""
+        if threshold != 0.5:
+            raise ValueError(f"median threshold {threshold}: 2DGS models render gsplat's own median (transmittance "
+                             "0.5) only; leave --median-threshold at 0.5 for stars-2dgs and stars-surfels runs")
         assert camera.shape[0] == 1, "one camera at a time"
         camera = camera.to(self.device)
         viewmat = get_viewmat(camera.camera_to_worlds)

@@ -91,8 +91,17 @@ def eval_sh(backend: Backend, degree: int, dirs: Tensor, coeffs: Tensor, masks: 
 MedianSurface = Literal["centre", "ray"]
 
 
-def median_depth(backend: Backend, surface: MedianSurface = "centre", **kwargs) -> Tensor:
-    """Median depth [C, H, W, 1] of the Gaussian that first brings a pixel's transmittance to 0.5.
+def check_median_threshold(threshold: float) -> None:
+    """ValueError unless 0 < threshold < 1 (the transmittance at which a pixel's depth is read)."""
+    if not 0.0 < float(threshold) < 1.0:
+        raise ValueError(f"median threshold {threshold}: give the transmittance at which depth is read, "
+                         "between 0 and 1 exclusive (0.5: the median)")
+
+
+def median_depth(backend: Backend, surface: MedianSurface = "centre", threshold: float = 0.5, **kwargs) -> Tensor:
+    """Median depth [C, H, W, 1] of the Gaussian that first brings a pixel's transmittance to 0.5
+    (`threshold`: another crossing, e.g. 0.7 for the depth where 30 % of the pixel's opacity has
+    accumulated, nearer the front of a thick layer).
 
     surface "centre": that Gaussian's centre depth (camera-space z); "ray": the depth where the
     pixel's ray meets it (its density peak along the ray, its plane when it is flat; see
@@ -102,13 +111,14 @@ def median_depth(backend: Backend, surface: MedianSurface = "centre", **kwargs) 
     """
     if surface not in ("centre", "ray"):
         raise ValueError(f"median surface {surface!r}: choose centre or ray")
+    check_median_threshold(threshold)
     if backend == "gsplat":
         from stars_gs_ns.render.gsplat_median import median_depth as backend_median_depth
     else:
         from stars_gs_ns.render.torch_rasterizer import median_depth as backend_median_depth
     if surface == "centre":
-        return backend_median_depth(**kwargs)
-    _, ids = backend_median_depth(**kwargs, return_ids=True)
+        return backend_median_depth(**kwargs, threshold=threshold)
+    _, ids = backend_median_depth(**kwargs, return_ids=True, threshold=threshold)
     return ray_peak_depth(ids, kwargs["means"], kwargs["quats"], kwargs["scales"], kwargs["viewmats"], kwargs["Ks"])
 
 
@@ -131,14 +141,15 @@ def _splat_median_kwargs(model, camera) -> Dict[str, object]:
 
 
 @torch.no_grad()
-def splat_median_depth(model, camera, backend: Optional[Backend] = None, surface: MedianSurface = "centre") -> Tensor:
+def splat_median_depth(model, camera, backend: Optional[Backend] = None, surface: MedianSurface = "centre",
+                       threshold: float = 0.5) -> Tensor:
     """Median depth [H, W, 1] of one camera (nerfstudio Cameras, one) for any splatfacto-family
-    model (0 where no surface); `surface` as in :func:`median_depth`.
+    model (0 where no surface); `surface` and `threshold` as in :func:`median_depth`.
 
     Works on nerfstudio's own SplatfactoModel too, so baselines go through the same mesh extraction.
     """
     backend = backend or resolve_backend("auto", model.device)
-    return median_depth(backend, surface, **_splat_median_kwargs(model, camera))[0]
+    return median_depth(backend, surface, threshold, **_splat_median_kwargs(model, camera))[0]
 
 
 @torch.no_grad()

@@ -31,8 +31,10 @@ def median_depth(
     tile_size: int = 16,
     batches_per_call: int = 1,
     return_ids: bool = False,
+    threshold: float = 0.5,
 ):
-    """Median depth [C, H, W, 1] (0 where the transmittance never reaches 0.5); with return_ids,
+    """Median depth [C, H, W, 1] (0 where the transmittance never reaches `threshold`, 0.5 for the
+    median); with return_ids,
     also that Gaussian's index per pixel [C, H, W] int64 (-1 there).
 
     Args:
@@ -109,7 +111,7 @@ def median_depth(
         seg_start = torch.cumsum(counts, 0) - counts
         before = torch.repeat_interleave(csum[seg_start] - log_keep[seg_start], counts)
         t_after = trans[gpix] * torch.exp(csum - before)
-        crossed = t_after <= 0.5
+        crossed = t_after <= threshold
         # first crossing per pixel = smallest pair index among the crossed pairs of that pixel
         n_pairs = g.numel()
         idx = torch.arange(n_pairs, device=means.device)

@@ -609,9 +609,10 @@ def median_depth(
     rasterize_mode: Literal["classic", "antialiased"] = "classic",
     tile_size: int = 16,
     return_ids: bool = False,
+    threshold: float = 0.5,
 ):
     """Per-pixel median depth: camera z of the first Gaussian (front to back, same
-    alpha / skip / stop rules as :func:`rasterization`) after which T <= 0.5.
+    alpha / skip / stop rules as :func:`rasterization`) after which T <= `threshold` (0.5: the median).
 
     Args:
         means [N, 3], quats [N, 4], scales [N, 3], opacities [N], viewmats [C, 4, 4],
@@ -642,7 +643,7 @@ def median_depth(
     depth_flat = proj.depths.reshape(-1)
     for block in _iter_blocks(bins, C, width, height, tile_size, tile_width, tile_height):
         _, _, _, trans = _block_weights(block, proj.means2d.reshape(-1, 2), proj.conics.reshape(-1, 3), opac.reshape(-1))
-        crossed = trans <= 0.5  # [B, P, K]; monotone in K, so argmax finds the first True
+        crossed = trans <= threshold  # [B, P, K]; monotone in K, so argmax finds the first True
         first = torch.argmax(crossed.to(torch.uint8), dim=-1)  # [B, P]
         hit = crossed.any(dim=-1)
         z = torch.gather(depth_flat[block.gauss_ids], 1, first)  # [B, P]
