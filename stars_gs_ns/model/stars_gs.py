@@ -208,7 +208,7 @@ class StarsGSModel(SplatfactoModel):
         self.camera_optimizer = cfg.camera_optimizer.setup(num_cameras=self.num_train_data, device="cpu")
 
         self.psnr = PeakSignalNoiseRatio(data_range=1.0)
-        self.ssim = SSIM(data_range=1.0)  # pytorch_msssim's values in 6 launches instead of 46
+        self.ssim = SSIM(data_range=1.0)  # pytorch_msssim's values, its ten convolutions as two
         self.lpips = LazyLPIPS()
         self.step = 0
         self.crop_box = None
