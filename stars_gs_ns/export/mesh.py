@@ -14,6 +14,7 @@ from stars_gs_ns.data.transforms import to_colmap_frame
 from stars_gs_ns.export.tsdf import TSDFParams, backproject, crop_error, fuse_views, model_views, plan_grid
 from stars_gs_ns.export.mesh_preview import draw_mesh_preview
 from stars_gs_ns.export.view_archive import camera_centre, read_view_archive, write_view_archive
+from stars_gs_ns.render import check_median_threshold
 from stars_gs_ns.utils.atomic import atomic_file, atomic_write_text
 from stars_gs_ns.utils.checkpoints import load_trained_pipeline
 from stars_gs_ns.utils.paths import check_output_dir
@@ -237,9 +238,7 @@ class ExportViews:
         _check_positive_int(self.downscale, "--downscale", "1 renders at full resolution")
         if not 0 <= self.alpha_min <= 1:
             raise ValueError(f"--alpha-min must be in [0, 1], got {self.alpha_min}")
-        if not 0 < self.median_threshold < 1:
-            raise ValueError(f"--median-threshold must be between 0 and 1 exclusive (0.5: the median), got "
-                             f"{self.median_threshold}")
+        check_median_threshold(self.median_threshold, "--median-threshold")
 
     def main(self) -> None:
         info = export_views(self.load_config, self.output_dir, downscale=self.downscale, alpha_min=self.alpha_min,

@@ -51,11 +51,11 @@ from typing import Dict, List, Literal, Optional, Sequence, Tuple
 import numpy as np
 import torch
 from nerfstudio.models.splatfacto import get_viewmat
-from pytorch_msssim import SSIM
 from scipy.spatial import cKDTree
 
 from stars_gs_ns import render
 from stars_gs_ns.regularization.photometric import masked_photometric_loss
+from stars_gs_ns.regularization.ssim import SSIM
 
 GEOMETRIC = ("means", "scales", "quats", "features_dc", "features_rest", "opacities")
 LEARNING_RATES = {"means": 1.6e-5, "scales": 0.005, "quats": 0.001, "features_dc": 0.0025,
@@ -309,7 +309,7 @@ def refine_pair(model_a, model_b, band_xyz: np.ndarray, cameras: Sequence, image
               for k in GEOMETRIC]
     opt = torch.optim.Adam(groups, eps=1e-15)
     gen = torch.Generator().manual_seed(0)
-    ssim = SSIM(data_range=1.0, size_average=True, channel=3)
+    ssim = SSIM(data_range=1.0).to(model_a.device)  # training's SSIM: pytorch_msssim's values, two convolutions
     history: List[float] = []
     every = max(1, config.refine_iterations // 100)
     for step in range(config.refine_iterations):

@@ -19,7 +19,7 @@ def masked_photometric_loss(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Te
     Args:
         pred, gt: [H, W, 3] images.
         mask: [H, W, 1] bool.
-        ssim: an SSIM module (pytorch_msssim, size_average=True).
+        ssim: an SSIM module returning the mean SSIM (`regularization.ssim.SSIM`).
     Outside pixels are zeroed in both images, so they cannot change the loss; SSIM's windows that
     straddle the mask edge see zeros there. Both terms are divided by the mask's share of pixels,
     so a small region is not down-weighted against a large one.

@@ -91,11 +91,11 @@ def eval_sh(backend: Backend, degree: int, dirs: Tensor, coeffs: Tensor, masks: 
 MedianSurface = Literal["centre", "ray"]
 
 
-def check_median_threshold(threshold: float) -> None:
-    """ValueError unless 0 < threshold < 1 (the transmittance at which a pixel's depth is read)."""
+def check_median_threshold(threshold: float, name: str = "median threshold") -> None:
+    """ValueError naming `name` unless 0 < threshold < 1 (the transmittance at which a pixel's depth is read)."""
     if not 0.0 < float(threshold) < 1.0:
-        raise ValueError(f"median threshold {threshold}: give the transmittance at which depth is read, "
-                         "between 0 and 1 exclusive (0.5: the median)")
+        raise ValueError(f"{name} must be between 0 and 1 exclusive (the transmittance at which depth is read; "
+                         f"0.5: the median), got {threshold}")
 
 
 def median_depth(backend: Backend, surface: MedianSurface = "centre", threshold: float = 0.5, **kwargs) -> Tensor:
