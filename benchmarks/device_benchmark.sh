@@ -7,6 +7,8 @@
 #   bash benchmarks/device_benchmark.sh CARRIED_DIR PRESET:SEED ITERATIONS REGION_ITERATIONS REFINE_ITERATIONS [METHODS]
 #
 # At most JOBS (default 4) trainings share the card at once: more only add context switching.
+# A METHOD+export.OPTION=VALUE variant (e.g. stars-gs+export.median_threshold=0.7) trains nothing: it
+# renders its base cell's model again, after all trainings; it packs as a cell of its own (views only).
 # REGION_PARALLEL (default: one per GPU) is the benchmark's --region-parallel: 4 trains a 2x2 partition's regions side by side.
 # MAX_GAUSSIANS (default none) is the benchmark's --max-gaussians: every model's and region's budget
 # (a variant stars-gs+max_gaussians=N keeps its own, e.g. the single model at 4N).
@@ -75,7 +77,7 @@ fi
 carried=$1 spec=$2 iters=$3 region_iters=$4 refine=$5
 # region methods first: they take longest
 methods=${6:-full,grid,density,no-refine,splatfacto,stars-gs,no-neighbourhood,depth-normal,no-surface,uniform-surface}
-root=/tmp/hbench
+root=${ROOT:-/tmp/hbench}  # ROOT: elsewhere for tests; the cells record their paths under it
 mkdir -p "$root/scenes" "$root/logs"
 if [[ $spec == *=* ]]; then  # a real scene, NAME=PATH (e.g. caliterra=.bench/device_data/caliterra): used in place
   name=${spec%%=*} path=${spec#*=}
@@ -93,14 +95,20 @@ fi
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv,noheader -l 5 > "$root/logs/gpu_$name.csv" &
 smi=$!
 t0=$(date +%s)
-echo "${methods//,/ }" | tr ' ' '\n' | OMP_NUM_THREADS=2 xargs -P "${JOBS:-4}" -I{} sh -c \
-  "left=\$(( $t0 + ${BUDGET_S:-420} - \$(date +%s) )); [ \$left -gt 30 ] || exit 0; timeout \$left python3 -m stars_gs_ns.cli benchmark --stage gpu --scenes $spec --methods {} --out $root \
-   --iterations $iters --region-iterations $region_iters --refine-iterations $refine --downscale ${DOWNSCALE:-1} ${REGION_PARALLEL:+--region-parallel $REGION_PARALLEL} ${MAX_GAUSSIANS:+--max-gaussians $MAX_GAUSSIANS} > $root/logs/${name}__{}.txt 2>&1"
+# Trainings first, side by side; then the export variants (METHOD+export.OPTION=VALUE: views of an
+# already trained model, rendered again), so none trains its base model a second time beside it.
+for phase in trainings exports; do
+  if [ $phase = trainings ]; then sel='/+export\./d'; else sel='/+export\./!d'; fi
+  echo "${methods//,/ }" | tr ' ' '\n' | sed "$sel" | OMP_NUM_THREADS=2 xargs -r -P "${JOBS:-4}" -I{} sh -c \
+    "left=\$(( $t0 + ${BUDGET_S:-420} - \$(date +%s) )); [ \$left -gt 30 ] || exit 0; timeout \$left python3 -m stars_gs_ns.cli benchmark --stage gpu --scenes $spec --methods {} --out $root \
+     --iterations $iters --region-iterations $region_iters --refine-iterations $refine --downscale ${DOWNSCALE:-1} ${REGION_PARALLEL:+--region-parallel $REGION_PARALLEL} ${MAX_GAUSSIANS:+--max-gaussians $MAX_GAUSSIANS} > $root/logs/${name}__{}.txt 2>&1"
+  [ $phase = trainings ] && echo "$name: trainings done in $(( $(date +%s) - t0 )) s"
+done
 kill $smi
 echo "$name: all methods in $(( $(date +%s) - t0 )) s"
 for m in ${methods//,/ }; do
   if [ -f "$root/cells/$name/$m/train.json" ]; then
-    python3 -c "import json,sys; r=json.load(open(sys.argv[1])); print(f\"  {r['method']:<17} train {r['train_s']:7.1f} s  PSNR {r['psnr']:.2f}  #G {r['gaussians']:>8}  peak {r['peak_gpu_gib']} GiB\")" \
+    python3 -c "import json,sys; r=json.load(open(sys.argv[1])); print(f\"  {r['method']:<17} train {r['train_s']:7.1f} s  PSNR {r['psnr']:.2f}  #G {r['gaussians']:>8}  peak {r['peak_gpu_gib']} GiB\" + (f\"  (views of {r['trained_in']}: {r['export_s']} s)\" if 'export' in r else ''))" \
       "$root/cells/$name/$m/train.json"
   else
     echo "  $m FAILED: tail of its log"; tail -5 "$root/logs/${name}__$m.txt"

@@ -194,3 +194,32 @@ def test_device_script_splits_big_packs_and_unpack_joins_them(tmp_path):
     with pytest.raises(ValueError, match=r"tiny_0__2dgs.tar.xz.part01 is missing"):
         unpack_cells(out, tmp_path / "other")
     assert not (tmp_path / "other").exists()
+
+
+def test_device_script_runs_export_variants_after_every_training(tmp_path):
+    """METHOD+export.* cells render a trained model again: they start only once all trainings ended."""
+    scene, fake = tmp_path / "scene", tmp_path / "bin"
+    (scene / "sparse").mkdir(parents=True)
+    fake.mkdir()
+    calls = tmp_path / "calls.txt"
+    (fake / "python3").write_text(
+        "#!/usr/bin/env bash\n"
+        f'if [ "$2" = stars_gs_ns.cli ]; then m=$(echo "$@" | sed "s/.*--methods \\([^ ]*\\).*/\\1/"); '
+        f'echo "start $m" >> {calls}; sleep 0.3; echo "end $m" >> {calls}; exit 0; fi\n'
+        f'exec {sys.executable} "$@"\n')
+    (fake / "nvidia-smi").write_text("#!/usr/bin/env bash\nexec sleep 30\n")
+    for f in fake.iterdir():
+        f.chmod(0o755)
+    out = tmp_path / "out"
+    out.mkdir()
+    env = dict(os.environ, OUT=str(out), ROOT=str(tmp_path / "root"), JOBS="4", PATH=f"{fake}:{os.environ['PATH']}")
+    methods = "stars-gs,stars-gs+export.median_threshold=0.7,2dgs,splatfacto+export.median_threshold=0.6"
+    subprocess.run(["bash", str(REPO / "benchmarks" / "device_benchmark.sh"), "ignored", f"s={scene}", "10", "10", "1",
+                    methods], env=env, check=True, capture_output=True, text=True, timeout=60)
+    lines = calls.read_text().split("\n")
+    starts = [ln.split()[1] for ln in lines if ln.startswith("start")]
+    assert sorted(starts[:2]) == ["2dgs", "stars-gs"]  # the trainings, side by side
+    assert sorted(starts[2:]) == ["splatfacto+export.median_threshold=0.6", "stars-gs+export.median_threshold=0.7"]
+    last_training_end = max(i for i, ln in enumerate(lines) if ln in ("end stars-gs", "end 2dgs"))
+    first_export = min(i for i, ln in enumerate(lines) if "start" in ln and "+export." in ln)
+    assert last_training_end < first_export

@@ -275,7 +275,7 @@ def test_benchmark_rows_and_keys_carry_the_budget(tmp_path, monkeypatch):
     assert capped._train_key(scene, stars) != plain._train_key(scene, stars)
     assert capped._train_key(scene, grid) != plain._train_key(scene, grid)
     # an unbudgeted cell keeps the key it had before budgets (and region step modes) existed
-    before = {k: v for k, v in vars(stars).items() if k != "steps"}
+    before = {k: v for k, v in vars(stars).items() if k not in ("steps", "export")}
     assert plain._train_key(scene, stars) == config_key([before, str(scene.path), 40, None, (2, 2), 1, 0])
     assert Benchmark(scenes=(), max_gaussians=901, iterations=40)._train_key(scene, stars) != capped._train_key(
         scene, stars)

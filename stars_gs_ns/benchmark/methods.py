@@ -31,6 +31,15 @@ class Method:
     """Region methods: "per-region" (each region trains --region-iterations, default the single
     model's --iterations) or "total" (the regions share the single model's steps: iterations / the
     requested region count, --grid M x N; rows record the total actually trained, `total_steps`)."""
+    export: Tuple[Tuple[str, object], ...] = ()
+    """How the cell's view archive is rendered from its model, not how the model is trained
+    (`+export.median_threshold=0.7`, `+export.depth=ray`): the cell re-exports the model of its
+    `base` cell (the same name without these options) instead of training one of its own."""
+
+    @property
+    def base(self) -> str:
+        """The name of the cell whose model this one renders: its name without the export options."""
+        return "+".join(p for p in self.name.split("+") if not p.startswith("export."))
 
 
 METHODS: Dict[str, Method] = {m.name: m for m in (
@@ -56,6 +65,10 @@ METHODS: Dict[str, Method] = {m.name: m for m in (
 TABLE_ORDER = ("gt-depth", "splatfacto", "2dgs", "no-neighbourhood", "depth-normal", "no-surface", "uniform-surface", "stars-gs",
                "surfels", "grid", "density", "no-refine", "full")
 
+
+EXPORT_OPTIONS = {"median_threshold": float, "depth": str}
+"""`+export.OPTION=VALUE` of a single-model variant: `stars-gs export views`' --median-threshold
+(the transmittance at which the median depth is read) and --depth (median, ray or expected)."""
 
 TRAINER_FIELDS = ("pipeline", "machine", "optimizers", "viewer", "logging")
 """First parts of a variant option that name a path from the trainer config, not from the model."""
@@ -90,11 +103,17 @@ def get_method(name: str) -> Method:
                              f"steps shared by the regions) or steps=per-region, e.g. {base}+steps=total")
         steps = options[0].partition("=")[2]
         return replace(method, name=name, steps=steps, description=f"{method.description}, {steps} steps")
-    overrides = []
+    overrides, export = [], []
     for opt in options:
         key, eq, value = opt.partition("=")
         if not eq or not key:
             raise ValueError(f"method {name!r}: write each option as OPTION=VALUE, e.g. stars-gs+nbr_lambda_max=0.1")
+        if key.startswith("export."):
+            export.append(_export_option(name, key[len("export."):], value))
+            if method.model in ("stars-2dgs", "stars-surfels") and dict(export).get("median_threshold", 0.5) != 0.5:
+                raise ValueError(f"method {name!r}: 2DGS models read their depth at the T = 0.5 crossing only; "
+                                 "export.median_threshold is for 3DGS models (splatfacto, stars-gs)")
+            continue
         # a model option (`nbr_lambda_max`, `neighbourhood.lambda_max`) or a path from the trainer's top
         key = key if key.split(".")[0] in TRAINER_FIELDS else f"pipeline.model.{key}"
         if key == "pipeline.model.max_gaussians":  # a budget variant: say what is wrong before any training
@@ -103,7 +122,27 @@ def get_method(name: str) -> Method:
             except ValueError as err:
                 raise ValueError(f"method {name!r}: {err}") from None
         overrides.append((key, _option_value(value)))
-    return replace(method, name=name, overrides=tuple(overrides), description=f"{method.description}, {', '.join(options)}")
+    return replace(method, name=name, overrides=tuple(overrides), export=tuple(export),
+                   description=f"{method.description}, {', '.join(options)}")
+
+
+def _export_option(name: str, key: str, value: str) -> Tuple[str, object]:
+    """One `+export.KEY=VALUE` option of method `name`, checked before anything is trained."""
+    from stars_gs_ns.render import check_median_threshold
+
+    if key not in EXPORT_OPTIONS:
+        raise ValueError(f"method {name!r}: unknown export option {key!r}; choose from "
+                         f"{', '.join('export.' + k for k in EXPORT_OPTIONS)}")
+    if key == "depth":
+        if value not in ("median", "ray", "expected"):
+            raise ValueError(f"method {name!r}: export.depth={value}: choose median, ray or expected")
+        return key, value
+    try:
+        threshold = float(value)
+    except ValueError:
+        raise ValueError(f"method {name!r}: export.median_threshold={value} is not a number") from None
+    check_median_threshold(threshold, f"method {name!r}: export.median_threshold")
+    return key, threshold
 
 
 def parse_methods(text: Optional[str]):

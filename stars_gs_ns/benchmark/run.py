@@ -188,11 +188,14 @@ class Benchmark:
         depth = [] if self.depth == "median" else [self.depth]  # median cells keep their keys
         cap = self._max_gaussians(method)
         budget = [] if cap is None else [{"max_gaussians": cap}]  # unbudgeted cells keep their keys
-        fields = {k: v for k, v in vars(method).items() if not (k == "steps" and v == "per-region")}  # old keys stay
+        fields = {k: v for k, v in vars(method).items()  # old keys stay; export options change no training
+                  if not (k == "steps" and v == "per-region") and k != "export"}
         return config_key([fields, str(scene.path), self._iterations(scene, method), self.refine_iterations, self.grid,
                      self.downscale, self.seed, *depth, *budget])
 
     def train_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
+        if method.export:
+            return self.export_cell(scene, method, cell)
         key = self._train_key(scene, method)
         done = _read(cell / "train.json")
         if done and done.get("key") == key:
@@ -215,6 +218,25 @@ class Benchmark:
                "gaussians": _gaussian_count(config), "peak_gpu_gib": None if peak is None else round(peak, 2),
                "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",
                "config": str(config), "views": views["archive"], **images}
+        atomic_write_text(cell / "train.json", json.dumps(row, indent=1))
+        return row
+
+    def export_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
+        """A cell of `+export.*` options: its base cell's model (trained first if it is not) rendered
+        into this cell's view archive with those options; train.json is the base's, re-keyed."""
+        base = get_method(method.base)
+        base_row = self.train_cell(scene, base, cell.parent / base.name)
+        options = dict(method.export)
+        key = config_key([base_row["key"], sorted(options.items())])
+        done = _read(cell / "train.json")
+        if done and done.get("key") == key:
+            return done
+        print(f"\n== {scene.name} / {method.name}: views of {base.name}'s model ({options}) ==", flush=True)
+        views = export_views(Path(base_row["config"]), cell / "views", downscale=self.downscale, with_rgb=False,
+                             depth=options.get("depth", self.depth),
+                             median_threshold=options.get("median_threshold", 0.5))
+        row = {**base_row, "key": key, "method": method.name, "views": views["archive"], "export": options,
+               "export_s": views["seconds"], "trained_in": base.name}
         atomic_write_text(cell / "train.json", json.dumps(row, indent=1))
         return row
 
