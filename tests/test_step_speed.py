@@ -105,13 +105,13 @@ def test_fused_adam_is_plain_adam_to_rounding():
     assert (a - b).abs().max().item() <= 1e-6 * max(1.0, start.abs().max().item())
 
 
-def _trained_model(tiny_scene, tmp_path, accel, steps=40):
+def _trained_model(tiny_scene, tmp_path, accel, steps=40, trainer="stars-gs"):
     from stars_gs_ns.training.launch import train_stars_gs
     from stars_gs_ns.utils.safe_config import load_config
 
     torch.manual_seed(0)
     cfg_path = train_stars_gs(data=tiny_scene, output_dir=tmp_path / accel, iterations=steps, rasterizer="torch",
-                              experiment_name="speed",
+                              experiment_name="speed", trainer=trainer,
                               extra={"machine.device_type": "cpu", "machine.seed": 3, "fused_adam": False,
                                      "pipeline.model.accel": accel, "pipeline.model.num_downscales": 1,
                                      "pipeline.model.resolution_schedule": 20, "pipeline.model.warmup_length": 5,
@@ -123,12 +123,14 @@ def _trained_model(tiny_scene, tmp_path, accel, steps=40):
     return load_config(cfg_path), {k.rsplit(".", 1)[-1]: v for k, v in state.items() if ".gauss_params." in k}
 
 
-def test_a_training_run_is_the_same_on_the_sync_free_step(tiny_scene, tmp_path):
-    """40 steps with densification, a downscaled start, SH growth, the graph and the surface term:
-    accel eager (nerfstudio's stock step) and auto (fused Adam off, which the test above covers)
-    end with the same Gaussians to float rounding, and the same number of them."""
-    cfg_e, eager = _trained_model(tiny_scene, tmp_path, "eager")
-    cfg_a, auto = _trained_model(tiny_scene, tmp_path, "auto")
+@pytest.mark.parametrize("trainer", ["stars-gs", "stars-2dgs"])
+def test_a_training_run_is_the_same_on_the_sync_free_step(tiny_scene, tmp_path, trainer):
+    """40 steps with densification, a downscaled start, SH growth, the graph and the surface term
+    (stars-2dgs: its distortion and normal terms instead): accel eager (nerfstudio's stock step) and
+    auto (fused Adam off, which the test above covers) end with the same Gaussians to float
+    rounding, and the same number of them."""
+    cfg_e, eager = _trained_model(tiny_scene, tmp_path, "eager", trainer=trainer)
+    cfg_a, auto = _trained_model(tiny_scene, tmp_path, "auto", trainer=trainer)
     assert type(cfg_a).__name__ == "StarsTrainerConfig" and cfg_a.pipeline.model.accel == "auto"
     assert sorted(eager) == sorted(auto)
     for name in eager:
@@ -229,3 +231,15 @@ def test_bench_steps_stage_clock_is_exclusive_and_accounts_for_the_rest(monkeypa
     assert out["inner"] == pytest.approx(1.25)  # (2 + 0.5) ms over 2 steps
     assert out["loop (unlabelled)"] == pytest.approx((30 - 8 - 2.5) / 2)
     assert list(out)[:2] == ["outer", "inner"]  # largest first
+
+
+def test_region_models_train_on_the_same_sync_free_step(tmp_path):
+    """The region pipeline's per-region trainer is the single model's: StarsTrainer, fused Adam, accel auto."""
+    from stars_gs_ns.training.region_job import RegionJob, region_config
+    from stars_gs_ns.training.trainer import StarsTrainer
+
+    job = RegionJob(data=str(tmp_path), partition_dir=str(tmp_path / "partition"), region_id=2,
+                    out_dir=str(tmp_path / "r"), iterations=50, rasterizer="torch")
+    config = region_config(job)
+    assert config._target is StarsTrainer and config.fused_adam
+    assert config.pipeline.model.accel == "auto" and config.pipeline.datamanager.region_id == 2
