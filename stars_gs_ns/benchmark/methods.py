@@ -66,9 +66,19 @@ TABLE_ORDER = ("gt-depth", "splatfacto", "2dgs", "no-neighbourhood", "depth-norm
                "surfels", "grid", "density", "no-refine", "full")
 
 
-EXPORT_OPTIONS = {"median_threshold": float, "depth": str}
+EXPORT_OPTIONS = {"median_threshold": float, "depth": str, "consistent_views": int, "consistency_tol": float}
 """`+export.OPTION=VALUE` of a single-model variant: `stars-gs export views`' --median-threshold
-(the transmittance at which the median depth is read) and --depth (median, ray or expected)."""
+(the transmittance at which the median depth is read) and --depth (median, ray or expected), and
+`stars-gs export mesh`'s --consistent-views / --consistency-tol (the multi-view depth check,
+`export.consistency`), which need no model: they filter the base cell's archive."""
+
+ARCHIVE_OPTIONS = ("consistent_views", "consistency_tol")
+"""Export options that work on a view archive alone (no model, no GPU: the mesh stage makes them)."""
+
+
+def archive_only(method: Method) -> bool:
+    """Whether every export option of `method` works on its base cell's archive alone."""
+    return bool(method.export) and all(k in ARCHIVE_OPTIONS for k, _ in method.export)
 
 TRAINER_FIELDS = ("pipeline", "machine", "optimizers", "viewer", "logging")
 """First parts of a variant option that name a path from the trainer config, not from the model."""
@@ -137,6 +147,18 @@ def _export_option(name: str, key: str, value: str) -> Tuple[str, object]:
         if value not in ("median", "ray", "expected"):
             raise ValueError(f"method {name!r}: export.depth={value}: choose median, ray or expected")
         return key, value
+    if key in ARCHIVE_OPTIONS:
+        from stars_gs_ns.export.consistency import check_consistency
+
+        try:
+            number = EXPORT_OPTIONS[key](value)
+        except ValueError:
+            raise ValueError(f"method {name!r}: export.{key}={value} is not a{'n integer' if key == 'consistent_views' else ' number'}") from None
+        try:
+            check_consistency(number if key == "consistent_views" else 2, number if key == "consistency_tol" else 0.01, 8)
+        except ValueError as err:
+            raise ValueError(f"method {name!r}: export.{key}: {err}") from None
+        return key, number
     try:
         threshold = float(value)
     except ValueError:

@@ -26,7 +26,7 @@ from typing import Dict, List, Literal, Optional, Tuple
 import torch
 
 from stars_gs_ns.benchmark.depth_error import archive_errors
-from stars_gs_ns.benchmark.methods import Method, get_method, parse_methods
+from stars_gs_ns.benchmark.methods import Method, archive_only, get_method, parse_methods
 from stars_gs_ns.benchmark.protocol import crop_box, fine_protocol
 from stars_gs_ns.benchmark.report import copy_class_maps, f1_plot, markdown
 from stars_gs_ns.benchmark.truth import training_cameras, truth_scene, truth_views
@@ -34,6 +34,7 @@ from stars_gs_ns.evaluation.geometry import SCORING_VERSION
 from stars_gs_ns.evaluation.geometry_cli import score_mesh, worst_class
 from stars_gs_ns.evaluation.images import evaluate_images
 from stars_gs_ns.evaluation.lpips import offline_lpips_for_splatfacto
+from stars_gs_ns.export.consistency import filter_archive
 from stars_gs_ns.export.mesh import default_voxel, export_views, extract_mesh
 from stars_gs_ns.export.mesh_preview import PreviewFrame, write_mesh_preview
 from stars_gs_ns.export.tsdf import TSDFParams
@@ -162,7 +163,7 @@ class Benchmark:
                     if scene.preset is None or self.stage not in ("all", "mesh"):
                         continue
                     self.truth_cell(scene, method, cell)
-                elif self.stage in ("all", "gpu"):
+                elif self.stage in ("all", "gpu") or (self.stage == "mesh" and archive_only(method)):
                     self.train_cell(scene, method, cell)
                 if self.stage in ("all", "mesh") and (cell / "train.json").exists():
                     self.mesh_cell(scene, method, cell)
@@ -223,20 +224,34 @@ class Benchmark:
 
     def export_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
         """A cell of `+export.*` options: its base cell's model (trained first if it is not) rendered
-        into this cell's view archive with those options; train.json is the base's, re-keyed."""
+        into this cell's view archive with those options, or, for archive-only options (the depth
+        consistency check), the base cell's archive filtered, no model; train.json is the base's, re-keyed."""
         base = get_method(method.base)
-        base_row = self.train_cell(scene, base, cell.parent / base.name)
+        base_cell = cell.parent / base.name
+        if archive_only(method) and self.stage == "mesh":  # at home: the base's archive, never a training
+            base_row = _read(base_cell / "train.json")
+            if not base_row or not base_row.get("views"):
+                raise ValueError(f"{method.name}: its base cell {base_cell} has no view archive; "
+                                 "train it first (--stage gpu) or unpack it")
+        else:
+            base_row = self.train_cell(scene, base, base_cell)
         options = dict(method.export)
         key = config_key([base_row["key"], sorted(options.items())])
         done = _read(cell / "train.json")
         if done and done.get("key") == key:
             return done
-        print(f"\n== {scene.name} / {method.name}: views of {base.name}'s model ({options}) ==", flush=True)
-        views = export_views(Path(base_row["config"]), cell / "views", downscale=self.downscale, with_rgb=False,
-                             depth=options.get("depth", self.depth),
-                             median_threshold=options.get("median_threshold", 0.5))
-        row = {**base_row, "key": key, "method": method.name, "views": views["archive"], "export": options,
-               "export_s": views["seconds"], "trained_in": base.name}
+        print(f"\n== {scene.name} / {method.name}: views of {base.name} ({options}) ==", flush=True)
+        t0 = time.time()
+        source = Path(base_row["views"])
+        if not archive_only(method):
+            source = cell / ("views_rendered" if "consistent_views" in options else "views")
+            export_views(Path(base_row["config"]), source, downscale=self.downscale, with_rgb=False,
+                         depth=options.get("depth", self.depth), median_threshold=options.get("median_threshold", 0.5))
+        if options.get("consistent_views"):
+            write_view_archive(filter_archive(source, options["consistent_views"], options.get("consistency_tol", 0.01)),
+                               cell / "views", with_rgb=False)
+        row = {**base_row, "key": key, "method": method.name, "views": str(cell / "views"), "export": options,
+               "export_s": round(time.time() - t0, 1), "trained_in": base.name}
         atomic_write_text(cell / "train.json", json.dumps(row, indent=1))
         return row
 

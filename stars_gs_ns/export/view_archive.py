@@ -74,23 +74,37 @@ def write_view_archive(views: Iterable[View], out_dir: Union[str, Path], *, with
     return index
 
 
+def view_entries(archive: Union[str, Path]) -> list:
+    """The per-view entries (file, K, w2c, size) of one archive's views.json, checked."""
+    index_path = Path(archive) / "views.json"
+    if not index_path.exists():
+        raise FileNotFoundError(f"{archive} is not a view archive (no views.json); write one with `stars-gs export views`")
+    index = json.loads(index_path.read_text())
+    if index.get("format") != ARCHIVE_FORMAT:
+        raise ValueError(f"{index_path}: view archive format {index.get('format')!r}, this version reads "
+                         f"{ARCHIVE_FORMAT}; re-export it with this version")
+    return index["views"]
+
+
+def view_count(archive: Union[str, Path]) -> int:
+    return len(view_entries(archive))
+
+
+def read_view(archive: Union[str, Path], entry: dict) -> View:
+    """One view (depth, rgb float [0, 1] or grey if none was stored, K, w2c) of an archive."""
+    with np.load(Path(archive) / entry["file"]) as z:
+        depth = decode_depth(z["depth_q"], float(z["depth_offset"]), float(z["depth_step"]))
+        rgb = z["rgb"].astype(np.float32) / 255.0 if "rgb" in z else np.full(depth.shape + (3,), 0.5, np.float32)
+    return depth, rgb, np.array(entry["K"]), np.array(entry["w2c"])
+
+
 def read_view_archive(dirs: Union[str, Path, Sequence[Union[str, Path]]]) -> Iterator[View]:
     """Yield (depth, rgb float [0, 1] or grey if none was stored, K, w2c) from one or more archives."""
     if isinstance(dirs, (str, Path)):
         dirs = [dirs]
     for d in map(Path, dirs):
-        index_path = d / "views.json"
-        if not index_path.exists():
-            raise FileNotFoundError(f"{d} is not a view archive (no views.json); write one with `stars-gs export views`")
-        index = json.loads(index_path.read_text())
-        if index.get("format") != ARCHIVE_FORMAT:
-            raise ValueError(f"{index_path}: view archive format {index.get('format')!r}, this version reads "
-                             f"{ARCHIVE_FORMAT}; re-export it with this version")
-        for entry in index["views"]:
-            with np.load(d / entry["file"]) as z:
-                depth = decode_depth(z["depth_q"], float(z["depth_offset"]), float(z["depth_step"]))
-                rgb = z["rgb"].astype(np.float32) / 255.0 if "rgb" in z else np.full(depth.shape + (3,), 0.5, np.float32)
-            yield depth, rgb, np.array(entry["K"]), np.array(entry["w2c"])
+        for entry in view_entries(d):
+            yield read_view(d, entry)
 
 
 def repack_for_transport(archive: Union[str, Path], step: Optional[float] = None) -> int:
