@@ -1,0 +1,155 @@
+"""Multi-view depth consistency (export.consistency): speckles that no other view sees are dropped."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from stars_gs_ns.export.consistency import (agrees, check_consistency, consistent_depth, filter_archive,
+                                            filter_views, nearest_views)
+from stars_gs_ns.export.view_archive import read_view_archive, write_view_archive
+
+W, H = 40, 30
+K = np.array([[30.0, 0, W / 2], [0, 30.0, H / 2], [0, 0, 1]])
+
+
+def _look_down(x: float, y: float, height: float = 10.0) -> np.ndarray:
+    """w2c of a camera at (x, y, height) looking straight down (-z world) at the ground z = 0."""
+    R = np.diag([1.0, -1.0, -1.0])  # camera z = -world z
+    c = np.array([x, y, height])
+    w2c = np.eye(4)
+    w2c[:3, :3], w2c[:3, 3] = R, -R @ c
+    return w2c
+
+
+def _ground_depth(w2c: np.ndarray) -> np.ndarray:
+    """Exact depth of the plane z = 0 seen by a downward camera: its height everywhere."""
+    return np.full((H, W), np.linalg.inv(w2c)[2, 3], np.float32)
+
+
+def _views(n=5, spacing=0.5):
+    return [(_ground_depth(w), np.zeros((H, W, 3), np.float32), K, w)
+            for w in (_look_down(i * spacing, 0.3 * i) for i in range(n))]
+
+
+def _brute_counts(depth, K_, w2c, others, rel_tol):
+    """Per pixel, one at a time: how many other views see its point at the same depth."""
+    c2w = np.linalg.inv(w2c)
+    out = np.zeros(depth.shape, int)
+    for v in range(depth.shape[0]):
+        for u in range(depth.shape[1]):
+            z = float(depth[v, u])
+            if z <= 0:
+                continue
+            p = c2w[:3, :3] @ np.array([(u - K_[0, 2]) / K_[0, 0] * z, (v - K_[1, 2]) / K_[1, 1] * z, z]) + c2w[:3, 3]
+            for d2, _, K2, w2 in others:
+                q = w2[:3, :3] @ p + w2[:3, 3]
+                if q[2] <= 0:
+                    continue
+                uu, vv = int(np.round(K2[0, 0] * q[0] / q[2] + K2[0, 2])), int(np.round(K2[1, 1] * q[1] / q[2] + K2[1, 2]))
+                if 0 <= uu < d2.shape[1] and 0 <= vv < d2.shape[0] and d2[vv, uu] > 0 \
+                        and abs(d2[vv, uu] - q[2]) <= rel_tol * q[2]:
+                    out[v, u] += 1
+    return out
+
+
+def test_counts_match_a_pixel_by_pixel_reference():
+    rng = np.random.default_rng(0)
+    views = _views(4)
+    depth = views[0][0] + rng.choice([0.0, 0.0, 0.0, 1.5, -2.0], size=(H, W)).astype(np.float32)
+    depth[rng.random((H, W)) < 0.1] = 0  # holes
+    others = [(v[0] + rng.normal(0, 0.03, (H, W)).astype(np.float32), *v[1:]) for v in views[1:]]
+    ref = _brute_counts(depth, K, views[0][3], others, 0.01)
+    for min_views in (1, 2, 3):
+        got = consistent_depth(depth, K, views[0][3], others, min_views, 0.01)
+        np.testing.assert_array_equal(got > 0, ref >= min_views)
+        np.testing.assert_array_equal(got[got > 0], depth[got > 0])  # kept depths are untouched
+    assert 0 < (ref >= 2).mean() < (depth > 0).mean()
+
+
+def test_speckles_behind_and_in_front_are_dropped_the_surface_kept():
+    rng = np.random.default_rng(1)
+    views = _views(5)
+    speck = rng.random((H, W)) < 0.15
+    bad = views[2][0].copy()
+    bad[speck] += rng.choice([-3.0, 2.0], size=int(speck.sum()))
+    views[2] = (bad, *views[2][1:])
+    out = list(filter_views(lambda i: views[i], len(views), min_views=2, rel_tol=0.01, neighbours=4))
+    kept = out[2][0] > 0
+    assert not kept[speck].any()  # every speckle is gone
+    # the true ground is kept wherever at least two other views cover it (the camera overlap)
+    covered = _brute_counts(views[2][0], K, views[2][3], [views[j] for j in (0, 1, 3, 4)], 0.01) >= 2
+    assert kept[~speck & covered].all() and covered.mean() > 0.5
+    # views without speckles keep all the ground the others cover
+    assert (out[0][0] > 0).mean() > 0.4
+
+
+def test_agrees_separates_unseen_from_disagreeing():
+    views = _views(2)
+    p = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [100.0, 0.0, 0.0], [0.0, 0.0, 20.0]])
+    seen, ok = agrees(p, views[1][0], K, views[1][3], 0.01)
+    assert seen.tolist() == [True, True, False, False]  # off the image; behind the camera
+    assert ok.tolist() == [True, False, False, False]
+
+
+def test_cache_bounds_reads_and_changes_nothing():
+    views = _views(12, spacing=0.2)
+    reads = []
+
+    def get(i):
+        reads.append(i)
+        return views[i]
+
+    small = list(filter_views(get, 12, 2, 0.01, neighbours=3, cache=4))
+    n_small = len(reads)
+    big = list(filter_views(lambda i: views[i], 12, 2, 0.01, neighbours=3, cache=100))
+    for a, b in zip(small, big):
+        np.testing.assert_array_equal(a[0], b[0])
+    assert n_small > 12  # views fell out of the 4-view cache and were read again
+    assert nearest_views(np.array([[0.0, 0, 0], [5, 0, 0], [1, 0, 0], [2, 0, 0]]), 0, 2).tolist() == [2, 3]
+
+
+def test_archive_round_trip(tmp_path):
+    views = _views(4)
+    write_view_archive(views, tmp_path / "a", with_rgb=False)
+    out = list(filter_archive(tmp_path / "a", 1, 0.01, 3))
+    again = list(filter_views(lambda i: list(read_view_archive(tmp_path / "a"))[i], 4, 1, 0.01, 3))
+    assert len(out) == 4 and all(np.array_equal(a[0], b[0]) for a, b in zip(out, again))
+
+
+@pytest.mark.parametrize("args, flag", [((-1, 0.01, 8), "--consistent-views"), ((2, 0.0, 8), "--consistency-tol"),
+                                        ((2, 1.5, 8), "--consistency-tol"), ((4, 0.01, 3), "--consistency-neighbours"),
+                                        ((2.5, 0.01, 8), "--consistent-views")])
+def test_bad_options_name_their_flag(args, flag):
+    with pytest.raises(ValueError, match=flag):
+        check_consistency(*args)
+
+
+def test_mesh_stage_makes_the_filtered_cell_without_a_model(tmp_path, monkeypatch):
+    from stars_gs_ns.benchmark import run as bench_run
+    from stars_gs_ns.benchmark.methods import get_method
+    from stars_gs_ns.benchmark.run import Benchmark, Scene
+
+    def no_training(*a, **kw):
+        raise AssertionError("the mesh stage trained or rendered a model")
+
+    monkeypatch.setattr(bench_run, "train_for_demo", no_training)
+    monkeypatch.setattr(bench_run, "export_views", no_training)
+    out = tmp_path / "bench"
+    base = out / "cells" / "s" / "stars-gs"
+    write_view_archive(_views(4), base / "views", with_rgb=False)
+    (base / "train.json").write_text(json.dumps({"key": "k0", "method": "stars-gs", "views": str(base / "views"),
+                                                 "psnr": 30.0}))
+    method = get_method("stars-gs+export.consistent_views=2+export.consistency_tol=0.02")
+    bench = Benchmark(scenes=(), out=out, iterations=10, stage="mesh")
+    cell = out / "cells" / "s" / method.name
+    row = bench.train_cell(Scene("s", tmp_path / "scene", None), method, cell)
+    assert row["trained_in"] == "stars-gs" and row["export"] == {"consistent_views": 2, "consistency_tol": 0.02}
+    assert len(list(read_view_archive(cell / "views"))) == 4 and row["psnr"] == 30.0
+    with pytest.raises(ValueError, match="has no view archive"):
+        bench.train_cell(Scene("s", tmp_path / "scene", None), get_method("2dgs+export.consistent_views=2"),
+                         out / "cells" / "s" / "2dgs+export.consistent_views=2")
+    with pytest.raises(ValueError, match="not an integer"):
+        get_method("stars-gs+export.consistent_views=two")
