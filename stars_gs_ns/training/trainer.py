@@ -8,6 +8,9 @@ nerfstudio's loop is kept as it is (callbacks, writer, evaluation, checkpoints);
 - the model computes its training metrics (PSNR, the graph's unweighted terms) only on the steps
   the writer logs them, so the other steps launch none of that work.
 
+Whatever the accel, TensorBoard's event writing is made cheaper (`fast_events`: records checksummed
+in C, and room for 1000 pending records instead of 10): the same event files, less host time.
+
 The rest of the sync-free step lives where the work is (`model.densify.SteadyStrategy`, the
 model's loss and camera set-up, the datamanager's host-side image sizes). `accel` eager keeps
 nerfstudio's stock step: the reference the speed changes are tested against.
@@ -22,6 +25,8 @@ from typing import Dict, Type
 from nerfstudio.engine.optimizers import AdamOptimizerConfig, Optimizers
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils.misc import step_check
+
+from stars_gs_ns.training.fast_events import install_fast_crc, tensorboard_queue
 
 
 @dataclass
@@ -63,6 +68,12 @@ class StarsTrainer(Trainer):
     """See the module docstring."""
 
     config: StarsTrainerConfig
+
+    def setup(self, test_mode="val") -> None:
+        """nerfstudio's set-up, with TensorBoard writing the same records for less host time."""
+        install_fast_crc()  # TensorBoard's pure-Python CRC: tens of µs a scalar, ~0.1 s an eval image
+        with tensorboard_queue():  # a 10-record queue makes the loop wait on TensorBoard's thread
+            super().setup(test_mode)
 
     def setup_optimizers(self) -> Optimizers:
         table = self.config.optimizers.copy()
