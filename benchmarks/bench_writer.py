@@ -1,8 +1,9 @@
 """What nerfstudio's event writer costs a training step (CPU): its real `writer` module and a
 TensorboardWriter into a temp dir, fed the event stream nerfstudio's trainer makes.
 
-    python benchmarks/bench_writer.py                      # N = 6 (splatfacto-like), 16 (stars-gs-like)
-    python benchmarks/bench_writer.py --entries 6,16 --steps 1000 --work-ms 20
+    python benchmarks/bench_writer.py --work-ms 0         # the writer alone; N = 6 (splatfacto-like), 16 (stars-gs-like)
+    python benchmarks/bench_writer.py --entries 6,16 --steps 1000 --work-ms 20 --variants stock:10,fast:1000
+    python benchmarks/bench_writer.py --device cuda --gpu-ms 30 --work-ms 20   # on a GPU: a GPU-bound step
 
 Per step, as `nerfstudio.engine.trainer.Trainer.train` does: the put_time events (Train Iter,
 ETA, Train Rays / Sec); every 10th step Train Loss, a loss dict and a metrics dict of N entries in
@@ -11,15 +12,16 @@ image's put_time, its metrics dict and one 960x360x3 float image (put_image); th
 write_out_storage. Inside each step the main thread does WORK_MS of pure-Python work (held GIL,
 like the step's kernel launches; 0: the writer alone).
 
-Columns, ms per step (median of REPEAT replays): main = put_* + write_out_storage on the main
-thread; blocked = of that, time in put() on TensorBoard's full queue (MAX_QUEUE records);
-image = main's share on the image steps (PNG encoding, and puts behind the image's record);
-flush = the final drain of the queue, spread over the steps; total = the loop's wall per step,
-flush included, less the step's own work as timed in the loop (so GIL the writer thread took from
-the work is not in it: "bg cpu" bounds that). The writer thread: bg cpu = its CPU time in
+Columns, ms per step (median of REPEAT replays, the rows run round robin): main = put_* +
+write_out_storage on the main thread; non-image = main less its image steps; blocked = of main,
+time in put() on TensorBoard's queue (MAX_QUEUE records; waiting while it is full, and for the
+GIL after); image = main's share on the image steps (PNG encoding, and puts behind the image's
+record); flush = the final drain of the queue, spread over the steps; total = the loop's wall per
+step, flush included, less the step's own work as timed in the loop (so GIL the writer thread took
+from the work is not in it: "bg cpu" bounds that). The writer thread: bg cpu = its CPU time in
 RecordWriter.write; crc = the masked CRC-32C of the records it wrote, re-timed afterwards on the
-same bytes with the variant's function (crc(pure): TensorBoard's). full/log = puts that found
-the queue full, per logged step; rec/step = event records per step.
+same bytes with the variant's function (crc(pure): TensorBoard's). full/log = puts that found the
+queue full, per logged step; rec/step = event records per step.
 
 With --device cuda the loss values are computed on the GPU each logged step, after --gpu-ms of
 queued GPU work (torch.cuda._sleep): nerfstudio's float() of each value then waits for the GPU,
@@ -225,7 +227,7 @@ def main() -> int:
     ap.add_argument("--work-ms", type=float, default=10.0, help="the step's own host work (held GIL)")
     ap.add_argument("--variants", default="stock:10,fast:10,fast:1000",
                     help="CRC (stock|fast):max_queue, comma-separated")
-    ap.add_argument("--repeat", type=int, default=3, help="replays per row (the median is shown)")
+    ap.add_argument("--repeat", type=int, default=5, help="replays per row (the median is shown)")
     ap.add_argument("--device", default="cpu", help="where the loss values live (cuda: float() syncs)")
     ap.add_argument("--gpu-ms", type=float, default=0.0,
                     help="with --device cuda: GPU work queued per step (more than --work-ms: a GPU-bound step)")
@@ -233,18 +235,25 @@ def main() -> int:
     torch.set_num_threads(1)
     spin_n = calibrate(args.work_ms)
     cycles = gpu_sleep_cycles(args.gpu_ms) if args.device.startswith("cuda") else 0
-    print(f"{args.steps} steps x{args.repeat}, work {args.work_ms} ms/step, gpu {args.gpu_ms if cycles else 0} ms/step, "
+    print(f"{args.steps} steps x{args.repeat}, work {args.work_ms} ms/step, "
+          f"gpu {args.gpu_ms if cycles else 0} ms/step, "
           f"torch {torch.__version__}, protobuf {protobuf_impl()}, "
           f"google-crc32c {'C' if fast_events.fast_crc_available() else 'absent'}, device {args.device}")
-    cols = ("main", "blocked", "image", "flush", "total", "bg_cpu", "crc", "crc_pure", "full", "records")
-    head = ("main", "blocked", "image", "flush", "total", "bg cpu", "crc", "crc(pure)", "full/log", "rec/step")
+    cols = ("main", "other", "blocked", "image", "flush", "total", "bg_cpu", "crc", "crc_pure", "full", "records")
+    head = ("main", "non-image", "blocked", "image", "flush", "total", "bg cpu", "crc", "crc(pure)", "full/log",
+            "rec/step")
     print(f"{'N':>3} {'crc:queue':<11}" + "".join(f"{h:>10}" for h in head))
-    for n in (int(x) for x in args.entries.split(",")):
-        for variant in args.variants.split(","):
+    rows = [(int(n), v) for n in args.entries.split(",") for v in args.variants.split(",")]
+    runs = {row: [] for row in rows}
+    for _ in range(args.repeat):  # round robin: a drift of the machine's speed reaches every row alike
+        for n, variant in rows:
             crc, _, q = variant.partition(":")
-            rows = [replay(n, args.steps, spin_n, cycles, args.device, crc, int(q or 10)) for _ in range(args.repeat)]
-            med = {c: statistics.median(r[c] for r in rows) for c in cols}
-            print(f"{n:>3} {variant:<11}" + "".join(f"{med[c]:10.3f}" for c in cols), flush=True)
+            r = replay(n, args.steps, spin_n, cycles, args.device, crc, int(q or 10))
+            r["other"] = r["main"] - r["image"]
+            runs[(n, variant)].append(r)
+    for (n, variant), rs in runs.items():
+        med = {c: statistics.median(r[c] for r in rs) for c in cols}
+        print(f"{n:>3} {variant:<11}" + "".join(f"{med[c]:10.3f}" for c in cols), flush=True)
     fast_events.uninstall_fast_crc()
     return 0
 
