@@ -1,7 +1,7 @@
 """What nerfstudio's event writer costs a training step (CPU): its real `writer` module and a
 TensorboardWriter into a temp dir, fed the event stream nerfstudio's trainer makes.
 
-    python benchmarks/bench_writer.py --work-ms 0         # the writer alone; N = 6 (splatfacto-like), 16 (stars-gs-like)
+    python benchmarks/bench_writer.py --work-ms 0   # the writer alone; N = 6 (splatfacto-like), 16 (stars-gs-like)
     python benchmarks/bench_writer.py --entries 6,16 --steps 1000 --work-ms 20 --variants stock:10,fast:1000
     python benchmarks/bench_writer.py --device cuda --gpu-ms 30 --work-ms 20   # on a GPU: a GPU-bound step
 
