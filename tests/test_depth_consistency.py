@@ -153,3 +153,72 @@ def test_mesh_stage_makes_the_filtered_cell_without_a_model(tmp_path, monkeypatc
                          out / "cells" / "s" / "2dgs+export.consistent_views=2")
     with pytest.raises(ValueError, match="not an integer"):
         get_method("stars-gs+export.consistent_views=two")
+
+
+def _speckled_ring_views(n=16, share=0.15, seed=0):
+    """Exact depth of test_tsdf_accuracy's box scene, a share of each view's pixels moved 0.4-0.8 m
+    behind or in front (a 3DGS layer's speckles)."""
+    from test_tsdf_accuracy import intrinsics, ring_cameras, views
+
+    rng = np.random.default_rng(seed)
+    W_, H_ = 160, 120
+    out = []
+    for depth, rgb, K_, w2c in views(ring_cameras(n), intrinsics(W_, H_), W_, H_):
+        speck = (rng.random(depth.shape) < share) & (depth > 0)
+        depth = depth.copy()
+        depth[speck] += rng.choice([-1.0, 1.0], int(speck.sum())) * rng.uniform(0.4, 0.8, int(speck.sum()))
+        out.append((depth.astype(np.float32), rgb, K_, w2c))
+    return out
+
+
+def _score(mesh_path):
+    import open3d as o3d
+    from test_tsdf_accuracy import VOXEL, known_mesh
+
+    from stars_gs_ns.evaluation.geometry import evaluate_geometry, sample_mesh
+
+    mesh = o3d.io.read_triangle_mesh(str(mesh_path))
+    gv, gf = known_mesh()
+    return evaluate_geometry((np.asarray(mesh.vertices), np.asarray(mesh.triangles)),
+                             sample_mesh(gv, gf, 100_000, seed=1), tau=VOXEL)
+
+
+def test_export_mesh_check_removes_speckled_surface(tmp_path, monkeypatch):
+    """Through extract_mesh (archives, and a rendered run via its scratch archive): the check lifts
+    the precision the speckles cost and keeps the recall."""
+    from test_tsdf_accuracy import VOXEL
+
+    from stars_gs_ns.export import mesh as mesh_mod
+    from stars_gs_ns.export.tsdf import TSDFParams
+
+    speckled = _speckled_ring_views()
+    write_view_archive(speckled, tmp_path / "views")
+    plain = _score(mesh_mod.extract_mesh(None, tmp_path / "a" / "mesh.ply", TSDFParams(voxel_size=VOXEL),
+                                         views=[tmp_path / "views"], preview=False)["mesh"])
+    info = mesh_mod.extract_mesh(None, tmp_path / "b" / "mesh.ply",
+                                 TSDFParams(voxel_size=VOXEL, consistent_views=2, consistency_tol=0.02),
+                                 views=[tmp_path / "views"], preview=False)
+    checked = _score(info["mesh"])
+    assert info["params"]["consistent_views"] == 2
+    assert plain.precision < 0.97 and checked.precision > 0.99, (plain, checked)
+    assert checked.recall >= plain.recall - 0.02 and checked.f1 > plain.f1
+    # a rendered run: its views go through a scratch archive beside the mesh, removed afterwards
+    monkeypatch.setattr(mesh_mod, "load_run", lambda c, trust=False: ("pipeline", np.eye(4)[:3], 1.0))
+    monkeypatch.setattr(mesh_mod, "sfm_points_colmap", lambda *a: np.concatenate(
+        [mesh_mod.backproject(d, K_, w, 8) for d, _, K_, w in speckled]))
+    monkeypatch.setattr(mesh_mod, "model_views", lambda *a, **kw: iter(speckled))
+    config = tmp_path / "config.yml"
+    config.write_text("x")
+    rendered = mesh_mod.extract_mesh(config, tmp_path / "c" / "mesh.ply",
+                                     TSDFParams(voxel_size=VOXEL, consistent_views=2, consistency_tol=0.02), preview=False)
+    assert abs(_score(rendered["mesh"]).f1 - checked.f1) < 0.01  # the same views, 5 mm quantization apart
+    assert [p.name for p in (tmp_path / "c").iterdir() if p.name.startswith(".views_")] == []
+
+
+def test_tsdf_params_refuse_bad_check_options():
+    from stars_gs_ns.export.tsdf import TSDFParams
+
+    with pytest.raises(ValueError, match="--consistency-tol"):
+        TSDFParams(consistent_views=2, consistency_tol=2.0)
+    with pytest.raises(ValueError, match="--consistency-neighbours"):
+        TSDFParams(consistent_views=5, consistency_neighbours=3)

@@ -127,6 +127,10 @@ class Benchmark:
     crossing) or the expected depth."""
     voxel_size: float = 0.0
     """TSDF voxel (COLMAP units); 0: the preset's, or 1/400 of the SfM extent for real scenes."""
+    consistent_views: int = TSDFParams.consistent_views
+    """Every cell's multi-view depth check before fusion (`stars-gs export mesh --consistent-views`,
+    the same for all methods; 0: none). Part of the mesh key when not 0. A cell whose
+    `+export.consistent_views` already filtered its archive is fused without a second check."""
     stage: Literal["all", "gpu", "mesh", "report"] = "all"
     seed: int = 0
     max_gaussians: Optional[int] = None
@@ -335,9 +339,11 @@ class Benchmark:
         geometry.json."""
         train = _read(cell / "train.json")
         voxel = self._voxel(scene)
-        key = config_key([train["key"], voxel])
+        checked = 0 if "consistent_views" in (train.get("export") or {}) else self.consistent_views
+        consistency = [{"consistent_views": checked}] if checked else []  # unchecked cells keep their keys
+        key = config_key([train["key"], voxel, *consistency])
         fine = self._fine(scene) if scene.has_gt else None
-        fine_key = config_key([train["key"], fine["voxel"], "fine"]) if fine else None
+        fine_key = config_key([train["key"], fine["voxel"], "fine", *consistency]) if fine else None
         score_key = _score_key(key, self.seed, fine)
         done = _read(cell / "geometry.json")
         row = done if done and done.get("key") == key and (cell / "mesh.ply").exists() else None
@@ -348,12 +354,14 @@ class Benchmark:
             return row
         if row is None:
             print(f"\n== {scene.name} / {method.name}: mesh (voxel {voxel}) ==", flush=True)
-            info = extract_mesh(None, cell / "mesh.ply", TSDFParams(voxel_size=voxel), views=[Path(train["views"])],
+            info = extract_mesh(None, cell / "mesh.ply", TSDFParams(voxel_size=voxel, consistent_views=checked),
+                                views=[Path(train["views"])],
                                 preview=False)
             row = {"key": key, "voxel": voxel, "triangles": info["triangles"], "fuse_s": info["seconds"]}
         if fine is not None and not (row.get("fine_key") == fine_key and (cell / "mesh_fine.ply").exists()):
             print(f"\n== {scene.name} / {method.name}: fine mesh (voxel {fine['voxel']}, crop) ==", flush=True)
-            info = extract_mesh(None, cell / "mesh_fine.ply", TSDFParams(voxel_size=fine["voxel"], crop=crop_box(scene.path)),
+            info = extract_mesh(None, cell / "mesh_fine.ply", TSDFParams(voxel_size=fine["voxel"], crop=crop_box(scene.path),
+                                                                         consistent_views=checked),
                                 views=[Path(train["views"])], preview=False)
             row.update(fine_key=fine_key, voxel_fine=fine["voxel"], triangles_fine=info["triangles"],
                        fuse_s_fine=info["seconds"], score_key=None)

@@ -17,7 +17,7 @@ from typing import Callable, Iterator, Sequence, Union
 
 import numpy as np
 
-from stars_gs_ns.export.view_archive import View, camera_centre, read_view, view_count, view_entries
+from stars_gs_ns.export.view_archive import View, camera_centre, read_view, view_entries
 
 
 def world_points(depth: np.ndarray, K: np.ndarray, w2c: np.ndarray):
@@ -95,11 +95,14 @@ def filter_views(get_view: Callable[[int], View], count: int, min_views: int, re
         yield consistent_depth(depth, K, w2c, others, min_views, rel_tol), rgb, K, w2c
 
 
-def filter_archive(archive: Union[str, Path], min_views: int, rel_tol: float = 0.01,
+def filter_archive(archives: Union[str, Path, Sequence[Union[str, Path]]], min_views: int, rel_tol: float = 0.01,
                    neighbours: int = 8) -> Iterator[View]:
-    """:func:`filter_views` over one view archive (`stars-gs export views`)."""
-    entries = view_entries(archive)
-    return filter_views(lambda i: read_view(archive, entries[i]), view_count(archive), min_views, rel_tol, neighbours)
+    """:func:`filter_views` over the views of one or more view archives (`stars-gs export views`),
+    checked against each other."""
+    if isinstance(archives, (str, Path)):
+        archives = [archives]
+    pairs = [(a, e) for a in archives for e in view_entries(a)]
+    return filter_views(lambda i: read_view(*pairs[i]), len(pairs), min_views, rel_tol, neighbours)
 
 
 def check_consistency(min_views: int, rel_tol: float, neighbours: int) -> None:

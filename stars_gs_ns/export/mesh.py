@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -11,6 +12,7 @@ from typing import List, Literal, Sequence, Tuple, Union
 import numpy as np
 
 from stars_gs_ns.data.transforms import to_colmap_frame
+from stars_gs_ns.export.consistency import filter_archive
 from stars_gs_ns.export.tsdf import TSDFParams, backproject, crop_error, fuse_views, model_views, plan_grid
 from stars_gs_ns.export.mesh_preview import draw_mesh_preview
 from stars_gs_ns.export.view_archive import camera_centre, read_view_archive, write_view_archive
@@ -110,7 +112,14 @@ def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Pa
             centres.append(camera_centre(view[3]))
             yield view
 
-    mesh = fuse_views(tapped(source), params, plan=plan)
+    Path(output_path).parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=Path(output_path).parent, prefix=".views_") as scratch:
+        if params.consistent_views:
+            if not views:  # the check needs every view at hand: render them into a scratch archive first
+                write_view_archive(source, Path(scratch) / "views", with_rgb=True)
+            source = filter_archive(list(views) or [Path(scratch) / "views"], params.consistent_views,
+                                    params.consistency_tol, params.consistency_neighbours)
+        mesh = fuse_views(tapped(source), params, plan=plan)
     if len(mesh.triangles) == 0:
         raise ValueError(
             "the TSDF produced an empty mesh; lower --weight-threshold or --alpha-min, use a larger --voxel-size, "

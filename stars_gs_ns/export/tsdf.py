@@ -55,6 +55,13 @@ class TSDFParams:
     max_memory_fraction: float = 0.8
     """Refuse (before fusing) or stop (while fusing) when the grid would need more than this share
     of the available RAM."""
+    consistent_views: int = 0
+    """Fuse a pixel's depth only where at least this many of the nearest views see its point at the
+    same depth (`export.consistency`: drops the speckles of a 3DGS layer's median depth); 0: no check."""
+    consistency_tol: float = 0.01
+    """Two depths of a point agree within this share of the depth (0.01: 1 m at 100 m)."""
+    consistency_neighbours: int = 8
+    """How many nearest views (camera centres) each view's pixels are checked against."""
 
     def __post_init__(self) -> None:
         for msg in tsdf_param_errors(self):
@@ -83,6 +90,12 @@ def tsdf_param_errors(p: TSDFParams) -> list:
         (_finite(p.max_memory_fraction) and 0 < p.max_memory_fraction <= 1,
          f"--max-memory-fraction must be in (0, 1], got {p.max_memory_fraction}"),
     ]
+    try:
+        from stars_gs_ns.export.consistency import check_consistency
+
+        check_consistency(p.consistent_views, p.consistency_tol, p.consistency_neighbours)
+    except ValueError as err:
+        checks.append((False, str(err)))
     return [msg for ok, msg in checks if not ok] + [m for m in [o3d_device_error(p.device)] if m]
 
 
