@@ -18,6 +18,7 @@ from nerfstudio.plugins.types import MethodSpecification
 
 from stars_gs_ns.data.datamanager import StarsGSDataManagerConfig
 from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
+from stars_gs_ns.model.base import StarsBaseModelConfig
 from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 from stars_gs_ns.training.trainer import StarsTrainerConfig
 from stars_gs_ns.utils.checkpoints import allow_nerfstudio_checkpoints
@@ -58,10 +59,10 @@ def stars_gs_optimizers(max_steps: int = 30000) -> dict:
     return groups
 
 
-def stars_gs_trainer_config(method_name: str = "stars-gs", model: Optional[StarsGSModelConfig] = None
+def stars_gs_trainer_config(method_name: str = "stars-gs", model: Optional[StarsBaseModelConfig] = None
                             ) -> StarsTrainerConfig:
-    """The stars-gs trainer; `method_name` and `model` let baselines on the same skeleton (stars-2dgs)
-    share everything else."""
+    """The stars-gs trainer; `method_name` and `model` (any stars model config: the 3DGS one by default)
+    let the surfel methods on the same skeleton (stars-2dgs, stars-surfels) share everything else."""
     return StarsTrainerConfig(
         method_name=method_name,
         steps_per_eval_image=100,

@@ -1,6 +1,6 @@
 """Gaussian budget (`max_gaussians`): which rows to drop so that a model holds at most N Gaussians.
 
-Pure functions; the model (`StarsGSModel.step_post_backward`, `populate_modules`) applies them.
+Pure functions; the model (`StarsBaseModel.step_post_backward`, `populate_modules`) applies them.
 
 Rule: the lowest opacities go first. Opacities are compared as logits (the stored parameter):
 the order is the sigmoid's, without the ties that float32 saturation of sigmoid would add near 0

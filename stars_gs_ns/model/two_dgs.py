@@ -1,7 +1,9 @@
-"""Stars2DGSModel: the 2DGS baseline (surfels, gsplat's `rasterization_2dgs`) on the stars-gs skeleton.
+"""Stars2DGSModel: 2DGS surfels (gsplat's `rasterization_2dgs`) on the stars-gs base, the 3DGS
+model's sibling.
 
-It reuses StarsGSModel's device-agnostic, offline set-up (no `.cuda()`, no LPIPS download, the
-torch rasterizer on CPU), its checkpoint and metrics code, with every STARS-GS addition off: no
+`model.base.StarsBaseModel` gives it the device-agnostic, offline set-up (no `.cuda()`, no LPIPS
+download, the torch rasterizer on CPU), densification, the neighbourhood organization and L_bin, the
+checkpoint and metrics code. `stars-2dgs` (the 2DGS baseline) runs with every STARS-GS addition off: no
 graph, no surface regularizer, splatfacto-style random rotations. What is 2DGS's own: surfels
 (only the first two scales are used; the third is set tiny and never gets a gradient), the 2DGS
 rasterizer, depth distortion and normal consistency losses with gsplat's 2DGS trainer's weights
@@ -11,24 +13,24 @@ and start steps, densification from the surfels' pixel-shift gradient (`gradient
 `stars-surfels` (:func:`surfels_config`) is the same model with the neighbourhood graph (normal
 alignment, tangent coplanarity, update modulation) and the adaptive L_bin switched on and the
 surfels' normals seeded from the SfM features: the paper's Gaussian organization on 2DGS's
-representation, beyond the paper. L_var needs the depth-squared channel of the 3DGS pass, which the
-2DGS rasterizer does not render; 2DGS's own depth distortion plays its part.
+representation, beyond the paper. L_var (and its options) belongs to the 3DGS model: it needs the
+depth-squared channel of the 3DGS pass, which the 2DGS rasterizer does not render; 2DGS's own depth
+distortion plays its part.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Dict, List, Literal, Optional, Type, Union
+from typing import Dict, Literal, Optional, Type
 
 import torch
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.models.splatfacto import get_viewmat
-from nerfstudio.utils.rich_utils import CONSOLE
 
 from stars_gs_ns import render
+from stars_gs_ns.model.base import StarsBaseModel, StarsBaseModelConfig
 from stars_gs_ns.model.schedule import surfel_schedule
-from stars_gs_ns.model.stars_gs import StarsGSModel, StarsGSModelConfig
 from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
 from stars_gs_ns.regularization.two_dgs_losses import distortion_loss, normal_consistency_loss
 from stars_gs_ns.regularization.weights import start_weight
@@ -37,9 +39,13 @@ from stars_gs_ns.regularization.weights import start_weight
 # size tests (max scale), split offsets and 3DGS exports read it, so it must be negligible there.
 FLAT_LOG_RATIO = math.log(1e-3)
 
+THREE_DGS_OPTIONS = ("geometry_channels_in_training", "surf_alpha_threshold", "surf_var_weight")
+"""The 3DGS model's own options. A stars-2dgs / stars-surfels config.yml written while this config
+subclassed the 3DGS one holds them too; they never did anything here, and loading drops them."""
+
 
 @dataclass
-class Stars2DGSModelConfig(StarsGSModelConfig):
+class Stars2DGSModelConfig(StarsBaseModelConfig):
     """2DGS baseline: surfels with depth distortion and normal consistency (gsplat's 2DGS trainer)."""
 
     _target: Type = field(default_factory=lambda: Stars2DGSModel)
@@ -64,9 +70,12 @@ class Stars2DGSModelConfig(StarsGSModelConfig):
     reset_alpha_every: int = 30
     """2DGS densifies every 100 steps and resets opacities every 3,000 (stars-gs: 250 and 12)."""
 
+    def __setstate__(self, state: Dict) -> None:
+        super().__setstate__({k: v for k, v in state.items() if k not in THREE_DGS_OPTIONS})
 
-class Stars2DGSModel(StarsGSModel):
-    """2D Gaussian splatting (surfels) baseline."""
+
+class Stars2DGSModel(StarsBaseModel):
+    """2D Gaussian splatting (surfels): the 2DGS baseline, or with D and E on, stars-surfels."""
 
     config: Stars2DGSModelConfig
     gradient_key = "gradient_2dgs"  # splatfacto's schedule, the 2D gradient from the surfels' pixel shift
@@ -116,48 +125,23 @@ class Stars2DGSModel(StarsGSModel):
             depth_mode=self.config.depth_mode,
         )
 
-    def _params(self) -> Dict[str, torch.Tensor]:
-        crop_ids = self._crop_ids()
-        return {k: (v if crop_ids is None else v[crop_ids]) for k, v in self.gauss_params.items()}
-
-    def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, List]]:
-        if not isinstance(camera, Cameras):
-            CONSOLE.print("[red]Stars2DGSModel.get_outputs needs a Cameras object")
-            return {}
-        viewmat, K, W, H = self._camera_tensors(camera)
-        self.last_size = (H, W)
-        self.last_K = K[0]
-        crop_ids = self._crop_ids()
-        if crop_ids is not None and crop_ids.sum() == 0:
-            return self.get_empty_outputs(W, H, self.background_color)
-        render_out, alpha, normals, surf_normals, distort, _, self.info = self._render_2dgs(
-            self._params(), viewmat, K, W, H)
-        if self.training:
-            self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step,
-                                            self.info)
+    def _render(self, params, viewmat, K, W, H):
+        render_out, alpha, normals, surf_normals, distort, _, self.info = self._render_2dgs(params, viewmat, K, W, H)
         render_out, alpha, normals, distort = render_out[0], alpha[0], normals[0], distort[0]
         surf_normals = surf_normals.reshape(H, W, 3)  # gsplat squeezes the camera axis of one camera
-        background = self._get_background_color()
-        rgb = torch.clamp(render_out[..., :3] + (1 - alpha) * background, 0.0, 1.0)
-        if self.config.use_bilateral_grid and self.training:
-            if camera.metadata is not None and "cam_idx" in camera.metadata:
-                rgb = self._apply_bilateral_grid(rgb[None], camera.metadata["cam_idx"], H, W)[0]
         depth = render_out[..., 3:4]
         # viewer images: camera-frame normals, as stars-gs shows them, in nerfstudio's (n + 1) / 2 shading
         w2c = viewmat[0, :3, :3]
-        outputs: Dict[str, Union[torch.Tensor, List]] = {
-            "rgb": rgb,
-            "accumulation": alpha,
-            "background": background.expand(H, W, 3) if not self.training else background,
+        own: Dict[str, torch.Tensor] = {
             "depth": torch.where(alpha > 0, depth, depth.detach().max()),
             "normal": (torch.nn.functional.normalize(normals @ w2c.T, dim=-1) + 1.0) / 2.0,
             "surf_normal": (surf_normals @ w2c.T + 1.0) / 2.0,
             "distortion": distort,
         }
         if self.training:  # the losses' inputs: world frame, unnormalized composited normals
-            outputs["render_normals"] = normals
-            outputs["surf_normals"] = surf_normals
-        return outputs
+            own["render_normals"] = normals
+            own["surf_normals"] = surf_normals
+        return render_out[..., :3], alpha, own
 
     @torch.no_grad()
     def get_median_depth(self, camera: Cameras, surface: str = "ray", threshold: float = 0.5) -> torch.Tensor:
@@ -173,7 +157,7 @@ class Stars2DGSModel(StarsGSModel):
         viewmat = get_viewmat(camera.camera_to_worlds)
         K = camera.get_intrinsics_matrices().to(self.device)
         W, H = int(camera.width.item()), int(camera.height.item())
-        median = self._render_2dgs(self._params(), viewmat, K, W, H)[5]
+        median = self._render_2dgs(self._params(self._crop_ids()), viewmat, K, W, H)[5]
         return median[0]
 
     # ---------------------------------------------------------------- losses
@@ -186,7 +170,7 @@ class Stars2DGSModel(StarsGSModel):
         return start_weight(self.step if step is None else step, cfg.normal_start_step, cfg.normal_lambda)
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
-        loss = super().get_loss_dict(outputs, batch, metrics_dict)  # photometric (mask-aware); graph/surface off
+        loss = super().get_loss_dict(outputs, batch, metrics_dict)  # photometric, E's L_bin, D (when on)
         if not self.training or "render_normals" not in outputs:
             return loss
         lam = self.distortion_weight()

@@ -12,9 +12,9 @@ import torch
 from method_configs.stars_2dgs import stars_2dgs_trainer_config, stars_surfels_trainer_config
 from method_configs.stars_gs import stars_gs_trainer_config
 from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
+from stars_gs_ns.model.base import StarsBaseModelConfig
 from stars_gs_ns.model.budget import check_max_gaussians
 from stars_gs_ns.model.schedule import neighbourhood_schedule, short_schedule, surfel_schedule, two_dgs_schedule
-from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 from stars_gs_ns.training.ablations import method_overrides
 from stars_gs_ns.utils.legacy_options import legacy_option
 
@@ -27,8 +27,8 @@ def set_dotted(config: Any, key: str, value: Any) -> None:
     obj = config
     for name in parents:
         obj = getattr(obj, name)
-    if isinstance(obj, StarsGSModelConfig) and (not hasattr(obj, leaf) or (leaf == "neighbourhood"
-                                                                             and isinstance(value, str))):
+    if isinstance(obj, StarsBaseModelConfig) and (not hasattr(obj, leaf) or (leaf == "neighbourhood"
+                                                                               and isinstance(value, str))):
         new = legacy_option(leaf)
         if new is not None:
             return set_dotted(obj, new, value)
