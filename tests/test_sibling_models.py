@@ -1,6 +1,6 @@
-"""The 3DGS model (stars-gs) and the surfel model (stars-surfels) train as they did before they became
-siblings on one base: a fixed-seed CPU run of the tiny scene gives, step by step, the loss values
-recorded in a fixture.
+"""The 3DGS model and the surfel model are siblings on one base that holds D and E for both, and they
+train as they did before the split: a fixed-seed CPU run of the tiny scene (stars-gs, stars-surfels)
+gives, step by step, the loss values recorded in a fixture.
 
 Both runs switch on what the base now holds for either representation (the neighbourhood graph and
 its losses, L_bin, L_flat, densification with the graph kept in step, the sync-free step) and what
@@ -82,6 +82,95 @@ def test_training_gives_the_losses_recorded_before_the_split(tiny_scene, tmp_pat
     assert {"nbr_graph", "surf_bin", "flat"} <= set(late)
     assert ("surf_var" in late) == (method == "stars-gs")
     assert ("distortion" in late and "normal_consistency" in late) == (method == "stars-surfels")
+
+
+def _plane_model(config_cls, **options):
+    """A `config_cls` model on seed points of a gently tilted plane, the graph and L_bin on from step 0."""
+    from nerfstudio.data.scene_box import SceneBox
+    from nerfstudio.engine.optimizers import Optimizers
+
+    from method_configs.stars_gs import stars_gs_optimizers
+    from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
+
+    g = torch.Generator().manual_seed(0)
+    xy = torch.rand(80, 2, generator=g) * 2 - 1
+    xyz = torch.cat([xy, 0.3 * xy[:, :1] + 0.005 * torch.randn(80, 1, generator=g)], 1)
+    rgb = (torch.rand(80, 3, generator=g) * 255).to(torch.uint8)
+    cfg = config_cls(rasterizer="torch", sh_degree=1, num_downscales=0, align_init_to_normals=True,
+                     neighbourhood=NeighbourhoodConfig(mode="graph", start=0, ramp=4, k=8, lambda_max=1.0,
+                                                       rebuild_every=0),
+                     surface_reg="adaptive", surf_start_step=0, surf_ramp_steps=4, **options)
+    model = cfg.setup(scene_box=SceneBox(torch.tensor([[-2.0, -2, -2], [2, 2, 2]])), num_train_data=1,
+                      seed_points=(xyz, rgb))
+    return model, Optimizers(stars_gs_optimizers(100), model.get_param_groups())
+
+
+def test_the_models_are_siblings_on_one_base():
+    from stars_gs_ns.model.base import StarsBaseModel, StarsBaseModelConfig
+    from stars_gs_ns.model.stars_gs import StarsGSModel, StarsGSModelConfig
+    from stars_gs_ns.model.two_dgs import Stars2DGSModel, Stars2DGSModelConfig
+
+    for a, b, base in ((StarsGSModel, Stars2DGSModel, StarsBaseModel),
+                       (StarsGSModelConfig, Stars2DGSModelConfig, StarsBaseModelConfig)):
+        assert a.__bases__ == (base,) and b.__bases__ == (base,)
+        assert not issubclass(a, b) and not issubclass(b, a)
+    # D and E, densification and the losses' skeleton are the base's; each model only renders
+    for name in ("populate_modules", "step_cb", "step_post_backward", "get_loss_dict", "get_metrics_dict",
+                 "follow_run_length", "load_state_dict", "get_outputs", "surface_weight", "_surface_losses"):
+        assert name in vars(StarsBaseModel), name
+    assert "get_loss_dict" not in vars(StarsGSModel) and "get_outputs" not in vars(StarsGSModel)
+    with pytest.raises(TypeError, match="abstract"):  # the base renders nothing
+        _plane_model(StarsBaseModelConfig)
+
+
+@pytest.mark.parametrize("config", ["StarsGSModelConfig", "Stars2DGSModelConfig"])
+def test_either_representation_takes_the_graph_loss_and_l_bin(config):
+    from stars_gs_ns.model import stars_gs, two_dgs
+    from stars_gs_ns.model.base import StarsBaseModel
+
+    from test_model_parts import _nadir_camera
+
+    model, opts = _plane_model(getattr(stars_gs if config.startswith("StarsGS") else two_dgs, config))
+    assert isinstance(model, StarsBaseModel)
+    model.train()
+    model.step_cb(opts, 2)
+    out = model.get_outputs(_nadir_camera())
+    loss = model.get_loss_dict(out, {"image": torch.full((32, 48, 3), 0.5)})
+    assert loss["nbr_graph"] > 0 and loss["surf_bin"] > 0
+    assert "surf_var" not in loss  # L_var (3DGS only) is off by default
+    grads = torch.autograd.grad(loss["nbr_graph"] + loss["surf_bin"], (model.quats, model.opacities))
+    assert all(g.abs().sum() > 0 for g in grads)  # the graph turns the Gaussians, L_bin moves opacities
+
+
+def test_the_3dgs_options_are_the_3dgs_configs_and_old_surfel_configs_still_load():
+    import dataclasses
+
+    import yaml
+
+    from method_configs.stars_2dgs import stars_surfels_trainer_config
+    from stars_gs_ns.model.base import StarsBaseModelConfig
+    from stars_gs_ns.model.stars_gs import StarsGSModelConfig
+    from stars_gs_ns.model.two_dgs import THREE_DGS_OPTIONS, Stars2DGSModelConfig
+    from stars_gs_ns.training.launch import set_dotted
+    from stars_gs_ns.utils import safe_config
+
+    names = lambda cls: {f.name for f in dataclasses.fields(cls)}  # noqa: E731
+    assert names(StarsGSModelConfig) - names(StarsBaseModelConfig) == set(THREE_DGS_OPTIONS)
+    assert not names(Stars2DGSModelConfig) & set(THREE_DGS_OPTIONS)
+    # a stars-surfels config.yml written when the surfel config subclassed the 3DGS one
+    new = Stars2DGSModelConfig()
+    old = object.__new__(Stars2DGSModelConfig)
+    object.__setattr__(old, "__dict__", {**vars(new), "geometry_channels_in_training": False,
+                                         "surf_alpha_threshold": 0.5, "surf_var_weight": 0.0})
+    for loader in (yaml.Loader, safe_config.TrustedConfigLoader):
+        cfg = yaml.load(yaml.dump(old), Loader=loader)
+        assert type(cfg) is Stars2DGSModelConfig and vars(cfg) == vars(new)
+    # dotted overrides: the old flat names reach either model's neighbourhood; L_var only the 3DGS one
+    config = stars_surfels_trainer_config()
+    set_dotted(config, "pipeline.model.nbr_k", 5)
+    assert config.pipeline.model.neighbourhood.k == 5
+    with pytest.raises(AttributeError, match="Stars2DGSModelConfig has no option 'surf_var_weight'"):
+        set_dotted(config, "pipeline.model.surf_var_weight", 0.01)
 
 
 if __name__ == "__main__":  # record the fixture: python tests/test_sibling_models.py SCENE OUT
