@@ -46,7 +46,8 @@ subclassed the 3DGS one holds them too; they never did anything here, and loadin
 
 @dataclass
 class Stars2DGSModelConfig(StarsBaseModelConfig):
-    """2DGS baseline: surfels with depth distortion and normal consistency (gsplat's 2DGS trainer)."""
+    """2DGS surfels with depth distortion and normal consistency (gsplat's 2DGS trainer): the stars-2dgs
+    baseline as it stands, stars-surfels with D and E on (`surfels_config`)."""
 
     _target: Type = field(default_factory=lambda: Stars2DGSModel)
     dist_lambda: float = 0.01
