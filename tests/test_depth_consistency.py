@@ -193,7 +193,7 @@ def test_export_mesh_check_removes_speckled_surface(tmp_path, monkeypatch):
 
     speckled = _speckled_ring_views()
     write_view_archive(speckled, tmp_path / "views")
-    plain = _score(mesh_mod.extract_mesh(None, tmp_path / "a" / "mesh.ply", TSDFParams(voxel_size=VOXEL),
+    plain = _score(mesh_mod.extract_mesh(None, tmp_path / "a" / "mesh.ply", TSDFParams(voxel_size=VOXEL, consistent_views=0),
                                          views=[tmp_path / "views"], preview=False)["mesh"])
     info = mesh_mod.extract_mesh(None, tmp_path / "b" / "mesh.ply",
                                  TSDFParams(voxel_size=VOXEL, consistent_views=2, consistency_tol=0.02),
@@ -222,3 +222,20 @@ def test_tsdf_params_refuse_bad_check_options():
         TSDFParams(consistent_views=2, consistency_tol=2.0)
     with pytest.raises(ValueError, match="--consistency-neighbours"):
         TSDFParams(consistent_views=5, consistency_neighbours=3)
+
+
+def test_unchecked_export_variant_fuses_the_base_archive_as_it_is(tmp_path):
+    """`+export.consistent_views=0` (the paper's form under a checked default): no archive of its own, no check."""
+    from stars_gs_ns.benchmark.methods import get_method
+    from stars_gs_ns.benchmark.run import Benchmark, Scene
+    from stars_gs_ns.export.tsdf import TSDFParams
+
+    assert TSDFParams().consistent_views == 2 and Benchmark(scenes=()).consistent_views == 2
+    out = tmp_path / "bench"
+    base = out / "cells" / "s" / "stars-gs"
+    write_view_archive(_views(3), base / "views", with_rgb=False)
+    (base / "train.json").write_text(json.dumps({"key": "k0", "method": "stars-gs", "views": str(base / "views")}))
+    method = get_method("stars-gs+export.consistent_views=0")
+    row = Benchmark(scenes=(), out=out, stage="mesh").train_cell(Scene("s", tmp_path, None), method,
+                                                                 out / "cells" / "s" / method.name)
+    assert row["views"] == str(base / "views") and not (out / "cells" / "s" / method.name / "views").exists()

@@ -251,10 +251,12 @@ class Benchmark:
             source = cell / ("views_rendered" if "consistent_views" in options else "views")
             export_views(Path(base_row["config"]), source, downscale=self.downscale, with_rgb=False,
                          depth=options.get("depth", self.depth), median_threshold=options.get("median_threshold", 0.5))
+        views = source  # export.consistent_views=0: the archive as it is, fused unchecked
         if options.get("consistent_views"):
+            views = cell / "views"
             write_view_archive(filter_archive(source, options["consistent_views"], options.get("consistency_tol", 0.01)),
-                               cell / "views", with_rgb=False)
-        row = {**base_row, "key": key, "method": method.name, "views": str(cell / "views"), "export": options,
+                               views, with_rgb=False)
+        row = {**base_row, "key": key, "method": method.name, "views": str(views), "export": options,
                "export_s": round(time.time() - t0, 1), "trained_in": base.name}
         atomic_write_text(cell / "train.json", json.dumps(row, indent=1))
         return row
