@@ -341,7 +341,10 @@ class Benchmark:
         geometry.json."""
         train = _read(cell / "train.json")
         voxel = self._voxel(scene)
-        checked = 0 if "consistent_views" in (train.get("export") or {}) else self.consistent_views
+        # exact depth has no speckles to drop (checking it only loses the thinly seen borders), and an
+        # export variant's own check already filtered its archive
+        checked = 0 if method.kind == "truth" or "consistent_views" in (train.get("export") or {}) \
+            else self.consistent_views
         consistency = [{"consistent_views": checked}] if checked else []  # unchecked cells keep their keys
         key = config_key([train["key"], voxel, *consistency])
         fine = self._fine(scene) if scene.has_gt else None
