@@ -230,7 +230,7 @@ def test_unchecked_export_variant_fuses_the_base_archive_as_it_is(tmp_path):
     from stars_gs_ns.benchmark.run import Benchmark, Scene
     from stars_gs_ns.export.tsdf import TSDFParams
 
-    assert TSDFParams().consistent_views == 2 and Benchmark(scenes=()).consistent_views == 2
+    assert TSDFParams().consistent_views == 3 and Benchmark(scenes=()).consistent_views == 3
     out = tmp_path / "bench"
     base = out / "cells" / "s" / "stars-gs"
     write_view_archive(_views(3), base / "views", with_rgb=False)

@@ -55,11 +55,12 @@ class TSDFParams:
     max_memory_fraction: float = 0.8
     """Refuse (before fusing) or stop (while fusing) when the grid would need more than this share
     of the available RAM."""
-    consistent_views: int = 2
+    consistent_views: int = 3
     """Fuse a pixel's depth only where at least this many of the nearest views see its point at the
     same depth (`export.consistency`: drops the speckles of a 3DGS layer's median depth); 0: no check
-    (the paper's form). On city-bench it lifts every method's F1 (stars-gs +0.07 under the paper
-    protocol, benchmarks/RESULTS.md session 21). A rendered run is checked through a scratch archive
+    (the paper's form). On city-bench it lifts every method's F1 (stars-gs +0.09 under the paper
+    protocol, benchmarks/RESULTS.md session 21); points fewer than this many neighbours see are
+    dropped too, so thinly seen borders shrink. A rendered run is checked through a scratch archive
     beside the mesh (disk about the size of `stars-gs export views`' output)."""
     consistency_tol: float = 0.01
     """Two depths of a point agree within this share of the depth (0.01: 1 m at 100 m)."""
