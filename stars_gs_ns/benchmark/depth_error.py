@@ -18,7 +18,7 @@ from typing import Dict, Optional, Sequence, Tuple
 import numpy as np
 
 from stars_gs_ns.evaluation.geometry import crop_points
-from stars_gs_ns.export.tsdf import _pixels_to_world
+from stars_gs_ns.export.tsdf import pixels_to_world
 from stars_gs_ns.export.view_archive import read_view_archive
 from stars_gs_ns.synthetic.common import RayScene
 from stars_gs_ns.utils.atomic import atomic_file
@@ -39,7 +39,7 @@ def pixel_points(depth: np.ndarray, K: np.ndarray, w2c: np.ndarray = np.eye(4)) 
     (default: the camera's own)."""
     H, W = depth.shape
     v, u = np.mgrid[0:H, 0:W]
-    return _pixels_to_world(u + 0.5, v + 0.5, depth, K, w2c)
+    return pixels_to_world(u + 0.5, v + 0.5, depth, K, w2c)
 
 
 def depth_normals(depth: np.ndarray, K: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:

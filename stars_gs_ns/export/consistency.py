@@ -17,16 +17,14 @@ from typing import Callable, Iterator, Sequence, Union
 
 import numpy as np
 
+from stars_gs_ns.export.tsdf import pixels_to_world
 from stars_gs_ns.export.view_archive import View, camera_centre, read_view, view_entries
 
 
 def world_points(depth: np.ndarray, K: np.ndarray, w2c: np.ndarray):
     """Pixel rows, columns [M] and world points [M, 3] of the pixels with depth > 0."""
     v, u = np.nonzero(depth > 0)
-    z = depth[v, u].astype(np.float64)
-    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
-    c2w = np.linalg.inv(w2c)
-    return v, u, cam @ c2w[:3, :3].T + c2w[:3, 3]
+    return v, u, pixels_to_world(u, v, depth[v, u], K, w2c)
 
 
 def agrees(points: np.ndarray, depth: np.ndarray, K: np.ndarray, w2c: np.ndarray, rel_tol: float):

@@ -244,7 +244,7 @@ def plan_grid(points: np.ndarray, params: TSDFParams, available_bytes: Optional[
     return plan
 
 
-def _pixels_to_world(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray, w2c: np.ndarray) -> np.ndarray:
+def pixels_to_world(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray, w2c: np.ndarray) -> np.ndarray:
     """World points [..., 3] of pixels (u, v) [...] at camera depth z [...]."""
     z = z.astype(np.float64)
     cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
@@ -256,14 +256,14 @@ def backproject(depth: np.ndarray, K: np.ndarray, w2c: np.ndarray, stride: int =
     """World points [M, 3] of the valid pixels (depth > 0) of a view, every `stride`-th pixel."""
     d = depth[::stride, ::stride]
     v, u = np.nonzero(d > 0)
-    return _pixels_to_world(u * stride, v * stride, d[v, u], K, w2c)
+    return pixels_to_world(u * stride, v * stride, d[v, u], K, w2c)
 
 
 def crop_depth(depth: np.ndarray, K: np.ndarray, w2c: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Depth [H, W] with pixels whose surface point falls outside the box [lo, hi] set to 0."""
     H, W = depth.shape
     v, u = np.mgrid[0:H, 0:W]
-    world = _pixels_to_world(u, v, depth, K, w2c)
+    world = pixels_to_world(u, v, depth, K, w2c)
     inside = ((world >= lo) & (world <= hi)).all(-1)
     return np.where(inside & (depth > 0), depth, 0.0).astype(np.float32)
 
