@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from stars_gs_ns.export.consistency import (agrees, check_consistency, consistent_depth, filter_archive,
+from stars_gs_ns.export.consistency import (FOOTPRINTS, agrees, check_consistency, consistent_depth, filter_archive,
                                             filter_views, nearest_views)
 from stars_gs_ns.export.view_archive import read_view_archive, write_view_archive
 
@@ -50,7 +50,7 @@ def _brute_counts(depth, K_, w2c, others, rel_tol):
                     continue
                 uu, vv = int(np.round(K2[0, 0] * q[0] / q[2] + K2[0, 2])), int(np.round(K2[1, 1] * q[1] / q[2] + K2[1, 2]))
                 if 0 <= uu < d2.shape[1] and 0 <= vv < d2.shape[0] and d2[vv, uu] > 0 \
-                        and abs(d2[vv, uu] - q[2]) <= rel_tol * q[2]:
+                        and abs(d2[vv, uu] - q[2]) <= max(rel_tol, FOOTPRINTS / K2[0, 0]) * q[2]:
                     out[v, u] += 1
     return out
 
@@ -88,7 +88,7 @@ def test_speckles_behind_and_in_front_are_dropped_the_surface_kept():
 
 def test_agrees_separates_unseen_from_disagreeing():
     views = _views(2)
-    p = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [100.0, 0.0, 0.0], [0.0, 0.0, 20.0]])
+    p = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -2.0], [100.0, 0.0, 0.0], [0.0, 0.0, 20.0]])
     seen, ok = agrees(p, views[1][0], K, views[1][3], 0.01)
     assert seen.tolist() == [True, True, False, False]  # off the image; behind the camera
     assert ok.tolist() == [True, False, False, False]
@@ -239,3 +239,14 @@ def test_unchecked_export_variant_fuses_the_base_archive_as_it_is(tmp_path):
     row = Benchmark(scenes=(), out=out, stage="mesh").train_cell(Scene("s", tmp_path, None), method,
                                                                  out / "cells" / "s" / method.name)
     assert row["views"] == str(base / "views") and not (out / "cells" / "s" / method.name / "views").exists()
+
+
+def test_coarse_views_agree_within_a_few_pixel_footprints():
+    """On a 40-pixel view (focal 30 px) a pixel spans 1/30 of the depth: depths 2.5 % apart still agree
+    (the floor of FOOTPRINTS pixel footprints, beyond the 1 % tolerance); 3 m apart at 10 m do not."""
+    views = _views(4)
+    d0 = views[0][0]
+    near = [(v[0] + 0.25, *v[1:]) for v in views[1:]]
+    assert (consistent_depth(d0, K, views[0][3], near, 2, 0.01) > 0).mean() > 0.5
+    far = [(v[0] + 3.0, *v[1:]) for v in views[1:]]
+    assert not (consistent_depth(d0, K, views[0][3], far, 1, 0.01) > 0).any()

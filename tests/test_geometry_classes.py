@@ -243,7 +243,8 @@ def test_mesh_cell_rescores_a_cell_meshed_before_without_refusing(tiny, tmp_path
 
     scene_path = tiny[0]
     scene = Scene("tiny_0", scene_path, "tiny")
-    bench = Benchmark(scenes=("tiny:0",), out=tmp_path, stage="mesh")
+    # a cell fused unchecked, meshed again unchecked (with the depth check on it would be re-fused, rightly)
+    bench = Benchmark(scenes=("tiny:0",), out=tmp_path, stage="mesh", consistent_views=0)
     cell = tmp_path / "cells" / "tiny_0" / "stars-gs"
     cell.mkdir(parents=True)
     shutil.copy(scene_path / "gt" / "mesh.ply", cell / "mesh.ply")
@@ -272,7 +273,9 @@ def test_mesh_cell_rescores_a_cell_meshed_before_without_refusing(tiny, tmp_path
     monkeypatch.setattr(bench_run, "extract_mesh", fine_only)
     monkeypatch.setattr(bench_run, "write_mesh_preview", lambda mesh, png, **k: png)
     monkeypatch.setattr(Benchmark, "_preview_frame", lambda self, scene, views: None)
-    method = type("M", (), {"name": "stars-gs"})()
+    from stars_gs_ns.benchmark.methods import get_method
+
+    method = get_method("stars-gs")
     row = bench.mesh_cell(scene, method, cell)
     assert (cell / "mesh.ply").stat().st_mtime_ns == stamp and row["triangles"] == 1  # not re-fused
     assert row["f1"] > 0.7 and row["score_key"] and row["scoring_version"] >= 2

@@ -21,17 +21,25 @@ from stars_gs_ns.export.tsdf import pixels_to_world
 from stars_gs_ns.export.view_archive import View, camera_centre, read_view, view_entries
 
 
+FOOTPRINTS = 3.0
+"""The tolerance's floor in pixel footprints (depth / focal length): inactive wherever rel_tol is more
+(a focal length over 300 pixels at 1 %), e.g. city-bench's 467-pixel views."""
+
+
 def world_points(depth: np.ndarray, K: np.ndarray, w2c: np.ndarray):
     """Pixel rows, columns [M] and world points [M, 3] of the pixels with depth > 0."""
     v, u = np.nonzero(depth > 0)
     return v, u, pixels_to_world(u, v, depth[v, u], K, w2c)
 
 
-def agrees(points: np.ndarray, depth: np.ndarray, K: np.ndarray, w2c: np.ndarray, rel_tol: float):
+def agrees(points: np.ndarray, depth: np.ndarray, K: np.ndarray, w2c: np.ndarray, rel_tol: float,
+           abs_tol: float = 0.0):
     """Whether each world point [M, 3] is seen by the view (depth [H, W], K, w2c) at its own depth.
 
     Returns (seen [M] bool: projects inside the view onto a pixel with depth, agrees [M] bool: and that
-    depth is the point's camera z within rel_tol of it). Nearest pixel, no interpolation.
+    depth is the point's camera z within max(rel_tol x z, abs_tol, FOOTPRINTS pixel footprints at z) of
+    it). Nearest pixel, no interpolation: the footprint floor covers what a pixel's width of a slanted
+    surface spans in depth, which on coarse images (tens of pixels across) exceeds a 1 % tolerance.
     """
     cam = points @ w2c[:3, :3].T + w2c[:3, 3]
     z = cam[:, 2]
@@ -44,16 +52,17 @@ def agrees(points: np.ndarray, depth: np.ndarray, K: np.ndarray, w2c: np.ndarray
     there = np.zeros(len(z))
     there[seen] = depth[v[seen], u[seen]]
     seen &= there > 0
-    return seen, seen & (np.abs(there - z) <= rel_tol * z)
+    tol = np.maximum(np.maximum(rel_tol, FOOTPRINTS / K[0, 0]) * z, abs_tol)
+    return seen, seen & (np.abs(there - z) <= tol)
 
 
 def consistent_depth(depth: np.ndarray, K: np.ndarray, w2c: np.ndarray, others: Sequence[View],
-                     min_views: int, rel_tol: float) -> np.ndarray:
+                     min_views: int, rel_tol: float, abs_tol: float = 0.0) -> np.ndarray:
     """The view's depth [H, W] with 0 where fewer than `min_views` of the `others` views agree."""
     v, u, points = world_points(depth, K, w2c)
     count = np.zeros(len(points), np.int32)
     for other in others:
-        count += agrees(points, other[0], other[2], other[3], rel_tol)[1]
+        count += agrees(points, other[0], other[2], other[3], rel_tol, abs_tol)[1]
     out = np.zeros_like(depth)
     keep = count >= min_views
     out[v[keep], u[keep]] = depth[v[keep], u[keep]]
@@ -68,8 +77,9 @@ def nearest_views(centres: np.ndarray, i: int, n: int) -> np.ndarray:
 
 
 def filter_views(get_view: Callable[[int], View], count: int, min_views: int, rel_tol: float = 0.01,
-                 neighbours: int = 8, cache: int = 32) -> Iterator[View]:
-    """Yield every view (0..count-1) with its inconsistent pixels' depth set to 0.
+                 neighbours: int = 8, cache: int = 32, abs_tol: float = 0.0) -> Iterator[View]:
+    """Yield every view (0..count-1) with its inconsistent pixels' depth set to 0. `abs_tol`: the
+    tolerance's floor (the TSDF voxel when fusing: nearer depths than that fuse alike anyway).
 
     `get_view(i)` reads view i; at most `cache` decoded views are held at once (neighbours are
     read again when they fell out), so memory stays flat in the number of views.
@@ -90,17 +100,17 @@ def filter_views(get_view: Callable[[int], View], count: int, min_views: int, re
     for i in range(count):
         depth, rgb, K, w2c = view(i)
         others = [view(int(j)) for j in nearest_views(centres, i, neighbours)]
-        yield consistent_depth(depth, K, w2c, others, min_views, rel_tol), rgb, K, w2c
+        yield consistent_depth(depth, K, w2c, others, min_views, rel_tol, abs_tol), rgb, K, w2c
 
 
 def filter_archive(archives: Union[str, Path, Sequence[Union[str, Path]]], min_views: int, rel_tol: float = 0.01,
-                   neighbours: int = 8) -> Iterator[View]:
+                   neighbours: int = 8, abs_tol: float = 0.0) -> Iterator[View]:
     """:func:`filter_views` over the views of one or more view archives (`stars-gs export views`),
     checked against each other."""
     if isinstance(archives, (str, Path)):
         archives = [archives]
     pairs = [(a, e) for a in archives for e in view_entries(a)]
-    return filter_views(lambda i: read_view(*pairs[i]), len(pairs), min_views, rel_tol, neighbours)
+    return filter_views(lambda i: read_view(*pairs[i]), len(pairs), min_views, rel_tol, neighbours, abs_tol=abs_tol)
 
 
 def check_consistency(min_views: int, rel_tol: float, neighbours: int) -> None:

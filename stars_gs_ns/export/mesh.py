@@ -117,8 +117,10 @@ def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Pa
         if params.consistent_views:
             if not views:  # the check needs every view at hand: render them into a scratch archive first
                 write_view_archive(source, Path(scratch) / "views", with_rgb=True)
+            # a voxel is the floor of the tolerance: the fusion cannot tell nearer depths apart anyway, and
+            # on a small scene (depth ~ a few voxels / 1 %) a relative 1 % alone rejects its surface
             source = filter_archive(list(views) or [Path(scratch) / "views"], params.consistent_views,
-                                    params.consistency_tol, params.consistency_neighbours)
+                                    params.consistency_tol, params.consistency_neighbours, abs_tol=params.voxel_size)
         mesh = fuse_views(tapped(source), params, plan=plan)
     if len(mesh.triangles) == 0:
         raise ValueError(

@@ -63,7 +63,8 @@ class TSDFParams:
     dropped too, so thinly seen borders shrink. A rendered run is checked through a scratch archive
     beside the mesh (disk about the size of `stars-gs export views`' output)."""
     consistency_tol: float = 0.01
-    """Two depths of a point agree within this share of the depth (0.01: 1 m at 100 m)."""
+    """Two depths of a point agree within this share of the depth (0.01: 1 m at 100 m), or within one
+    voxel where that is more."""
     consistency_neighbours: int = 8
     """How many nearest views (camera centres) each view's pixels are checked against."""
 
