@@ -76,7 +76,7 @@ def test_speckles_behind_and_in_front_are_dropped_the_surface_kept():
     bad = views[2][0].copy()
     bad[speck] += rng.choice([-3.0, 2.0], size=int(speck.sum()))
     views[2] = (bad, *views[2][1:])
-    out = list(filter_views(lambda i: views[i], len(views), min_views=2, rel_tol=0.01, neighbours=4))
+    out = list(filter_views(lambda i: views[i], [v[3] for v in views], min_views=2, rel_tol=0.01, neighbours=4))
     kept = out[2][0] > 0
     assert not kept[speck].any()  # every speckle is gone
     # the true ground is kept wherever at least two other views cover it (the camera overlap)
@@ -102,9 +102,9 @@ def test_cache_bounds_reads_and_changes_nothing():
         reads.append(i)
         return views[i]
 
-    small = list(filter_views(get, 12, 2, 0.01, neighbours=3, cache=4))
+    small = list(filter_views(get, [v[3] for v in views], 2, 0.01, neighbours=3, cache=4))
     n_small = len(reads)
-    big = list(filter_views(lambda i: views[i], 12, 2, 0.01, neighbours=3, cache=100))
+    big = list(filter_views(lambda i: views[i], [v[3] for v in views], 2, 0.01, neighbours=3, cache=100))
     for a, b in zip(small, big):
         np.testing.assert_array_equal(a[0], b[0])
     assert n_small > 12  # views fell out of the 4-view cache and were read again
@@ -115,7 +115,7 @@ def test_archive_round_trip(tmp_path):
     views = _views(4)
     write_view_archive(views, tmp_path / "a", with_rgb=False)
     out = list(filter_archive(tmp_path / "a", 1, 0.01, 3))
-    again = list(filter_views(lambda i: list(read_view_archive(tmp_path / "a"))[i], 4, 1, 0.01, 3))
+    again = list(filter_views(lambda i: list(read_view_archive(tmp_path / "a"))[i], [v[3] for v in views], 1, 0.01, 3))
     assert len(out) == 4 and all(np.array_equal(a[0], b[0]) for a, b in zip(out, again))
 
 

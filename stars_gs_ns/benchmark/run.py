@@ -254,7 +254,8 @@ class Benchmark:
         views = source  # export.consistent_views=0: the archive as it is, fused unchecked
         if options.get("consistent_views"):
             views = cell / "views"
-            write_view_archive(filter_archive(source, options["consistent_views"], options.get("consistency_tol", 0.01)),
+            write_view_archive(filter_archive(source, options["consistent_views"],
+                                              options.get("consistency_tol", TSDFParams.consistency_tol)),
                                views, with_rgb=False)
         row = {**base_row, "key": key, "method": method.name, "views": str(views), "export": options,
                "export_s": round(time.time() - t0, 1), "trained_in": base.name}

@@ -76,10 +76,11 @@ def nearest_views(centres: np.ndarray, i: int, n: int) -> np.ndarray:
     return np.argsort(dist, kind="stable")[: min(n, len(centres) - 1)]
 
 
-def filter_views(get_view: Callable[[int], View], count: int, min_views: int, rel_tol: float = 0.01,
+def filter_views(get_view: Callable[[int], View], w2cs: Sequence[np.ndarray], min_views: int, rel_tol: float = 0.01,
                  neighbours: int = 8, cache: int = 32, abs_tol: float = 0.0) -> Iterator[View]:
-    """Yield every view (0..count-1) with its inconsistent pixels' depth set to 0. `abs_tol`: the
-    tolerance's floor (the TSDF voxel when fusing: nearer depths than that fuse alike anyway).
+    """Yield every view (0..len(w2cs)-1) with its inconsistent pixels' depth set to 0. `w2cs`: the
+    views' world-to-camera matrices (they pick the neighbours, without decoding a view). `abs_tol`:
+    the tolerance's floor (the TSDF voxel when fusing: nearer depths than that fuse alike anyway).
 
     `get_view(i)` reads view i; at most `cache` decoded views are held at once (neighbours are
     read again when they fell out), so memory stays flat in the number of views.
@@ -96,8 +97,8 @@ def filter_views(get_view: Callable[[int], View], count: int, min_views: int, re
                 held.popitem(last=False)
         return held[i]
 
-    centres = np.array([camera_centre(view(i)[3]) for i in range(count)])
-    for i in range(count):
+    centres = np.array([camera_centre(np.asarray(w)) for w in w2cs])
+    for i in range(len(centres)):
         depth, rgb, K, w2c = view(i)
         others = [view(int(j)) for j in nearest_views(centres, i, neighbours)]
         yield consistent_depth(depth, K, w2c, others, min_views, rel_tol, abs_tol), rgb, K, w2c
@@ -110,7 +111,8 @@ def filter_archive(archives: Union[str, Path, Sequence[Union[str, Path]]], min_v
     if isinstance(archives, (str, Path)):
         archives = [archives]
     pairs = [(a, e) for a in archives for e in view_entries(a)]
-    return filter_views(lambda i: read_view(*pairs[i]), len(pairs), min_views, rel_tol, neighbours, abs_tol=abs_tol)
+    return filter_views(lambda i: read_view(*pairs[i]), [e["w2c"] for _, e in pairs], min_views, rel_tol, neighbours,
+                        abs_tol=abs_tol)
 
 
 def check_consistency(min_views: int, rel_tol: float, neighbours: int) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import tempfile
 import time
@@ -112,10 +113,13 @@ def extract_mesh(config_path: Union[None, Path, Sequence[Path]], output_path: Pa
             centres.append(camera_centre(view[3]))
             yield view
 
-    Path(output_path).parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=Path(output_path).parent, prefix=".views_") as scratch:
+    rendered_check = bool(params.consistent_views) and not views
+    if rendered_check:
+        Path(output_path).parent.mkdir(parents=True, exist_ok=True)
+    with (tempfile.TemporaryDirectory(dir=Path(output_path).parent, prefix=".views_") if rendered_check
+          else contextlib.nullcontext()) as scratch:
         if params.consistent_views:
-            if not views:  # the check needs every view at hand: render them into a scratch archive first
+            if rendered_check:  # the check needs every view at hand: render them into a scratch archive first
                 write_view_archive(source, Path(scratch) / "views", with_rgb=True)
             # a voxel is the floor of the tolerance: the fusion cannot tell nearer depths apart anyway, and
             # on a small scene (depth ~ a few voxels / 1 %) a relative 1 % alone rejects its surface

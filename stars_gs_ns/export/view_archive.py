@@ -86,10 +86,6 @@ def view_entries(archive: Union[str, Path]) -> list:
     return index["views"]
 
 
-def view_count(archive: Union[str, Path]) -> int:
-    return len(view_entries(archive))
-
-
 def read_view(archive: Union[str, Path], entry: dict) -> View:
     """One view (depth, rgb float [0, 1] or grey if none was stored, K, w2c) of an archive."""
     with np.load(Path(archive) / entry["file"]) as z:
