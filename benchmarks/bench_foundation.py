@@ -251,8 +251,8 @@ def configs(data: Path, iterations: int):
     from nerfstudio.data.dataparsers.colmap_dataparser import ColmapDataParserConfig
 
     from method_configs.stars_gs import stars_gs_trainer_config
-    from stars_gs_ns.training.ablations import ABLATIONS
-    from stars_gs_ns.training.launch import set_dotted
+    from stars_gs_ns.training.ablations import ablation
+    from stars_gs_ns.training.launch import with_options, with_parts
 
     def common(cfg):
         cfg.max_num_iterations = iterations
@@ -265,17 +265,16 @@ def configs(data: Path, iterations: int):
         colmap_path=Path("sparse/0"), downscale_factor=2, load_3D_points=True)
     yield "splatfacto", splat
 
-    def stars(**overrides):
+    def stars(switch=lambda m: m, **options):
         cfg = common(stars_gs_trainer_config())
-        for key, value in {"pipeline.datamanager.dataparser.downscale_factor": 2, **overrides}.items():
-            set_dotted(cfg, key, value)
-        return cfg
+        cfg = with_parts(cfg, model=switch(cfg.pipeline.model))
+        return with_options(cfg, {"pipeline.datamanager.dataparser.downscale_factor": 2, **options})
 
-    skeleton = ABLATIONS["skeleton"]  # the neighbourhood organization and the surface terms off
+    skeleton = ablation("stars-gs-skeleton")  # the neighbourhood organization and the surface terms off
     all_points = {"pipeline.datamanager.dataparser.tau_track": 0}
     yield "stars-gs", stars()
-    yield "stars-gs skeleton", stars(**skeleton)
-    yield "stars-gs skeleton tau_track=0", stars(**skeleton, **all_points)
+    yield "stars-gs skeleton", stars(skeleton)
+    yield "stars-gs skeleton tau_track=0", stars(skeleton, **all_points)
     # same seed points as splatfacto (no track-length filter): separates the skeleton's per-step
     # cost from the effect of the filtered initialisation on the number of Gaussians
     yield "stars-gs tau_track=0", stars(**all_points)

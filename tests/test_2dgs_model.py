@@ -3,6 +3,7 @@ gradient_2dgs, reloads from its checkpoint and gives a median depth on the scene
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from importlib.metadata import entry_points
 from pathlib import Path
@@ -78,8 +79,14 @@ def test_method_is_registered_with_its_own_name():
 def test_two_dgs_schedule_scales_the_start_steps():
     from stars_gs_ns.model.schedule import two_dgs_schedule
 
-    assert two_dgs_schedule(30000) == {}
-    assert two_dgs_schedule(3000) == {"pipeline.model.dist_start_step": 300, "pipeline.model.normal_start_step": 700}
+    from stars_gs_ns.model.two_dgs import Stars2DGSModelConfig
+
+    default = Stars2DGSModelConfig()
+    assert two_dgs_schedule(default, 30000) is default
+    scaled = two_dgs_schedule(default, 3000)
+    assert (scaled.dist_start_step, scaled.normal_start_step) == (300, 700)
+    assert dataclasses.replace(scaled, dist_start_step=default.dist_start_step,
+                               normal_start_step=default.normal_start_step) == default  # nothing else
 
 
 def test_training_runs_both_losses_and_densifies(trained):

@@ -32,18 +32,21 @@ def test_bad_method_names_say_what_to_write(name, message):
 
 def test_variant_overrides_reach_the_trainer_config(tmp_path, monkeypatch):
     """train_for_demo applies a variant's overrides on top of the method's schedule."""
+    from stars_gs_ns.model.schedule import run_schedule
+    from stars_gs_ns.model.stars_gs import StarsGSModelConfig
     from stars_gs_ns.training import launch
-    from stars_gs_ns.model.schedule import neighbourhood_schedule
 
     seen = {}
-    monkeypatch.setattr(launch, "build_config", lambda **kw: seen.update(kw) or kw)  # what demo_config builds
-    monkeypatch.setattr(launch, "run_config", lambda config: tmp_path / "config.yml")
+    monkeypatch.setattr(launch, "run_config", lambda config: seen.update(config=config) or tmp_path / "config.yml")
     m = get_method("stars-gs+refine_every=77+flat_lambda=0.5")
     launch.train_for_demo(tmp_path, tmp_path / "out", 10000, m.model, overrides=dict(m.overrides))
-    extra = seen["extra"]
-    assert extra["pipeline.model.refine_every"] == 77 and extra["pipeline.model.flat_lambda"] == 0.5
-    start = "pipeline.model.neighbourhood.start"
-    assert extra[start] == neighbourhood_schedule(10000)[start]
+    model = seen["config"].pipeline.model
+    assert model.refine_every == 77 and model.flat_lambda == 0.5
+    scheduled = run_schedule(StarsGSModelConfig(), 10000)
+    assert model.neighbourhood.start == scheduled.neighbourhood.start == 2333
+    assert model.surf_start_step == scheduled.surf_start_step == 5000
+    with pytest.raises(ValueError, match="stars-gs\\+refine_every=ten.*takes int"):
+        get_method("stars-gs+refine_every=ten")  # checked on the model's config before anything trains
 
 
 def test_region_steps_equal_per_region_or_equal_total(tmp_path):

@@ -235,16 +235,13 @@ def test_budget_variant_and_option_reach_the_model_config(tmp_path, monkeypatch)
     with pytest.raises(ValueError, match="stars-gs\\+max_gaussians=0.*>= 1"):
         get_method("stars-gs+max_gaussians=0")
     seen = {}
-    build = launch.build_config
-    monkeypatch.setattr(launch, "build_config", lambda **kw: seen.update(kw) or kw)  # what demo_config builds
-    monkeypatch.setattr(launch, "run_config", lambda config: tmp_path / "config.yml")
+    monkeypatch.setattr(launch, "run_config", lambda config: seen.update(config=config) or tmp_path / "config.yml")
     launch.train_for_demo(tmp_path, tmp_path / "out", 100, m.model, overrides=dict(m.overrides))
-    config = build(tmp_path, tmp_path / "out", 100, extra=seen["extra"])
-    assert config.pipeline.model.max_gaussians == 4000
+    assert seen["config"].pipeline.model.max_gaussians == 4000
     launch.train_for_demo(tmp_path, tmp_path / "out", 100, "stars-2dgs", max_gaussians=777)
-    assert seen["extra"]["pipeline.model.max_gaussians"] == 777
+    assert seen["config"].pipeline.model.max_gaussians == 777
     launch.train_for_demo(tmp_path, tmp_path / "out", 100, "stars-gs", max_gaussians=5, overrides=dict(m.overrides))
-    assert seen["extra"]["pipeline.model.max_gaussians"] == 4000  # the variant's own wins
+    assert seen["config"].pipeline.model.max_gaussians == 4000  # the variant's own wins
     with pytest.raises(ValueError, match="splatfacto"):
         launch.train_for_demo(tmp_path, tmp_path / "out", 100, "splatfacto", max_gaussians=5)
 
@@ -285,8 +282,10 @@ def test_benchmark_rows_and_keys_carry_the_budget(tmp_path, monkeypatch):
     assert singles[-1][1]["max_gaussians"] == 900
     row = capped.train_cell(scene, grid, out / "cells" / "s" / "grid")
     assert (row["max_gaussians"], row["iterations"], row["region_iterations"]) == (900, 30, 30)
-    region_extra = trains[-1]._region_extra()  # what every region model's config gets
-    assert region_extra["pipeline.model.max_gaussians"] == 900
+    from stars_gs_ns.training.region_job import region_config
+
+    job = trains[-1]._region_job(out, out / "partitions", 0)  # what every region model's config gets
+    assert job.max_gaussians == 900 and region_config(job).pipeline.model.max_gaussians == 900
     variant = get_method("stars-gs+max_gaussians=4000")
     row = plain.train_cell(scene, variant, out / "cells" / "s" / variant.name)
     assert row["max_gaussians"] == 4000

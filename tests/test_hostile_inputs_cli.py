@@ -208,9 +208,11 @@ def test_extra_takes_the_documented_key_value_form(tiny_scene, tmp_path, monkeyp
                                       "pipeline.model.cull_alpha_thresh=0.2", "--extra",
                                       "pipeline.model.rasterizer=torch"])
     cli.entrypoint()
-    extra = seen["train"]._region_extra()
-    assert extra["pipeline.model.sh_degree"] == 1 and extra["pipeline.model.cull_alpha_thresh"] == 0.2
-    assert extra["pipeline.model.rasterizer"] == "torch"
+    from stars_gs_ns.training.region_job import region_config
+
+    train = seen["train"]
+    model = region_config(train._region_job(train._out, train._out / "partitions", 0)).pipeline.model
+    assert model.sh_degree == 1 and model.cull_alpha_thresh == 0.2 and model.rasterizer == "torch"
     # the form that parsed before (KEY VALUE pairs) and a dict (programmatic) still work
     from stars_gs_ns.training.launch import parse_overrides
 

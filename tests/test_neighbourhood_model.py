@@ -377,12 +377,12 @@ def test_stars_gs_densifies_every_250_steps_with_splatfacto_reset_period():
     assert cfg.refine_every == 250
     assert cfg.refine_every * cfg.reset_alpha_every == splat.refine_every * splat.reset_alpha_every == 3000
     for iters, every in ((10000, 250), (20000, 250), (2000, 100), (400, 20)):
-        stars = {**short_schedule(iters), **neighbourhood_schedule(iters)}
-        base = short_schedule(iters)
-        assert stars["pipeline.model.refine_every"] == every, iters
-        period = stars["pipeline.model.refine_every"] * stars["pipeline.model.reset_alpha_every"]
-        assert abs(period - 30 * base["pipeline.model.refine_every"]) <= every / 2, (iters, period)
-    assert neighbourhood_schedule(30000) == {}
+        stars = neighbourhood_schedule(short_schedule(cfg, iters), iters)
+        base = short_schedule(cfg, iters)
+        assert stars.refine_every == every, iters
+        period = stars.refine_every * stars.reset_alpha_every
+        assert abs(period - 30 * base.refine_every) <= every / 2, (iters, period)
+    assert neighbourhood_schedule(cfg, 30000) is cfg
     # the model reads it: gsplat's strategy is built with the interval and the reset period
     model, _ = _model(refine_every=250, reset_alpha_every=12)
     assert model.strategy.refine_every == 250 and model.strategy.reset_every == 3000

@@ -14,7 +14,7 @@ from nerfstudio.configs.method_configs import AnnotatedBaseConfigUnion
 from method_configs.stars_gs import stars_gs_trainer_config
 from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
-from stars_gs_ns.training.launch import set_dotted
+from stars_gs_ns.training.launch import with_option
 from stars_gs_ns.utils import safe_config
 from stars_gs_ns.utils.legacy_options import LEGACY_OPTIONS, REMOVED_SPEED_OPTIONS
 
@@ -54,16 +54,22 @@ def test_a_removed_speed_switch_names_accel(switch, capsys):
 
 
 def test_dotted_overrides_with_old_names_reach_the_nested_options():
-    config = stars_gs_trainer_config()
-    set_dotted(config, "pipeline.model.nbr_lambda_max", 0.25)
-    set_dotted(config, "pipeline.model.neighbourhood", "off")
-    set_dotted(config, "pipeline.model.neighbourhood.k", 5)
+    before = stars_gs_trainer_config()
+    config = with_option(before, "pipeline.model.nbr_lambda_max", 0.25)
+    config = with_option(config, "pipeline.model.neighbourhood", "off")
+    config = with_option(config, "pipeline.model.neighbourhood.k", 5)
     assert (config.pipeline.model.neighbourhood.lambda_max, config.pipeline.model.neighbourhood.mode,
             config.pipeline.model.neighbourhood.k) == (0.25, "off", 5)
+    assert before.pipeline.model.neighbourhood == stars_gs_trainer_config().pipeline.model.neighbourhood  # a new config
     with pytest.raises(ValueError, match="accel"):
-        set_dotted(config, "pipeline.model.nbr_triton", False)
+        with_option(config, "pipeline.model.nbr_triton", False)
     with pytest.raises(AttributeError, match="no option"):
-        set_dotted(config, "pipeline.model.nbr_nonsense", 1)
+        with_option(config, "pipeline.model.nbr_nonsense", 1)
+    with pytest.raises(ValueError, match="takes int"):
+        with_option(config, "pipeline.model.neighbourhood.k", "five")
+    # the config checks its own values: a replace runs its __post_init__
+    with pytest.raises(ValueError, match="max_gaussians 0: must be an integer >= 1"):
+        with_option(config, "pipeline.model.max_gaussians", 0)
 
 
 def _old_style_yaml() -> str:

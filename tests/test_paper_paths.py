@@ -51,15 +51,20 @@ def _ns_train_config(*args):
 
 
 def _schedule(model_config) -> dict:
-    from stars_gs_ns.model.schedule import run_schedule
+    """The values of every option the run-length schedule sets (those a 1,000-step run changes)."""
+    import copy
+
+    from stars_gs_ns.model.schedule import follow_run_length
+    from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 
     out = {}
-    for key in run_schedule(1000):
+    for key in follow_run_length(copy.deepcopy(StarsGSModelConfig()), 1000):
         obj = model_config
-        *parents, leaf = key[len("pipeline.model."):].split(".")
+        *parents, leaf = key.split(".")
         for name in parents:
             obj = getattr(obj, name)
         out[key] = getattr(obj, leaf)
+    assert len(out) == 12  # splatfacto's six, the graph's three, the surface's two, the reset period
     return out
 
 
@@ -79,13 +84,12 @@ def test_ns_train_at_10k_steps_turns_both_terms_on():
 
 @pytest.mark.parametrize("iterations", [600, 3000, 10000, 30000, 60000])
 def test_ns_train_schedule_equals_the_benchmark_schedule(iterations):
-    """The benchmark sets short_schedule + neighbourhood_schedule as overrides (launch.train_for_demo);
-    ns-train's run-length scaling gives the same steps, and they survive the model's own scaling."""
-    from stars_gs_ns.training.launch import build_config
-    from stars_gs_ns.model.schedule import follow_run_length, neighbourhood_schedule, short_schedule
+    """The benchmark sets the method's schedule on its config (launch.demo_config); ns-train's
+    run-length scaling gives the same steps, and they survive the model's own scaling."""
+    from stars_gs_ns.model.schedule import follow_run_length
+    from stars_gs_ns.training.launch import demo_config
 
-    bench = build_config("scene", "out", iterations,
-                         extra={**short_schedule(iterations), **neighbourhood_schedule(iterations)})
+    bench = demo_config("scene", "out", iterations, "stars-gs")
     want = _schedule(bench.pipeline.model)
     follow_run_length(bench.pipeline.model, iterations)
     assert _schedule(bench.pipeline.model) == want
@@ -260,9 +264,12 @@ def test_region_model_reads_the_whole_sites_diagonal(tiny_scene, tmp_path):
 def test_vanilla_variant_has_the_3dgs_densification():
     """`stars-gs-vanilla` (a region model or benchmark variant): 3DGS's cull alpha, gradient
     threshold on the plain gradient and no resolution warm-up, in place of splatfacto's."""
-    from stars_gs_ns.training.ablations import method_overrides
-    from stars_gs_ns.training.launch import build_config
+    from stars_gs_ns.training.ablations import ablation
+    from stars_gs_ns.training.launch import build_config, demo_config
 
-    model = build_config("scene", "out", 1000, extra=method_overrides("stars-gs-vanilla")).pipeline.model
+    model = ablation("stars-gs-vanilla")(build_config("scene", "out", 1000).pipeline.model)
+    assert (model.cull_alpha_thresh, model.densify_grad_thresh, model.use_absgrad, model.num_downscales) == \
+        (0.005, 0.0002, False, 0)
+    model = demo_config("scene", "out", 1000, "stars-gs-vanilla").pipeline.model
     assert (model.cull_alpha_thresh, model.densify_grad_thresh, model.use_absgrad, model.num_downscales) == \
         (0.005, 0.0002, False, 0)

@@ -151,7 +151,7 @@ def test_the_3dgs_options_are_the_3dgs_configs_and_old_surfel_configs_still_load
     from stars_gs_ns.model.base import StarsBaseModelConfig
     from stars_gs_ns.model.stars_gs import StarsGSModelConfig
     from stars_gs_ns.model.two_dgs import THREE_DGS_OPTIONS, Stars2DGSModelConfig
-    from stars_gs_ns.training.launch import set_dotted
+    from stars_gs_ns.training.launch import with_option
     from stars_gs_ns.utils import safe_config
 
     names = lambda cls: {f.name for f in dataclasses.fields(cls)}  # noqa: E731
@@ -166,11 +166,10 @@ def test_the_3dgs_options_are_the_3dgs_configs_and_old_surfel_configs_still_load
         cfg = yaml.load(yaml.dump(old), Loader=loader)
         assert type(cfg) is Stars2DGSModelConfig and vars(cfg) == vars(new)
     # dotted overrides: the old flat names reach either model's neighbourhood; L_var only the 3DGS one
-    config = stars_surfels_trainer_config()
-    set_dotted(config, "pipeline.model.nbr_k", 5)
+    config = with_option(stars_surfels_trainer_config(), "pipeline.model.nbr_k", 5)
     assert config.pipeline.model.neighbourhood.k == 5
     with pytest.raises(AttributeError, match="Stars2DGSModelConfig has no option 'surf_var_weight'"):
-        set_dotted(config, "pipeline.model.surf_var_weight", 0.01)
+        with_option(config, "pipeline.model.surf_var_weight", 0.01)
 
 
 if __name__ == "__main__":  # record the fixture: python tests/test_sibling_models.py SCENE OUT

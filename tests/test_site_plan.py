@@ -141,12 +141,13 @@ def test_estimate_respects_max_gaussians(planned, tiny_scene, tmp_path, monkeypa
         assert row["gaussians"] == min(1000, math.ceil(row["points"] * plan["growth_factor"]))
         assert row["source"] == ("budget" if row["gaussians"] == 1000 else "growth")
     assert any(r["source"] == "budget" for r in plan["regions"])
-    # the budget reaches every region's model config through the jobs' dotted overrides (as --extra)
+    # the budget reaches every region's model config through the jobs
     from stars_gs_ns.training.region_job import region_config
 
-    assert [j.extra["pipeline.model.max_gaussians"] for j in jobs] == [1000, 1000]
+    assert [j.max_gaussians for j in jobs] == [1000, 1000]
     assert region_config(jobs[0]).pipeline.model.max_gaussians == 1000
-    assert "pipeline.model.max_gaussians" not in _train(tiny_scene, out)._region_extra()  # unset: jobs unchanged
+    unset = _train(tiny_scene, out)._region_job(out, out / "partitions", 0)
+    assert unset.max_gaussians is None and region_config(unset).pipeline.model.max_gaussians is None
 
 
 # ---------------------------------------------------------------- the refusal

@@ -24,15 +24,18 @@ def test_method_is_registered_with_the_graph_and_l_bin_on():
 
 
 def test_surfel_schedule_scales_the_graph_and_surface_starts_but_keeps_2dgs_rhythm():
+    from method_configs.stars_2dgs import surfels_config
     from stars_gs_ns.model.schedule import neighbourhood_schedule, surfel_schedule, two_dgs_schedule
 
-    s = surfel_schedule(10000)
-    assert s["pipeline.model.neighbourhood.start"] == 2333 and s["pipeline.model.surf_start_step"] == 5000
-    assert s["pipeline.model.dist_start_step"] == two_dgs_schedule(10000)["pipeline.model.dist_start_step"]
-    assert s["pipeline.model.refine_every"] == 100  # splatfacto's / 2DGS's, not stars-gs's 250
-    assert "pipeline.model.reset_alpha_every" not in s
-    assert neighbourhood_schedule(10000)["pipeline.model.refine_every"] == 250
-    assert surfel_schedule(30000) == {}
+    default = surfels_config()
+    s = surfel_schedule(default, 10000)
+    assert s.neighbourhood.start == 2333 and s.surf_start_step == 5000
+    assert s.dist_start_step == two_dgs_schedule(default, 10000).dist_start_step == 1000
+    assert s.refine_every == 100  # splatfacto's / 2DGS's, not stars-gs's 250
+    assert s.reset_alpha_every == default.reset_alpha_every  # the rhythm's reset period is kept
+    assert neighbourhood_schedule(default, 10000).refine_every == 250
+    assert surfel_schedule(default, 30000) is default
+    assert default.neighbourhood.start == 7000  # a new config: the input is left as it was
 
 
 def test_ns_train_length_turns_the_graph_and_l_bin_on(tiny_scene, tmp_path):

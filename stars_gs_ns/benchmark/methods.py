@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Dict, Optional, Tuple
 
-from stars_gs_ns.model.budget import check_max_gaussians
 
 
 @dataclass(frozen=True)
@@ -35,6 +34,10 @@ class Method:
     """How the cell's view archive is rendered from its model, not how the model is trained
     (`+export.median_threshold=0.7`, `+export.depth=ray`): the cell re-exports the model of its
     `base` cell (the same name without these options) instead of training one of its own."""
+
+    def option(self, name: str, default: object = None) -> object:
+        """The value a study variant gives model option `name`, else `default`."""
+        return dict(self.overrides).get(f"{MODEL_PATH}.{name}", default)
 
     @property
     def base(self) -> str:
@@ -82,6 +85,8 @@ def archive_only(method: Method) -> bool:
 
 TRAINER_FIELDS = ("pipeline", "machine", "optimizers", "viewer", "logging")
 """First parts of a variant option that name a path from the trainer config, not from the model."""
+MODEL_PATH = "pipeline.model"
+"""Where a variant's model options sit in the trainer config (its keys, hence its cells' keys)."""
 
 
 def _option_value(text: str) -> object:
@@ -125,15 +130,25 @@ def get_method(name: str) -> Method:
                                  "export.median_threshold is for 3DGS models (splatfacto, stars-gs)")
             continue
         # a model option (`nbr_lambda_max`, `neighbourhood.lambda_max`) or a path from the trainer's top
-        key = key if key.split(".")[0] in TRAINER_FIELDS else f"pipeline.model.{key}"
-        if key == "pipeline.model.max_gaussians":  # a budget variant: say what is wrong before any training
-            try:
-                check_max_gaussians(_option_value(value))
-            except ValueError as err:
-                raise ValueError(f"method {name!r}: {err}") from None
+        key = key if key.split(".")[0] in TRAINER_FIELDS else f"{MODEL_PATH}.{key}"
         overrides.append((key, _option_value(value)))
+    _check_model_options(name, method.model, overrides)
     return replace(method, name=name, overrides=tuple(overrides), export=tuple(export),
                    description=f"{method.description}, {', '.join(options)}")
+
+
+def _check_model_options(name: str, model: str, overrides) -> None:
+    """Apply a variant's model options to its model's default config, so that a wrong name, type or
+    value (a budget of 0) is one line before anything trains."""
+    from stars_gs_ns.training.launch import model_config_of, with_options
+
+    options = {k[len(MODEL_PATH) + 1:]: v for k, v in overrides if k.startswith(MODEL_PATH + ".")}
+    if not options:
+        return
+    try:
+        with_options(model_config_of(model), options)
+    except (AttributeError, ValueError, TypeError) as err:
+        raise ValueError(f"method {name!r}: {err}") from None
 
 
 def _export_option(name: str, key: str, value: str) -> Tuple[str, object]:

@@ -187,7 +187,7 @@ class Benchmark:
 
     def _max_gaussians(self, method: Method) -> Optional[int]:
         """The budget of `method`'s models: its variant's own max_gaussians, else --max-gaussians."""
-        return dict(method.overrides).get("pipeline.model.max_gaussians", self.max_gaussians)
+        return method.option("max_gaussians", self.max_gaussians)
 
     def _train_key(self, scene: Scene, method: Method) -> str:
         depth = [] if self.depth == "median" else [self.depth]  # median cells keep their keys

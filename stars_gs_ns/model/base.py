@@ -124,6 +124,12 @@ class StarsBaseModelConfig(SplatfactoModelConfig):
     set-up to a fixed random subset (`model/budget.py` says why). None: no budget."""
 
     def __post_init__(self):
+        self.check()
+
+    def check(self) -> None:
+        """The one check of the options that a type alone does not say; run by every way a config is
+        made (construction and `dataclasses.replace`, a config.yml load) and at model set-up (after
+        a script's direct assignment)."""
         budget.check_max_gaussians(self.max_gaussians)
         if self.removed_speed_switch is not None:
             raise ValueError(REMOVED_SPEED_MESSAGE)
@@ -131,6 +137,7 @@ class StarsBaseModelConfig(SplatfactoModelConfig):
     def __setstate__(self, state: Dict) -> None:
         # a config.yml from before the neighbourhood options were nested (yaml.Loader calls this)
         self.__dict__.update(upgrade_flat_options(state, NeighbourhoodConfig))
+        self.check()
 
 
 class StarsBaseModel(SplatfactoModel, metaclass=abc.ABCMeta):
@@ -149,6 +156,7 @@ class StarsBaseModel(SplatfactoModel, metaclass=abc.ABCMeta):
         # Splatfacto's version calls .cuda() and builds LPIPS (downloads AlexNet); this one does
         # neither, so the model builds on CPU-only and offline machines.
         cfg = self.config
+        cfg.check()
         if self.seed_points is not None and not cfg.random_init:
             means = self.seed_points[0].float()
             seed_rgb = self.seed_points[1]
@@ -161,7 +169,6 @@ class StarsBaseModel(SplatfactoModel, metaclass=abc.ABCMeta):
         partition = cfg.partition or meta.get("partition_dir")
         seeded = self.seed_points is not None and not cfg.random_init
         # the budget from the start: seed Gaussians share one opacity, so a fixed random subset
-        # (checked here too: dotted overrides set the field after __post_init__)
         seed_rows = budget.seed_keep_rows(means.shape[0], cfg.max_gaussians)
         if seed_rows is not None:
             CONSOLE.log(f"max_gaussians {cfg.max_gaussians}: keeping a fixed random subset of the {means.shape[0]} "

@@ -27,7 +27,9 @@ SEED_SUBSET_SEED = 0
 
 
 def check_max_gaussians(value) -> None:
-    """Raise a one-line ValueError unless `value` is None (no budget) or an int >= 1."""
+    """Raise a one-line ValueError unless `value` is None (no budget) or an int >= 1: the check of the
+    model configs' `max_gaussians` (`StarsBaseModelConfig.check`) and of the commands' --max-gaussians
+    before any work; the functions below take a checked value."""
     if value is None:
         return
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -48,7 +50,6 @@ def budget_prune_mask(opacities: torch.Tensor, max_gaussians: int,
     Returns:
         [N] bool, True = remove; exactly max(0, N - max_gaussians) True, on the opacities' device.
     """
-    check_max_gaussians(max_gaussians)
     values = opacities.detach().reshape(opacities.shape[0])
     n = values.shape[0]
     remove = torch.zeros(n, dtype=torch.bool, device=values.device)
@@ -67,7 +68,6 @@ def budget_prune_mask(opacities: torch.Tensor, max_gaussians: int,
 def seed_keep_rows(n: int, max_gaussians: Optional[int]) -> Optional[torch.Tensor]:
     """Sorted [max_gaussians] int64 indices of the seed points kept under the budget (a random
     subset drawn with `SEED_SUBSET_SEED`), or None when all `n` fit (or no budget)."""
-    check_max_gaussians(max_gaussians)
     if max_gaussians is None or n <= max_gaussians:
         return None
     perm = torch.randperm(n, generator=torch.Generator().manual_seed(SEED_SUBSET_SEED))

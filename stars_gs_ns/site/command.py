@@ -54,8 +54,6 @@ from stars_gs_ns.data.gsd import ground_sample_distance
 from stars_gs_ns.export.mesh import VOXEL_GSD, extract_mesh, gsd_voxel
 from stars_gs_ns.export.tsdf import TSDFParams, crop_error
 from stars_gs_ns.merge.stage import merge_all
-from stars_gs_ns.model.schedule import neighbourhood_schedule, short_schedule
-from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 from stars_gs_ns.partition import io
 from stars_gs_ns.partition.compute import PartitionConfig, compute_partition, fingerprint, write_partition
 from stars_gs_ns.partition.io import load_partition
@@ -65,9 +63,8 @@ from stars_gs_ns.site import plan as planning
 from stars_gs_ns.site.executors import make_executor, visible_gpus
 from stars_gs_ns.site.progress import RegionTable
 from stars_gs_ns.site.size import fit_partition, region_cap
-from stars_gs_ns.training.ablations import method_overrides
-from stars_gs_ns.training.launch import build_config, parse_overrides, set_dotted
-from stars_gs_ns.training.region_job import RegionJob
+from stars_gs_ns.training.launch import parse_overrides
+from stars_gs_ns.training.region_job import RegionJob, region_config
 from stars_gs_ns.training.schedule import refine_steps
 from stars_gs_ns.utils.atomic import atomic_write_text
 from stars_gs_ns.utils.fingerprint import config_key, file_sha256, file_stamp
@@ -191,18 +188,14 @@ class Train:
         return Path(self.output_dir or Path(self.data) / "stars_gs_run")
 
     def _check_region_config(self) -> None:
-        """--model and every --extra override, applied once to a region's TrainerConfig (as each
+        """--model and every --extra option, applied once to a region's TrainerConfig (as each
         region job will), so that a bad key or value is one line before anything runs."""
-        extra = self._region_extra()
-        user = parse_overrides(self.extra)
-        config = build_config(Path(self.data), self._out, self.iterations, self.rasterizer,
-                              extra={k: v for k, v in extra.items() if k not in user})
-        for key, value in user.items():
-            try:
-                set_dotted(config, key, value)
-            except (AttributeError, ValueError, TypeError) as err:
-                raise ValueError(f"--extra: {err}; see `ns-train stars-gs --help` for the options (drop the "
-                                 "leading --)") from None
+        job = self._region_job(self._out, self._out / "partitions", 0)
+        try:
+            region_config(job)
+        except (AttributeError, ValueError, TypeError) as err:
+            raise ValueError(f"--extra: {err}; see `ns-train stars-gs --help` for the options (drop the "
+                             "leading --)") from None
 
     # ------------------------------------------------------------------ entry
     def main(self) -> Path:
@@ -306,36 +299,28 @@ class Train:
         self._run_stage(manifest, "partition", config_key(fp), run)
         return part_dir
 
-    def _region_extra(self) -> Dict[str, object]:
-        extra: Dict[str, object] = {**short_schedule(self.iterations), **neighbourhood_schedule(self.iterations),
-                                    **method_overrides(self.model)}
-        extra["pipeline.datamanager.dataparser.tau_track"] = self.partition.tau_track
-        extra.update(parse_overrides(self.extra))
-        if self.max_gaussians is not None:  # only when set: unchanged jobs (and resumes) otherwise
-            extra["pipeline.model.max_gaussians"] = int(self.max_gaussians)
-        return extra
+    def _region_job(self, out: Path, part_dir: Path, region_id: int, tag: str = "") -> RegionJob:
+        return RegionJob(data=str(self.data), partition_dir=str(part_dir), region_id=int(region_id),
+                         out_dir=str(out / "regions" / f"region_{int(region_id):03d}"), iterations=self.iterations,
+                         extra=parse_overrides(self.extra), rasterizer=self.rasterizer, tag=tag, model=self.model,
+                         tau_track=self.partition.tau_track,
+                         max_gaussians=None if self.max_gaussians is None else int(self.max_gaussians))
 
     def _region_jobs(self, out: Path, part_dir: Path) -> List[RegionJob]:
         doc = load_partition(part_dir)
-        extra = self._region_extra()
         tag = config_key(doc["fingerprint"])  # a changed partition retrains every region
-        return [RegionJob(data=str(self.data), partition_dir=str(part_dir), region_id=int(r["id"]),
-                          out_dir=str(out / "regions" / f"region_{int(r['id']):03d}"), iterations=self.iterations,
-                          extra=extra, rasterizer=self.rasterizer, tag=tag) for r in doc["regions"]]
+        return [self._region_job(out, part_dir, int(r["id"]), tag) for r in doc["regions"]]
 
     def _plan(self, out: Path, part_dir: Path, jobs: List[RegionJob], manifest: Manifest) -> dict:
         """Print (unless quiet) and write plan.json; refuse (SystemExit, one line) a plan whose regions
         still to train do not fit the GPU. Regions already trained (resumed) count as done."""
         doc = load_partition(part_dir)
-        extra = jobs[0].extra if jobs else self._region_extra()
-        model = _model_defaults()
-        get = lambda key, default: extra.get(key, default)  # noqa: E731
-        rounds = planning.densify_rounds(get("pipeline.model.warmup_length", model["warmup_length"]),
-                                         get("pipeline.model.refine_every", model["refine_every"]),
-                                         get("pipeline.model.stop_split_at", model["stop_split_at"]))
+        config = region_config(jobs[0] if jobs else self._region_job(out, part_dir, 0))
+        model, datamanager = config.pipeline.model, config.pipeline.datamanager
+        rounds = planning.densify_rounds(model.warmup_length, model.refine_every, model.stop_split_at)
         sizes = _view_sizes(part_dir, doc, Path(self.data))
-        factor = _downscale(Path(self.data), extra, max((max(wh) for wh in sizes.values()), default=0))
-        scale = float(get("pipeline.datamanager.camera_res_scale_factor", 1.0))
+        factor = _downscale(Path(self.data), datamanager.dataparser, max((max(wh) for wh in sizes.values()), default=0))
+        scale = float(datamanager.camera_res_scale_factor)
         pixels = {n: planning.train_pixels(w, h, factor, scale) for n, (w, h) in sizes.items()}
         done = {}
         for job in jobs:
@@ -366,9 +351,9 @@ class Train:
         plan = planning.build_plan(
             doc["regions"], pixels, iterations=self.iterations, rounds=rounds, pairs=pairs,
             refine_iterations=self.refine_config.refine_iterations, refine=self.refine,
-            max_gaussians=get("pipeline.model.max_gaussians", None), done=done, pairs_done=pairs_done,
+            max_gaussians=model.max_gaussians, done=done, pairs_done=pairs_done,
             device="cuda" if gpus else "cpu", parallel=parallel, regions_per_gpu=per_gpu,
-            cache_images=str(get("pipeline.datamanager.cache_images", "gpu")), partition=part)
+            cache_images=str(datamanager.cache_images), partition=part)
         gpu, source = self._gpu_memory(bool(gpus), local_gpus)
         refusal = None
         if gpu is None:
@@ -605,12 +590,6 @@ def _record_done(rec: dict, done: dict) -> None:
                **{k: done[k] for k in ("seconds", "psnr", "gaussians", "config")})
 
 
-def _model_defaults() -> Dict[str, object]:
-    """The region model config's field defaults (the densification schedule the plan counts)."""
-    return {f.name: f.default for f in dataclasses.fields(StarsGSModelConfig)
-            if f.default is not dataclasses.MISSING}
-
-
 def _view_sizes(part_dir: Path, doc: dict, data: Path) -> Dict[str, tuple]:
     """View name -> (width, height) at full resolution for every region view: read from the header of
     its hull mask (written at the camera's size), else from the COLMAP model."""
@@ -634,13 +613,13 @@ def _view_sizes(part_dir: Path, doc: dict, data: Path) -> Dict[str, tuple]:
     return sizes
 
 
-def _downscale(data: Path, extra: Dict[str, object], max_side: int) -> int:
-    """The training images' downscale factor, as the dataparser picks it: the configured
+def _downscale(data: Path, dataparser, max_side: int) -> int:
+    """The training images' downscale factor, as the dataparser (its config) picks it: the configured
     downscale_factor, else the finest images_N copy when the images folder is missing, else
     nerfstudio's automatic power of 2 (longest side <= 1600)."""
-    configured = extra.get("pipeline.datamanager.dataparser.downscale_factor")
+    configured = dataparser.downscale_factor
     if configured is None:
-        img_dir = data / str(extra.get("pipeline.datamanager.dataparser.images_path", "images"))
+        img_dir = data / str(dataparser.images_path)
         if not img_dir.is_dir():
             suffixes = (p.name[len(img_dir.name) + 1:] for p in img_dir.parent.glob(f"{img_dir.name}_*") if p.is_dir())
             factors = sorted(int(v) for v in suffixes if v.isdigit() and int(v) > 1)

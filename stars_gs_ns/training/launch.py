@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import typing
 from pathlib import Path
@@ -13,31 +14,62 @@ from method_configs.stars_2dgs import stars_2dgs_trainer_config, stars_surfels_t
 from method_configs.stars_gs import stars_gs_trainer_config
 from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
 from stars_gs_ns.model.base import StarsBaseModelConfig
-from stars_gs_ns.model.budget import check_max_gaussians
-from stars_gs_ns.model.schedule import neighbourhood_schedule, short_schedule, surfel_schedule, two_dgs_schedule
-from stars_gs_ns.training.ablations import method_overrides
+from stars_gs_ns.model.schedule import Schedule, run_schedule, short_schedule, surfel_schedule, two_dgs_schedule
+from stars_gs_ns.training.ablations import ablation
 from stars_gs_ns.utils.legacy_options import legacy_option
 
 
-def set_dotted(config: Any, key: str, value: Any) -> None:
-    """Set `a.b.c` on nested dataclasses, as ns-train's `--a.b.c` flags do (dashes allowed). The
-    model's flat names from before the neighbourhood had its own config (`nbr_k`, `neighbourhood`
-    given a mode) still land on the nested options, as their flags do; a removed speed switch raises."""
-    *parents, leaf = key.replace("-", "_").split(".")
-    obj = config
-    for name in parents:
-        obj = getattr(obj, name)
-    if isinstance(obj, StarsBaseModelConfig) and (not hasattr(obj, leaf) or (leaf == "neighbourhood"
-                                                                               and isinstance(value, str))):
-        new = legacy_option(leaf)
+def with_option(config: Any, key: str, value: Any) -> Any:
+    """`config` with the option at dotted path `key` (`pipeline.model.sh_degree`, dashes allowed) set
+    to `value`, as ns-train's `--a.b.c` flag would: a new config, every level on the path rebuilt
+    with `dataclasses.replace` (a dict level copied), so each config's `__post_init__` checks it.
+    The one place option strings become config: command-line options, study variants and a region
+    job's options. The model's flat names from before the neighbourhood had its own config (`nbr_k`,
+    `neighbourhood` given a mode) still land on the nested options, as their flags do; a removed speed
+    switch raises. A wrong name or type is a one-line error naming the option."""
+    return _with_path(config, key.replace("-", "_").split("."), value, key)
+
+
+def with_options(config: Any, options: Optional[Mapping[str, Any]]) -> Any:
+    """`config` with every `{dotted key: value}` of `options` set by `with_option`, in order."""
+    for key, value in (options or {}).items():
+        config = with_option(config, key, value)
+    return config
+
+
+def _with_path(obj: Any, path: list, value: Any, key: str) -> Any:
+    name, rest = path[0], path[1:]
+    if rest:
+        if isinstance(obj, Mapping):
+            if name not in obj:
+                raise AttributeError(f"{key!r}: no entry {name!r} (there are: {', '.join(map(str, obj))})")
+            return {**obj, name: _with_path(obj[name], rest, value, key)}
+        if not hasattr(obj, name):
+            raise AttributeError(f"{type(obj).__name__} has no option {name!r} (from {key!r})")
+        return _replaced(obj, name, _with_path(getattr(obj, name), rest, value, key))
+    if isinstance(obj, StarsBaseModelConfig) and (not hasattr(obj, name) or (name == "neighbourhood"
+                                                                              and isinstance(value, str))):
+        new = legacy_option(name)
         if new is not None:
-            return set_dotted(obj, new, value)
-    if not hasattr(obj, leaf):
-        raise AttributeError(f"{type(obj).__name__} has no option {leaf!r} (from {key!r})")
-    expected = _field_type(obj, leaf)
-    if not _fits(value, expected, getattr(obj, leaf)):
-        raise ValueError(f"{key}={value!r}: {type(obj).__name__}.{leaf} takes {_type_name(expected)}")
-    setattr(obj, leaf, value)
+            return _with_path(obj, new.split("."), value, key)
+    if isinstance(obj, Mapping):
+        return {**obj, name: value}
+    if not hasattr(obj, name):
+        raise AttributeError(f"{type(obj).__name__} has no option {name!r} (from {key!r})")
+    expected = _field_type(obj, name)
+    if not _fits(value, expected, getattr(obj, name)):
+        raise ValueError(f"{key}={value!r}: {type(obj).__name__}.{name} takes {_type_name(expected)}")
+    return _replaced(obj, name, value)
+
+
+def _replaced(obj: Any, name: str, value: Any) -> Any:
+    """`obj` with attribute `name` = `value`: dataclasses through `replace` (their `__post_init__`
+    runs), anything else as a shallow copy."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.replace(obj, **{name: value})
+    out = copy.copy(obj)
+    setattr(out, name, value)
+    return out
 
 
 def _field_type(obj: Any, name: str) -> Any:
@@ -150,28 +182,55 @@ def train_for_demo(scene: Path, output_dir: Path, iterations: int, method: str, 
     return run_config(demo_config(scene, output_dir, iterations, method, rasterizer, overrides, max_gaussians))
 
 
+def model_config_of(method: str) -> Any:
+    """The default model config of a method name (splatfacto, stars-2dgs, stars-surfels, stars-gs or
+    stars-gs-<ablation>), before any schedule."""
+    if method == "splatfacto":
+        from nerfstudio.models.splatfacto import SplatfactoModelConfig
+
+        return SplatfactoModelConfig()
+    if method == "stars-2dgs":
+        return stars_2dgs_trainer_config().pipeline.model
+    if method == "stars-surfels":
+        return stars_surfels_trainer_config().pipeline.model
+    return ablation(method)(stars_gs_trainer_config().pipeline.model)
+
+
+def method_schedule(method: str) -> Schedule:
+    """The model-config function of a method name at a run length: its schedule (`model.schedule`)
+    and, for a stars-gs ablation, the ablation on top (`training.ablations`)."""
+    if method == "splatfacto":
+        return short_schedule
+    if method == "stars-2dgs":
+        return lambda m, iterations: two_dgs_schedule(short_schedule(m, iterations), iterations)
+    if method == "stars-surfels":
+        return surfel_schedule
+    switch = ablation(method)
+    return lambda m, iterations: switch(run_schedule(m, iterations))
+
+
 def demo_config(scene: Path, output_dir: Path, iterations: int, method: str, rasterizer: str = "auto",
                 overrides: Optional[Dict[str, object]] = None, max_gaussians: Optional[int] = None):
     """The TrainerConfig `train_for_demo` runs. `max_gaussians`: the model's Gaussian budget (None:
-    none); a variant's own `pipeline.model.max_gaussians` in `overrides` wins over it."""
-    check_max_gaussians(max_gaussians)
+    none); `overrides` (dotted options from the command line, `with_options`) go on top of the
+    method's schedule, so a variant's own `pipeline.model.max_gaussians` wins over `max_gaussians`."""
     if max_gaussians is not None and method == "splatfacto":
         raise ValueError("max_gaussians: the splatfacto baseline is nerfstudio's own model and has no Gaussian "
                          "budget; leave splatfacto out or drop the budget")
-    extra = short_schedule(iterations)
-    if method == "stars-2dgs":
-        extra.update(two_dgs_schedule(iterations))
-    elif method == "stars-surfels":
-        extra.update(surfel_schedule(iterations))
-    elif method != "splatfacto":
-        extra.update(neighbourhood_schedule(iterations))
-        extra.update(method_overrides(method))
+    config = build_config(data=scene, output_dir=output_dir, iterations=iterations, rasterizer=rasterizer,
+                          experiment_name=method, baseline=method == "splatfacto",
+                          trainer=method if method in ("stars-2dgs", "stars-surfels") else "stars-gs")
+    model = method_schedule(method)(config.pipeline.model, iterations)
     if max_gaussians is not None:
-        extra["pipeline.model.max_gaussians"] = max_gaussians
-    extra.update(overrides or {})  # study variants: on top of the schedule
-    return build_config(data=scene, output_dir=output_dir, iterations=iterations, rasterizer=rasterizer,
-                        experiment_name=method, extra=extra, baseline=method == "splatfacto",
-                        trainer=method if method in ("stars-2dgs", "stars-surfels") else "stars-gs")
+        model = dataclasses.replace(model, max_gaussians=max_gaussians)
+    return with_options(with_parts(config, model=model), overrides)
+
+
+def with_parts(config: Any, model: Any = None, datamanager: Any = None) -> Any:
+    """A TrainerConfig with its pipeline's model and/or datamanager config replaced (None: kept)."""
+    pipeline = config.pipeline
+    parts = {k: v for k, v in (("model", model), ("datamanager", datamanager)) if v is not None}
+    return dataclasses.replace(config, pipeline=dataclasses.replace(pipeline, **parts))
 
 
 def build_config(
@@ -186,7 +245,8 @@ def build_config(
 ):
     """The TrainerConfig `train_stars_gs` runs: the `trainer` method (stars-gs, stars-2dgs or stars-surfels; or
     splatfacto with `baseline`) on `data`, `iterations` steps, outputs under
-    `output_dir/experiment_name`; `extra` holds dotted overrides (`pipeline.model.sh_degree`: 1)."""
+    `output_dir/experiment_name`; `extra` holds dotted options from a command line (`pipeline.model.sh_degree`: 1,
+    `with_options`)."""
     if baseline:
         if not torch.cuda.is_available():
             raise ValueError("the splatfacto baseline needs a CUDA GPU (nerfstudio's splatfacto has no CPU path)")
@@ -215,8 +275,7 @@ def build_config(
     config.save_only_latest_checkpoint = True
     if not baseline:
         config.pipeline.model.rasterizer = rasterizer
-    for key, value in (extra or {}).items():
-        set_dotted(config, key, value)
+    config = with_options(config, extra)
     for name, group in config.optimizers.items():
         sched = group.get("scheduler")
         if sched is not None and hasattr(sched, "max_steps"):

@@ -25,13 +25,15 @@ import json
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Dict, Optional
 
 import torch
 
-from stars_gs_ns.training.launch import build_config
+from stars_gs_ns.model.schedule import run_schedule
+from stars_gs_ns.training.ablations import ablation
+from stars_gs_ns.training.launch import build_config, with_options, with_parts
 from stars_gs_ns.utils.atomic import atomic_write_text
 from stars_gs_ns.utils.checkpoints import load_checkpoint
 from stars_gs_ns.utils.fingerprint import file_sha256, file_stamp
@@ -47,10 +49,17 @@ class RegionJob:
     """This region's folder; everything the job writes goes under it."""
     iterations: int
     extra: Dict[str, Any] = field(default_factory=dict)
-    """Dotted TrainerConfig overrides (schedules, ablations), as `ns-train` flags without `--`."""
+    """The user's dotted TrainerConfig options (`stars-gs train --extra`, as `ns-train` flags without
+    `--`), applied on top of the model's schedule."""
     rasterizer: str = "auto"
     tag: str = ""
     """Hash of the inputs not named above (the partition's fingerprint): a new tag retrains."""
+    model: str = "stars-gs"
+    """The region model: stars-gs or stars-gs-<ablation>, at its schedule for `iterations` steps."""
+    tau_track: Optional[int] = None
+    """The dataparser's track-length threshold of the seed points (None: its default)."""
+    max_gaussians: Optional[int] = None
+    """The model's Gaussian budget (None: none, or what `extra` sets)."""
 
     @property
     def folder(self) -> Path:
@@ -122,11 +131,17 @@ class RegionJob:
 
 
 def region_config(job: RegionJob):
-    """The TrainerConfig of a region job (the stars-gs method with the partition's region)."""
-    extra = {"pipeline.datamanager.partition_file": Path(job.partition_dir),
-             "pipeline.datamanager.region_id": int(job.region_id), **job.extra}
+    """The TrainerConfig of a region job: the region's model at its schedule, the partition's
+    region as the datamanager's, then the user's options (`extra`) and the budget on top."""
     config = build_config(Path(job.data), job.folder / "train", job.iterations, job.rasterizer,
-                          experiment_name=f"region_{job.region_id:03d}", extra=extra)
+                          experiment_name=f"region_{job.region_id:03d}")
+    dm = config.pipeline.datamanager
+    dataparser = dm.dataparser if job.tau_track is None else replace(dm.dataparser, tau_track=job.tau_track)
+    dm = replace(dm, partition_file=Path(job.partition_dir), region_id=int(job.region_id), dataparser=dataparser)
+    model = ablation(job.model)(run_schedule(config.pipeline.model, job.iterations))
+    config = with_options(with_parts(config, model=model, datamanager=dm), job.extra)
+    if job.max_gaussians is not None:
+        config = with_parts(config, model=replace(config.pipeline.model, max_gaussians=int(job.max_gaussians)))
     config.timestamp = "run"
     return config
 

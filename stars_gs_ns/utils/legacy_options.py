@@ -4,7 +4,7 @@ Two generations of names:
 
 - the model's flat neighbourhood options (`nbr_k`, ..., and `neighbourhood` given a mode string),
   from before the neighbourhood had its own config: accepted as flags (tyro aliases), as dotted
-  overrides (`training.launch.set_dotted`) and in saved config.yml files (the model config's
+  options (`training.launch.with_option`) and in saved config.yml files (the model config's
   `__setstate__`), all landing on the fields of `NeighbourhoodConfig`;
 - six speed switches folded into the model's one `accel` option: refused with a message naming it
   (a config.yml that holds them loads with them dropped).
