@@ -42,13 +42,15 @@ OVERRIDES = {
 ROWS = 6  # leading rows stored verbatim besides the per-parameter sums
 
 
-def train_and_summarise(scene: Path, out: Path, overrides=OVERRIDES) -> dict:
-    """Train, load the final checkpoint and reduce its Gaussians to a few numbers."""
+def train_and_summarise(scene: Path, out: Path, overrides=OVERRIDES, device: str = "cpu", rasterizer: str = "torch",
+                        iterations: int = ITERATIONS) -> dict:
+    """Train, load the final checkpoint and reduce its Gaussians to a few numbers (on CUDA with gsplat:
+    `benchmarks/bench_parity.py`)."""
     from stars_gs_ns.training.launch import train_stars_gs
 
     torch.manual_seed(0)
-    config = train_stars_gs(data=scene, output_dir=out, iterations=ITERATIONS, rasterizer="torch",
-                            experiment_name="fixture", extra={**overrides, "machine.device_type": "cpu"})
+    config = train_stars_gs(data=scene, output_dir=out, iterations=iterations, rasterizer=rasterizer,
+                            experiment_name="fixture", extra={**overrides, "machine.device_type": device})
     ckpt = sorted((config.parent / "nerfstudio_models").glob("*.ckpt"))[-1]
     state = torch.load(ckpt, map_location="cpu", weights_only=False)["pipeline"]
     summary = {}
