@@ -59,7 +59,7 @@ class TSDFParams:
     """Fuse a pixel's depth only where at least this many of the nearest views see its point at the
     same depth (`export.consistency`: drops the speckles of a 3DGS layer's median depth); 0: no check
     (the paper's form). On city-bench it lifts every method's F1 (stars-gs +0.09 under the paper
-    protocol, benchmarks/RESULTS.md session 21); points fewer than this many neighbours see are
+    protocol: benchmarks/results/results_city-bench_0_consistency_h100_bd30863.json); points fewer than this many neighbours see are
     dropped too, so thinly seen borders shrink. A rendered run is checked through a scratch archive
     beside the mesh (disk about the size of `stars-gs export views`' output)."""
     consistency_tol: float = 0.01

@@ -3,7 +3,7 @@
 pytorch_msssim filters the five maps SSIM needs (x, y, x^2, y^2, xy) one after the other, two
 separable convolutions each: ten convolutions among 47 launches a call (profiled on an H200), about 1.7 ms
 of host time in a step that is bound by the host. Stacking the five maps along the channels filters them
-in one grouped convolution per axis: 27 launches, 1.1 ms (benchmarks/RESULTS.md, session 20). Each channel is convolved on its own either way, so the values are pytorch_msssim's to float
+in one grouped convolution per axis: 27 launches, 1.1 ms (`benchmarks/bench_step.py`'s profile). Each channel is convolved on its own either way, so the values are pytorch_msssim's to float
 rounding (`tests/test_step_speed.py` compares the two, gradients included).
 """
 
