@@ -2,8 +2,10 @@
 
 With `partition_file` and `region_id` set (per-region training, docs/method.md), training uses only the region's
 assigned views, each batch carries the region's convex-hull mask (`batch["mask"]`, bool [H, W, 1]
-at the cached image size) and the seed points are the region's SfM points. Without them it is
-exactly FullImageDatamanager. The camera frame is the dataparser's frame over *all* images, so
+at the cached image size) and the seed points are the region's SfM points, with the partition's
+features of those points and its whole site's diagonal in the metadata
+(:func:`~stars_gs_ns.data.seed_features.add_partition_features`). Without them it is exactly
+FullImageDatamanager. The camera frame is the dataparser's frame over *all* images, so
 every region of one scene trains in the same coordinates and their Gaussians can be merged.
 """
 
@@ -24,6 +26,7 @@ from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from nerfstudio.utils.rich_utils import CONSOLE
 from PIL import Image, UnidentifiedImageError
 
+from stars_gs_ns.data.seed_features import add_partition_features
 from stars_gs_ns.partition.io import load_partition
 from stars_gs_ns.utils.errors import StarsDataError
 
@@ -127,6 +130,10 @@ class StarsGSDataManager(FullImageDatamanager):
             # every registered image (a partition without that list: those of its regions), so a name never
             # matches an image that is registered under a longer name
             self.known_names = doc.get("images") or sorted({n for r in doc["regions"] for n in r["views"]})
+            if getattr(config.dataparser, "partition", False) is None:
+                # the site's features from the partition (read, not computed); the caller's config is left alone
+                config = dataclasses.replace(config, dataparser=dataclasses.replace(config.dataparser,
+                                                                                    partition=self.partition_dir))
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
                          **kwargs)
 
@@ -158,9 +165,10 @@ class StarsGSDataManager(FullImageDatamanager):
         if self.region is not None:
             full = self.train_dataparser_outputs
             self.train_dataparser_outputs = self._region_outputs(full, "train")
-            self.train_dataparser_outputs.metadata.update(
-                subset_points(full.metadata, np.asarray(self.region["point_ids"])))
-            self.train_dataparser_outputs.metadata["partition_dir"] = self.partition_dir
+            meta = self.train_dataparser_outputs.metadata
+            meta.update(subset_points(full.metadata, np.asarray(self.region["point_ids"])))
+            # the region's points' features and the whole site's diagonal, fitted on the region's points
+            add_partition_features(meta, getattr(self.config.dataparser, "partition", None) or self.partition_dir)
             CONSOLE.log(f"Region {self.region['id']}: {len(self.train_dataparser_outputs.image_filenames)} of "
                         f"{len(full.image_filenames)} training images, "
                         f"{len(self.train_dataparser_outputs.metadata['points3D_xyz'])} seed points")

@@ -7,6 +7,9 @@ Differences from nerfstudio's ``colmap`` dataparser:
   with nerfstudio's ``points3D_xyz`` / ``points3D_rgb`` / ``points3D_error`` / ``points3D_num_points2D``
   (and ``points3D_image_ids`` / ``points3D_points2D_xy`` when ``max_2D_matches_per_3D_point != 0``);
 * points with track length < ``tau_track`` are dropped (all per-point arrays filtered together);
+* the structure features of those points (robust normals, planarity, curvature) and the scene
+  diagonal, as tensors the model seeds its Gaussians from: a partition's with ``partition``, else
+  computed from the COLMAP model (:mod:`stars_gs_ns.data.seed_features`);
 * the model folder is auto-detected (``colmap/sparse/0``, ``sparse/0``, ``sparse``), binary or text;
 * downscaled image folders (``images_N``) are created without prompting (atomically: written to a
   temporary folder, then renamed);
@@ -55,6 +58,7 @@ from stars_gs_ns.partition.colmap_check import (
     check_model_files,
     check_unique_names,
 )
+from stars_gs_ns.data.seed_features import FEATURE_KEYS, KNOWN, DIAGONAL, add_point_features
 from stars_gs_ns.partition.io import model_format
 from stars_gs_ns.utils.errors import StarsDataError
 
@@ -77,6 +81,16 @@ class StarsColmapDataParserConfig(ColmapDataParserConfig):
     sparse/0 and sparse are tried too (binary or text models)."""
     tau_track: int = 5
     """Keep only SfM points observed in at least this many images (COLMAP track length); 0 or 1 keeps all."""
+    partition: Optional[Path] = None
+    """A partition folder (`stars-gs partition`): its robust normals, planarity and curvature are the
+    features of the SfM points it holds (matched by COLMAP point id; the model gives the others kNN
+    features) and its whole site's diagonal is the scene's. None: the features are computed from the
+    COLMAP model (the same values). `--pipeline.model.partition` is forwarded here."""
+    feature_knn: int = 20
+    """Neighbours of the points' features computed from the COLMAP model (the model's feature_knn is
+    forwarded here)."""
+    feature_r_max_fraction: float = 0.005
+    """Their neighbourhood radius as a share of the scene diagonal (the model's is forwarded here)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.tau_track, bool) or int(self.tau_track) != self.tau_track or self.tau_track < 0:
@@ -99,6 +113,7 @@ class StarsColmapDataParser(ColmapDataParser):
     def __init__(self, config: StarsColmapDataParserConfig):
         super().__init__(config)
         self._model_dir: Optional[Path] = None
+        self._point_features: Optional[Dict] = None  # computed once for the train and eval splits
 
     @property
     def model_dir(self) -> Optional[Path]:
@@ -292,8 +307,15 @@ class StarsColmapDataParser(ColmapDataParser):
         out["points3D_track_length"] = torch.from_numpy(track[keep])
         # COLMAP -> training-frame rotation: directions (e.g. a partition's robust normals) map with it
         out["colmap_to_ns_rotation"] = transform_matrix[:3, :3].detach().clone().float()
-        out["colmap_model_dir"] = Path(colmap_path)  # the model computes the seeds' features from it
+        out["colmap_model_dir"] = Path(colmap_path)  # where the features come from, and a partition's check
         CONSOLE.log(f"Kept {kept} of {n} SfM points with track length >= {tau} from {colmap_path}")
+        cached = self._point_features
+        if cached is None or not torch.equal(cached["points3D_ids"], out["points3D_ids"]):
+            cfg = self.config
+            add_point_features(out, cfg.partition, knn=cfg.feature_knn, r_max_fraction=cfg.feature_r_max_fraction)
+            self._point_features = {k: out[k] for k in ("points3D_ids", KNOWN, DIAGONAL, *FEATURE_KEYS.values())}
+        else:
+            out.update(cached)
         return out
 
     @staticmethod

@@ -39,13 +39,13 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from stars_gs_ns import render
 from stars_gs_ns.evaluation.lpips import LazyLPIPS
 from stars_gs_ns.geometry.gaussians import gaussian_normals, quats_from_normals
+from stars_gs_ns.data import seed_features
 from stars_gs_ns.model import budget, camera_tensors, densify
 from stars_gs_ns.model.ray_bundle import camera_from_ray_bundle
 from stars_gs_ns.model.schedule import follow_run_length, schedule_line
 from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
-from stars_gs_ns.partition.compute import seed_point_features
 from stars_gs_ns.partition.features import DENSITY_QUANTILE, covariance_features
-from stars_gs_ns.partition.io import apply_partition_features, partition_diagonal, scene_diagonal
+from stars_gs_ns.partition.io import scene_diagonal
 from stars_gs_ns.regularization.photometric import masked_photometric_loss, masked_psnr
 from stars_gs_ns.regularization.surface import binarization_loss, flatness_loss
 from stars_gs_ns.regularization.ssim import SSIM
@@ -72,15 +72,20 @@ class StarsBaseModelConfig(SplatfactoModelConfig):
     feature_knn: int = 20
     """Neighbours (within feature_r_max_fraction x the scene diagonal, widened where the points are
     sparse) from which the seed points' planarity, curvature and robust normals are derived: the
-    same features `stars-gs partition` computes with its --knn and --r-max-fraction."""
+    same features `stars-gs partition` computes with its --knn and --r-max-fraction. The stars-colmap
+    dataparser computes those of the SfM points (the trainer forwards this value to its feature_knn);
+    the model uses it for seeds without them (random seeds, other dataparsers)."""
     feature_r_max_fraction: float = 0.005
-    """The seed features' neighbourhood radius as a share of the scene diagonal (the paper's 0.005)."""
+    """The seed features' neighbourhood radius as a share of the scene diagonal (the paper's 0.005);
+    forwarded like feature_knn."""
     align_init_to_normals: bool = True
     """Seed Gaussians get their shortest axis along the seed points' normal (scales flattened
     along it by init_flatten); off: splatfacto's random rotations and isotropic scales."""
     partition: Optional[Path] = None
     """A partition folder (`stars-gs partition`): its robust normals, planarity and curvature
-    initialise the seed Gaussians they cover (matched by COLMAP point id); others use kNN features."""
+    initialise the seed Gaussians they cover (matched by COLMAP point id); others use kNN features.
+    The stars-colmap dataparser reads it (its `partition`: the trainer forwards this value there);
+    the model itself takes the features from the metadata."""
     init_flatten: float = 0.2
     """Scale along the normal relative to the in-plane scales at initialisation."""
     neighbourhood: NeighbourhoodConfig = field(default_factory=NeighbourhoodConfig)
@@ -156,9 +161,9 @@ class StarsBaseModel(SplatfactoModel, metaclass=abc.ABCMeta):
             means = (torch.rand((cfg.num_random, 3)) - 0.5) * cfg.random_scale
             seed_rgb = None
         all_means = means
-        # region training (StarsGSDataManager) names its partition in the metadata
+        # the SfM points' features and the site's diagonal, from the stars-colmap dataparser (a partition's
+        # on region runs: StarsGSDataManager)
         meta = self.kwargs.get("metadata") or {}
-        partition = cfg.partition or meta.get("partition_dir")
         seeded = self.seed_points is not None and not cfg.random_init
         # the budget from the start: seed Gaussians share one opacity, so a fixed random subset
         # (checked here too: dotted overrides set the field after __post_init__)
@@ -168,7 +173,7 @@ class StarsBaseModel(SplatfactoModel, metaclass=abc.ABCMeta):
                         "seed points")
             means = means[seed_rows]
             seed_rgb = None if seed_rgb is None else seed_rgb[seed_rows]
-        scene_diag = (partition_diagonal(Path(partition), meta) if partition is not None and seeded
+        scene_diag = (float(meta[seed_features.DIAGONAL]) if seeded and seed_features.DIAGONAL in meta
                       else scene_diagonal(all_means.double().numpy()))
         n = means.shape[0]
         distances, _ = self.k_nearest_sklearn(means, 3)
@@ -181,10 +186,7 @@ class StarsBaseModel(SplatfactoModel, metaclass=abc.ABCMeta):
             features_dc, features_rest = shs[:, 0, :], shs[:, 1:, :]
         else:
             features_dc, features_rest = torch.rand(n, 3), torch.zeros((n, dim_sh - 1, 3))
-        shape = self._seed_features(means, meta, seed_rows, partition is None and seeded)
-        if partition is not None and seeded:
-            hit = apply_partition_features(shape, Path(partition), meta, None if seed_rows is None else seed_rows.numpy())
-            CONSOLE.log(f"Partition features for {hit} of {len(means)} seed Gaussians from {partition}")
+        shape = self._seed_features(means, meta, seed_rows, seeded)
         scales = torch.log(avg_dist.repeat(1, 3))
         quats = random_quat_tensor(n)
         if cfg.align_init_to_normals and self.seed_points is not None and not cfg.random_init:
@@ -251,23 +253,27 @@ class StarsBaseModel(SplatfactoModel, metaclass=abc.ABCMeta):
         self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
 
     def _seed_features(self, means: torch.Tensor, meta: Dict, seed_rows: Optional[torch.Tensor],
-                       from_colmap: bool) -> Dict:
-        """Planarity, curvature and normals [M] of the seed Gaussians: with `from_colmap` and the
-        stars-colmap dataparser's metadata, the partition's features of the same SfM points (one
-        function for both paths); otherwise (random seeds, other dataparsers, or points a partition
-        will overwrite) covariance features of the seeds with the same k and radius rule."""
+                       from_points: bool) -> Dict:
+        """Planarity, curvature and normals [M] of the seed Gaussians: with `from_points` (the seeds are
+        the SfM points) the metadata's features of those points (`data/seed_features.py`), and for
+        the seeds without them (random seeds, other dataparsers, points a partition does not hold)
+        covariance features of the seeds with the same k and radius rule."""
         cfg = self.config
-        if from_colmap and all(k in meta for k in ("colmap_model_dir", "points3D_ids", "colmap_to_ns_rotation")):
-            ids = np.asarray(meta["points3D_ids"])
-            shape = seed_point_features(Path(meta["colmap_model_dir"]), ids, knn=cfg.feature_knn,
-                                        r_max_fraction=cfg.feature_r_max_fraction)
+        keys = seed_features.FEATURE_KEYS
+        known = None
+        if from_points and seed_features.KNOWN in meta and all(k in meta for k in keys.values()):
             rows = slice(None) if seed_rows is None else seed_rows.numpy()
-            R = np.asarray(meta["colmap_to_ns_rotation"], np.float64)
-            return {"normal": shape["normal"][rows] @ R.T, "planarity": shape["planarity"][rows],
-                    "curvature": shape["curvature"][rows]}
+            known = np.asarray(meta[seed_features.KNOWN])[rows]
+            given = {name: np.asarray(meta[key], np.float64)[rows] for name, key in keys.items()}
+            if known.all():
+                return given
         xyz = means.double().numpy()
-        return covariance_features(xyz, k=cfg.feature_knn, r_max=cfg.feature_r_max_fraction * scene_diagonal(xyz),
-                                   density_quantile=DENSITY_QUANTILE)
+        shape = covariance_features(xyz, k=cfg.feature_knn, r_max=cfg.feature_r_max_fraction * scene_diagonal(xyz),
+                                    density_quantile=DENSITY_QUANTILE)
+        if known is not None:
+            for name in keys:
+                shape[name][known] = given[name][known]
+        return shape
 
     def load_state_dict(self, state_dict, **kwargs):
         super().load_state_dict(state_dict, **kwargs)  # splatfacto re-creates every Gaussian tensor

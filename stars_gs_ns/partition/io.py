@@ -19,6 +19,7 @@
 * :func:`scene_diagonal` is the length of the axis-aligned bounding-box diagonal.
 * :func:`load_partition`, :func:`load_partition_points`: a written partition folder back
   (partitions.json and the per-point arrays of regions/*.npz), for training, export and evaluation;
+  :func:`partition_point_features` picks its features of given SfM points (the dataparser's seeds);
   :func:`check_partition_scene` refuses a partition made from another scene's COLMAP model.
 """
 
@@ -352,30 +353,21 @@ def load_region_points(partition_dir: Path) -> Tuple[np.ndarray, np.ndarray]:
     return p["xyz"], p["region"]
 
 
-def apply_partition_features(shape: Dict[str, np.ndarray], partition_dir: Path, metadata: dict,
-                             seed_rows: Optional[np.ndarray] = None) -> int:
-    """Overwrite the kNN features of seed points, in place, with a partition's (its robust normals
-    rotated into the training frame, its planarity and curvature), matched by COLMAP point id.
+def partition_point_features(partition_dir: Path, point_ids: np.ndarray) -> Tuple[Dict[str, np.ndarray], np.ndarray]:
+    """A partition's features of the SfM points ``point_ids`` [M], matched by COLMAP point id.
 
-    Args:
-        shape: "normal" [M, 3], "planarity" [M], "curvature" [M] of the M seed points.
-        metadata: the stars-colmap dataparser's (points3D_ids [N], colmap_to_ns_rotation [3, 3]).
-        seed_rows: [M] rows of the N seed points kept (a Gaussian budget), None: all.
     Returns:
-        the number of seed points the partition covered.
+        ("normal" [M, 3] robust normals in the COLMAP frame, "planarity" [M], "curvature" [M]; NaN
+        where the partition does not hold the point), hit [M] bool: the points it holds.
     """
-    if "points3D_ids" not in metadata or "colmap_to_ns_rotation" not in metadata:
-        raise ValueError("--pipeline.model.partition needs the stars-colmap dataparser (COLMAP point ids)")
-    seed_ids = np.asarray(metadata["points3D_ids"])
-    if seed_rows is not None:
-        seed_ids = seed_ids[seed_rows]
+    point_ids = np.asarray(point_ids)
     part = load_partition_points(partition_dir)
-    rows, hit = _match_ids(part["point_ids"], seed_ids)
-    R = np.asarray(metadata["colmap_to_ns_rotation"], np.float64)
-    shape["normal"][hit] = part["normal"][rows[hit]] @ R.T
-    shape["planarity"][hit] = part["planarity"][rows[hit]]
-    shape["curvature"][hit] = part["curvature"][rows[hit]]
-    return int(hit.sum())
+    rows, hit = _match_ids(part["point_ids"], point_ids)
+    shape = {"normal": np.full((len(point_ids), 3), np.nan), "planarity": np.full(len(point_ids), np.nan),
+             "curvature": np.full(len(point_ids), np.nan)}
+    for name in shape:
+        shape[name][hit] = part[name][rows[hit]]
+    return shape, hit
 
 
 def _match_ids(ids: np.ndarray, wanted: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:

@@ -26,6 +26,7 @@ from nerfstudio.engine.optimizers import AdamOptimizerConfig, Optimizers
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils.misc import step_check
 
+from stars_gs_ns.data.seed_features import forward_model_options
 from stars_gs_ns.training.fast_events import install_fast_crc, tensorboard_queue
 
 
@@ -70,7 +71,9 @@ class StarsTrainer(Trainer):
     config: StarsTrainerConfig
 
     def setup(self, test_mode="val") -> None:
-        """nerfstudio's set-up, with TensorBoard writing the same records for less host time."""
+        """nerfstudio's set-up, with TensorBoard writing the same records for less host time; the
+        model's partition and feature options reach the dataparser, which reads them."""
+        forward_model_options(self.config.pipeline)
         install_fast_crc()  # TensorBoard's pure-Python CRC: tens of µs a scalar, ~0.1 s an eval image
         with tensorboard_queue():  # a 10-record queue makes the loop wait on TensorBoard's thread
             super().setup(test_mode)
