@@ -157,10 +157,10 @@ def test_partition_normals_initialise_the_seed_gaussians(tiny_scene, tmp_path):
     parts = tmp_path / "partitions"
     write_partition(compute_partition(tiny_scene, PartitionConfig(k_total=2)), tiny_scene, PartitionConfig(k_total=2),
                     parts)
-    out = StarsColmapDataParserConfig(data=tiny_scene, tau_track=2).setup().get_dataparser_outputs("train")
+    out = StarsColmapDataParserConfig(data=tiny_scene, tau_track=2, partition=parts).setup().get_dataparser_outputs("train")
     meta = out.metadata
     seeds = (meta["points3D_xyz"], meta["points3D_rgb"])
-    model = StarsGSModelConfig(rasterizer="torch", partition=parts).setup(
+    model = StarsGSModelConfig(rasterizer="torch").setup(
         scene_box=SceneBox(torch.tensor([[-2.0, -2, -2], [2, 2, 2]])), num_train_data=1, seed_points=seeds,
         metadata=meta)
     part = load_partition_points(parts)

@@ -11,14 +11,15 @@ import torch
 
 
 def _seeded_model(scene, partition=None, **options):
-    """A stars-gs model set up (not trained) on a scene's dataparser outputs."""
+    """A stars-gs model set up (not trained) on a scene's dataparser outputs (the partition's
+    features with `partition`: the dataparser reads it)."""
     from nerfstudio.data.scene_box import SceneBox
 
     from stars_gs_ns.data.dataparser import StarsColmapDataParserConfig
     from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 
-    meta = StarsColmapDataParserConfig(data=scene).setup().get_dataparser_outputs("train").metadata
-    model = StarsGSModelConfig(rasterizer="torch", partition=partition, **options).setup(
+    meta = StarsColmapDataParserConfig(data=scene, partition=partition).setup().get_dataparser_outputs("train").metadata
+    model = StarsGSModelConfig(rasterizer="torch", **options).setup(
         scene_box=SceneBox(torch.tensor([[-2.0, -2, -2], [2, 2, 2]])), num_train_data=1,
         seed_points=(meta["points3D_xyz"], meta["points3D_rgb"]), metadata=meta)
     return model, meta
@@ -31,8 +32,9 @@ def test_single_model_starts_from_the_partition_features(tiny_scene, tmp_path):
     parts = tmp_path / "partitions"
     cfg = PartitionConfig(k_total=2)
     write_partition(compute_partition(tiny_scene, cfg, progress=False), tiny_scene, cfg, parts, progress=False)
-    alone, _ = _seeded_model(tiny_scene)
-    with_partition, _ = _seeded_model(tiny_scene, partition=parts)
+    alone, meta = _seeded_model(tiny_scene)
+    with_partition, part_meta = _seeded_model(tiny_scene, partition=parts)
+    assert (meta["point_features_from"], part_meta["point_features_from"]) == ("colmap", "partition")
     assert alone.num_points == with_partition.num_points > 20
     np.testing.assert_allclose(alone.planarity.detach().numpy(), with_partition.planarity.detach().numpy(), atol=1e-6)
     np.testing.assert_allclose(alone.curvature.detach().numpy(), with_partition.curvature.detach().numpy(), atol=1e-6)

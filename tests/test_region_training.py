@@ -124,7 +124,18 @@ def test_datamanager_uses_only_the_regions_views_and_points(aerial, partition, t
     for key in ("points3D_xyz", "points3D_rgb", "points3D_track_length", "points3D_error"):
         assert len(reg_meta[key]) == len(reg_ids), key
         assert torch.equal(torch.as_tensor(reg_meta[key]), torch.as_tensor(full_meta[key])[rows]), key
-    assert Path(reg_meta["partition_dir"]) == part_dir  # the model reads partition features from it
+    # the partition's features of the region's points, and the whole site's diagonal, as tensors
+    from stars_gs_ns.partition.io import load_partition_points, partition_diagonal
+
+    part = load_partition_points(part_dir)
+    prow = {int(pid): i for i, pid in enumerate(part["point_ids"])}
+    prows = [prow[pid] for pid in reg_ids]
+    R = np.asarray(reg_meta["colmap_to_ns_rotation"], np.float64)
+    assert reg_meta["point_features_from"] == "partition" and bool(reg_meta["points3D_features_known"].all())
+    assert np.allclose(reg_meta["points3D_normals"].numpy(), part["normal"][prows] @ R.T, atol=1e-12)
+    assert np.array_equal(reg_meta["points3D_planarity"].numpy(), part["planarity"][prows].astype(np.float64))
+    assert np.array_equal(reg_meta["points3D_curvature"].numpy(), part["curvature"][prows].astype(np.float64))
+    assert reg_meta["scene_diagonal"] == partition_diagonal(part_dir, reg_meta)
 
 
 # ---------------------------------------------------------------- 2. masks in the batch

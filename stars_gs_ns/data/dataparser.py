@@ -51,6 +51,7 @@ from nerfstudio.data.utils import colmap_parsing_utils as colmap_utils
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from stars_gs_ns.data.bit_depth import SUFFIX, ensure_8bit_copy, sixteen_bit_pngs
+from stars_gs_ns.data.seed_features import DIAGONAL, FEATURE_KEYS, KNOWN, SOURCE, add_point_features
 from stars_gs_ns.partition.colmap_check import (
     check_cameras,
     check_images,
@@ -58,7 +59,6 @@ from stars_gs_ns.partition.colmap_check import (
     check_model_files,
     check_unique_names,
 )
-from stars_gs_ns.data.seed_features import FEATURE_KEYS, KNOWN, DIAGONAL, add_point_features
 from stars_gs_ns.partition.io import model_format
 from stars_gs_ns.utils.errors import StarsDataError
 
@@ -313,7 +313,7 @@ class StarsColmapDataParser(ColmapDataParser):
         if cached is None or not torch.equal(cached["points3D_ids"], out["points3D_ids"]):
             cfg = self.config
             add_point_features(out, cfg.partition, knn=cfg.feature_knn, r_max_fraction=cfg.feature_r_max_fraction)
-            self._point_features = {k: out[k] for k in ("points3D_ids", KNOWN, DIAGONAL, *FEATURE_KEYS.values())}
+            self._point_features = {k: out[k] for k in ("points3D_ids", KNOWN, DIAGONAL, SOURCE, *FEATURE_KEYS.values())}
         else:
             out.update(cached)
         return out

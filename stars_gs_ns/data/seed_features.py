@@ -8,7 +8,8 @@ itself. :func:`add_point_features` fills, aligned with ``points3D_xyz`` [P]:
 * ``points3D_features_known`` bool [P]: the rows that carry features (a partition covers only its own
   points; the model gives the others covariance features of its seeds);
 * ``scene_diagonal`` (float): the bounding-box diagonal of the site in the training frame, a
-  partition's whole site also when one region of it trains.
+  partition's whole site also when one region of it trains;
+* ``point_features_from`` (str): "partition" or "colmap", where they came from.
 
 With a partition folder the features are the partition's (matched by COLMAP point id); without one
 they are computed from the COLMAP model over exactly the metadata's points, as `stars-gs partition`
@@ -38,6 +39,7 @@ from stars_gs_ns.utils.errors import StarsDataError
 NORMALS, PLANARITY, CURVATURE = "points3D_normals", "points3D_planarity", "points3D_curvature"
 KNOWN = "points3D_features_known"
 DIAGONAL = "scene_diagonal"
+SOURCE = "point_features_from"
 FEATURE_KEYS = {"normal": NORMALS, "planarity": PLANARITY, "curvature": CURVATURE}
 """Feature name (as `partition.features` names them) -> metadata key."""
 
@@ -82,6 +84,7 @@ def add_point_features(metadata: Dict, partition: Optional[Path] = None, knn: in
     shape["normal"] = shape["normal"] @ _rotation(metadata).T
     metadata.update(_tensors(shape, np.ones(len(ids), bool)))
     metadata[DIAGONAL] = scene_diagonal(np.asarray(metadata["points3D_xyz"], np.float64))
+    metadata[SOURCE] = "colmap"
     return metadata
 
 
@@ -104,6 +107,7 @@ def add_partition_features(metadata: Dict, partition: Path) -> Dict:
         raise StarsDataError(str(exc)) from exc
     metadata.update(_tensors(shape, hit))
     metadata[DIAGONAL] = diagonal
+    metadata[SOURCE] = "partition"
     CONSOLE.log(f"Partition features for {int(hit.sum())} of {len(ids)} SfM points from {folder}")
     return metadata
 

@@ -187,6 +187,9 @@ class StarsBaseModel(SplatfactoModel, metaclass=abc.ABCMeta):
         else:
             features_dc, features_rest = torch.rand(n, 3), torch.zeros((n, dim_sh - 1, 3))
         shape = self._seed_features(means, meta, seed_rows, seeded)
+        if cfg.partition is not None and seeded and meta.get(seed_features.SOURCE) != "partition":
+            CONSOLE.log(f"[yellow]partition {cfg.partition}: the stars-colmap dataparser reads it (its --partition; "
+                        "the stars-gs trainer forwards the model's), so these seeds take the metadata's features")
         scales = torch.log(avg_dist.repeat(1, 3))
         quats = random_quat_tensor(n)
         if cfg.align_init_to_normals and self.seed_points is not None and not cfg.random_init:
