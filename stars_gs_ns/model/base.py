@@ -5,10 +5,11 @@
 The base is splatfacto with a device-agnostic, offline set-up (no `.cuda()`, no LPIPS download),
 seed Gaussians carrying persistent structure attributes (planarity, curvature) and, optionally, their
 shortest axes on the seed points' normals (tensors in the dataparser's metadata,
-`data/seed_features.py`: the model reads no partition or COLMAP file), gsplat's densification with the graph kept in step, the
-neighbourhood strategy, L_bin and L_flat, the photometric (region-masked, sync-free) losses, metrics
-and evaluation images. A subclass renders: `_render` rasterizes its representation, and it gives its
-own median depth, densification gradient key (`gradient_key`) and run-length schedule (`run_schedule`).
+`data/seed_features.py`: the model reads no partition or COLMAP file), gsplat's densification with
+the graph kept in step, the neighbourhood strategy, L_bin and L_flat, the photometric (region-masked,
+sync-free) losses, metrics and evaluation images. A subclass renders: `_render` rasterizes its
+representation, and it gives its own median depth, densification gradient key (`gradient_key`) and
+run-length schedule (`run_schedule`).
 """
 
 from __future__ import annotations
