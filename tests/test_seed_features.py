@@ -137,3 +137,21 @@ def test_a_missing_partition_is_one_line(tiny_scene, tmp_path):
     with pytest.raises(StarsDataError, match=r"no partition in .*nope.*run `stars-gs partition") as err:
         _meta(tiny_scene, partition=tmp_path / "nope")
     assert "\n" not in str(err.value)
+
+
+def test_the_trainer_seeds_from_the_models_partition_option(tiny_scene, parts, tmp_path):
+    """`--pipeline.model.partition` as ns-train and `stars-gs train` pass it: the trainer's set-up
+    hands it to the dataparser, and the model's seeds take the partition's features."""
+    from stars_gs_ns.training.launch import build_config
+
+    config = build_config(tiny_scene, tmp_path, 2, rasterizer="torch",
+                          extra={"pipeline.model.partition": parts, "machine.device_type": "cpu",
+                                 "pipeline.datamanager.dataparser.tau_track": 2})
+    config.set_timestamp()
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    meta = trainer.pipeline.datamanager.train_dataparser_outputs.metadata
+    assert meta["point_features_from"] == "partition"
+    known = meta["points3D_features_known"].numpy()
+    planarity = trainer.pipeline.model.planarity.detach()[:, 0].numpy()
+    assert np.array_equal(planarity[known], meta["points3D_planarity"].float().numpy()[known])
