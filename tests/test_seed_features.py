@@ -106,6 +106,7 @@ def test_the_model_sets_the_seed_features_it_read_from_the_files(tiny_scene, par
 def test_the_model_reads_no_file(tiny_scene, parts, monkeypatch):
     """Set up from the metadata alone: neither the partition nor the COLMAP model is opened."""
     meta = _meta(tiny_scene, partition=parts)
+    import stars_gs_ns.data.seed_features as seed_features
     import stars_gs_ns.partition.compute as compute
     import stars_gs_ns.partition.io as io
 
@@ -113,7 +114,9 @@ def test_the_model_reads_no_file(tiny_scene, parts, monkeypatch):
         raise AssertionError("the model read a file")
 
     for mod, name in ((io, "load_partition_points"), (io, "load_partition"), (io, "load_colmap"),
-                      (compute, "seed_point_features")):
+                      (compute, "seed_point_features"), (seed_features, "add_point_features"),
+                      (seed_features, "add_partition_features"), (seed_features, "seed_point_features"),
+                      (seed_features, "partition_point_features")):
         monkeypatch.setattr(mod, name, refuse)
     model = _model(meta)
     assert model.num_points == len(meta["points3D_ids"])
@@ -137,6 +140,15 @@ def test_a_missing_partition_is_one_line(tiny_scene, tmp_path):
     with pytest.raises(StarsDataError, match=r"no partition in .*nope.*run `stars-gs partition") as err:
         _meta(tiny_scene, partition=tmp_path / "nope")
     assert "\n" not in str(err.value)
+
+
+def test_another_scenes_partition_is_one_line(tiny_scene, parts, tmp_path):
+    from stars_gs_ns.synthetic.tiny import make_tiny_scene
+
+    other = make_tiny_scene(tmp_path / "other", seed=1)
+    with pytest.raises(StarsDataError, match="was made from another scene") as err:
+        _meta(other, partition=parts)
+    assert "\n" not in str(err.value) and str(parts) in str(err.value)
 
 
 def test_the_trainer_seeds_from_the_models_partition_option(tiny_scene, parts, tmp_path):

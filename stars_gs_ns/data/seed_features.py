@@ -97,14 +97,14 @@ def add_partition_features(metadata: Dict, partition: Path) -> Dict:
         raise StarsDataError(f"the partition {folder} seeds the Gaussians through the stars-colmap dataparser "
                              "(it records COLMAP point ids); train with `stars-colmap`")
     model_dir = metadata.get("colmap_model_dir")
-    check_partition_scene(load_partition(folder), folder, None if model_dir is None else Path(model_dir))
     ids = np.asarray(metadata["points3D_ids"])
-    shape, hit = partition_point_features(folder, ids)
-    shape["normal"][hit] = shape["normal"][hit] @ _rotation(metadata).T
-    try:
+    try:  # a partition of another scene, or one sharing too few points with these seeds
+        check_partition_scene(load_partition(folder), folder, None if model_dir is None else Path(model_dir))
+        shape, hit = partition_point_features(folder, ids)
         diagonal = partition_diagonal(folder, metadata)
     except ValueError as exc:
         raise StarsDataError(str(exc)) from exc
+    shape["normal"][hit] = shape["normal"][hit] @ _rotation(metadata).T
     metadata.update(_tensors(shape, hit))
     metadata[DIAGONAL] = diagonal
     metadata[SOURCE] = "partition"
