@@ -59,7 +59,7 @@ def main() -> None:
     model, opts = make_model(args.gaussians, "graph", device)
     model.train()
     model.step_cb(opts, 1)  # builds the graph
-    edges64 = model.neighbourhood.edges
+    edges64 = model.neighbourhood.graph.edges
     edges32 = edges64.to(torch.int32)
     means = model.means.detach()
     n = len(means)
@@ -69,7 +69,7 @@ def main() -> None:
         torch.cuda.synchronize()
     adj_ms = 1000 * (time.perf_counter() - t0)
     normals = F.normalize(gaussian_normals(model.quats.detach(), torch.exp(model.scales.detach())), dim=-1)
-    scale = model.neighbourhood.length_scale(model.gauss_params)
+    scale = model.neighbourhood.graph.length_scale
     ref_losses = losses.graph_losses_and_grads(means, normals, edges64, scale)
     ref_sums = kernels.neighbour_sums_torch(normals, edges64)
     compiled_losses = CompiledOnCuda(losses.graph_losses_and_grads)

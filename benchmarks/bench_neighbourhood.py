@@ -129,7 +129,7 @@ def finish_mode(st: dict, profile: int = 0, phases: int = 0, trace: str = "") ->
         print(f"-- {mode}: host-device syncs in one step: " + (", ".join(f"{n}x {w}" for w, n in syncs) or "none"))
     if "graph" in mode and device == "cuda":  # what actually ran: a failed compile or capture falls back
         print(f"-- {mode}: fast path {model.neighbourhood.fast_path}")
-    edges = 0 if model.neighbourhood.edges is None else len(model.neighbourhood.edges)
+    edges = 0 if model.neighbourhood.graph is None else len(model.neighbourhood.graph.edges)
     return dict(mode=mode, times=list(st["times"]), build_s=st["build_s"] if "graph" in mode else 0.0, edges=edges,
                 ops=ops, first_s=st["first_s"], phases=split)
 
@@ -173,7 +173,7 @@ def _render_and_step(model, opts, cam, image, step: int, mark=lambda name: None)
     mark("loss")
     sum(losses.values()).backward()
     mark("backward")
-    opts.optimizer_step_all()
+    model.optimizer_step(opts.optimizer_step_all)
     mark("optimizer")
     opts.zero_grad_all()
     mark("zero_grad")
@@ -291,7 +291,7 @@ def check_compile(n: int, steps: int, W: int, H: int, device: str) -> None:
             for step in range(1, steps + 1):
                 model.step_cb(opts, step)
                 _render_and_step(model, opts, cam, image, step)
-            runs[mode] = (model, model.neighbourhood._terms[1][:2])  # (L_nor, L_tan) of the last step
+            runs[mode] = (model, model.neighbourhood._ahead.terms[:2])  # (L_nor, L_tan) of the last step
         ref = runs["graph-eager"][0]
         for mode, (m, l) in runs.items():
             # after densification the counts may differ by a few (rounding decides borderline

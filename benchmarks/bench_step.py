@@ -73,11 +73,9 @@ def resize(trainer, n: int, seed: int = 0) -> None:
             t[cur:] += jitter[cur:]
         new[k] = torch.nn.Parameter(t, requires_grad=v.requires_grad)
     model.gauss_params = torch.nn.ParameterDict(new)
-    trainer.optimizers.__init__(trainer.optimizers.config, trainer.pipeline.get_param_groups())
+    trainer.optimizers.__init__(trainer.optimizers.config, trainer.pipeline.get_param_groups(), model)
     model.strategy_state = model.strategy.initialize_state(scene_scale=1.0)
-    nb = getattr(model, "neighbourhood", None)
-    if nb is not None:
-        nb.edges, nb.nodes = None, -1  # rebuilt over the new Gaussians at the next step
+    model.neighbourhood.graph = None  # rebuilt over the new Gaussians at the next step
     # no densification or reset inside the measurement; the per-step statistics still run
     model.strategy.refine_every = model.strategy.reset_every = 10**9
     model.strategy.refine_stop_iter = 10**9

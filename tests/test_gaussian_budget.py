@@ -95,7 +95,7 @@ def _train(model, opts, steps=10, on_prune=None):
         model.step_cb(opts, step)
         out = model.get_outputs(cam)
         sum(model.get_loss_dict(out, {"image": torch.full((32, 48, 3), 0.5)}).values()).backward()
-        opts.optimizer_step_all()
+        model.optimizer_step(opts.optimizer_step_all)
         opts.zero_grad_all()
         refine = densify.refines_at(model.strategy, step)
         if refine:
@@ -106,7 +106,7 @@ def _train(model, opts, steps=10, on_prune=None):
         for name in STRUCTURE_ATTRIBUTES:
             assert model.gauss_params[name].shape[0] == model.num_points, name
         assert model.strategy_state["grad2d"].shape[0] == model.num_points
-        e = getattr(model, "neighbourhood", None) and model.neighbourhood.edges
+        e = model.neighbourhood.graph and model.neighbourhood.graph.edges
         assert e is None or e.numel() == 0 or (int(e.min()) >= 0 and int(e.max()) < model.num_points)
         if refine and on_prune is not None:
             on_prune(before, model)
@@ -162,13 +162,13 @@ def test_budget_with_the_graph_keeps_the_graph_and_attributes_on_the_survivors(r
     model, opts = _model(max_gaussians=CAP)
     counts = _train(model, opts)  # asserts, each step, edges within the current Gaussians
     assert max(counts) <= CAP and counts[-1] == CAP and len(recorded) == 2
-    edges = model.neighbourhood.edges
-    assert edges is not None and edges.numel() > 0 and model.neighbourhood.nodes == CAP
+    edges = model.neighbourhood.graph.edges
+    assert edges.numel() > 0 and model.neighbourhood.graph.nodes == CAP
     # optimizer moments were sliced with the rows: one more Adam step works
     model.step_cb(opts, 10)
     out = model.get_outputs(_nadir_camera())
     sum(model.get_loss_dict(out, {"image": torch.full((32, 48, 3), 0.5)}).values()).backward()
-    opts.optimizer_step_all()
+    model.optimizer_step(opts.optimizer_step_all)
     state = opts.optimizers["means"].state[model.means]
     assert state["exp_avg"].shape == model.means.shape
 

@@ -153,7 +153,7 @@ def test_structure_attributes_follow_densification_and_reload():
         model.step_cb(opts, step)
         out = model.get_outputs(cam)
         out["rgb"].mean().backward()
-        opts.optimizer_step_all()
+        model.optimizer_step(opts.optimizer_step_all)
         opts.zero_grad_all()
         model.step_post_backward(step)
     n = model.num_points

@@ -335,41 +335,86 @@ def test_disabled_or_unit_weights_are_bit_identical(dtype):
         assert torch.equal(mod_t[k], plain_t[k])
 
 
-def test_hooks_match_explicit_step():
+def _hooked_reference(modulator, optimizers, edges):
+    """The modulation as optimizer step hooks ran it before the step called it explicitly: each
+    geometric tensor snapshotted just before its own optimizer steps, the commit after the last."""
+    snap, handles = {}, []
+
+    def pre(name):
+        return lambda opt, args, kwargs: snap.__setitem__(name, opt.param_groups[0]["params"][0].detach().clone())
+
+    def post(name):
+        def hook(opt, args, kwargs):
+            if len(snap) == 3 and name == modulator.quats:
+                modulator.commit(optimizers, dict(snap), edges)
+                snap.clear()
+        return hook
+
+    for name in modulator.names:
+        handles += [optimizers[name].register_step_pre_hook(pre(name)),
+                    optimizers[name].register_step_post_hook(post(name))]
+    return handles
+
+
+def test_explicit_step_equals_the_step_hooks_it_replaced_and_commits_once_a_step():
+    """`ModulatedStep.step(optimizers, edges, step_fn)` around the optimizers' step gives, bit for
+    bit, what the step hooks gave, commits exactly once per step, and leaves no hook behind."""
     params, edges = _scene()
     grads = _grads(params)
     explicit_t, explicit_o = _optimizers(params)
     hooked_t, hooked_o = _optimizers(params)
-    handles = ModulatedStep().attach(hooked_o, lambda: edges)
-    for _ in range(3):
+    reference = ModulatedStep()
+    handles = _hooked_reference(reference, hooked_o, edges)
+    explicit = ModulatedStep()
+    commits = []
+    real_commit = explicit.commit
+    explicit.commit = lambda *a: commits.append(1) or real_commit(*a)
+    for step in range(3):
         _set_grads(explicit_t, grads)
-        ModulatedStep().step(explicit_o, edges)
+        w = explicit.step(explicit_o, edges, lambda: [o.step() for o in explicit_o.values()])
         _set_grads(hooked_t, grads)
-        for o in hooked_o.values():  # how nerfstudio's Optimizers.optimizer_step_all steps
+        for o in hooked_o.values():  # how nerfstudio's Optimizers steps them
             o.step()
+        assert len(commits) == step + 1 and w is explicit.last_weights and (w < 0.99).any()
+        assert torch.equal(explicit.last_weights, reference.last_weights)
     for k in explicit_t:
-        assert torch.equal(hooked_t[k], explicit_t[k])
+        assert torch.equal(hooked_t[k], explicit_t[k]), k
     for h in handles:
         h.remove()
+    assert all(not o._optimizer_step_pre_hooks and not o._optimizer_step_post_hooks for o in explicit_o.values())
+
+
+def test_a_geometric_tensor_without_gradient_leaves_the_step_unmodulated():
+    """nerfstudio skips an optimizer whose tensor has no gradient; with no provisional update of it
+    there is nothing to scale, so the step is the plain one."""
+    params, edges = _scene()
+    grads = _grads(params)
+    plain_t, plain_o = _optimizers(params)
+    mod_t, mod_o = _optimizers(params)
+    for t in (plain_t, mod_t):
+        _set_grads(t, grads)
+        t["quats"].grad = None
+    for o in plain_o.values():
+        o.step()
+    assert ModulatedStep().step(mod_o, edges) is None
+    for k in plain_t:
+        assert torch.equal(mod_t[k], plain_t[k]), k
 
 
 def test_persistent_snapshot_buffers_train_like_fresh_copies():
     """The fused commit keeps the snapshots in buffers reused across steps (a CUDA graph replays fixed
-    addresses): through the hooks the result must be bit-identical to fresh copies, the buffers
-    must be reused while the shape stays, and a new row count must get a new buffer."""
+    addresses): the result must be bit-identical to fresh copies, the buffers must be reused while
+    the shape stays, and a new row count must get a new buffer."""
     params, edges = _scene()
     grads = _grads(params)
     fresh_t, fresh_o = _optimizers(params)
     kept_t, kept_o = _optimizers(params)
-    ModulatedStep().attach(fresh_o, lambda: edges)
-    kept = ModulatedStep(fused=True)
-    kept.attach(kept_o, lambda: edges)
+    fresh, kept = ModulatedStep(), ModulatedStep(fused=True)
     seen = []
     for _ in range(3):
-        for t, o in ((fresh_t, fresh_o), (kept_t, kept_o)):
+        for t, o, m in ((fresh_t, fresh_o, fresh), (kept_t, kept_o, kept)):
             _set_grads(t, grads)
-            for opt in o.values():
-                opt.step()
+            m.step(o, edges)
         seen.append({k: v.data_ptr() for k, v in kept._buffers.items()})
     assert seen[0] == seen[2] and set(seen[0]) == {"means", "scales", "quats"}
     for k in fresh_t:

@@ -72,12 +72,12 @@ def _train(model, opts, steps, cam):
         metrics = model.get_metrics_dict(out, batch)  # as nerfstudio's pipeline: metrics, then losses
         loss_dict = model.get_loss_dict(out, batch, metrics)
         sum(loss_dict.values()).backward()
-        opts.optimizer_step_all()
+        model.optimizer_step(opts.optimizer_step_all)
         opts.zero_grad_all()
         model.step_post_backward(step)
         # L_nor and L_tan are logged unweighted as metrics; the loss is lambda (L_nor + L_tan)
         losses.append({k: float(v) for k, v in {**loss_dict, **metrics}.items() if k != "gaussian_count"})
-        e = model.neighbourhood.edges
+        e = model.neighbourhood.graph.edges
         assert e is not None and (e.numel() == 0 or (int(e.min()) >= 0 and int(e.max()) < model.num_points))
     return losses
 
@@ -100,11 +100,11 @@ def test_graph_follows_densification_and_losses_decrease():
     # after every Gaussian doubled twice, the incremental graph is still local (edges within the
     # radius) and about as connected as a rebuild; its candidate restriction is tested in
     # test_neighbourhood_graph against the documented rule
-    inc = model.neighbourhood.edges
-    r = model.neighbourhood.radius_used
+    inc = model.neighbourhood.graph.edges
+    r = model.neighbourhood.graph.radius
     # within the radius when made; the Gaussians have moved a little since the last update
     assert (model.means[inc[:, 0]] - model.means[inc[:, 1]]).norm(dim=-1).max() < 1.5 * r
-    rebuilt = model.neighbourhood.rebuild(model.gauss_params, model.step)
+    rebuilt = model.neighbourhood.rebuild(model.gauss_params, model.step).edges
     assert 0.3 * len(rebuilt) < len(inc) < 3 * len(rebuilt), (len(inc), len(rebuilt))
 
 
@@ -129,7 +129,7 @@ def _train_plain(model, opts, steps, cam):
         model.step_cb(opts, step)
         out = model.get_outputs(cam)
         sum(model.get_loss_dict(out, {"image": torch.full((32, 48, 3), 0.5)}).values()).backward()
-        opts.optimizer_step_all()
+        model.optimizer_step(opts.optimizer_step_all)
         opts.zero_grad_all()
         model.step_post_backward(step)
 
@@ -231,23 +231,31 @@ def test_accel_auto_trains_like_eager_through_densification():
         assert torch.allclose(a.gauss_params[name], b.gauss_params[name], atol=1e-4, rtol=1e-4), name
 
 
-def test_accel_auto_gives_the_passes_the_adjacency_once_per_graph(monkeypatch):
-    """Where the kernels run (pretended here), the per-step passes read `kernels.adjacency` of the
-    current graph, made once per graph and again after the graph changes; eager: the edge list."""
+def test_accel_auto_gives_the_passes_the_adjacency_of_each_graph(monkeypatch):
+    """Where the kernels run (pretended here), each graph value carries `kernels.adjacency` of its
+    edges, made with it, and the per-step passes read it; a new graph (the carry-over after
+    densification) has its own; eager, or where the kernels do not run: the edge list."""
     from stars_gs_ns.neighbourhood import kernels
 
     model, _ = _model()
     nbr = model.neighbourhood
-    edges = nbr.rebuild(model.gauss_params, model.step)
-    assert torch.equal(nbr.step_graph(edges), edges)  # CPU: the edge list
+    graph = nbr.rebuild(model.gauss_params, model.step)
+    assert graph.adjacency is None and graph.passes is graph.edges  # CPU: the edge list
     monkeypatch.setattr(kernels, "usable", lambda device: True)
-    adj = nbr.step_graph(edges)
-    assert torch.equal(adj, kernels.adjacency(edges, model.num_points)) and nbr.step_graph(edges) is adj
-    other = edges[: len(edges) // 2].clone()
-    assert torch.equal(nbr.step_graph(other), kernels.adjacency(other, model.num_points))
+    graph = nbr.rebuild(model.gauss_params, model.step)
+    assert torch.equal(graph.adjacency, kernels.adjacency(graph.edges, model.num_points))
+    assert graph.passes is graph.adjacency and nbr.current_graph(model.gauss_params, model.step) is graph
+    n = model.num_points
+    parent = torch.cat([torch.arange(n), torch.arange(n // 2)])  # a clone of every other row
+    for name in ("means", "quats", "scales", "curvature"):
+        model.gauss_params[name] = torch.nn.Parameter(model.gauss_params[name].detach()[parent])
+    nbr.after_densify(model.gauss_params, parent, n)
+    carried = nbr.graph
+    assert carried is not graph and carried.nodes == len(parent) and carried.radius == graph.radius
+    assert torch.equal(carried.adjacency, kernels.adjacency(carried.edges, len(parent)))
     eager, _ = _model(accel="eager")
-    edges = eager.neighbourhood.rebuild(eager.gauss_params, eager.step)
-    assert eager.neighbourhood.step_graph(edges) is edges
+    graph = eager.neighbourhood.rebuild(eager.gauss_params, eager.step)
+    assert graph.adjacency is None and graph.passes is graph.edges
 
 
 def test_graph_loss_gradient_is_the_autograd_gradient_of_the_edge_losses():
@@ -263,7 +271,8 @@ def test_graph_loss_gradient_is_the_autograd_gradient_of_the_edge_losses():
     loss = model.get_loss_dict(out, {"image": torch.full((32, 48, 3), 0.5)})["nbr_graph"]
     got = torch.autograd.grad(loss, (model.means, model.quats))
     lam = model.neighbourhood.weight(model.step)
-    l_nor, l_tan = graph_losses(model.means, model.gaussian_normals(), model.neighbourhood.edges, model.neighbourhood.length_scale(model.gauss_params))
+    graph = model.neighbourhood.graph
+    l_nor, l_tan = graph_losses(model.means, model.gaussian_normals(), graph.edges, graph.length_scale)
     want = torch.autograd.grad(lam * (l_nor + l_tan), (model.means, model.quats))
     assert 0 < lam < 0.3 and torch.allclose(loss, lam * (l_nor + l_tan))
     for a, b in zip(got, want):
@@ -271,20 +280,20 @@ def test_graph_loss_gradient_is_the_autograd_gradient_of_the_edge_losses():
 
 
 def test_graph_terms_computed_ahead_are_dropped_when_the_gaussians_changed():
-    """The terms launched at step_cb are keyed by the tensors and their version counters: an
+    """The terms launched at step_cb are kept with the graph and the tensors' version counters: an
     in-place write (or a new tensor) in between makes get_loss_dict recompute them."""
     from stars_gs_ns.neighbourhood.accel import edge_losses_and_grads
 
     model, opts = _model()
     model.train()
     model.step_cb(opts, 2)
-    ahead = model.neighbourhood._terms[1]
+    ahead = model.neighbourhood._ahead.terms
     assert model.neighbourhood.terms(model.gauss_params, model.step) is ahead  # unchanged inputs: the launched result is used
     with torch.no_grad():
         model.means.mul_(1.5)
     now = model.neighbourhood.terms(model.gauss_params, model.step)
-    want = edge_losses_and_grads(model.means.detach(), model.quats.detach(), model.scales.detach(), model.neighbourhood.edges,
-                                 model.neighbourhood.length_scale(model.gauss_params))
+    want = edge_losses_and_grads(model.means.detach(), model.quats.detach(), model.scales.detach(), model.neighbourhood.graph.edges,
+                                 model.neighbourhood.graph.length_scale)
     assert now is not ahead and not torch.equal(now[1], ahead[1])
     for a, b in zip(now, want):
         assert torch.equal(a, b)
@@ -357,10 +366,10 @@ def test_graph_scores_edges_by_curvature_not_planarity():
     g = torch.Generator().manual_seed(5)
     model.gauss_params["planarity"].data = torch.rand(150, 1, generator=g)
     model.gauss_params["curvature"].data = torch.rand(150, 1, generator=g) / 3
-    edges = model.neighbourhood.rebuild(model.gauss_params, model.step)
+    edges = model.neighbourhood.rebuild(model.gauss_params, model.step).edges
     args = (model.means.detach(), model.gaussian_normals().detach())
     nbr = model.config.neighbourhood
-    kw = dict(k=nbr.k, r_max=model.neighbourhood.radius_used, keep_fraction=nbr.keep_fraction)
+    kw = dict(k=nbr.k, r_max=model.neighbourhood.graph.radius, keep_fraction=nbr.keep_fraction)
     assert torch.equal(edges, build_graph(*args, model.curvature[:, 0], **kw))
     assert not torch.equal(edges, build_graph(*args, model.planarity[:, 0], **kw))
 
@@ -401,14 +410,14 @@ def test_paper_forms_of_the_graph_loss_and_radius():
         model.step_cb(opts, 5)
         out = model.get_outputs(cam)
         loss = model.get_loss_dict(out, {"image": out["rgb"].detach()})
-        edges, means, normals = model.neighbourhood.edges, model.means.detach(), model.gaussian_normals().detach()
-        scale = 1.0 if reduction == "sum" else float(model.neighbourhood.length_scale(model.gauss_params))
+        edges, means, normals = model.neighbourhood.graph.edges, model.means.detach(), model.gaussian_normals().detach()
+        scale = 1.0 if reduction == "sum" else float(model.neighbourhood.graph.length_scale)
         l_nor, l_tan = graph_losses(means, normals, edges, scale)
         n_e = 2 * len(edges) if reduction == "sum" else 1
         want = model.neighbourhood.weight(model.step) * n_e * (l_nor + l_tan)
         assert torch.allclose(loss["nbr_graph"].detach(), want, rtol=1e-3), (reduction, loss["nbr_graph"], want)
         if reduction == "sum":
-            assert float(model.neighbourhood.length_scale(model.gauss_params)) == 1.0 and len(edges) > 10
+            assert float(model.neighbourhood.graph.length_scale) == 1.0 and len(edges) > 10
     model.config.neighbourhood.radius_from = "diagonal"
     means = model.means.detach()
     assert abs(model.neighbourhood.radius(model.gauss_params) - 0.005 * float((means.amax(0) - means.amin(0)).norm())) < 1e-9

@@ -211,7 +211,7 @@ def test_sum_reduction_is_the_papers_double_sum_over_i_and_j_in_n_i():
     strategy = NeighbourhoodConfig(loss_reduction="sum", start=0, ramp=0, lambda_max=1.0, rebuild_every=0,
                                    r_max=0.5).setup(accel="eager")
     got = float(strategy.loss(params, 1, {})["nbr_graph"])
-    edges = strategy.edges
+    edges = strategy.graph.edges
     assert edges.shape[0] > 10
     neighbours = {i: set() for i in range(params["means"].shape[0])}
     for i, j in edges.tolist():

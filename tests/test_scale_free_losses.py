@@ -49,7 +49,7 @@ def _losses(scale: float, steps: int = 1, **overrides):
         loss = model.get_loss_dict(out, {"image": image})
         history.append({k: float(v) for k, v in loss.items()})
         sum(loss.values()).backward()
-        opts.optimizer_step_all()
+        model.optimizer_step(opts.optimizer_step_all)
         opts.zero_grad_all()
         model.step_post_backward(step)
     return history

@@ -139,7 +139,7 @@ def test_short_training_lowers_opacity_entropy_and_depth_variance():
             loss = model.get_loss_dict(out, {"image": image})
             assert ("surf_bin" in loss) == (mode != "none")
             sum(loss.values()).backward()
-            opts.optimizer_step_all()
+            model.optimizer_step(opts.optimizer_step_all)
             opts.zero_grad_all()
             model.step_post_backward(step)
         model.eval()

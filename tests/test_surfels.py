@@ -111,6 +111,6 @@ def test_training_runs_the_graph_l_bin_and_2dgs_losses(trained):
         assert key in late and late[key] > 0, (key, late)
     assert "surf_var" not in late  # no depth-squared channel in the 2DGS pass
     assert model.num_points > trained["init"]["n"]  # densified, and the graph kept up with it
-    edges = model.neighbourhood.edges
+    edges = model.neighbourhood.graph.edges
     assert edges is not None and int(edges.max()) < model.num_points
     assert torch.isfinite(model.means).all() and torch.isfinite(model.quats).all()

@@ -42,7 +42,7 @@ from stars_gs_ns.geometry.gaussians import gaussian_normals, quats_from_normals
 from stars_gs_ns.model import budget, camera_tensors, densify
 from stars_gs_ns.model.ray_bundle import camera_from_ray_bundle
 from stars_gs_ns.model.schedule import follow_run_length, schedule_line
-from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig
+from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig, NeighbourhoodStrategy
 from stars_gs_ns.partition.compute import seed_point_features
 from stars_gs_ns.partition.features import DENSITY_QUANTILE, covariance_features
 from stars_gs_ns.partition.io import apply_partition_features, partition_diagonal, scene_diagonal
@@ -221,9 +221,9 @@ class StarsBaseModel(SplatfactoModel, metaclass=abc.ABCMeta):
         self.metrics_due = True
         """Whether this training step computes its metrics (the stars-gs trainer clears it on the
         steps the writer does not log, with `accel` auto)."""
-        self._make_strategy()
-        self.neighbourhood = cfg.neighbourhood.setup(accel=cfg.accel)
-        self.neighbourhood.scene_diagonal = scene_diag
+        neighbourhood = cfg.neighbourhood.setup(accel=cfg.accel)
+        neighbourhood.scene_diagonal = scene_diag
+        self._make_strategy(neighbourhood)
 
     def get_training_callbacks(self, training_callback_attributes):
         trainer = getattr(training_callback_attributes, "trainer", None)
@@ -245,10 +245,20 @@ class StarsBaseModel(SplatfactoModel, metaclass=abc.ABCMeta):
         CONSOLE.log(schedule_line(cfg, iterations))
         return changed
 
-    def _make_strategy(self) -> None:
+    def _make_strategy(self, neighbourhood: Optional[NeighbourhoodStrategy] = None) -> None:
+        """The strategy (and a fresh state) from the config; the neighbourhood, with its graph, is
+        the current strategy's unless one is given."""
         cfg = self.config
-        self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key, steady=self.sync_free_step)
+        if neighbourhood is None:
+            neighbourhood = self.strategy.neighbourhood
+        self.strategy = densify.make_strategy(cfg, self.num_train_data, self.gradient_key, steady=self.sync_free_step,
+                                              neighbourhood=neighbourhood, structure=STRUCTURE_ATTRIBUTES)
         self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
+
+    @property
+    def neighbourhood(self) -> NeighbourhoodStrategy:
+        """The strategy's neighbourhood part (its graph, losses and modulation), for inspection."""
+        return self.strategy.neighbourhood
 
     def _seed_features(self, means: torch.Tensor, meta: Dict, seed_rows: Optional[torch.Tensor],
                        from_colmap: bool) -> Dict:
@@ -374,20 +384,16 @@ class StarsBaseModel(SplatfactoModel, metaclass=abc.ABCMeta):
 
     def step_cb(self, optimizers, step):
         super().step_cb(optimizers, step)
-        self.neighbourhood.step_begin(self.gauss_params, optimizers.optimizers, self.step, self.training)
+        self.strategy.step_begin(self.gauss_params, self.step, self.training)
+
+    def optimizer_step(self, step_fn: Optional[Callable[[], None]] = None) -> None:
+        """The training step's optimizer step: `step_fn` steps the optimizers (default: each of the
+        model's `step()`), with the update modulation around it. The stars-gs trainer takes its step
+        through here; a loop of one's own calls it in place of stepping the optimizers."""
+        self.strategy.optimizer_step(self.optimizers, self.step, step_fn)
 
     def step_post_backward(self, step):
-        n_old = self.num_points
-        if densify.refines_at(self.strategy, self.step):
-            self.neighbourhood.join()  # densification resizes what side-stream work reads
-        try:
-            parent = densify.densify(self.strategy, self.strategy_state, self.gauss_params, self.optimizers, self.step,
-                                     self.info, STRUCTURE_ATTRIBUTES, self.config.max_gaussians)
-        finally:
-            # whatever reads the Gaussians next (checkpoint, eval, the next step) runs after the commit
-            self.neighbourhood.join()
-        if parent is not None:
-            self.neighbourhood.after_densify(self.gauss_params, parent, n_old, STRUCTURE_ATTRIBUTES)
+        self.strategy.step_post_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
 
     # ---------------------------------------------------------------- losses
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
@@ -405,7 +411,7 @@ class StarsBaseModel(SplatfactoModel, metaclass=abc.ABCMeta):
         if self.training and self.config.flat_lambda > 0 and self.step >= self.config.flat_start_step:
             loss["flat"] = self.config.flat_lambda * flatness_loss(torch.exp(self.scales))
         if self.training:
-            loss.update(self.neighbourhood.loss(self.gauss_params, self.step, outputs, self.last_K))
+            loss.update(self.strategy.loss(self.gauss_params, self.step, outputs, self.last_K))
         return loss
 
     def _surface_losses(self, outputs, surf: float) -> Dict[str, torch.Tensor]:
@@ -424,7 +430,7 @@ class StarsBaseModel(SplatfactoModel, metaclass=abc.ABCMeta):
             return {}
         metrics = super().get_metrics_dict(outputs, batch)
         if self.training:
-            metrics.update(self.neighbourhood.metrics(self.gauss_params, self.step))
+            metrics.update(self.strategy.metrics(self.gauss_params, self.step))
         if "mask" in batch:  # region runs: training PSNR over the region's pixels
             metrics["psnr"] = masked_psnr(outputs["rgb"], self.composite_with_background(
                 self.get_gt_img(batch["image"]), outputs["background"]),

@@ -1,16 +1,22 @@
-"""Densification through gsplat's DefaultStrategy that tracks every Gaussian's parent row and holds
-the Gaussian budget.
+"""The model's one strategy: gsplat's DefaultStrategy, with the neighbourhood graph, the structure
+attributes and the Gaussian budget kept in step with its densification.
 
-gsplat grows, splits and prunes `params` through their optimizers; the structure attributes
-(planarity, curvature) have none, so they sit out the strategy call and follow their parent rows
-afterwards. The parent of each row comes from a temporary column of row indices carried through
-the call like any other attribute (float64: exact to 2^53); the budget prune runs while it is still
-carried, so survivors keep their parents.
+`StarsStrategy` is what the model calls at each stage of a training step (docs/layout.md, "One
+training step"): gsplat's `step_pre_backward` / `step_post_backward` as they are, and the
+neighbourhood's `step_begin`, `loss`, `metrics` and `optimizer_step` around them
+(`neighbourhood.strategy.NeighbourhoodStrategy`, which holds the graph).
+
+Parents. gsplat's ops (`duplicate`, `split`, `remove`) apply their masks to every tensor of the
+strategy state as they do to the parameters' rows. On a refine step the state carries one more
+tensor, the row indices before the step (`PARENT`), so afterwards it holds each row's parent row:
+the graph and the structure attributes (planarity, curvature: no optimizer, so they sit out the
+ops) follow it. The budget prune runs while it is still carried.
 """
 
 from __future__ import annotations
 
-from typing import Dict, Optional, Sequence
+from dataclasses import dataclass, field
+from typing import Callable, Dict, Mapping, Optional, Sequence, Tuple
 
 import torch
 from gsplat.strategy import DefaultStrategy
@@ -18,10 +24,15 @@ from gsplat.strategy import ops as strategy_ops
 from torch.nn import Parameter
 
 from stars_gs_ns.model import budget
+from stars_gs_ns.neighbourhood.strategy import NeighbourhoodConfig, NeighbourhoodStrategy
+
+PARENT = "parent"
+"""The strategy state's entry that holds each row's row before the step, during a refine step."""
 
 
+@dataclass
 class SteadyStrategy(DefaultStrategy):
-    """gsplat's DefaultStrategy whose per-step statistics never wait on the GPU.
+    """gsplat's DefaultStrategy whose per-step statistics never wait on the GPU (with `steady`).
 
     gsplat gathers the visible Gaussians with `torch.where(radii > 0)` (a host sync every step, to
     size the result); this update runs over all Gaussians and masks instead. With one camera per
@@ -29,8 +40,11 @@ class SteadyStrategy(DefaultStrategy):
     same rows, the other rows get exact zeros.
     """
 
+    steady: bool = True
+    """False: gsplat's own statistics update (the reference)."""
+
     def _update_state(self, params, state, info, packed: bool = False):
-        if packed:  # packed renders carry their ids already: gsplat's own update
+        if packed or not self.steady:  # packed renders carry their ids already: gsplat's own update
             return super()._update_state(params, state, info, packed=packed)
         raw = info[self.key_for_gradient]
         grads = (raw.absgrad if self.absgrad else raw.grad).clone()  # [C, N, 2]
@@ -51,10 +65,72 @@ class SteadyStrategy(DefaultStrategy):
             state["radii"] = torch.where(seen, torch.maximum(state["radii"], size), state["radii"]).amax(0)
 
 
-def make_strategy(cfg, num_train_data: int, key_for_gradient: str, steady: bool = False) -> DefaultStrategy:
-    """Splatfacto's DefaultStrategy from a model config (its densification and reset schedule);
-    `steady`: its sync-free form (:class:`SteadyStrategy`, the same statistics)."""
-    return (SteadyStrategy if steady else DefaultStrategy)(
+def _no_neighbourhood() -> NeighbourhoodStrategy:
+    return NeighbourhoodConfig(mode="off").setup(accel="eager")
+
+
+@dataclass
+class StarsStrategy(SteadyStrategy):
+    """gsplat's densification (its decisions unchanged) with the neighbourhood's step around it, the
+    structure attributes following their parents and the budget after each refine step."""
+
+    max_gaussians: Optional[int] = None
+    """The Gaussian budget (`enforce_budget`); None: none."""
+    structure: Tuple[str, ...] = ()
+    """Entries of `params` [N, 1] without an optimizer that follow their parent rows."""
+    neighbourhood: NeighbourhoodStrategy = field(default_factory=_no_neighbourhood, repr=False, compare=False)
+
+    # ---------------------------------------------------------------- the neighbourhood's stages
+    def step_begin(self, params: Mapping[str, torch.Tensor], step: int, training: bool = True) -> None:
+        """Before the render (`NeighbourhoodStrategy.step_begin`)."""
+        self.neighbourhood.step_begin(params, step, training)
+
+    def needs_geometry(self, step: int) -> bool:
+        return self.neighbourhood.needs_geometry(step)
+
+    def loss(self, params, step: int, outputs, K=None) -> Dict[str, torch.Tensor]:
+        return self.neighbourhood.loss(params, step, outputs, K)
+
+    def metrics(self, params, step: int) -> Dict[str, torch.Tensor]:
+        return self.neighbourhood.metrics(params, step)
+
+    def optimizer_step(self, optimizers: Mapping[str, torch.optim.Optimizer], step: int,
+                       step_fn: Optional[Callable[[], None]] = None) -> Optional[torch.Tensor]:
+        """The optimizers' step (`step_fn`) with the update modulation around it."""
+        return self.neighbourhood.optimizer_step(optimizers, step, step_fn)
+
+    # ---------------------------------------------------------------- densification
+    def step_post_backward(self, params, optimizers, state, step, info, packed: bool = False
+                           ) -> Optional[torch.Tensor]:
+        """gsplat's step_post_backward, then the budget, the structure attributes and the graph
+        following the parent rows. Returns each new row's parent row [N_new] at a step that refines
+        (`refines_at`), else None (only statistics were accumulated)."""
+        if not refines_at(self, step):
+            super().step_post_backward(params, optimizers, state, step, info, packed=packed)
+            self.neighbourhood.step_end()
+            return None
+        self.neighbourhood.step_end()  # densification resizes what side-stream work reads
+        n_old = params["means"].shape[0]
+        kept = {name: params.pop(name) for name in self.structure}
+        state[PARENT] = torch.arange(n_old, device=params["means"].device)
+        try:
+            super().step_post_backward(params, optimizers, state, step, info, packed=packed)
+            enforce_budget(params, optimizers, state, self.max_gaussians, step, self.verbose)
+        finally:
+            parent = state.pop(PARENT)
+            for name, value in kept.items():
+                params[name] = Parameter(value.detach()[parent], requires_grad=False)
+        self.neighbourhood.after_densify(params, parent, n_old, self.structure)
+        return parent
+
+
+def make_strategy(cfg, num_train_data: int, key_for_gradient: str, steady: bool = False,
+                  neighbourhood: Optional[NeighbourhoodStrategy] = None,
+                  structure: Sequence[str] = ()) -> StarsStrategy:
+    """The model's strategy from its config: splatfacto's DefaultStrategy options (its densification
+    and reset schedule), the budget, and the model's `neighbourhood` and `structure` attributes;
+    `steady`: the sync-free statistics (:class:`SteadyStrategy`, the same values)."""
+    return StarsStrategy(
         prune_opa=cfg.cull_alpha_thresh,
         grow_grad2d=cfg.densify_grad_thresh,
         grow_scale3d=cfg.densify_size_thresh,
@@ -71,6 +147,10 @@ def make_strategy(cfg, num_train_data: int, key_for_gradient: str, steady: bool 
         revised_opacity=False,
         verbose=True,
         key_for_gradient=key_for_gradient,
+        steady=steady,
+        max_gaussians=cfg.max_gaussians,
+        structure=tuple(structure),
+        **({} if neighbourhood is None else {"neighbourhood": neighbourhood}),
     )
 
 
@@ -98,33 +178,3 @@ def enforce_budget(params: torch.nn.ParameterDict, optimizers: Dict[str, torch.o
     if verbose:
         print(f"Step {step}: {n - max_gaussians} GSs pruned to the budget. Now having {max_gaussians} GSs.")
     return n - max_gaussians
-
-
-def densify(strategy: DefaultStrategy, state: dict, params: torch.nn.ParameterDict,
-            optimizers: Dict[str, torch.optim.Optimizer], step: int, info: dict, structure: Sequence[str],
-            max_gaussians: Optional[int] = None) -> Optional[torch.Tensor]:
-    """gsplat's step_post_backward, then the budget, with `structure` entries of `params` [N, 1]
-    (no optimizer) following their parent rows. Returns each new row's parent row [N_new] at a
-    step that refines (`refines_at`), else None (only statistics were accumulated)."""
-    kept = {k: params.pop(k) for k in structure}
-    parent = None
-    try:
-        if not refines_at(strategy, step):
-            strategy.step_post_backward(params=params, optimizers=optimizers, state=state, step=step, info=info,
-                                        packed=False)
-            return None
-        n_old = params["means"].shape[0]
-        ids = Parameter(torch.arange(n_old, device=params["means"].device, dtype=torch.float64)[:, None],
-                        requires_grad=False)
-        params["parent_id"] = ids
-        with_ids = dict(optimizers, parent_id=torch.optim.Adam([ids], lr=0.0))
-        try:
-            strategy.step_post_backward(params=params, optimizers=with_ids, state=state, step=step, info=info,
-                                        packed=False)
-            enforce_budget(params, with_ids, state, max_gaussians, step, strategy.verbose)
-        finally:
-            parent = params.pop("parent_id").detach()[:, 0].round().long()
-        return parent
-    finally:
-        for name, value in kept.items():
-            params[name] = value if parent is None else Parameter(value.detach()[parent], requires_grad=False)

@@ -60,7 +60,7 @@ class StarsGSModel(StarsBaseModel):
         # L_bin reads opacities only: the depth channels cost a wider render only where L_var is on
         geometry = (not self.training or self.config.geometry_channels_in_training
                     or (self.surface_weight() > 0 and self.config.surf_var_weight > 0)
-                    or self.neighbourhood.needs_geometry(self.step))
+                    or self.strategy.needs_geometry(self.step))
         if geometry:
             # one pass: RGB, z, z^2, camera-space normal, planarity as feature channels
             rgb = self._gaussian_colors(means, features, viewmat, backend)

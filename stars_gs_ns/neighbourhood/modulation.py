@@ -13,16 +13,18 @@ displacement cannot be normalized away.
 
 How it meets the optimizers: splatfacto keeps one Adam per parameter group (nerfstudio's
 `Optimizers.optimizers`: name -> optimizer holding one [N, ...] tensor). The real optimizer step
-*is* the provisional update: we snapshot the geometric tensors, let every optimizer step (its
-state advances exactly once, as without modulation), read the provisional normals from the stepped
-quats/scales, and pull the geometric tensors back towards the snapshot by (1 - w_i). So Adam's
-exp_avg / exp_avg_sq / step are those of the unmodulated run for the same gradients.
+*is* the provisional update: `ModulatedStep.step` snapshots the geometric tensors, lets every
+optimizer step (its state advances exactly once, as without modulation), reads the provisional
+normals from the stepped quats/scales, and pulls the geometric tensors back towards the snapshot
+by (1 - w_i). So Adam's exp_avg / exp_avg_sq / step are those of the unmodulated run for the same
+gradients. The training step calls it explicitly around the optimizers' step
+(`NeighbourhoodStrategy.optimizer_step`, which the trainer reaches through the model).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Mapping, Optional, Tuple
+from typing import Callable, Dict, Mapping, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -109,12 +111,8 @@ def _lerp_rows(old: Tensor, new: Tensor, w: Tensor) -> Tensor:
 
 @dataclass
 class ModulatedStep:
-    """Provisional-update modulation around splatfacto's per-group Adam optimizers.
-
-    Use either `step(optimizers, edges)` where you own the training loop, or `attach(optimizers,
-    edges_fn)` to run the same logic from optimizer step hooks (nerfstudio's trainer calls
-    `optimizer.step()` itself; hooks survive densification).
-    """
+    """Provisional-update modulation around splatfacto's per-group Adam optimizers: `step(optimizers,
+    edges, step_fn)` in place of the optimizers' step."""
 
     means: str = "means"
     scales: str = "scales"
@@ -128,8 +126,8 @@ class ModulatedStep:
     addresses stay fixed between densifications). Off CUDA every part runs its torch reference: the
     eager path's results to float rounding. False: plain torch ops over the edge list."""
     side: Optional[SideStream] = field(default=None, repr=False)
-    """Queue the commit on this side stream (overlapping the other parameters' Adam steps); the
-    owner must `side.join()` before the geometric tensors are read again. `step()` joins itself."""
+    """Queue the commit on this side stream; its owner joins it before the geometric tensors are
+    read again, and before calling `step` while earlier side-stream work still reads them."""
     last_weights: Optional[Tensor] = field(default=None, repr=False)
     """[N] weights of the last commit, for logging (after the side stream's join)."""
 
@@ -147,6 +145,10 @@ class ModulatedStep:
     @property
     def names(self) -> Tuple[str, str, str]:
         return (self.means, self.scales, self.quats)
+
+    def rows(self, optimizers: Mapping[str, Optimizer]) -> int:
+        """The Gaussian count of the tensors `optimizers` hold."""
+        return _param(optimizers[self.means]).shape[0]
 
     def snapshot(self, optimizers: Mapping[str, Optimizer]) -> Dict[str, Tensor]:
         """Copies of the geometric tensors before the step: name -> [N, ...]."""
@@ -226,68 +228,20 @@ class ModulatedStep:
 
         Args:
             optimizers: name -> optimizer (all of them are stepped, only geometric ones modulated).
-            edges: [E, 2] graph, or None.
+            edges: [E, 2] graph (or its `kernels.adjacency` when fused), or None.
             step_fn: performs the real step instead of `opt.step()` for each optimizer (e.g.
-                nerfstudio's `Optimizers.optimizer_scaler_step_all(grad_scaler)`).
+                nerfstudio's `Optimizers.optimizer_scaler_step_some(grad_scaler, groups)`).
         Returns:
-            [N] weights, or None when disabled / no graph.
+            [N] weights, or None when disabled / no graph / a geometric tensor had no gradient
+            (its optimizer skips it, so there is no provisional update to scale).
         """
-        if self.side is not None:
-            self.side.join()
-        snap = self.snapshot(optimizers) if self.enabled else None
+        geometric = [_param(optimizers[n]) for n in self.names]
+        modulate = (self.enabled and edges is not None and edges.numel() > 0
+                    and all(p.grad is not None for p in geometric))
+        snap = self.snapshot(optimizers) if modulate else None
         if step_fn is None:
             for opt in optimizers.values():
                 opt.step()
         else:
             step_fn()
-        w = None if snap is None else self.commit(optimizers, snap, edges)
-        if self.side is not None:
-            self.side.join()
-        return w
-
-    def attach(
-        self, optimizers: Mapping[str, Optimizer], edges_fn: Callable[[], Optional[Tensor]]
-    ) -> List[torch.utils.hooks.RemovableHandle]:
-        """Run the modulation from step hooks of the geometric optimizers.
-
-        A pre-hook snapshots each geometric tensor just before its optimizer steps; once all three
-        have stepped, the last post-hook commits with `edges_fn()`. If a round is left incomplete
-        (e.g. a grad scaler skipped one optimizer) it is dropped at the next round's first pre-hook,
-        so that iteration is simply unmodulated. `enabled` is read at every step.
-
-        Returns:
-            hook handles (call `.remove()` to detach).
-        """
-        snap: Dict[str, Tensor] = {}
-        stepped: set = set()
-
-        def pre_hook(name: str):
-            def hook(opt, args, kwargs):
-                if not self.enabled:
-                    return
-                if name in snap:  # a new round began before the previous one finished
-                    snap.clear()
-                    stepped.clear()
-                if self.side is not None:  # side-stream work may still read the tensor Adam is about to write
-                    self.side.join()
-                snap[name] = self._copy(name, _param(opt))
-
-            return hook
-
-        def post_hook(name: str):
-            def hook(opt, args, kwargs):
-                if not self.enabled or name not in snap:
-                    return
-                stepped.add(name)
-                if stepped == set(self.names):
-                    self.commit(optimizers, dict(snap), edges_fn())
-                    snap.clear()
-                    stepped.clear()
-
-            return hook
-
-        handles = []
-        for name in self.names:
-            handles.append(optimizers[name].register_step_pre_hook(pre_hook(name)))
-            handles.append(optimizers[name].register_step_post_hook(post_hook(name)))
-        return handles
+        return None if snap is None else self.commit(optimizers, snap, edges)

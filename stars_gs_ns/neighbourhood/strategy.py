@@ -1,29 +1,34 @@
-"""The neighbourhood-aware Gaussian organization as one object the model calls (after gsplat's
-`Strategy`: a small config, explicit state, a few named hooks).
+"""The neighbourhood-aware Gaussian organization: the graph as a value and the per-step work over it.
 
-`NeighbourhoodStrategy` owns the graph's whole lifecycle: the edges, the radius they were built
-with, the length scale of L_tan, the adjacency the kernels walk, the losses computed ahead, the
-side stream and the update modulation. A training step calls, in this order:
+`NeighbourhoodGraph` is the graph over one set of Gaussians (its edges, the adjacency the kernels
+walk, L_tan's length scale, the radius and step of the build it descends from). It is never
+changed in place: a rebuild or the carry-over after densification makes a new one, so whatever was
+computed for a graph (the losses ahead, a captured CUDA graph) belongs to one value.
 
-- `step_begin(params, optimizers, step)`: nerfstudio's step callback, before the render. (Re)builds
-  the graph when missing, stale or due, attaches the modulation to the optimizers' step hooks and
-  launches L_nor / L_tan with their gradients (on the side stream on CUDA: they overlap the render).
+`NeighbourhoodStrategy` holds the current graph and does the neighbourhood's part of a training step.
+The model reaches it through its densification strategy (`model.densify.StarsStrategy`), which
+calls, in this order:
+
+- `step_begin(params, step)`: before the render. (Re)builds the graph when missing, stale or due
+  and launches L_nor / L_tan with their gradients (on the side stream on CUDA: they overlap the render).
 - `loss(params, step, outputs, K)`: the loss terms (`nbr_graph` = lambda (L_nor + L_tan), its
   gradients computed ahead; or the depth-normal ablation's `depth_normal`).
 - `metrics(params, step)`: unweighted L_nor and L_tan, for logging.
-- `join()`: before anything resizes or reads the Gaussians outside the step (densification, eval).
+- `optimizer_step(optimizers, step, step_fn)`: the optimizers' step with the update modulation
+  around it (the commit queued on the side stream on CUDA).
+- `step_end()`: the side stream's work is done; before anything resizes or reads the Gaussians.
 - `after_densify(params, parent, n_old, attributes)`: children inherit the graph from their
   parents; fresh Gaussians re-estimate their structure attributes from their new neighbourhood.
 
-`params` is the model's `gauss_params` (means, quats, scales, and the structure attributes).
-The graph is not saved with checkpoints: after a load its node count no longer matches and the
-next active step rebuilds it.
+Every wait on the side stream is in this class. `params` is the model's `gauss_params` (means,
+quats, scales, and the structure attributes). The graph is not saved with checkpoints: after a
+load its node count no longer matches and the next active step rebuilds it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Literal, Mapping, Optional, Sequence, Tuple, Type
+from typing import Callable, Dict, List, Literal, Mapping, NamedTuple, Optional, Sequence, Tuple, Type
 
 import torch
 from nerfstudio.configs.base_config import InstantiateConfig
@@ -77,6 +82,43 @@ class NeighbourhoodConfig(InstantiateConfig):
     """Full graph rebuild every this many steps (safety net for the incremental updates); 0: never."""
 
 
+@dataclass(frozen=True, eq=False)
+class NeighbourhoodGraph:
+    """The neighbourhood graph over one set of Gaussians, as a value (never changed in place)."""
+
+    edges: Tensor
+    """[E, 2] int64, i < j, over the `nodes` Gaussians (`graph` module docstring)."""
+    nodes: int
+    """The Gaussian count the graph is over; any other count makes it stale."""
+    radius: float
+    """The neighbour radius of the full build it descends from (the carry-overs keep it)."""
+    built_at: int
+    """The step of that build."""
+    length_scale: Tensor
+    """L_tan's length scale (scalar): the median edge length, or 1 for the paper's sums."""
+    adjacency: Optional[Tensor] = None
+    """`kernels.adjacency` of the edges where the Triton kernels walk it (accel auto, CUDA); else None."""
+
+    @property
+    def passes(self) -> Tensor:
+        """What the per-step edge passes read: the adjacency where there is one, else the edge list."""
+        return self.edges if self.adjacency is None else self.adjacency
+
+
+class _Ahead(NamedTuple):
+    """The losses launched at `step_begin`, valid while their inputs are what they were then."""
+
+    graph: NeighbourhoodGraph
+    versions: tuple
+    terms: tuple
+
+
+def _versions(tensors: Sequence[Tensor]) -> tuple:
+    """Each tensor's memory and in-place write count: the one check that a result computed ahead
+    (on the side stream) was computed from the values the Gaussians hold now."""
+    return tuple((t.data_ptr(), t._version) for t in tensors)
+
+
 class NeighbourhoodStrategy:
     """The graph, its losses and the update modulation over one model's Gaussians.
 
@@ -92,21 +134,14 @@ class NeighbourhoodStrategy:
         self.config = config
         self.accel = accel
         fast = accel == "auto"
-        self.edges: Optional[Tensor] = None
-        """[E, 2] int64 over the `nodes` Gaussians it was built or updated for; None: no graph yet."""
-        self.nodes = -1
-        self.built_at = -1
-        self.radius_used: Optional[float] = None
-        """The neighbour radius of the last full build (kept by the incremental updates)."""
+        self.graph: Optional[NeighbourhoodGraph] = None
+        """The current graph; None: none built yet."""
         self.scene_diagonal: Optional[float] = None
         """The scene's bounding-box diagonal (training frame) for `radius_from` diagonal, set by the
         model; None: the diagonal of the Gaussians' own bounding box."""
-        self._length: Optional[Tuple[Tensor, Tensor]] = None  # (edges, L_tan's length scale)
-        self._adjacency: Optional[Tuple[Tensor, Tensor]] = None  # (edges, kernels.adjacency)
-        self._terms: Optional[Tuple[tuple, tuple]] = None  # (inputs key, losses and gradients)
-        self._hooked: Optional[Mapping] = None  # the optimizers the modulation is attached to
+        self._ahead: Optional[_Ahead] = None
         self.side = SideStream(enabled=fast)
-        self.modulator = ModulatedStep(enabled=False, fused=fast, side=self.side)
+        self.modulator = ModulatedStep(fused=fast, side=self.side)
         self._losses = edge_losses_fn(fused=fast)
 
     @property
@@ -154,86 +189,72 @@ class NeighbourhoodStrategy:
             return 0.005 * float((means.amax(0) - means.amin(0)).norm())
         return 3.0 * float(torch.exp(params["scales"].detach()).amax(-1).median())
 
-    @torch.no_grad()
-    def rebuild(self, params: Mapping[str, Tensor], step: int) -> Tensor:
-        cfg = self.config
-        self.radius_used = self.radius(params)
-        # sigma of the edge score is the curvature (the paper's "normal and curvature similarity")
-        self.edges = build_graph(params["means"].detach(), self.normals(params).detach(), params["curvature"][:, 0],
-                                 k=cfg.k, r_max=self.radius_used, keep_fraction=cfg.keep_fraction)
-        self.built_at = step
-        self.nodes = params["means"].shape[0]
-        return self.edges
+    def _graph(self, edges: Tensor, means: Tensor, radius: float, built_at: int) -> NeighbourhoodGraph:
+        """The graph value of `edges` over the Gaussians at `means` [N, 3], with what the per-step
+        passes read made once: L_tan's length scale (a median over the edges is a sort; per step
+        it would cost more than the losses) and, where the kernels run, their adjacency."""
+        nodes = means.shape[0]
+        if self.config.loss_reduction == "sum" or not edges.numel():  # the paper's L_tan: no length scale
+            scale = torch.ones((), device=means.device)
+        else:
+            scale = median_edge_length(means, edges)
+        adjacency = None
+        # beyond int32 offsets the torch passes read the edge list
+        if (edges.numel() and self.accel == "auto" and kernels.usable(edges.device)
+                and nodes + 1 + 2 * edges.shape[0] < 2**31):
+            adjacency = kernels.adjacency(edges, nodes)
+        return NeighbourhoodGraph(edges=edges, nodes=nodes, radius=radius, built_at=built_at, length_scale=scale,
+                                  adjacency=adjacency)
 
-    def current_edges(self, params: Mapping[str, Tensor], step: int) -> Optional[Tensor]:
+    @torch.no_grad()
+    def rebuild(self, params: Mapping[str, Tensor], step: int) -> NeighbourhoodGraph:
+        """A full build over the current Gaussians (the radius re-read), made the current graph."""
+        cfg = self.config
+        radius = self.radius(params)
+        means = params["means"].detach()
+        # sigma of the edge score is the curvature (the paper's "normal and curvature similarity")
+        edges = build_graph(means, self.normals(params).detach(), params["curvature"][:, 0], k=cfg.k, r_max=radius,
+                            keep_fraction=cfg.keep_fraction)
+        self.graph = self._graph(edges, means, radius, step)
+        return self.graph
+
+    def current_graph(self, params: Mapping[str, Tensor], step: int) -> Optional[NeighbourhoodGraph]:
         """The graph over the current Gaussians, rebuilt when missing, stale or due; None while off."""
         if not self.graph_on(step):
             return None
-        every = self.config.rebuild_every
-        # the graph is over the Gaussians it was built/updated for; any other count (e.g. after a
-        # checkpoint load) makes it stale. Compared on the host: no GPU sync per step.
-        stale = self.edges is None or self.nodes != params["means"].shape[0]
-        if stale or (every > 0 and step - self.built_at >= every):
-            self.rebuild(params, step)
-        return self.edges
+        graph, every = self.graph, self.config.rebuild_every
+        # a graph over another count (e.g. after a checkpoint load) is stale; compared on the host:
+        # no GPU sync per step
+        if graph is None or graph.nodes != params["means"].shape[0] or (every > 0 and step - graph.built_at >= every):
+            graph = self.rebuild(params, step)
+        return graph
 
-    def length_scale(self, params: Mapping[str, Tensor]) -> Tensor:
-        """L_tan's length scale: the median edge length, re-read whenever the graph changes (a
-        median over millions of edges is a sort; per step it would cost more than the losses)."""
-        if self._length is None or self._length[0] is not self.edges:
-            edges = self.edges
-            if self.config.loss_reduction == "sum" or not edges.numel():  # the paper's L_tan: no length scale
-                scale = torch.ones((), device=params["means"].device)
-            else:
-                scale = median_edge_length(params["means"].detach(), edges)
-            self._length = (edges, scale)
-        return self._length[1]
+    # ---------------------------------------------------------------- the step
+    def step_begin(self, params: Mapping[str, Tensor], step: int, training: bool = True) -> None:
+        """Before the render: the graph up to date and, training, its losses launched."""
+        self.side.join()
+        graph = self.current_graph(params, step)
+        if graph is not None and training and graph.edges.numel():
+            tensors = self._loss_inputs(params)
+            terms = self.side.run(self._losses, *tensors, graph.passes, graph.length_scale)  # overlaps the render
+            self._ahead = _Ahead(graph, _versions(tensors), terms)
 
-    def step_graph(self, edges: Optional[Tensor]) -> Optional[Tensor]:
-        """The graph as the per-step passes read it: where the Triton kernels run (accel auto, CUDA),
-        the adjacency they walk (`kernels.adjacency`), made once per graph; else the edge list."""
-        if edges is None or not edges.numel() or self.accel != "auto" or not kernels.usable(edges.device):
-            return edges
-        if self.nodes + 1 + 2 * edges.shape[0] >= 2**31:  # beyond int32 offsets: the torch passes
-            return edges
-        if self._adjacency is None or self._adjacency[0] is not edges:
-            self._adjacency = (edges, kernels.adjacency(edges, self.nodes))
-        return self._adjacency[1]
-
-    # ---------------------------------------------------------------- hooks
-    def step_begin(self, params: Mapping[str, Tensor], optimizers: Mapping[str, torch.optim.Optimizer], step: int,
-                   training: bool = True) -> None:
-        """Before the render: graph up to date, modulation attached, losses launched."""
-        self.join()
-        edges = self.current_edges(params, step)
-        active = self.config.modulation and edges is not None
-        if active and self._hooked is not optimizers:
-            # hooks on the optimizers themselves: nerfstudio's trainer calls optimizer.step()
-            self.modulator.attach(optimizers, lambda: self.step_graph(self.edges))
-            self._hooked = optimizers
-        self.modulator.enabled = active
-        if edges is not None and training and edges.numel():
-            key, inputs = self._inputs(params, edges)
-            self._terms = (key, self.side.run(self._losses, *inputs))  # overlaps the render
-
-    def _inputs(self, params: Mapping[str, Tensor], edges: Tensor) -> Tuple[tuple, tuple]:
-        """The losses' inputs and a key that changes when any of them does (new tensor or an
-        in-place write: `_version`), so a result computed ahead is used only for these values."""
-        tensors = (params["means"], params["quats"], params["scales"])
-        key = tuple((t.data_ptr(), t._version) for t in tensors) + (id(edges),)
-        return key, tuple(t.detach() for t in tensors) + (self.step_graph(edges), self.length_scale(params))
+    @staticmethod
+    def _loss_inputs(params: Mapping[str, Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
+        return params["means"].detach(), params["quats"].detach(), params["scales"].detach()
 
     def terms(self, params: Mapping[str, Tensor], step: int) -> Optional[tuple]:
         """(L_nor, L_tan, dL/dmeans [N, 3], dL/dquats [N, 4]) of L = L_nor + L_tan over the current
         graph, computed at `step_begin` if the inputs are unchanged since, else now; None: graph off."""
-        edges = self.current_edges(params, step)
-        if edges is None or not edges.numel():
+        graph = self.current_graph(params, step)
+        if graph is None or not graph.edges.numel():
             return None
-        key, inputs = self._inputs(params, edges)
-        self.join()  # before a recompute too: the launched call writes the same outputs
-        if self._terms is None or self._terms[0] != key:
-            self._terms = (key, self._losses(*inputs))
-        return self._terms[1]
+        tensors = self._loss_inputs(params)
+        self.side.join()  # before a recompute too: the launched call writes the same outputs
+        ahead = self._ahead
+        if ahead is None or ahead.graph is not graph or ahead.versions != _versions(tensors):
+            self._ahead = _Ahead(graph, _versions(tensors), self._losses(*tensors, graph.passes, graph.length_scale))
+        return self._ahead.terms
 
     def loss(self, params: Mapping[str, Tensor], step: int, outputs: Mapping[str, Tensor],
              K: Optional[Tensor] = None) -> Dict[str, Tensor]:
@@ -247,7 +268,7 @@ class NeighbourhoodStrategy:
                 return {}
             l_nor, l_tan, grad_means, grad_quats = terms
             if self.config.loss_reduction == "sum":
-                lam = lam * paper_sum_factor(self.edges.shape[0])
+                lam = lam * paper_sum_factor(self.graph.edges.shape[0])
             # one term, L_nor + L_tan, with the gradients computed alongside (no edge pass in backward)
             return {"nbr_graph": lam * PrecomputedLoss.apply(l_nor + l_tan, params["means"], params["quats"],
                                                              grad_means, grad_quats)}
@@ -266,8 +287,20 @@ class NeighbourhoodStrategy:
         # copies: a CUDA graph's outputs are overwritten at its next replay
         return {"nbr_normal": terms[0].detach().clone(), "nbr_tangent": terms[1].detach().clone()}
 
-    def join(self) -> None:
-        """Wait for side-stream work (losses ahead, the modulation's commit) that reads the Gaussians."""
+    def optimizer_step(self, optimizers: Mapping[str, torch.optim.Optimizer], step: int,
+                       step_fn: Optional[Callable[[], None]] = None) -> Optional[Tensor]:
+        """The training step's optimizer step: `step_fn` (default: each optimizer's `step()`) with
+        the update modulation around it while the graph is on (`ModulatedStep.step`). Returns the
+        weights [N], or None when nothing was modulated."""
+        self.side.join()  # the losses computed ahead read the tensors Adam is about to write
+        graph = self.graph if self.config.modulation and self.graph_on(step) else None
+        if graph is not None and graph.nodes != self.modulator.rows(optimizers):
+            graph = None  # not brought up to date for these Gaussians (no step_begin since they changed)
+        return self.modulator.step(optimizers, None if graph is None else graph.passes, step_fn)
+
+    def step_end(self) -> None:
+        """Wait for the step's side-stream work (the losses ahead, the modulation's commit): before
+        anything resizes or reads the Gaussians (densification, evaluation, a checkpoint)."""
         self.side.join()
 
     @torch.no_grad()
@@ -277,18 +310,18 @@ class NeighbourhoodStrategy:
         row in `parent` [N_new]; children inherit edges (candidates from the parent's
         neighbourhood), then fresh Gaussians (of a parent with two or more copies) re-estimate
         `attributes` (rows of params, [N, 1]) from their neighbours. No graph yet: nothing to do."""
-        if self.edges is None or self.config.mode != "graph":
+        old = self.graph
+        if old is None or self.config.mode != "graph":
             return
         cfg = self.config
-        self.nodes = params["means"].shape[0]
-        self.edges = update_graph_after_densify(
-            self.edges, parent, params["means"].detach(), self.normals(params).detach(), params["curvature"][:, 0],
-            k=cfg.k, r_max=self.radius_used,  # set by the build that made self.edges
-            keep_fraction=cfg.keep_fraction,
-        )
+        means = params["means"].detach()
+        edges = update_graph_after_densify(old.edges, parent, means, self.normals(params).detach(),
+                                           params["curvature"][:, 0], k=cfg.k, r_max=old.radius,
+                                           keep_fraction=cfg.keep_fraction)
+        self.graph = self._graph(edges, means, old.radius, old.built_at)
         copies = torch.bincount(parent, minlength=n_old)
         fresh = torch.nonzero(copies[parent] >= 2).squeeze(-1)
         if len(fresh):
             for name in attributes:
                 values = params[name].data
-                values[fresh] = interpolate_attributes(self.edges, values, fresh)
+                values[fresh] = interpolate_attributes(edges, values, fresh)

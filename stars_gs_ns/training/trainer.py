@@ -1,7 +1,12 @@
-"""The stars-gs trainer: nerfstudio's Trainer with a step whose host work does not wait on the GPU.
+"""The stars-gs trainer: nerfstudio's Trainer, its optimizer step taken through the model, and a step
+whose host work does not wait on the GPU.
 
-nerfstudio's loop is kept as it is (callbacks, writer, evaluation, checkpoints); with the model's
-`accel` auto the trainer changes two things, both pure speed changes:
+nerfstudio's loop is kept as it is (callbacks, writer, evaluation, checkpoints). Its optimizer step
+(`Optimizers.optimizer_scaler_step_some`, what `Trainer.train_iteration` calls after the backward
+pass) runs inside `model.optimizer_step` (`ModelStepOptimizers`): the model applies the update
+modulation around it, so the step the trainer takes is the modulated one.
+
+With the model's `accel` auto the trainer changes two more things, both pure speed changes:
 
 - every Adam of the Gaussian groups is torch's fused Adam (one kernel per parameter tensor instead
   of a dozen multi-tensor launches; the same update to float rounding);
@@ -20,7 +25,9 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Dict, Type
+from typing import Dict, List, Type
+
+from torch.cuda.amp.grad_scaler import GradScaler
 
 from nerfstudio.engine.optimizers import AdamOptimizerConfig, Optimizers
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
@@ -46,6 +53,23 @@ def fused_optimizers(optimizers: Dict[str, Dict]) -> Dict[str, Dict]:
             opt = FusedAdamOptimizerConfig(**{f.name: getattr(opt, f.name) for f in dataclasses.fields(opt)})
         out[name] = {**group, "optimizer": opt}
     return out
+
+
+class ModelStepOptimizers(Optimizers):
+    """nerfstudio's Optimizers whose training step runs inside the model's `optimizer_step` (where
+    a model has one): the trainer's step is then the one the model modulates."""
+
+    def __init__(self, config: Dict, param_groups: Dict, model) -> None:
+        super().__init__(config, param_groups)
+        self.model = model
+
+    def optimizer_scaler_step_some(self, grad_scaler: GradScaler, param_groups: List[str]) -> None:
+        step = super().optimizer_scaler_step_some
+        around = getattr(self.model, "optimizer_step", None)
+        if around is None:
+            step(grad_scaler, param_groups)
+        else:
+            around(lambda: step(grad_scaler, param_groups))
 
 
 def lean_step(model) -> bool:
@@ -79,7 +103,7 @@ class StarsTrainer(Trainer):
         table = self.config.optimizers.copy()
         if self.config.fused_adam and lean_step(self.pipeline.model):
             table = fused_optimizers(table)
-        return Optimizers(table, self.pipeline.get_param_groups())
+        return ModelStepOptimizers(table, self.pipeline.get_param_groups(), self.pipeline.model)
 
     def train_iteration(self, step: int):
         model = self.pipeline.model
