@@ -4,9 +4,10 @@
 
 The base is splatfacto with a device-agnostic, offline set-up (no `.cuda()`, no LPIPS download),
 seed Gaussians carrying persistent structure attributes (planarity, curvature) and, optionally, their
-shortest axes on the seed points' normals, gsplat's densification with the graph kept in step, the
-neighbourhood strategy, L_bin and L_flat, the photometric (region-masked, sync-free) losses, metrics
-and evaluation images. A subclass renders: `_render` rasterizes its representation, and it gives its
+shortest axes on the seed points' normals, one strategy for gsplat's densification and the
+neighbourhood (`densify.StarsStrategy`; the model calls it at each stage of the step and steps its
+optimizers through `optimizer_step`), L_bin and L_flat, the photometric (region-masked, sync-free)
+losses, metrics and evaluation images. A subclass renders: `_render` rasterizes its representation, and it gives its
 own median depth, densification gradient key (`gradient_key`) and run-length schedule (`run_schedule`).
 """
 
@@ -370,7 +371,7 @@ class StarsBaseModel(SplatfactoModel, metaclass=abc.ABCMeta):
         """Rasterize `params` (Gaussian tensors) for one camera: colour [H, W, 3] before the background,
         alpha [H, W, 1] and the representation's own outputs; sets `self.info` (densification's input)."""
 
-    # ---------------------------------------------------------------- schedules and hooks
+    # ---------------------------------------------------------------- schedules and the step
     def surface_weight(self, step: Optional[int] = None) -> float:
         cfg = self.config
         if cfg.surface_reg == "none":

@@ -150,7 +150,7 @@ def make_strategy(cfg, num_train_data: int, key_for_gradient: str, steady: bool 
         steady=steady,
         max_gaussians=cfg.max_gaussians,
         structure=tuple(structure),
-        **({} if neighbourhood is None else {"neighbourhood": neighbourhood}),
+        neighbourhood=_no_neighbourhood() if neighbourhood is None else neighbourhood,
     )
 
 

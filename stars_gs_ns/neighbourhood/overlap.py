@@ -8,7 +8,9 @@ the main stream leaves (the host-device syncs of camera set-up and tile sorting,
 do not fill the GPU):
 
 - at `step_cb` (the step's start) the losses and their gradients, collected in `get_loss_dict`;
-- after the last geometric optimizer has stepped, the commit, joined in `step_post_backward`.
+- after the optimizers have stepped, the commit, joined in `step_post_backward`.
+
+`NeighbourhoodStrategy` (neighbourhood/strategy.py) owns the side stream and makes every join.
 
 `SideStream.run` queues a function after everything already queued on the current stream;
 `SideStream.join` makes the current stream wait for all of it. Tensors crossing between the
