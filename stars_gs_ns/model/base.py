@@ -7,8 +7,9 @@ seed Gaussians carrying persistent structure attributes (planarity, curvature) a
 shortest axes on the seed points' normals, one strategy for gsplat's densification and the
 neighbourhood (`densify.StarsStrategy`; the model calls it at each stage of the step and steps its
 optimizers through `optimizer_step`), L_bin and L_flat, the photometric (region-masked, sync-free)
-losses, metrics and evaluation images. A subclass renders: `_render` rasterizes its representation, and it gives its
-own median depth, densification gradient key (`gradient_key`) and run-length schedule (`run_schedule`).
+losses, metrics and evaluation images. A subclass renders: `_render` rasterizes its representation,
+and it gives its own median depth, densification gradient key (`gradient_key`) and run-length
+schedule (`run_schedule`).
 """
 
 from __future__ import annotations
@@ -388,9 +389,9 @@ class StarsBaseModel(SplatfactoModel, metaclass=abc.ABCMeta):
         self.strategy.step_begin(self.gauss_params, self.step, self.training)
 
     def optimizer_step(self, step_fn: Optional[Callable[[], None]] = None) -> None:
-        """The training step's optimizer step: `step_fn` steps the optimizers (default: each of the
-        model's `step()`), with the update modulation around it. The stars-gs trainer takes its step
-        through here; a loop of one's own calls it in place of stepping the optimizers."""
+        """The training step's optimizer step: `step_fn` steps the optimizers (default: `step()` of
+        each of the model's), with the update modulation around it. The stars-gs trainer takes its
+        step through here; a loop of one's own calls it in place of stepping the optimizers."""
         self.strategy.optimizer_step(self.optimizers, self.step, step_fn)
 
     def step_post_backward(self, step):
