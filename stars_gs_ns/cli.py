@@ -10,28 +10,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Literal, Optional, Union
 
-import torch
 import tyro
 from typing_extensions import Annotated
 
 from stars_gs_ns.benchmark.run import Benchmark
-from stars_gs_ns.evaluation.geometry_cli import EvalGeometry, score_mesh
+from stars_gs_ns.evaluation.geometry_cli import EvalGeometry
 from stars_gs_ns.evaluation.floaters import EvalFloaters
 from stars_gs_ns.evaluation.images import evaluate_images
 from stars_gs_ns.evaluation.seams_cli import EvalSeams
 from stars_gs_ns.export.gaussians import ExportGaussians
-from stars_gs_ns.export.mesh import ExportMesh, ExportViews, extract_mesh
+from stars_gs_ns.export.mesh import ExportMesh, ExportViews
 from stars_gs_ns.export.regions import ExportRegions
 from stars_gs_ns.export.tsdf import TSDFParams, crop_error
 from stars_gs_ns.model.budget import check_max_gaussians
 from stars_gs_ns.partition.compute import PartitionConfig, compute_partition, write_partition
 from stars_gs_ns.partition.view_assignment import band_neighbours
+from stars_gs_ns.pipeline.demo import run_demo
 from stars_gs_ns.site.command import Train
-from stars_gs_ns.synthetic.aerial import make_aerial_scene
 from stars_gs_ns.synthetic.synth_cli import Synth
 from stars_gs_ns.synthetic.tiny import make_tiny_scene
-from stars_gs_ns.training.launch import train_for_demo
-from stars_gs_ns.training.schedule import DEMO_PRESETS
 from stars_gs_ns.utils.atomic import atomic_write_text
 from stars_gs_ns.utils.paths import check_input_dir, check_output_dir, os_error_line
 
@@ -106,63 +103,8 @@ class Demo:
             raise ValueError(msg)
 
     def main(self) -> Dict[str, object]:
-        cuda = torch.cuda.is_available()
-        cpu_iters, gpu_iters, voxel = DEMO_PRESETS[self.preset]
-        iterations = self.iterations if self.iterations is not None else (gpu_iters if cuda else cpu_iters)
-        tsdf = TSDFParams(**{**vars(self.tsdf), "voxel_size": self.tsdf.voxel_size or voxel})
-        out = self.output_dir
-        times = {}
-        t = time.time()
-        scene = self.scene_dir or out / "scene"
-        if not (scene / "gt" / "meta.json").exists():
-            make_aerial_scene(scene, preset=self.preset, seed=self.seed)
-        times["scene"] = time.time() - t
-        t = time.time()
-        config = train_for_demo(scene, out / "train", iterations, self.method, self.rasterizer,
-                                max_gaussians=self.max_gaussians)
-        times["train"] = time.time() - t
-        t = time.time()
-        mesh_info = extract_mesh(config, out / "mesh.ply", tsdf)
-        times["mesh"] = time.time() - t
-        t = time.time()
-        geo = score_mesh(scene, out / "mesh.ply", out, self.seed)
-        images = evaluate_images(config)
-        times["eval"] = time.time() - t
-        summary = {
-            "preset": self.preset,
-            "method": self.method,
-            "device": "cuda" if cuda else "cpu",
-            "iterations": iterations,
-            "max_gaussians": self.max_gaussians,
-            "precision": round(geo.precision, 4),
-            "recall": round(geo.recall, 4),
-            "f1": round(geo.f1, 4),
-            "tau_m": round(geo.tau, 4),
-            "psnr": images.get("psnr"),
-            "ssim": images.get("ssim"),
-            "lpips": images.get("lpips", "unavailable"),
-            "mesh_triangles": mesh_info["triangles"],
-            "seconds": {k: round(v, 1) for k, v in times.items()},
-            "mesh": str(out / "mesh.ply"),
-            "report_png": str(out / "geometry.png"),
-            "mesh_png": mesh_info["preview"],
-            "config": str(config),
-        }
-        atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
-        print_summary(summary)
-        return summary
-
-
-def print_summary(summary: Dict[str, object]) -> None:
-    rows = [(k, v) for k, v in summary.items() if k not in ("seconds",)]
-    width = max(len(k) for k, _ in rows)
-    print(f"\nstars-gs demo ({summary['preset']}, {summary['method']}, {summary['device']})")
-    for k, v in rows:
-        print(f"  {k:<{width}}  {v}")
-    print(f"  {'seconds':<{width}}  {summary['seconds']}")
-    print(f"\n  look at: {summary['report_png']}   (errors against the LiDAR)")
-    print(f"           {summary['mesh_png']}   (the mesh from above)")
-    print(f"  viewer:  ns-viewer --load-config {summary['config']}")
+        return run_demo(self.preset, self.output_dir, self.iterations, self.seed, self.method, self.rasterizer,
+                        self.scene_dir, self.max_gaussians, self.tsdf)
 
 
 @dataclass

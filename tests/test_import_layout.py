@@ -30,6 +30,7 @@ LAYERS = [
     ["training"],
     ["refine"],
     ["merge"],
+    ["pipeline"],
     ["site"],
     ["benchmark"],
     ["cli"],

@@ -16,6 +16,7 @@ renders only (a GPU machine without open3d), `--stage mesh` fuses and scores wha
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import time
@@ -43,9 +44,10 @@ from stars_gs_ns.merge.ownership import PREFIX
 from stars_gs_ns.model.budget import check_max_gaussians
 from stars_gs_ns.partition.io import load_colmap
 from stars_gs_ns.partition.compute import PartitionConfig
+from stars_gs_ns.pipeline.demo import scene_stage
+from stars_gs_ns.pipeline.stages import ALWAYS, RowFile, Stage, read_json, run_stages
 from stars_gs_ns.refine.boundary import RefineConfig
 from stars_gs_ns.site.command import Train
-from stars_gs_ns.synthetic.aerial import make_aerial_scene
 from stars_gs_ns.training.launch import train_for_demo
 from stars_gs_ns.training.schedule import DEMO_PRESETS
 from stars_gs_ns.utils.atomic import atomic_write_text
@@ -68,7 +70,7 @@ class Scene:
 def _total_steps(cell: Path, iters: int) -> Optional[int]:
     """Training steps of all regions of a region cell (the partition may give fewer regions than
     --grid asks for); None when the cell's run.json does not say."""
-    doc = _read(cell / "run" / "run.json") or {}
+    doc = read_json(cell / "run" / "run.json") or {}
     return iters * len(doc["regions"]) if doc.get("regions") else None
 
 
@@ -87,9 +89,9 @@ def parse_scene(spec: str, out: Path) -> Scene:
 
 
 def ensure_scene(scene: Scene) -> None:
-    if scene.preset is None or (scene.path / "gt" / "meta.json").exists():
-        return
-    make_aerial_scene(scene.path, preset=scene.preset, seed=int(scene.name.rsplit("_", 1)[1]))
+    """A generated scene made unless it is there (a COLMAP folder is only read)."""
+    if scene.preset is not None:
+        run_stages([scene_stage(scene.path, scene.preset, int(scene.name.rsplit("_", 1)[1]))])
 
 
 @dataclass
@@ -162,15 +164,7 @@ class Benchmark:
             if self.stage in ("all", "gpu") or (self.stage == "mesh" and any(m.kind == "truth" for m in methods)):
                 ensure_scene(scene)
             for method in methods:
-                cell = out / "cells" / scene.name / method.name
-                if method.kind == "truth":  # the exact depth: CPU, no training, beside the GPU cells at home
-                    if scene.preset is None or self.stage not in ("all", "mesh"):
-                        continue
-                    self.truth_cell(scene, method, cell)
-                elif self.stage in ("all", "gpu") or (self.stage == "mesh" and archive_only(method)):
-                    self.train_cell(scene, method, cell)
-                if self.stage in ("all", "mesh") and (cell / "train.json").exists():
-                    self.mesh_cell(scene, method, cell)
+                run_stages(self.cell_stages(scene, method, out / "cells" / scene.name / method.name))
         return write_report(out, [s.name for s in scenes], [m.name for m in methods])
 
     # ------------------------------------------------------------------ cells
@@ -198,15 +192,36 @@ class Benchmark:
         return config_key([fields, str(scene.path), self._iterations(scene, method), self.refine_iterations, self.grid,
                      self.downscale, self.seed, *depth, *budget])
 
+    def cell_stages(self, scene: Scene, method: Method, cell: Path) -> List[Stage]:
+        """The stages of one cell that --stage asks for: its view archive (trained and rendered, an
+        export variant's from its base cell's model, or the exact depth's ray cast) into train.json,
+        then its meshes and scores into geometry.json (when train.json is there)."""
+        stages: List[Stage] = []
+        if method.kind == "truth":  # the exact depth: CPU, no training, beside the GPU cells at home
+            if scene.preset is None or self.stage not in ("all", "mesh"):
+                return []
+            stages.append(self._truth_stage(scene, method, cell))
+        elif self.stage in ("all", "gpu") or (self.stage == "mesh" and archive_only(method)):
+            stages.extend(self._train_stages(scene, method, cell))
+        if self.stage in ("all", "mesh"):
+            stages.append(self._mesh_stage(scene, method, cell))
+        return stages
+
     def train_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
+        """One cell's train.json row (trained and rendered unless it is there for these settings)."""
+        return run_stages(self._train_stages(scene, method, cell))["train"]
+
+    def _train_stages(self, scene: Scene, method: Method, cell: Path) -> List[Stage]:
         if method.export:
-            return self.export_cell(scene, method, cell)
+            return self._export_stages(scene, method, cell)
         key = self._train_key(scene, method)
-        done = _read(cell / "train.json")
-        if done and done.get("key") == key:
-            return done
         iters = self._iterations(scene, method)
-        print(f"\n== {scene.name} / {method.name}: training ({iters} iterations) ==", flush=True)
+        return [Stage("train", lambda results: self._trained_row(scene, method, cell, key, iters), key=key,
+                      record=RowFile(cell / "train.json"),
+                      banner=f"\n== {scene.name} / {method.name}: training ({iters} iterations) ==")]
+
+    def _trained_row(self, scene: Scene, method: Method, cell: Path, key: str, iters: int) -> dict:
+        """Train `method` on `scene`, render its view archive; the cell's train.json row."""
         if torch.cuda.is_available():
             torch.cuda.reset_peak_memory_stats()
         t0 = time.time()
@@ -216,69 +231,73 @@ class Benchmark:
             peak = max(peak or 0.0, torch.cuda.max_memory_allocated() / 2**30)
         images = evaluate_images(config)
         views = export_views(config, cell / "views", downscale=self.downscale, with_rgb=False, depth=self.depth)
-        row = {"key": key, "scene": scene.name, "method": method.name, "iterations": iters,
-               "region_iterations": iters if method.kind == "regions" else None,
-               "total_steps": _total_steps(cell, iters) if method.kind == "regions" else iters,
-               "max_gaussians": self._max_gaussians(method), "train_s": round(train_s, 1),
-               "gaussians": _gaussian_count(config), "peak_gpu_gib": None if peak is None else round(peak, 2),
-               "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",
-               "config": str(config), "views": views["archive"], **images}
-        atomic_write_text(cell / "train.json", json.dumps(row, indent=1))
-        return row
+        return {"key": key, "scene": scene.name, "method": method.name, "iterations": iters,
+                "region_iterations": iters if method.kind == "regions" else None,
+                "total_steps": _total_steps(cell, iters) if method.kind == "regions" else iters,
+                "max_gaussians": self._max_gaussians(method), "train_s": round(train_s, 1),
+                "gaussians": _gaussian_count(config), "peak_gpu_gib": None if peak is None else round(peak, 2),
+                "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",
+                "config": str(config), "views": views["archive"], **images}
 
-    def export_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
+    def _export_stages(self, scene: Scene, method: Method, cell: Path) -> List[Stage]:
         """A cell of `+export.*` options: its base cell's model (trained first if it is not) rendered
         into this cell's view archive with those options, or, for archive-only options (the depth
         consistency check), the base cell's archive filtered, no model; train.json is the base's, re-keyed."""
         base = get_method(method.base)
         base_cell = cell.parent / base.name
         if archive_only(method) and self.stage == "mesh":  # at home: the base's archive, never a training
-            base_row = _read(base_cell / "train.json")
-            if not base_row or not base_row.get("views"):
-                raise ValueError(f"{method.name}: its base cell {base_cell} has no view archive; "
-                                 "train it first (--stage gpu) or unpack it")
-        else:
-            base_row = self.train_cell(scene, base, base_cell)
-        options = dict(method.export)
-        key = config_key([base_row["key"], sorted(options.items())])
-        done = _read(cell / "train.json")
-        if done and done.get("key") == key:
-            return done
-        print(f"\n== {scene.name} / {method.name}: views of {base.name} ({options}) ==", flush=True)
-        t0 = time.time()
-        source = Path(base_row["views"])
-        if not archive_only(method):
-            source = cell / ("views_rendered" if "consistent_views" in options else "views")
-            export_views(Path(base_row["config"]), source, downscale=self.downscale, with_rgb=False,
-                         depth=options.get("depth", self.depth), median_threshold=options.get("median_threshold", 0.5))
-        views = source  # export.consistent_views=0: the archive as it is, fused unchecked
-        if options.get("consistent_views"):
-            views = cell / "views"
-            write_view_archive(filter_archive(source, options["consistent_views"],
-                                              options.get("consistency_tol", TSDFParams.consistency_tol)),
-                               views, with_rgb=False)
-        row = {**base_row, "key": key, "method": method.name, "views": str(views), "export": options,
-               "export_s": round(time.time() - t0, 1), "trained_in": base.name}
-        atomic_write_text(cell / "train.json", json.dumps(row, indent=1))
-        return row
+            def base_archive(results) -> dict:
+                base_row = read_json(base_cell / "train.json")
+                if not base_row or not base_row.get("views"):
+                    raise ValueError(f"{method.name}: its base cell {base_cell} has no view archive; "
+                                     "train it first (--stage gpu) or unpack it")
+                return base_row
 
-    def truth_cell(self, scene: Scene, method: Method, cell: Path) -> dict:
+            base_stage = Stage("base", base_archive, record=ALWAYS)
+        else:
+            base_stage = dataclasses.replace(self._train_stages(scene, base, base_cell)[0], name="base")
+        options = dict(method.export)
+
+        def render(results) -> dict:
+            base_row = results["base"]
+            t0 = time.time()
+            source = Path(base_row["views"])
+            if not archive_only(method):
+                source = cell / ("views_rendered" if "consistent_views" in options else "views")
+                export_views(Path(base_row["config"]), source, downscale=self.downscale, with_rgb=False,
+                             depth=options.get("depth", self.depth),
+                             median_threshold=options.get("median_threshold", 0.5))
+            views = source  # export.consistent_views=0: the archive as it is, fused unchecked
+            if options.get("consistent_views"):
+                views = cell / "views"
+                write_view_archive(filter_archive(source, options["consistent_views"],
+                                                  options.get("consistency_tol", TSDFParams.consistency_tol)),
+                                   views, with_rgb=False)
+            return {**base_row, "key": config_key([base_row["key"], sorted(options.items())]), "method": method.name,
+                    "views": str(views), "export": options, "export_s": round(time.time() - t0, 1),
+                    "trained_in": base.name}
+
+        return [base_stage,
+                Stage("train", render, key=lambda results: config_key([results["base"]["key"], sorted(options.items())]),
+                      record=RowFile(cell / "train.json"),
+                      banner=f"\n== {scene.name} / {method.name}: views of {base.name} ({options}) ==")]
+
+    def _truth_stage(self, scene: Scene, method: Method, cell: Path) -> Stage:
         """The `gt-depth` cell: the true mesh ray cast at the training cameras (at --downscale) into
         the cell's view archive; train.json records no training (0 s, no PSNR, no Gaussians)."""
         key = config_key([vars(method), str(scene.path), self.downscale])
-        done = _read(cell / "train.json")
-        if done and done.get("key") == key:
-            return done
-        print(f"\n== {scene.name} / {method.name}: ray casting the true mesh ==", flush=True)
-        t0 = time.time()
-        cameras = training_cameras(scene.path, self.downscale)
-        write_view_archive(truth_views(self._truth(scene), cameras), cell / "views", with_rgb=False)
-        row = {"key": key, "scene": scene.name, "method": method.name, "iterations": 0, "region_iterations": None,
-               "total_steps": 0, "max_gaussians": None, "train_s": 0.0, "raycast_s": round(time.time() - t0, 1),
-               "gaussians": None, "peak_gpu_gib": None, "device": "cpu", "config": None,
-               "views": str(cell / "views"), "psnr": None, "ssim": None}
-        atomic_write_text(cell / "train.json", json.dumps(row, indent=1))
-        return row
+
+        def cast(results) -> dict:
+            t0 = time.time()
+            cameras = training_cameras(scene.path, self.downscale)
+            write_view_archive(truth_views(self._truth(scene), cameras), cell / "views", with_rgb=False)
+            return {"key": key, "scene": scene.name, "method": method.name, "iterations": 0, "region_iterations": None,
+                    "total_steps": 0, "max_gaussians": None, "train_s": 0.0, "raycast_s": round(time.time() - t0, 1),
+                    "gaussians": None, "peak_gpu_gib": None, "device": "cpu", "config": None,
+                    "views": str(cell / "views"), "psnr": None, "ssim": None}
+
+        return Stage("train", cast, key=key, record=RowFile(cell / "train.json"),
+                     banner=f"\n== {scene.name} / {method.name}: ray casting the true mesh ==")
 
     def _truth(self, scene: Scene):
         """The ray caster of `scene`'s true mesh, built once per run."""
@@ -336,50 +355,70 @@ class Benchmark:
         return frames[scene.name]
 
     def mesh_cell(self, scene: Scene, method: Method, cell: Path) -> Optional[dict]:
+        """One cell's geometry.json row (see `_mesh_stage`)."""
+        return run_stages([self._mesh_stage(scene, method, cell)])["mesh"]
+
+    def _mesh_stage(self, scene: Scene, method: Method, cell: Path) -> Stage:
         """Fuse (when the mesh key -- training key, voxel -- changed; likewise the fine mesh) and
         score (also when only the scoring key -- mesh keys, scoring version, seed -- changed, e.g. a
         cell meshed before the per-class scores: it is re-scored, not re-fused) one cell; writes
-        geometry.json."""
-        train = _read(cell / "train.json")
-        voxel = self._voxel(scene)
-        # exact depth has no speckles to drop (checking it only loses the thinly seen borders), and an
-        # export variant's own check already filtered its archive
-        checked = 0 if method.kind == "truth" or "consistent_views" in (train.get("export") or {}) \
-            else self.consistent_views
-        consistency = [{"consistent_views": checked}] if checked else []  # unchecked cells keep their keys
-        key = config_key([train["key"], voxel, *consistency])
-        fine = self._fine(scene) if scene.has_gt else None
-        fine_key = config_key([train["key"], fine["voxel"], "fine", *consistency]) if fine else None
-        score_key = _score_key(key, self.seed, fine)
-        done = _read(cell / "geometry.json")
-        row = done if done and done.get("key") == key and (cell / "mesh.ply").exists() else None
-        fused_fine = row is not None and (fine is None or (row.get("fine_key") == fine_key
-                                                            and (cell / "mesh_fine.ply").exists()))
-        scored = fused_fine and (not scene.has_gt or row.get("score_key") == score_key)
-        if scored and Path(row.get("preview") or "").exists():
+        geometry.json. Skipped while the cell has no train.json."""
+        keys: dict = {}
+
+        def key(results) -> str:
+            train = read_json(cell / "train.json")
+            voxel = self._voxel(scene)
+            # exact depth has no speckles to drop (checking it only loses the thinly seen borders), and an
+            # export variant's own check already filtered its archive
+            checked = 0 if method.kind == "truth" or "consistent_views" in (train.get("export") or {}) \
+                else self.consistent_views
+            consistency = [{"consistent_views": checked}] if checked else []  # unchecked cells keep their keys
+            fine = self._fine(scene) if scene.has_gt else None
+            keys.update(train=train, voxel=voxel, checked=checked, fine=fine,
+                        key=config_key([train["key"], voxel, *consistency]),
+                        fine_key=config_key([train["key"], fine["voxel"], "fine", *consistency]) if fine else None)
+            keys["score_key"] = _score_key(keys["key"], self.seed, fine)
+            return keys["key"]
+
+        def fused_fine(row: dict) -> bool:
+            return keys["fine"] is None or (row.get("fine_key") == keys["fine_key"] and (cell / "mesh_fine.ply").exists())
+
+        def complete(row: dict) -> bool:
+            """The recorded row (its mesh key matches) has its meshes, scores and picture."""
+            return ((cell / "mesh.ply").exists() and fused_fine(row)
+                    and (not scene.has_gt or row.get("score_key") == keys["score_key"])
+                    and Path(row.get("preview") or "").exists())
+
+        def run(results) -> dict:
+            train, voxel, checked, fine = keys["train"], keys["voxel"], keys["checked"], keys["fine"]
+            done = read_json(cell / "geometry.json")
+            row = done if done and done.get("key") == keys["key"] and (cell / "mesh.ply").exists() else None
+            if row is None:
+                print(f"\n== {scene.name} / {method.name}: mesh (voxel {voxel}) ==", flush=True)
+                info = extract_mesh(None, cell / "mesh.ply", TSDFParams(voxel_size=voxel, consistent_views=checked),
+                                    views=[Path(train["views"])],
+                                    preview=False)
+                row = {"key": keys["key"], "voxel": voxel, "triangles": info["triangles"], "fuse_s": info["seconds"]}
+            if not fused_fine(row):
+                print(f"\n== {scene.name} / {method.name}: fine mesh (voxel {fine['voxel']}, crop) ==", flush=True)
+                info = extract_mesh(None, cell / "mesh_fine.ply",
+                                    TSDFParams(voxel_size=fine["voxel"], crop=crop_box(scene.path),
+                                               consistent_views=checked),
+                                    views=[Path(train["views"])], preview=False)
+                row.update(fine_key=keys["fine_key"], voxel_fine=fine["voxel"], triangles_fine=info["triangles"],
+                           fuse_s_fine=info["seconds"], score_key=None)
+            if scene.has_gt and row.get("score_key") != keys["score_key"]:
+                row = {k: v for k, v in row.items() if not _is_score_key(k)}
+                row.update(_score_cell(scene, cell, self.seed, fine, self._truth(scene), Path(train["views"]),
+                                       f"{scene.name} / {method.name}"), score_key=keys["score_key"])
+            # every method of a scene drawn in one frame and colour range, so the pictures compare
+            row["preview"] = str(write_mesh_preview(cell / "mesh.ply", cell / "mesh.png",
+                                                    title=f"{scene.name} / {method.name}",
+                                                    frame=self._preview_frame(scene, Path(train["views"]))))
             return row
-        if row is None:
-            print(f"\n== {scene.name} / {method.name}: mesh (voxel {voxel}) ==", flush=True)
-            info = extract_mesh(None, cell / "mesh.ply", TSDFParams(voxel_size=voxel, consistent_views=checked),
-                                views=[Path(train["views"])],
-                                preview=False)
-            row = {"key": key, "voxel": voxel, "triangles": info["triangles"], "fuse_s": info["seconds"]}
-        if fine is not None and not (row.get("fine_key") == fine_key and (cell / "mesh_fine.ply").exists()):
-            print(f"\n== {scene.name} / {method.name}: fine mesh (voxel {fine['voxel']}, crop) ==", flush=True)
-            info = extract_mesh(None, cell / "mesh_fine.ply", TSDFParams(voxel_size=fine["voxel"], crop=crop_box(scene.path),
-                                                                         consistent_views=checked),
-                                views=[Path(train["views"])], preview=False)
-            row.update(fine_key=fine_key, voxel_fine=fine["voxel"], triangles_fine=info["triangles"],
-                       fuse_s_fine=info["seconds"], score_key=None)
-        if scene.has_gt and row.get("score_key") != score_key:
-            row = {k: v for k, v in row.items() if not _is_score_key(k)}
-            row.update(_score_cell(scene, cell, self.seed, fine, self._truth(scene), Path(train["views"]),
-                                   f"{scene.name} / {method.name}"), score_key=score_key)
-        # every method of a scene drawn in one frame and colour range, so the pictures compare
-        row["preview"] = str(write_mesh_preview(cell / "mesh.ply", cell / "mesh.png", title=f"{scene.name} / {method.name}",
-                                                frame=self._preview_frame(scene, Path(train["views"]))))
-        atomic_write_text(cell / "geometry.json", json.dumps(row, indent=1))
-        return row
+
+        return Stage("mesh", run, key=key, record=RowFile(cell / "geometry.json"), ok=complete, stale_note=None,
+                     skip=lambda results: None if (cell / "train.json").exists() else "not trained")
 
 
 _SCORE_FIELDS = ("precision", "recall", "f1", "tau", "by_planarity", "by_class", "error_map", "class_error_map",
@@ -444,23 +483,16 @@ def _gaussian_count(config: Path) -> int:
     return int(state["pipeline"][PREFIX + "means"].shape[0])
 
 
-def _read(path: Path) -> Optional[dict]:
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return None
-
-
 def collect(out: Path, scenes: List[str], methods: List[str]) -> List[Dict]:
     """One row per existing cell: train.json merged with geometry.json."""
     rows = []
     for s in scenes:
         for m in methods:
             cell = out / "cells" / s / m
-            train = _read(cell / "train.json")
+            train = read_json(cell / "train.json")
             if not train:
                 continue
-            geo = _read(cell / "geometry.json") or {}
+            geo = read_json(cell / "geometry.json") or {}
             row = {**train, **{k: v for k, v in geo.items() if k != "key"}}
             # cells trained before these fields: no budget; a region cell's iterations were per region
             row.setdefault("max_gaussians", None)

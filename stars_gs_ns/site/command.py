@@ -59,6 +59,7 @@ from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 from stars_gs_ns.partition import io
 from stars_gs_ns.partition.compute import PartitionConfig, compute_partition, fingerprint, write_partition
 from stars_gs_ns.partition.io import load_partition
+from stars_gs_ns.pipeline.stages import ALWAYS, Stage, StageTable, run_stages
 from stars_gs_ns.refine.boundary import RefineConfig
 from stars_gs_ns.refine.stage import refine_all, region_results
 from stars_gs_ns.site import plan as planning
@@ -83,29 +84,50 @@ except ImportError:  # e.g. a GPU machine without it
 SCHEMA = "stars-gs-run"
 
 
-class Manifest:
-    """run.json: read once, mutated in memory, written atomically on every save()."""
+class Manifest(StageTable):
+    """run.json: the stage table of `pipeline.stages` with the site's regions and pair states."""
 
     def __init__(self, path: Path, data: Path):
-        self.path = path
         try:
-            self.doc = json.loads(path.read_text()) if path.exists() else {}
+            doc = json.loads(path.read_text()) if path.exists() else {}
         except (OSError, ValueError) as err:
             raise ValueError(f"{path} is unreadable ({type(err).__name__}); delete it and rerun (finished regions "
                              "are kept: their done.json files are read again)") from None
-        if not isinstance(self.doc, dict) or self.doc and self.doc.get("schema") != SCHEMA:
+        if not isinstance(doc, dict) or doc and doc.get("schema") != SCHEMA:
             raise ValueError(f"{path} is not a stars-gs run manifest; choose another --output-dir")
-        self.doc.setdefault("schema", SCHEMA)
-        self.doc.setdefault("version", 1)
-        self.doc["data"] = str(data)
+        doc.setdefault("schema", SCHEMA)
+        doc.setdefault("version", 1)
+        doc["data"] = str(data)
         for key in ("stages", "regions", "pairs"):
-            self.doc.setdefault(key, {})
+            doc.setdefault(key, {})
+        super().__init__(path, doc)
 
-    def stage(self, name: str) -> dict:
-        return self.doc["stages"].setdefault(name, {"state": "pending"})
 
-    def save(self) -> None:
-        atomic_write_text(self.path, json.dumps(self.doc, indent=1))
+class _PartitionOnDisk:
+    """The partition stage's record: a partition on disk for these inputs (fingerprint, masks) is
+    done whatever run.json says -- e.g. one written by `stars-gs partition` -- and is entered in it."""
+
+    def __init__(self, manifest: Manifest, part_dir: Path, fp):
+        self.manifest, self.part_dir, self.fp = manifest, part_dir, fp
+
+    def recorded(self, name, key):
+        current = self.part_dir / "partitions.json"
+        if not (current.exists() and _partition_ok(load_partition(self.part_dir), self.part_dir, self.fp)):
+            return False, None
+        st = self.manifest.stage(name)
+        if st.get("state") != "done":
+            st.update(state="done", key=key, result=str(self.part_dir))
+            self.manifest.save()
+        return True, str(self.part_dir)
+
+    def started(self, name, key):
+        self.manifest.started(name, key)
+
+    def finished(self, name, key, result, seconds):
+        self.manifest.finished(name, key, result, seconds)
+
+    def skipped(self, name, reason):
+        self.manifest.skipped(name, reason)
 
 
 @dataclass
@@ -228,39 +250,24 @@ class Train:
                                         "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
         _stop_orphans(manifest)
         manifest.save()
-        part_dir = self._partition(out, manifest)
-        jobs = self._region_jobs(out, part_dir)
-        self._plan(out, part_dir, jobs, manifest)
-        _sigterm_as_interrupt.rearm()
-        self._train_regions(jobs, manifest)
-        _sigterm_as_interrupt.rearm()
-        updates = self._refine(out, part_dir, jobs, manifest) if self.refine else []
-        _sigterm_as_interrupt.rearm()
-        merged = self._merge(out, part_dir, jobs, updates, manifest)
-        if self.mesh:
-            _sigterm_as_interrupt.rearm()
-            self._mesh(out, merged, manifest)
+        stages = [
+            self._partition_stage(out, manifest),
+            # the region jobs and their plan: refused (SystemExit) before anything trains when they do not fit
+            Stage("plan", lambda r: self._plan_jobs(out, Path(r["partition"]), manifest), record=ALWAYS),
+            Stage("regions", lambda r: self._train_regions(r["plan"], manifest), record=ALWAYS),
+            *([Stage("refine", lambda r: self._refine(out, Path(r["partition"]), r["plan"], manifest),
+                     record=ALWAYS)] if self.refine else []),
+            self._merge_stage(out, manifest),
+            Stage("merged", lambda r: self._record_merge(r["merge"], manifest), record=ALWAYS),
+            *([self._mesh_stage(out, lambda r: r["merged"], manifest)] if self.mesh else []),
+        ]
+        merged = run_stages(stages, manifest, before=lambda stage: _sigterm_as_interrupt.rearm())["merged"]
         manifest.doc["seconds_total_this_call"] = round(time.time() - t_all, 1)
         manifest.save()
         print(f"\nmerged run: {merged}\n  viewer: ns-viewer --load-config {shlex.quote(str(merged))}")
         return merged
 
     # ------------------------------------------------------------------ stages
-    def _run_stage(self, manifest: Manifest, name: str, key: str, fn, ok=None):
-        """Run `fn` unless the stage is done with this key and `ok(result)` says its outputs exist."""
-        st = manifest.stage(name)
-        if st.get("state") == "done" and st.get("key") == key:
-            if ok is None or ok(st.get("result")):
-                return st.get("result")
-            print(f"{name}: its output is missing or changed; rebuilding it")
-        st.update(state="running", key=key, started=time.strftime("%Y-%m-%dT%H:%M:%S"))
-        manifest.save()
-        t0 = time.time()
-        result = fn()
-        st.update(state="done", seconds=round(time.time() - t0, 2), result=result)
-        manifest.save()
-        return result
-
     def _fitted_partition(self, manifest: Manifest) -> PartitionConfig:
         """The partition options after the small-site rule (`site_size`), printed when they change."""
         if self.force_regions:
@@ -284,27 +291,19 @@ class Train:
         manifest.doc["site"] = site
         return site["points"], site["views"]
 
-    def _partition(self, out: Path, manifest: Manifest) -> Path:
+    def _partition_stage(self, out: Path, manifest: Manifest) -> Stage:
+        """The partition stage, for the options the small-site rule leaves (decided here, printed)."""
         config = self._fitted_partition(manifest)
         self._used_partition = config  # the plan's refusal names the flag that changes it
         part_dir = out / "partitions"
         fp = fingerprint(io.find_model_dir(self.data), config)
-        current = part_dir / "partitions.json"
-        if current.exists() and _partition_ok(load_partition(part_dir), part_dir, fp):
-            st = manifest.stage("partition")
-            if st.get("state") != "done":
-                st.update(state="done", key=config_key(fp), result=str(part_dir))
-                manifest.save()
-            return part_dir
 
-        def run():
+        def run(results):
             result = compute_partition(self.data, config, progress=not self.quiet)
             write_partition(result, self.data, config, part_dir, progress=not self.quiet)
             return str(part_dir)
 
-        manifest.stage("partition")["state"] = "pending"  # force: the inputs changed
-        self._run_stage(manifest, "partition", config_key(fp), run)
-        return part_dir
+        return Stage("partition", run, key=config_key(fp), record=_PartitionOnDisk(manifest, part_dir, fp))
 
     def _region_extra(self) -> Dict[str, object]:
         extra: Dict[str, object] = {**short_schedule(self.iterations), **neighbourhood_schedule(self.iterations),
@@ -322,6 +321,12 @@ class Train:
         return [RegionJob(data=str(self.data), partition_dir=str(part_dir), region_id=int(r["id"]),
                           out_dir=str(out / "regions" / f"region_{int(r['id']):03d}"), iterations=self.iterations,
                           extra=extra, rasterizer=self.rasterizer, tag=tag) for r in doc["regions"]]
+
+    def _plan_jobs(self, out: Path, part_dir: Path, manifest: Manifest) -> List[RegionJob]:
+        """The region jobs of the partition, after their plan is printed, written and found to fit."""
+        jobs = self._region_jobs(out, part_dir)
+        self._plan(out, part_dir, jobs, manifest)
+        return jobs
 
     def _plan(self, out: Path, part_dir: Path, jobs: List[RegionJob], manifest: Manifest) -> dict:
         """Print (unless quiet) and write plan.json; refuse (SystemExit, one line) a plan whose regions
@@ -472,43 +477,63 @@ class Train:
     def _refine(self, out: Path, part_dir: Path, jobs: List[RegionJob], manifest: Manifest) -> List[Path]:
         return refine_all(out, part_dir, jobs, self.refine_config, manifest, quiet=self.quiet)
 
-    def _merge(self, out: Path, part_dir: Path, jobs: List[RegionJob], updates: List[Path],
-               manifest: Manifest) -> Path:
-        results = region_results(jobs)
-        parts = ["merge-v2", [results[r]["checkpoint_sha256"] for r in sorted(results)],
-                 [[u.name, file_sha256(u)] for u in updates]]
-        if self.merge != "nearest-point":  # the default's key is unchanged: earlier runs resume as they were
-            parts.append({"rule": self.merge, "band_radius_factor": self.refine_config.band_radius_factor})
-        merged = self._run_stage(manifest, "merge", config_key(parts), lambda: merge_all(
-            out, part_dir, jobs, updates, rule=self.merge, band_radius_factor=self.refine_config.band_radius_factor),
-            ok=_merged_ok)
-        for name, rec in (merged.get("pairs") or {}).items():  # per pair: band Gaussians kept by each region
+    def _merge_stage(self, out: Path, manifest: Manifest) -> Stage:
+        """Merge the regions (with the refinement's band updates): keyed by the region checkpoints'
+        and the pair files' contents."""
+
+        def key(results) -> str:
+            updates = results.get("refine") or []
+            region = region_results(results["plan"])
+            parts = ["merge-v2", [region[r]["checkpoint_sha256"] for r in sorted(region)],
+                     [[u.name, file_sha256(u)] for u in updates]]
+            if self.merge != "nearest-point":  # the default's key is unchanged: earlier runs resume as they were
+                parts.append({"rule": self.merge, "band_radius_factor": self.refine_config.band_radius_factor})
+            return config_key(parts)
+
+        return Stage("merge", lambda r: merge_all(out, out / "partitions", r["plan"], r.get("refine") or [],
+                                                  rule=self.merge,
+                                                  band_radius_factor=self.refine_config.band_radius_factor),
+                     key=key, ok=_merged_ok)
+
+    @staticmethod
+    def _record_merge(merged: dict, manifest: Manifest) -> Path:
+        """Per pair, the band Gaussians each region kept, into run.json; the merged run's config.yml."""
+        for name, rec in (merged.get("pairs") or {}).items():
             manifest.doc["pairs"].setdefault(name, {})["merge"] = rec
         manifest.save()
         return Path(merged["config"])
 
-    def _mesh(self, out: Path, merged: Path, manifest: Manifest) -> None:
-        if importlib.util.find_spec("open3d") is None:
-            manifest.stage("mesh").update(state="skipped", reason="open3d is not installed")
-            manifest.save()
-            print("mesh skipped: open3d is not installed (pip install open3d, then rerun to add mesh.ply)")
-            return
+    def _mesh_stage(self, out: Path, merged, manifest: Manifest) -> Stage:
+        """Mesh the merged run (`merged(results)`: its config.yml) at the --tsdf options, the voxel
+        from the images' ground sample distance unless given; keyed by the merged checkpoint."""
 
-        def run():
+        def no_open3d(results) -> Optional[str]:
+            if importlib.util.find_spec("open3d") is not None:
+                return None
+            print("mesh skipped: open3d is not installed (pip install open3d, then rerun to add mesh.ply)")
+            return "open3d is not installed"
+
+        def run(results):
             params = TSDFParams(**vars(self.tsdf))
             if params.voxel_size <= 0:
                 gsd = self._ground_sample_distance()
                 params.voxel_size = gsd_voxel(gsd)
                 print(f"mesh: voxel {params.voxel_size:.3g} = {VOXEL_GSD:g} x the images' ground sample distance "
                       f"({gsd:.3g} per pixel); --voxel-size overrides it")
-            info = extract_mesh(merged, out / "mesh.ply", params)
+            info = extract_mesh(merged(results), out / "mesh.ply", params)
             print(f"mesh: {out / 'mesh.ply'}  ({info['triangles']:,} triangles)  picture: {info['preview']}")
             return {"path": str(out / "mesh.ply"), "triangles": info["triangles"], "voxel": params.voxel_size,
                     "picture": info["preview"]}
 
-        merge = manifest.stage("merge").get("result") or {}
-        key = config_key(["mesh-v3", merge.get("checkpoint_sha256"), asdict(self.tsdf)])
-        self._run_stage(manifest, "mesh", key, run, ok=lambda res: bool(res) and Path(res["path"]).exists())
+        def key(results) -> str:
+            merge = manifest.stage("merge").get("result") or {}
+            return config_key(["mesh-v3", merge.get("checkpoint_sha256"), asdict(self.tsdf)])
+
+        return Stage("mesh", run, key=key, skip=no_open3d, ok=lambda res: bool(res) and Path(res["path"]).exists())
+
+    def _mesh(self, out: Path, merged: Path, manifest: Manifest) -> None:
+        """The mesh stage alone, of the merged run `merged`."""
+        run_stages([self._mesh_stage(out, lambda results: merged, manifest)], manifest)
 
 
 class Terminated(KeyboardInterrupt):
