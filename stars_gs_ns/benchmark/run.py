@@ -8,8 +8,9 @@ with ground truth are also scored under a fine protocol (`benchmark.protocol`: a
 voxel tied to the ground sample distance, tau from the LiDAR's spacing; fields `*_fine`), with the
 distances' percentiles both ways and the per-view depth errors against the ray-cast true mesh
 (`benchmark.depth_error`; fields `depth_*`), and the `gt-depth` cell fuses that exact depth: the
-ceiling row. Each cell writes `cells/SCENE/METHOD/{train,geometry}.json` atomically; a cell whose files exist for
-the same settings is not redone, so an interrupted benchmark resumes. `--stage gpu` trains and
+ceiling row. Each cell is two stages of `pipeline.stages` (`Benchmark.cell_stages`) that write
+`cells/SCENE/METHOD/{train,geometry}.json` atomically, each file a row with its key; a stage whose
+file holds the key of the same settings is not redone, so an interrupted benchmark resumes. `--stage gpu` trains and
 renders only (a GPU machine without open3d), `--stage mesh` fuses and scores what it rendered,
 `--stage report` only rewrites the report (results.json, results.md, f1.png, maps/).
 """

@@ -1,7 +1,9 @@
 """`stars-gs train --data DIR`: partition -> regions -> boundary refinement -> merge -> mesh.
 
 One output folder holds everything and a manifest, `run.json` (stages, region and pair states,
-timings, config hashes), rewritten atomically after every state change. Rerunning the same command
+timings, config hashes), rewritten atomically after every state change. The stages run through
+`pipeline.stages.run_stages` with run.json's stage table as their record; the regions and the pair
+refinements are one stage each there, keeping their own states. Rerunning the same command
 continues: a stage or region is redone only if its inputs' hashes changed, it never finished (a
 region is finished when its `done.json` exists, which is written after its checkpoint) or its
 output is gone. Keys hash content: each region checkpoint's sha256 (in its done.json), the pair
@@ -70,7 +72,6 @@ from stars_gs_ns.training.ablations import method_overrides
 from stars_gs_ns.training.launch import build_config, parse_overrides, set_dotted
 from stars_gs_ns.training.region_job import RegionJob
 from stars_gs_ns.training.schedule import refine_steps
-from stars_gs_ns.utils.atomic import atomic_write_text
 from stars_gs_ns.utils.fingerprint import config_key, file_sha256, file_stamp
 from stars_gs_ns.utils.lock import RunLock
 from stars_gs_ns.utils.paths import check_input_dir, check_output_dir
