@@ -190,3 +190,17 @@ def test_demo_chain_makes_the_scene_once_and_writes_the_summary(tmp_path, monkey
     assert list(summary["seconds"]) == ["scene", "train", "mesh", "eval"]
     assert summary["f1"] == 0.3333 and summary["iterations"] == 3 and summary["mesh_triangles"] == 3
     assert json.loads((tmp_path / "d" / "summary.json").read_text()) == summary
+
+
+def test_output_found_on_disk_is_entered_as_done(tmp_path):
+    from stars_gs_ns.pipeline.stages import OnDisk
+
+    table = StageTable(tmp_path / "run.json")
+    run, calls = _counting("computed")
+    found = {"yes": False}
+    stage = Stage("partition", run, key="fp", record=OnDisk(table, lambda: found["yes"], "on disk"))
+    assert run_stages([stage])["partition"] == "computed" and len(calls) == 1
+    table.doc["stages"].clear()
+    found["yes"] = True
+    assert run_stages([stage])["partition"] == "on disk" and len(calls) == 1
+    assert table.doc["stages"]["partition"] == {"state": "done", "key": "fp", "result": "on disk"}

@@ -259,6 +259,9 @@ class Benchmark:
             base_stage = dataclasses.replace(self._train_stages(scene, base, base_cell)[0], name="base")
         options = dict(method.export)
 
+        def key(results) -> str:
+            return config_key([results["base"]["key"], sorted(options.items())])
+
         def render(results) -> dict:
             base_row = results["base"]
             t0 = time.time()
@@ -274,13 +277,12 @@ class Benchmark:
                 write_view_archive(filter_archive(source, options["consistent_views"],
                                                   options.get("consistency_tol", TSDFParams.consistency_tol)),
                                    views, with_rgb=False)
-            return {**base_row, "key": config_key([base_row["key"], sorted(options.items())]), "method": method.name,
+            return {**base_row, "key": key(results), "method": method.name,
                     "views": str(views), "export": options, "export_s": round(time.time() - t0, 1),
                     "trained_in": base.name}
 
         return [base_stage,
-                Stage("train", render, key=lambda results: config_key([results["base"]["key"], sorted(options.items())]),
-                      record=RowFile(cell / "train.json"),
+                Stage("train", render, key=key, record=RowFile(cell / "train.json"),
                       banner=f"\n== {scene.name} / {method.name}: views of {base.name} ({options}) ==")]
 
     def _truth_stage(self, scene: Scene, method: Method, cell: Path) -> Stage:

@@ -14,6 +14,7 @@ Records:
   result per stage), saved atomically before and after every stage (`stars-gs train`'s run.json);
 - :class:`RowFile`: one JSON file that is the result itself, its ``key`` field inside
   (a benchmark cell's train.json, geometry.json), written atomically when the stage is done;
+- :class:`OnDisk`: output whose check on disk decides, entered in a stage table when found;
 - :class:`FileExists`: output that carries no key (a generated scene: its ground truth is there);
 - :data:`ALWAYS`: nothing is recorded and the stage always runs (work that keeps its own records,
   such as the regions of a site, or that is cheap).
@@ -125,6 +126,33 @@ class StageTable:
     def skipped(self, name, reason):
         self.stage(name).update(state="skipped", reason=reason)
         self.save()
+
+
+class OnDisk:
+    """A record for output that a check on disk decides, whoever wrote it (a partition written by
+    `stars-gs partition` into a run's folder counts): when the check passes, the stage is entered in
+    `table` as done under its key; else it runs and `table` records it."""
+
+    def __init__(self, table: StageTable, check: Callable[[], bool], result: Any):
+        self.table, self.check, self.result = table, check, result
+
+    def recorded(self, name, key):
+        if not self.check():
+            return False, None
+        st = self.table.stage(name)
+        if st.get("state") != "done":
+            st.update(state="done", key=key, result=self.result)
+            self.table.save()
+        return True, self.result
+
+    def started(self, name, key):
+        self.table.started(name, key)
+
+    def finished(self, name, key, result, seconds):
+        self.table.finished(name, key, result, seconds)
+
+    def skipped(self, name, reason):
+        self.table.skipped(name, reason)
 
 
 Text = Union[str, Callable[[Results], Optional[str]], None]

@@ -61,7 +61,7 @@ from stars_gs_ns.model.stars_gs import StarsGSModelConfig
 from stars_gs_ns.partition import io
 from stars_gs_ns.partition.compute import PartitionConfig, compute_partition, fingerprint, write_partition
 from stars_gs_ns.partition.io import load_partition
-from stars_gs_ns.pipeline.stages import ALWAYS, Stage, StageTable, run_stages
+from stars_gs_ns.pipeline.stages import ALWAYS, OnDisk, Stage, StageTable, run_stages
 from stars_gs_ns.refine.boundary import RefineConfig
 from stars_gs_ns.refine.stage import refine_all, region_results
 from stars_gs_ns.site import plan as planning
@@ -102,33 +102,6 @@ class Manifest(StageTable):
         for key in ("stages", "regions", "pairs"):
             doc.setdefault(key, {})
         super().__init__(path, doc)
-
-
-class _PartitionOnDisk:
-    """The partition stage's record: a partition on disk for these inputs (fingerprint, masks) is
-    done whatever run.json says -- e.g. one written by `stars-gs partition` -- and is entered in it."""
-
-    def __init__(self, manifest: Manifest, part_dir: Path, fp):
-        self.manifest, self.part_dir, self.fp = manifest, part_dir, fp
-
-    def recorded(self, name, key):
-        current = self.part_dir / "partitions.json"
-        if not (current.exists() and _partition_ok(load_partition(self.part_dir), self.part_dir, self.fp)):
-            return False, None
-        st = self.manifest.stage(name)
-        if st.get("state") != "done":
-            st.update(state="done", key=key, result=str(self.part_dir))
-            self.manifest.save()
-        return True, str(self.part_dir)
-
-    def started(self, name, key):
-        self.manifest.started(name, key)
-
-    def finished(self, name, key, result, seconds):
-        self.manifest.finished(name, key, result, seconds)
-
-    def skipped(self, name, reason):
-        self.manifest.skipped(name, reason)
 
 
 @dataclass
@@ -304,7 +277,10 @@ class Train:
             write_partition(result, self.data, config, part_dir, progress=not self.quiet)
             return str(part_dir)
 
-        return Stage("partition", run, key=config_key(fp), record=_PartitionOnDisk(manifest, part_dir, fp))
+        # a partition on disk for these inputs is kept whatever run.json says (e.g. one `stars-gs partition` wrote)
+        on_disk = lambda: ((part_dir / "partitions.json").exists()  # noqa: E731
+                           and _partition_ok(load_partition(part_dir), part_dir, fp))
+        return Stage("partition", run, key=config_key(fp), record=OnDisk(manifest, on_disk, str(part_dir)))
 
     def _region_extra(self) -> Dict[str, object]:
         extra: Dict[str, object] = {**short_schedule(self.iterations), **neighbourhood_schedule(self.iterations),
