@@ -26,7 +26,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, Optional, Protocol, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, Optional, Protocol, Sequence, Set, Tuple, Union
 
 from stars_gs_ns.utils.atomic import atomic_write_text
 
@@ -155,7 +155,8 @@ class OnDisk:
         self.table.skipped(name, reason)
 
 
-Text = Union[str, Callable[[Results], Optional[str]], None]
+Lazy = Union[str, Callable[[Results], Optional[str]], None]
+"""A text given as it is, or as a function of the results of the stages before."""
 
 
 @dataclass(frozen=True)
@@ -165,7 +166,7 @@ class Stage:
     name: str
     run: Callable[[Results], Any]
     """The work: gets the results so far, returns this stage's result (what its record keeps)."""
-    key: Text = None
+    key: Lazy = None
     """What the output depends on (a config_key), or a function of the results so far giving it;
     None: nothing to compare, only a key-less record (FileExists) can skip the work."""
     record: Optional[Record] = None
@@ -174,7 +175,7 @@ class Stage:
     """Whether a recorded result's output is still there (None: trust the record)."""
     skip: Optional[Callable[[Results], Optional[str]]] = None
     """A reason not to run the stage at all (recorded as skipped; its result is None), or None."""
-    banner: Text = None
+    banner: Lazy = None
     """Printed before the work runs (not when its output is reused)."""
     stale_note: Optional[str] = STALE_NOTE
     """Printed as "NAME: NOTE" when a recorded result fails `ok`; None: silent."""
@@ -187,13 +188,13 @@ class StageRun:
 
     results: Results = field(default_factory=dict)
     seconds: Dict[str, float] = field(default_factory=dict)
-    reused: set = field(default_factory=set)
+    reused: Set[str] = field(default_factory=set)
 
     def __getitem__(self, name: str) -> Any:
         return self.results[name]
 
 
-def _text(value: Text, results: Results) -> Optional[str]:
+def _resolve(value: Lazy, results: Results) -> Optional[str]:
     return value(results) if callable(value) else value
 
 
@@ -218,7 +219,7 @@ def _run_one(stage: Stage, record: Record, run: StageRun) -> Any:
     if reason is not None:
         record.skipped(stage.name, reason)
         return None
-    key = _text(stage.key, results)
+    key = _resolve(stage.key, results)
     done, result = record.recorded(stage.name, key)
     if done:
         if stage.ok is None or stage.ok(result):
@@ -226,7 +227,7 @@ def _run_one(stage: Stage, record: Record, run: StageRun) -> Any:
             return result
         if stage.stale_note:
             print(f"{stage.name}: {stage.stale_note}")
-    banner = _text(stage.banner, results)
+    banner = _resolve(stage.banner, results)
     if banner:
         print(banner, flush=True)
     record.started(stage.name, key)
