@@ -23,6 +23,7 @@ from tensorboard.summary.writer import event_file_writer, record_writer
 from torch.utils import tensorboard as torch_tb
 from torch.utils.tensorboard import SummaryWriter
 
+from method_configs.stars_gs import stars_gs_trainer_config
 from stars_gs_ns.training import fast_events
 from stars_gs_ns.training.trainer import StarsTrainer
 
@@ -132,7 +133,9 @@ def test_trainer_setup_installs_both(monkeypatch, restore_crc):
         seen["builder"], seen["mode"] = writer.SummaryWriter, test_mode
 
     monkeypatch.setattr(Trainer, "setup", stock_setup)
-    StarsTrainer.setup(object.__new__(StarsTrainer), test_mode="test")
+    trainer = object.__new__(StarsTrainer)
+    trainer.config = stars_gs_trainer_config()  # its model options are forwarded to the dataparser first
+    StarsTrainer.setup(trainer, test_mode="test")
     assert seen["mode"] == "test"
     assert isinstance(seen["builder"], functools.partial)
     assert seen["builder"].keywords == {"max_queue": fast_events.TB_MAX_QUEUE}

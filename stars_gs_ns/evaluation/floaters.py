@@ -87,7 +87,7 @@ def gaussian_attributes(model, scale: float) -> Dict[str, Tensor]:
         attrs["planarity"] = planarity.detach().reshape(-1).float()
     nbr = getattr(model, "neighbourhood", None)
     if nbr is not None and getattr(getattr(nbr, "config", None), "mode", None) == "graph" and s.shape[0] > 1:
-        edges = nbr.rebuild(model.gauss_params, 0)
+        edges = nbr.rebuild(model.gauss_params, 0).edges
         attrs["degree"] = torch.bincount(edges.reshape(-1), minlength=s.shape[0]).float()
     return attrs
 
