@@ -167,3 +167,26 @@ def test_the_trainer_seeds_from_the_models_partition_option(tiny_scene, parts, t
     known = meta["points3D_features_known"].numpy()
     planarity = trainer.pipeline.model.planarity.detach()[:, 0].numpy()
     assert np.array_equal(planarity[known], meta["points3D_planarity"].float().numpy()[known])
+
+
+def test_a_parser_without_point_features_computes_none(tiny_scene, monkeypatch):
+    """The splatfacto baseline reads no features: its parser (point_features off) never computes them,
+    and a stars model given such metadata seeds from covariance features of its seeds, as it does for
+    another dataparser's points."""
+    from stars_gs_ns.data import seed_features
+
+    monkeypatch.setattr(seed_features, "seed_point_features", lambda *a, **k: pytest.fail("features computed"))
+    meta = _meta(tiny_scene, point_features=False)
+    assert not {seed_features.KNOWN, seed_features.DIAGONAL, *seed_features.FEATURE_KEYS.values()} & set(meta)
+    model = _model(meta)
+    xyz = meta["points3D_xyz"].float().double().numpy()
+    want = covariance_features(xyz, k=20, r_max=0.005 * scene_diagonal(xyz), density_quantile=DENSITY_QUANTILE)
+    np.testing.assert_array_equal(model.planarity[:, 0].numpy(), np.float32(want["planarity"]))
+
+
+def test_the_splatfacto_baseline_parser_computes_no_features(monkeypatch):
+    from stars_gs_ns.training import launch
+
+    monkeypatch.setattr(launch.torch.cuda, "is_available", lambda: True)  # the baseline is built, not trained
+    parser = launch.build_config("scene", "out", 10, baseline=True).pipeline.datamanager.dataparser
+    assert parser.point_features is False and parser.load_3D_points

@@ -51,7 +51,15 @@ from nerfstudio.data.utils import colmap_parsing_utils as colmap_utils
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from stars_gs_ns.data.bit_depth import SUFFIX, ensure_8bit_copy, sixteen_bit_pngs
-from stars_gs_ns.data.seed_features import DIAGONAL, FEATURE_KEYS, KNOWN, SOURCE, add_point_features
+from stars_gs_ns.data.seed_features import (
+    DIAGONAL,
+    FEATURE_KEYS,
+    FEATURE_KNN,
+    FEATURE_R_MAX_FRACTION,
+    KNOWN,
+    SOURCE,
+    add_point_features,
+)
 from stars_gs_ns.partition.colmap_check import (
     check_cameras,
     check_images,
@@ -86,10 +94,13 @@ class StarsColmapDataParserConfig(ColmapDataParserConfig):
     features of the SfM points it holds (matched by COLMAP point id; the model gives the others kNN
     features) and its whole site's diagonal is the scene's. None: the features are computed from the
     COLMAP model (the same values). `--pipeline.model.partition` is forwarded here."""
-    feature_knn: int = 20
+    point_features: bool = True
+    """Compute (or read from `partition`) the SfM points' seed features; off for a model that reads
+    none of them (nerfstudio's splatfacto through this dataparser), so its start-up skips the kNN."""
+    feature_knn: int = FEATURE_KNN
     """Neighbours of the points' features computed from the COLMAP model (the model's feature_knn is
     forwarded here)."""
-    feature_r_max_fraction: float = 0.005
+    feature_r_max_fraction: float = FEATURE_R_MAX_FRACTION
     """Their neighbourhood radius as a share of the scene diagonal (the model's is forwarded here)."""
 
     def __post_init__(self) -> None:
@@ -309,14 +320,20 @@ class StarsColmapDataParser(ColmapDataParser):
         out["colmap_to_ns_rotation"] = transform_matrix[:3, :3].detach().clone().float()
         out["colmap_model_dir"] = Path(colmap_path)  # where the features come from, and a partition's check
         CONSOLE.log(f"Kept {kept} of {n} SfM points with track length >= {tau} from {colmap_path}")
-        cached = self._point_features
-        if cached is None or not torch.equal(cached["points3D_ids"], out["points3D_ids"]):
-            cfg = self.config
-            add_point_features(out, cfg.partition, knn=cfg.feature_knn, r_max_fraction=cfg.feature_r_max_fraction)
-            self._point_features = {k: out[k] for k in ("points3D_ids", KNOWN, DIAGONAL, SOURCE, *FEATURE_KEYS.values())}
-        else:
-            out.update(cached)
+        if self.config.point_features:
+            self._add_point_features(out)
         return out
+
+    def _add_point_features(self, out: Dict) -> None:
+        """The points' seed features into `out` (`seed_features.add_point_features`), computed once for
+        the train and eval splits."""
+        cached = self._point_features
+        if cached is not None and torch.equal(cached["points3D_ids"], out["points3D_ids"]):
+            out.update(cached)
+            return
+        cfg = self.config
+        add_point_features(out, cfg.partition, knn=cfg.feature_knn, r_max_fraction=cfg.feature_r_max_fraction)
+        self._point_features = {k: out[k] for k in ("points3D_ids", KNOWN, DIAGONAL, SOURCE, *FEATURE_KEYS.values())}
 
     @staticmethod
     def _points_metadata(points: Dict, transform_matrix: torch.Tensor, scale_factor: float) -> Dict[str, torch.Tensor]:

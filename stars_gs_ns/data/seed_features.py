@@ -44,7 +44,12 @@ FEATURE_KEYS = {"normal": NORMALS, "planarity": PLANARITY, "curvature": CURVATUR
 """Feature name (as `partition.features` names them) -> metadata key."""
 
 
-FORWARDED = {"partition": None, "feature_knn": 20, "feature_r_max_fraction": 0.005}
+FEATURE_KNN = 20
+"""Neighbours of a seed point's features (the model's and the dataparser's feature_knn default)."""
+FEATURE_R_MAX_FRACTION = 0.005
+"""Their radius as a share of the scene diagonal (the paper's 0.005; both configs' default)."""
+
+FORWARDED = {"partition": None, "feature_knn": FEATURE_KNN, "feature_r_max_fraction": FEATURE_R_MAX_FRACTION}
 """Model options (`pipeline.model.X`) the stars-colmap dataparser reads, with their defaults."""
 
 
@@ -72,8 +77,8 @@ def forward_model_options(pipeline) -> None:
         setattr(parser, name, value)
 
 
-def add_point_features(metadata: Dict, partition: Optional[Path] = None, knn: int = 20,
-                       r_max_fraction: float = 0.005) -> Dict:
+def add_point_features(metadata: Dict, partition: Optional[Path] = None, knn: int = FEATURE_KNN,
+                       r_max_fraction: float = FEATURE_R_MAX_FRACTION) -> Dict:
     """Put the features of the metadata's SfM points (module docstring) into ``metadata``, in place:
     a partition's with ``partition``, else the COLMAP model's (``colmap_model_dir``) with the
     neighbourhood of ``knn`` points within ``r_max_fraction`` x the scene diagonal."""

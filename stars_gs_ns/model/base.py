@@ -72,13 +72,13 @@ class StarsBaseModelConfig(SplatfactoModelConfig):
     _target: Type = field(default_factory=lambda: StarsBaseModel)
     rasterizer: Literal["auto", "gsplat", "torch"] = "auto"
     """auto: gsplat on CUDA, the pure-torch rasterizer on CPU."""
-    feature_knn: int = 20
+    feature_knn: int = seed_features.FEATURE_KNN
     """Neighbours (within feature_r_max_fraction x the scene diagonal, widened where the points are
     sparse) from which the seed points' planarity, curvature and robust normals are derived: the
     same features `stars-gs partition` computes with its --knn and --r-max-fraction. The stars-colmap
     dataparser computes those of the SfM points (the trainer forwards this value to its feature_knn);
     the model uses it for seeds without them (random seeds, other dataparsers)."""
-    feature_r_max_fraction: float = 0.005
+    feature_r_max_fraction: float = seed_features.FEATURE_R_MAX_FRACTION
     """The seed features' neighbourhood radius as a share of the scene diagonal (the paper's 0.005);
     forwarded like feature_knn."""
     align_init_to_normals: bool = True

@@ -254,7 +254,8 @@ def build_config(
         from nerfstudio.configs.method_configs import method_configs
 
         config = method_configs["splatfacto"]
-        config.pipeline.datamanager.dataparser = StarsColmapDataParserConfig(load_3D_points=True)
+        # splatfacto seeds from the points alone: no structure features to compute
+        config.pipeline.datamanager.dataparser = StarsColmapDataParserConfig(load_3D_points=True, point_features=False)
     elif trainer == "stars-2dgs":
         config = stars_2dgs_trainer_config()
     elif trainer == "stars-surfels":
